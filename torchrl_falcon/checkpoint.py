@@ -132,10 +132,13 @@ def _decode(value: Any) -> Any:
 
 
 def _looks_complete(path: Path) -> bool:
-    """Cheap check that a file is a whole zip archive (what torch.save writes)."""
+    """Cheap check that a file is a whole torch.save zip archive (no unpickling)."""
     try:
-        return path.is_file() and path.stat().st_size > 0 and zipfile.is_zipfile(path)
-    except OSError:
+        if not (path.is_file() and path.stat().st_size > 0 and zipfile.is_zipfile(path)):
+            return False
+        with zipfile.ZipFile(path) as z:
+            return any(name.endswith("/data.pkl") for name in z.namelist())
+    except (OSError, zipfile.BadZipFile):
         return False
 
 
@@ -203,23 +206,35 @@ def save_checkpoint(
 # --------------------------------------------------------------------------------------------
 
 
-def _fix_hint(path: Path) -> str:
+class _Problem(Exception):
+    """Internal: what is wrong with one file (the caller adds the file name and the fix)."""
+
+    def __init__(self, problem: str) -> None:
+        super().__init__(problem)
+        self.problem = problem
+
+
+def _fix_hint(path: Path, required_keys: list[str]) -> str:
     if path.name.endswith(PREV_SUFFIX):
         return (
             "this is already the kept previous checkpoint; no older one exists, "
             "so start the run again without --resume"
         )
     prev = previous_path(path)
-    if _looks_complete(prev):
+    if not prev.exists():
+        return f"no previous checkpoint ({prev.name}) exists; start the run again without --resume"
+    try:
+        _load(prev, "cpu", required_keys)
+    except (_Problem, CheckpointError) as exc:
+        problem = exc.problem if isinstance(exc, _Problem) else str(exc)
         return (
-            f"the previous good checkpoint is kept at {prev}; to resume from it, copy it over "
-            f"the broken file (cp '{prev}' '{path}') and run again with --resume"
+            f"the previous checkpoint {prev} cannot be used either (it {problem}); "
+            "start the run again without --resume"
         )
-    return f"no previous checkpoint ({prev.name}) exists; start the run again without --resume"
-
-
-def _fail(path: Path, problem: str) -> CheckpointError:
-    return CheckpointError(f"checkpoint {path} {problem}; {_fix_hint(path)}")
+    return (
+        f"the previous good checkpoint is kept at {prev}; to resume from it, copy it over "
+        f"the broken file (cp '{prev}' '{path}') and run again with --resume"
+    )
 
 
 def load_checkpoint(
@@ -232,27 +247,37 @@ def load_checkpoint(
 
     Raises :class:`CheckpointError` if the file is missing, empty, truncated, not a checkpoint
     (no ``kind``/``format_version`` marker), of a newer format, corrupt, or lacks any of
-    ``required_keys``. ``map_location`` is passed to ``torch.load``.
+    ``required_keys``; the message says whether ``<path>.prev`` is a usable fallback.
+    ``map_location`` is passed to ``torch.load``.
     """
     path = Path(path)
+    required = list(required_keys)
+    try:
+        return _load(path, map_location, required)
+    except _Problem as exc:
+        raise CheckpointError(
+            f"checkpoint {path} {exc.problem}; {_fix_hint(path, required)}"
+        ) from exc.__cause__
+
+
+def _load(path: Path, map_location: Any, required_keys: list[str]) -> dict[str, Any]:
+    path = Path(path)
     if not path.exists():
-        raise _fail(path, "does not exist")
+        raise _Problem("does not exist")
     if not path.is_file():
-        raise _fail(path, "is not a file")
+        raise _Problem("is not a file")
     size = path.stat().st_size
     if size == 0:
-        raise _fail(path, "is empty (0 bytes): the write was interrupted or the disk is full")
+        raise _Problem("is empty (0 bytes): the write was interrupted or the disk is full")
     with path.open("rb") as f:
         head = f.read(4)
     if head != _ZIP_MAGIC:
-        raise _fail(
-            path,
+        raise _Problem(
             f"is not a checkpoint: it does not start like a torch.save zip archive "
             f"(first bytes {head!r})",
         )
     if not zipfile.is_zipfile(path):
-        raise _fail(
-            path,
+        raise _Problem(
             f"is truncated ({size} bytes, the end of the zip archive is missing): the write "
             "was interrupted or the file was cut short",
         )
@@ -262,28 +287,26 @@ def load_checkpoint(
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
         detail = [ln for ln in lines if ln.startswith("WeightsUnpickler error")]
         first = (detail or lines or [type(exc).__name__])[0]
-        raise _fail(
-            path,
+        raise _Problem(
             f"holds objects that torch.load(weights_only=True) refuses ({first}); it was not "
             "written by save_checkpoint",
         ) from exc
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as exc:
+    except Exception as exc:  # anything torch.load trips over in a damaged file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise _fail(path, f"is corrupt and cannot be read ({type(exc).__name__}: {first})") from exc
+        raise _Problem(f"is corrupt and cannot be read ({type(exc).__name__}: {first})") from exc
 
     if not isinstance(record, dict) or "kind" not in record or "format_version" not in record:
         what = f"a {type(record).__name__}" if not isinstance(record, dict) else "a dict"
-        raise _fail(
-            path,
+        raise _Problem(
             f"is a torch file but not a torchrl_falcon checkpoint ({what} without the 'kind' and "
             "'format_version' markers; write checkpoints with torchrl_falcon.checkpoint."
             "save_checkpoint)",
         )
     if record["kind"] != KIND:
-        raise _fail(path, f"has kind {record['kind']!r}, expected {KIND!r}")
+        raise _Problem(f"has kind {record['kind']!r}, expected {KIND!r}")
     version = record["format_version"]
     if type(version) is not int or version < 1:
-        raise _fail(path, f"has an invalid format_version {version!r}; expected an int >= 1")
+        raise _Problem(f"has an invalid format_version {version!r}; expected an int >= 1")
     if version > FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint {path} has format_version {version}, newer than this torchrl_falcon "
@@ -291,12 +314,11 @@ def load_checkpoint(
         )
     payload = record.get("payload")
     if not isinstance(payload, dict):
-        raise _fail(path, f"has no payload dict (got {type(payload).__name__})")
+        raise _Problem(f"has no payload dict (got {type(payload).__name__})")
     data = _decode(payload)
     missing = [k for k in required_keys if k not in data]
     if missing:
-        raise _fail(
-            path,
+        raise _Problem(
             f"lacks required keys {missing} (it has {sorted(map(str, data))}); it was written by "
             "an incompatible version or a different tool",
         )

@@ -147,6 +147,13 @@ def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = Fal
 _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 
 
+class _Dumper(yaml.SafeDumper):
+    """Safe dumper that quotes strings :class:`_Loader` would read back as floats (``'1e-3'``)."""
+
+
+_Dumper.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_RE, list("-+0123456789."))
+
+
 def load_yaml(text: str) -> Any:
     """Parse YAML text safely, with ``1e-3`` as a float and duplicate keys rejected."""
     return yaml.load(text, Loader=_Loader)
@@ -154,7 +161,9 @@ def load_yaml(text: str) -> Any:
 
 def dump_yaml(data: Any) -> str:
     """Dump plain data as block-style YAML, keeping key order."""
-    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, allow_unicode=True)
+    return yaml.dump(
+        data, Dumper=_Dumper, sort_keys=False, default_flow_style=None, allow_unicode=True
+    )
 
 
 # --------------------------------------------------------------------------------------------
