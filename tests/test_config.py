@@ -176,10 +176,10 @@ def test_out_of_range_names_key_value_and_range() -> None:
     msg = one_error({"falcon": {"rho": [0.5, 1.5, 0.5]}})
     assert msg == (
         "falcon.rho[1]: value 1.5 is out of range; allowed: 0.0 <= value <= 1.0 "
-        "(vigilance per channel)"
+        "[vigilance per channel]"
     )
     msg = one_error({"trials": 0})
-    assert msg == "trials: value 0 is out of range; allowed: value >= 1 (episodes to run)"
+    assert msg == "trials: value 0 is out of range; allowed: value >= 1 [episodes to run]"
 
 
 def test_exclusive_bounds() -> None:
@@ -219,6 +219,12 @@ def test_choices_metadata() -> None:
 def test_tuple_length_mismatch() -> None:
     msg = one_error({"falcon": {"rho": [0.5, 0.5]}})
     assert msg.startswith("falcon.rho: expected a list of 3 floats, got 2 values [0.5, 0.5]")
+
+
+def test_null_value_and_empty_section() -> None:
+    assert one_error({"seed": None}) == "seed: expected int, got null"
+    cfg = from_dict(TrainSchema, {"falcon": None})  # YAML "falcon:" with all keys commented out
+    assert cfg.falcon == FalconSchema()
 
 
 def test_section_must_be_mapping() -> None:

@@ -289,7 +289,7 @@ class _Ctx:
 
 def _help_suffix(meta: Mapping[str, Any]) -> str:
     h = meta.get("help")
-    return f" ({h})" if h else ""
+    return f" [{h}]" if h else ""
 
 
 def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) -> Any:
@@ -299,10 +299,8 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
 
     def bad(expected: str | None = None) -> Any:
         expected = expected or _type_name(tp)
-        errors.append(
-            f"{key}: expected {expected}, got {type(value).__name__} {_fmt(value)}"
-            f"{_help_suffix(meta)}"
-        )
+        got = "null" if value is None else f"{type(value).__name__} {_fmt(value)}"
+        errors.append(f"{key}: expected {expected}, got {got}{_help_suffix(meta)}")
         return _INVALID
 
     if tp is Any:
@@ -336,6 +334,8 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
     if _is_dataclass_type(tp):
         if isinstance(value, tp):
             return value
+        if value is None:  # an empty YAML section ("falcon:" with every key commented out)
+            value = {}
         if not isinstance(value, Mapping):
             return bad()
         return _build(tp, value, key, ctx)
