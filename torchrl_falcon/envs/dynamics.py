@@ -1,0 +1,672 @@
+"""The one batched implementation of the minefield rules (Tan & Xiao, section 4).
+
+Every front end (:class:`~torchrl_falcon.envs.MinefieldEnv` for TorchRL, and
+:class:`~torchrl_falcon.envs.MinefieldParallelEnv` for PettingZoo) drives a
+:class:`MinefieldDynamics`; no other module re-implements a rule.
+
+Geometry. Cells are ``(row, col)`` with row 0 at the top. The 8 headings are
+numbered clockwise from north: ``0 N, 1 NE, 2 E, 3 SE, 4 S, 5 SW, 6 W, 7 NW``.
+Action ``a`` in ``0..4`` turns by ``(a - 2) * 45`` degrees (negative = left,
+counter-clockwise) and then moves one cell along the new heading; a diagonal
+move is one step (section 4.1: "move left, move diagonally left, move straight
+ahead, move diagonally right, and move right").
+
+All state lives in tensors of shape ``[num_envs, ...]`` on the configured
+device; the only Python loops are over constant, tiny ranges.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from enum import IntEnum
+from typing import Any
+
+import torch
+
+__all__ = [
+    "ACTION_NAMES",
+    "HEADING_DELTAS",
+    "HEADING_NAMES",
+    "MASKED_ACTIONS",
+    "N_ACTIONS",
+    "N_BEARINGS",
+    "N_SONARS",
+    "REWARD_MODES",
+    "TASKS",
+    "MinefieldConfig",
+    "MinefieldDynamics",
+    "Outcome",
+    "bearing_index",
+    "chebyshev",
+    "observation_parts",
+]
+
+HEADING_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
+# (d_row, d_col) per heading; row grows downwards.
+HEADING_DELTAS: tuple[tuple[int, int], ...] = (
+    (-1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+    (1, 0),
+    (1, -1),
+    (0, -1),
+    (-1, -1),
+)
+N_ACTIONS = 5
+ACTION_NAMES: tuple[str, ...] = ("left", "front_left", "front", "front_right", "right")
+N_SONARS = 5  # left, front-left, front, front-right, right: same offsets as the actions
+N_BEARINGS = 8
+
+TASKS: tuple[str, ...] = ("navigation", "pursuit")
+REWARD_MODES: tuple[str, ...] = ("immediate", "delayed")
+MASKED_ACTIONS: tuple[str, ...] = ("error", "noop")
+
+
+class Outcome(IntEnum):
+    """Per-agent outcome codes written to ``("stats", "outcome")``."""
+
+    RUNNING = 0  #: still active (or the field has not been reset yet)
+    SUCCESS = 1  #: reached the target (navigation) / captured the prey (pursuit)
+    MINE = 2  #: stepped onto a mine
+    COLLISION = 3  #: shared a non-target cell with, or swapped cells with, another agent
+    TIMEOUT = 4  #: still active after ``max_steps`` steps (truncated)
+    TEAM_CAPTURE = 5  #: pursuit only: another predator captured the prey; trial over
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None = None) -> int:
+    allowed = f"an integer >= {low}" if high is None else f"an integer in {low}..{high}"
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name}={value!r} is invalid: allowed values are {allowed}")
+    if value < low or (high is not None and value > high):
+        raise ValueError(f"{name}={value!r} is invalid: allowed values are {allowed}")
+    return int(value)
+
+
+def _check_choice(name: str, value: Any, allowed: tuple[Any, ...]) -> Any:
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is invalid: allowed values are {list(allowed)}")
+    return value
+
+
+def _check_bool(name: str, value: Any, allow_none: bool = False) -> Any:
+    if value is None and allow_none:
+        return value
+    if not isinstance(value, bool):
+        allowed = "True, False or None" if allow_none else "True or False"
+        raise ValueError(f"{name}={value!r} is invalid: allowed values are {allowed}")
+    return value
+
+
+@dataclass
+class MinefieldConfig:
+    """Every parameter of the minefield, with the paper's defaults (section 4.1).
+
+    The field names are exactly the keyword arguments of
+    :class:`~torchrl_falcon.envs.MinefieldEnv`, so a YAML section with these
+    names builds the env via ``MinefieldEnv.from_config(cfg)`` or
+    ``MinefieldEnv(**dataclasses.asdict(cfg))``. Construction validates every
+    field and raises ``ValueError`` naming the field, the value and what is
+    allowed.
+
+    Attributes:
+        num_envs: independent fields stepped at once (the batch size); 1 is the paper.
+        n_agents: agents per field (the paper uses 1, 2, 4 and 8).
+        grid_size: side of the square grid (paper: 16).
+        n_mines: mines per field (paper: 10).
+        max_steps: sense-act-learn cycles per trial before a timeout (paper: 30).
+        task: ``"navigation"`` (section 4.1) or ``"pursuit"`` (section 4.2).
+        reward_mode: ``"immediate"`` (the paper: utility ``1/(1+rd)`` each step)
+            or ``"delayed"`` (0 on ordinary steps; terminal rewards unchanged).
+        agent_sonar: the 5 extra sonars that sense other agents; ``None`` means
+            on iff ``n_agents > 1`` (section 4.1 adds them for teams).
+        masked_action: what an off-grid (masked) move does: ``"error"`` raises
+            ``ValueError``; ``"noop"`` leaves the agent where it is with its
+            heading unchanged (the step still counts).
+        check_actions: validate every action tensor (range, shape, dtype, mask).
+            Turning it off skips the host syncs the checks cost; a masked move
+            then acts as ``"noop"``.
+        record_trails: keep each trial's positions for :func:`render`.
+        device: torch device of all state tensors.
+        seed: seed of the env's ``torch.Generator``; ``None`` draws a random one.
+    """
+
+    num_envs: int = 1
+    n_agents: int = 1
+    grid_size: int = 16
+    n_mines: int = 10
+    max_steps: int = 30
+    task: str = "navigation"
+    reward_mode: str = "immediate"
+    agent_sonar: bool | None = None
+    masked_action: str = "error"
+    check_actions: bool = True
+    record_trails: bool = True
+    device: str | torch.device = "cpu"
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        self.num_envs = _check_int("num_envs", self.num_envs, 1)
+        self.grid_size = _check_int("grid_size", self.grid_size, 2)
+        cells = self.grid_size**2
+        # Agents, target and mines occupy distinct cells, so they must fit.
+        self.n_agents = _check_int("n_agents", self.n_agents, 1, cells - 1)
+        self.n_mines = _check_int("n_mines", self.n_mines, 0, cells - 1 - self.n_agents)
+        self.max_steps = _check_int("max_steps", self.max_steps, 1)
+        _check_choice("task", self.task, TASKS)
+        _check_choice("reward_mode", self.reward_mode, REWARD_MODES)
+        _check_bool("agent_sonar", self.agent_sonar, allow_none=True)
+        _check_choice("masked_action", self.masked_action, MASKED_ACTIONS)
+        _check_bool("check_actions", self.check_actions)
+        _check_bool("record_trails", self.record_trails)
+        if self.seed is not None:
+            self.seed = _check_int("seed", self.seed, 0)
+        if not isinstance(self.device, (str, torch.device)):
+            raise ValueError(
+                f"device={self.device!r} is invalid: allowed values are a torch.device or "
+                "a device string such as 'cpu' or 'cuda:0'"
+            )
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as err:
+            raise ValueError(
+                f"device={self.device!r} is invalid: allowed values are a torch.device or "
+                "a device string such as 'cpu' or 'cuda:0'"
+            ) from err
+
+    @classmethod
+    def from_mapping(cls, mapping: Mapping[str, Any]) -> MinefieldConfig:
+        """Build from a plain mapping (e.g. a YAML section), rejecting unknown keys."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(mapping) - known)
+        if unknown:
+            raise ValueError(
+                f"unknown minefield parameter(s) {unknown}: allowed names are {sorted(known)}"
+            )
+        return cls(**dict(mapping))
+
+    @property
+    def use_agent_sonar(self) -> bool:
+        """Whether the observation holds the 5 agent sonars (``agent_sonar`` resolved)."""
+        return self.n_agents > 1 if self.agent_sonar is None else bool(self.agent_sonar)
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of one agent's flat observation (18 without agent sonars, 23 with)."""
+        return N_SONARS * (2 if self.use_agent_sonar else 1) + N_BEARINGS + 1
+
+    @property
+    def observation_parts(self) -> dict[str, slice]:
+        """Named slices of the flat observation, in layout order."""
+        return observation_parts(self.use_agent_sonar)
+
+
+def observation_parts(agent_sonar: bool) -> dict[str, slice]:
+    """Layout of one agent's observation: mine sonars, [agent sonars], bearing, range."""
+    parts: dict[str, slice] = {}
+    start = 0
+    sizes = [("mine_sonar", N_SONARS)]
+    if agent_sonar:
+        sizes.append(("agent_sonar", N_SONARS))
+    sizes += [("target_bearing", N_BEARINGS), ("target_range", 1)]
+    for name, size in sizes:
+        parts[name] = slice(start, start + size)
+        start += size
+    return parts
+
+
+def chebyshev(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Chebyshev (king-move) distance between cells ``[..., 2]``: the steps of 8-connected moves."""
+    return (a - b).abs().amax(-1)
+
+
+def bearing_index(offset: torch.Tensor) -> torch.Tensor:
+    """Absolute heading (0..7, clockwise from N) nearest to the direction of ``offset``.
+
+    ``offset = (d_row, d_col)``. Integer offsets never fall exactly on a sector
+    boundary (tan 22.5 degrees is irrational), so float rounding cannot flip the
+    result; a zero offset maps to 0 (N).
+    """
+    d_row = offset[..., 0].to(torch.float64)
+    d_col = offset[..., 1].to(torch.float64)
+    # atan2(east, north) measures the angle clockwise from north.
+    angle = torch.atan2(d_col, -d_row)
+    return torch.round(angle / (math.pi / 4)).to(torch.long) % 8
+
+
+class MinefieldDynamics:
+    """Batched state and rules of ``num_envs`` independent minefields.
+
+    Section 4.1 (navigation) and 4.2 (pursuit) of Tan & Xiao. Public state
+    tensors (read them, do not write them): ``pos [B,n,2]``, ``heading [B,n]``,
+    ``target [B,2]``, ``mines [B,G,G]``, ``active [B,n]``, ``outcome [B,n]``,
+    ``steps [B,n]``, ``start_dist [B,n]``, ``terminated``/``truncated [B,n]``,
+    ``t [B]`` (steps of the current trial), ``obs [B,n,D]``,
+    ``stats_valid [B]`` (a trial ended at the last step).
+
+    Randomness comes from one CPU ``torch.Generator`` (seeded by :meth:`seed`);
+    draws are moved to the device afterwards so one seed gives the same fields
+    on every device.
+    """
+
+    def __init__(self, config: MinefieldConfig) -> None:
+        self.config = config
+        self.device = torch.device(config.device)
+        self.num_envs = config.num_envs
+        self.n_agents = config.n_agents
+        self.grid_size = config.grid_size
+        self.n_mines = config.n_mines
+        self.max_steps = config.max_steps
+        self.pursuit = config.task == "pursuit"
+        self.immediate = config.reward_mode == "immediate"
+        self.agent_sonar = config.use_agent_sonar
+        self.obs_dim = config.obs_dim
+        self.parts = config.observation_parts
+
+        self.generator = torch.Generator(device="cpu")
+        if config.seed is None:
+            self.generator.seed()
+        else:
+            self.generator.manual_seed(config.seed)
+
+        dev = self.device
+        B, n, G = self.num_envs, self.n_agents, self.grid_size
+        self._deltas = torch.tensor(HEADING_DELTAS, dtype=torch.long, device=dev)
+        self._turns = torch.arange(-2, 3, device=dev)  # action offsets in 45-degree units
+        self._ray = torch.arange(1, G + 1, device=dev)  # a ray of G cells always leaves the grid
+        self._arange_b = torch.arange(B, device=dev)
+        self._eye = torch.eye(n, dtype=torch.bool, device=dev)
+
+        self.mines = torch.zeros(B, G, G, dtype=torch.bool, device=dev)
+        self.target = torch.zeros(B, 2, dtype=torch.long, device=dev)
+        self.target_start = torch.zeros(B, 2, dtype=torch.long, device=dev)
+        self.pos = torch.zeros(B, n, 2, dtype=torch.long, device=dev)
+        self.heading = torch.zeros(B, n, dtype=torch.long, device=dev)
+        self.active = torch.zeros(B, n, dtype=torch.bool, device=dev)
+        self.outcome = torch.zeros(B, n, dtype=torch.long, device=dev)
+        self.steps = torch.zeros(B, n, dtype=torch.long, device=dev)
+        self.start_dist = torch.zeros(B, n, dtype=torch.long, device=dev)
+        self.terminated = torch.zeros(B, n, dtype=torch.bool, device=dev)
+        self.truncated = torch.zeros(B, n, dtype=torch.bool, device=dev)
+        self.t = torch.zeros(B, dtype=torch.long, device=dev)
+        self.obs = torch.zeros(B, n, self.obs_dim, dtype=torch.float32, device=dev)
+        self.stats_valid = torch.zeros(B, dtype=torch.bool, device=dev)
+        self.last_reward = torch.zeros(B, n, dtype=torch.float32, device=dev)
+        # Trails for rendering: row k is the position after k steps of the trial.
+        T = self.max_steps + 1 if config.record_trails else 1
+        self.trail = torch.zeros(B, T, n, 2, dtype=torch.long, device=dev)
+        self.target_trail = torch.zeros(B, T, 2, dtype=torch.long, device=dev)
+        self.has_been_reset = False
+
+    # ------------------------------------------------------------------ seeding
+    def seed(self, seed: int) -> None:
+        """Re-seed the generator all placement and prey moves draw from."""
+        self.generator.manual_seed(int(seed) % (2**64))
+
+    def _rand(self, *shape: int) -> torch.Tensor:
+        # Drawn on the CPU so that the same seed gives the same stream on any device.
+        return torch.rand(shape, generator=self.generator).to(self.device)
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def mines_flat(self) -> torch.Tensor:
+        return self.mines.view(self.num_envs, -1)
+
+    @property
+    def field_done(self) -> torch.Tensor:
+        """``[B]`` bool: every agent of the field is done (the field waits for a reset)."""
+        return ~self.active.any(-1)
+
+    @property
+    def field_truncated(self) -> torch.Tensor:
+        """``[B]`` bool: the field is done and its trial ended on the step limit."""
+        return self.field_done & self.truncated.any(-1)
+
+    @property
+    def field_terminated(self) -> torch.Tensor:
+        """``[B]`` bool: the field is done and not truncated (done = terminated | truncated)."""
+        return self.field_done & ~self.truncated.any(-1)
+
+    def _inside(self, cells: torch.Tensor) -> torch.Tensor:
+        return ((cells >= 0) & (cells < self.grid_size)).all(-1)
+
+    def _sensor_dirs(self, heading: torch.Tensor) -> torch.Tensor:
+        """``[..., 5]`` absolute directions of the 5 sonars / 5 moves for each heading."""
+        return (heading.unsqueeze(-1) + self._turns) % 8
+
+    def feasible_moves(
+        self, pos: torch.Tensor | None = None, heading: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``[B,n,5]`` bool: the move of each action stays on the grid."""
+        pos = self.pos if pos is None else pos
+        heading = self.heading if heading is None else heading
+        cand = pos.unsqueeze(-2) + self._deltas[self._sensor_dirs(heading)]
+        return self._inside(cand)
+
+    def action_mask(self) -> torch.Tensor:
+        """``[B,n,5]`` bool mask of allowed actions.
+
+        Feasible = the move stays on the grid. Two cases the paper does not
+        cover: an agent in a corner facing it (all 5 moves leave the grid) may
+        take any action, which then turns it in place; a done agent's actions
+        are ignored, so its mask is all True (a masked policy always has a choice).
+        """
+        feasible = self.feasible_moves()
+        free = (~feasible.any(-1) | ~self.active).unsqueeze(-1)
+        return feasible | free
+
+    # ------------------------------------------------------------------ observation
+    def _rays(self, pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cells along the 5 sonar rays: flat index ``[b, n*5*G]`` and inside ``[b,n,5,G]``."""
+        G = self.grid_size
+        delta = self._deltas[self._sensor_dirs(heading)]  # [b,n,5,2]
+        cells = pos[:, :, None, None, :] + self._ray[:, None] * delta[:, :, :, None, :]
+        inside = self._inside(cells)
+        cells = cells.clamp(0, G - 1)
+        flat = (cells[..., 0] * G + cells[..., 1]).flatten(1)
+        return flat, inside
+
+    def compute_obs(
+        self,
+        pos: torch.Tensor,
+        heading: torch.Tensor,
+        target: torch.Tensor,
+        mines_flat: torch.Tensor,
+        active: torch.Tensor,
+    ) -> torch.Tensor:
+        """Observations ``[b,n,D]`` for the given (sub-batch of) state.
+
+        Section 4.1: sonar ``s = 1/(1+d)``, ``d`` the cells to the nearest mine or
+        to the first cell outside the grid along the ray (adjacent mine: 1/2).
+        Agent sonars: same rays, sensing other *active* agents only (mines do
+        not block them); no agent on the ray reads 0. Bearing: one-hot of the
+        target direction relative to the heading (index 0 = ahead, 1 =
+        front-right, ..., 4 = behind, ..., 7 = front-left; on the target cell it
+        reads 0). Range: ``1/(1 + Chebyshev distance)``.
+        """
+        b = pos.shape[0]
+        G = self.grid_size
+        flat, inside = self._rays(pos, heading)
+        shape = inside.shape  # [b,n,5,G]
+        mine_on_ray = mines_flat.gather(1, flat).view(shape) & inside
+        blocked = mine_on_ray | ~inside
+        # argmax returns the first maximal index: the nearest blocking cell.
+        d = blocked.to(torch.uint8).argmax(-1) + 1
+        parts = [1.0 / (1.0 + d.to(torch.float32))]
+        if self.agent_sonar:
+            pos_flat = pos[..., 0] * G + pos[..., 1]
+            occupancy = torch.zeros(b, G * G, dtype=torch.long, device=pos.device)
+            occupancy.scatter_add_(1, pos_flat, active.to(torch.long))
+            # An agent is never on its own rays (they start one cell away).
+            agent_on_ray = (occupancy.gather(1, flat).view(shape) > 0) & inside
+            d_agent = agent_on_ray.to(torch.uint8).argmax(-1) + 1
+            sonar = 1.0 / (1.0 + d_agent.to(torch.float32))
+            parts.append(torch.where(agent_on_ray.any(-1), sonar, torch.zeros_like(sonar)))
+        offset = target.unsqueeze(1) - pos
+        on_target = (offset == 0).all(-1)
+        rel = (bearing_index(offset) - heading) % 8
+        rel = torch.where(on_target, torch.zeros_like(rel), rel)
+        parts.append(torch.nn.functional.one_hot(rel, N_BEARINGS).to(torch.float32))
+        rng = 1.0 / (1.0 + chebyshev(pos, target.unsqueeze(1)).to(torch.float32))
+        parts.append(rng.unsqueeze(-1))
+        return torch.cat(parts, dim=-1)
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Start a new trial in the fields where ``mask`` (``[B]`` bool) is True (all if None).
+
+        Section 4.1: agents, target and mines on distinct uniformly random cells
+        (the top-k of i.i.d. uniform scores over the cells is a uniform random
+        ordered sample without replacement); each agent starts facing the target,
+        snapped to the nearest of the 8 headings.
+        """
+        if mask is None:
+            idx = self._arange_b
+        else:
+            idx = mask.to(self.device).reshape(self.num_envs).nonzero().squeeze(-1)
+        self.has_been_reset = True
+        k = int(idx.numel())
+        if k == 0:
+            return
+        G, n, M = self.grid_size, self.n_agents, self.n_mines
+        cells = self._rand(k, G * G).topk(n + 1 + M, dim=1).indices
+        agent_cells, target_cell, mine_cells = cells[:, :n], cells[:, n], cells[:, n + 1 :]
+        pos = torch.stack((agent_cells // G, agent_cells % G), dim=-1)
+        target = torch.stack((target_cell // G, target_cell % G), dim=-1)
+        mines = torch.zeros(k, G * G, dtype=torch.bool, device=self.device)
+        mines.scatter_(1, mine_cells, True)
+        heading = bearing_index(target.unsqueeze(1) - pos)
+        active = torch.ones(k, n, dtype=torch.bool, device=self.device)
+
+        self.mines[idx] = mines.view(k, G, G)
+        self.target[idx] = target
+        self.target_start[idx] = target
+        self.pos[idx] = pos
+        self.heading[idx] = heading
+        self.active[idx] = active
+        self.outcome[idx] = Outcome.RUNNING
+        self.steps[idx] = 0
+        self.start_dist[idx] = chebyshev(pos, target.unsqueeze(1))
+        self.terminated[idx] = False
+        self.truncated[idx] = False
+        self.t[idx] = 0
+        self.stats_valid[idx] = False
+        self.last_reward[idx] = 0.0
+        self.obs[idx] = self.compute_obs(pos, heading, target, mines, active)
+        self.trail[idx] = pos.unsqueeze(1).expand(-1, self.trail.shape[1], -1, -1)
+        self.target_trail[idx] = target.unsqueeze(1).expand(-1, self.trail.shape[1], -1)
+
+    def set_state(
+        self,
+        mines: torch.Tensor,
+        target: torch.Tensor,
+        pos: torch.Tensor,
+        heading: torch.Tensor | None = None,
+        field: int = 0,
+    ) -> None:
+        """Place a hand-built trial in one field (tests, demos).
+
+        ``mines`` is ``[G,G]`` bool, ``target`` ``[2]``, ``pos`` ``[n,2]``,
+        ``heading`` ``[n]`` (default: facing the target, as a random reset).
+        Raises ``ValueError`` if the layout breaks a placement rule.
+        """
+        G, n, dev = self.grid_size, self.n_agents, self.device
+        mines = torch.as_tensor(mines, dtype=torch.bool, device=dev)
+        target = torch.as_tensor(target, dtype=torch.long, device=dev)
+        pos = torch.as_tensor(pos, dtype=torch.long, device=dev)
+        if mines.shape != (G, G) or target.shape != (2,) or pos.shape != (n, 2):
+            raise ValueError(
+                f"set_state expects mines [{G},{G}], target [2], pos [{n},2]; got "
+                f"{list(mines.shape)}, {list(target.shape)}, {list(pos.shape)}"
+            )
+        if not (0 <= field < self.num_envs):
+            raise ValueError(f"field={field} is invalid: allowed values are 0..{self.num_envs - 1}")
+        cells = torch.cat((pos, target.unsqueeze(0)))
+        if not self._inside(cells).all():
+            raise ValueError("set_state: every agent and the target must lie on the grid")
+        flat = cells[:, 0] * G + cells[:, 1]
+        if flat.unique().numel() != n + 1 or mines.view(-1)[flat].any():
+            raise ValueError("set_state: agents, target and mines must be on distinct cells")
+        if heading is None:
+            heading = bearing_index(target - pos)
+        heading = torch.as_tensor(heading, dtype=torch.long, device=dev).reshape(n) % 8
+        self.has_been_reset = True
+        self.mines[field] = mines
+        self.target[field] = target
+        self.target_start[field] = target
+        self.pos[field] = pos
+        self.heading[field] = heading
+        self.active[field] = True
+        self.outcome[field] = Outcome.RUNNING
+        self.steps[field] = 0
+        self.start_dist[field] = chebyshev(pos, target)
+        self.terminated[field] = False
+        self.truncated[field] = False
+        self.t[field] = 0
+        self.stats_valid[field] = False
+        self.last_reward[field] = 0.0
+        self.obs[field] = self.compute_obs(
+            pos[None], heading[None], target[None], mines.view(1, -1), self.active[field][None]
+        )[0]
+        self.trail[field] = pos
+        self.target_trail[field] = target
+
+    # ------------------------------------------------------------------ step
+    def check_actions(self, action: Any) -> torch.Tensor:
+        """Validate an action tensor; raise ``ValueError`` naming the agent and the field."""
+        B, n = self.num_envs, self.n_agents
+        if not isinstance(action, torch.Tensor):
+            raise ValueError(
+                f"action must be a torch.int64 tensor of shape [{B}, {n}], got {type(action).__name__}"
+            )
+        if action.shape != (B, n):
+            raise ValueError(
+                f"action must have shape [num_envs, n_agents] = [{B}, {n}] "
+                f"(categorical indices, no trailing dim), got {list(action.shape)}"
+            )
+        if action.dtype != torch.int64:
+            raise ValueError(f"action dtype must be torch.int64, got {action.dtype}")
+        action = action.to(self.device)
+        bad = (action < 0) | (action >= N_ACTIONS)
+        if bool(bad.any()):
+            b, i = (int(x) for x in bad.nonzero()[0])
+            raise ValueError(
+                f"action {int(action[b, i])} of agent {i} in field {b} is invalid: "
+                f"allowed values are 0..{N_ACTIONS - 1} {list(ACTION_NAMES)}"
+            )
+        if self.config.masked_action == "error":
+            allowed = self.action_mask()
+            ok = allowed.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+            if not bool(ok.all()):
+                b, i = (int(x) for x in (~ok).nonzero()[0])
+                a = int(action[b, i])
+                legal = allowed[b, i].nonzero().squeeze(-1).tolist()
+                raise ValueError(
+                    f"action {a} ({ACTION_NAMES[a]}) of agent {i} in field {b} is masked: it "
+                    f"leaves the grid from cell {self.pos[b, i].tolist()} heading "
+                    f"{HEADING_NAMES[int(self.heading[b, i])]}; allowed actions are {legal} "
+                    "(masked_action='noop' makes masked moves a no-op)"
+                )
+        return action
+
+    def step(self, action: torch.Tensor) -> torch.Tensor:
+        """Advance every field by one step; return the rewards ``[B,n]`` (a fresh tensor).
+
+        Order within a step: all active agents turn and move at once; then per
+        agent, mine (reward 0) beats target (reward 1) beats collision (reward
+        0, both agents; same non-target cell or swapped cells); pursuit: a
+        capture ends the trial for every predator (others: TEAM_CAPTURE), else
+        the prey moves; then agents still active at ``max_steps`` time out
+        (truncated, reward = utility). Every other active agent gets the utility
+        ``1/(1+rd)`` (immediate mode) or 0 (delayed). Done agents are absorbing:
+        frozen, reward 0.
+        """
+        if self.config.check_actions:
+            action = self.check_actions(action)
+        else:
+            action = action.to(self.device, torch.long)
+        B, G = self.num_envs, self.grid_size
+        was_active = self.active
+        pos, heading = self.pos, self.heading
+
+        turned = (heading + action - 2) % 8
+        cand = pos + self._deltas[turned]
+        inside = self._inside(cand)
+        stuck = ~self.feasible_moves().any(-1)
+        moves = was_active & inside
+        # A stuck agent (corner, facing it) turns in place; a masked move in
+        # "noop" mode neither turns nor moves.
+        turns = was_active & (inside | stuck)
+        new_pos = torch.where(moves.unsqueeze(-1), cand, pos)
+        new_heading = torch.where(turns, turned, heading)
+
+        running = was_active.any(-1)
+        t = self.t + running.long()
+        steps = self.steps + was_active.long()
+
+        flat = new_pos[..., 0] * G + new_pos[..., 1]
+        on_mine = self.mines_flat.gather(1, flat) & was_active
+        at_target = (new_pos == self.target.unsqueeze(1)).all(-1) & was_active & ~on_mine
+        eligible = was_active & ~on_mine & ~at_target
+        occupancy = torch.zeros(B, G * G, dtype=torch.long, device=self.device)
+        occupancy.scatter_add_(1, flat, eligible.long())
+        same_cell = eligible & (occupancy.gather(1, flat) >= 2)
+        # swap[b,i,j]: i moved onto j's old cell while j moved onto i's old cell.
+        swap = (new_pos.unsqueeze(2) == pos.unsqueeze(1)).all(-1)
+        swap = swap & swap.transpose(1, 2) & ~self._eye
+        pair_ok = (eligible & moves).unsqueeze(2) & (eligible & moves).unsqueeze(1)
+        swapped = (swap & pair_ok).any(-1)
+        collide = same_cell | swapped
+
+        outcome = self.outcome
+        outcome = torch.where(at_target, Outcome.SUCCESS, outcome)
+        outcome = torch.where(on_mine, Outcome.MINE, outcome)
+        outcome = torch.where(collide, Outcome.COLLISION, outcome)
+        still = was_active & ~(at_target | on_mine | collide)
+
+        target = self.target
+        team = torch.zeros_like(still)
+        if self.pursuit:
+            captured = at_target.any(-1)
+            team = still & captured.unsqueeze(-1)
+            outcome = torch.where(team, Outcome.TEAM_CAPTURE, outcome)
+            still = still & ~team
+            target = self._move_prey(target, new_pos, still, running & ~captured)
+
+        timeout = still & (t >= self.max_steps).unsqueeze(-1)
+        outcome = torch.where(timeout, Outcome.TIMEOUT, outcome)
+        still = still & ~timeout
+
+        utility = 1.0 / (1.0 + chebyshev(new_pos, target.unsqueeze(1)).to(torch.float32))
+        zero = torch.zeros_like(utility)
+        reward = torch.where(still, utility, zero) if self.immediate else zero
+        reward = torch.where(timeout | team, utility, reward)
+        reward = torch.where(at_target, torch.ones_like(utility), reward)
+
+        new_obs = self.compute_obs(new_pos, new_heading, target, self.mines_flat, still)
+
+        # Rebind (never mutate) so tensors handed out earlier keep their values.
+        self.pos, self.heading, self.target = new_pos, new_heading, target
+        self.active, self.outcome, self.steps, self.t = still, outcome, steps, t
+        self.terminated = self.terminated | at_target | on_mine | collide | team
+        self.truncated = self.truncated | timeout
+        self.obs = torch.where(was_active.unsqueeze(-1), new_obs, self.obs)
+        self.stats_valid = running & ~still.any(-1)
+        self.last_reward = reward
+        if self.config.record_trails:
+            row = t.clamp(max=self.max_steps)
+            self.trail[self._arange_b, row] = new_pos
+            self.target_trail[self._arange_b, row] = target
+        return reward.clone()
+
+    def _move_prey(
+        self,
+        target: torch.Tensor,
+        agent_pos: torch.Tensor,
+        agent_active: torch.Tensor,
+        moving: torch.Tensor,
+    ) -> torch.Tensor:
+        """Section 4.2: the prey moves one cell in a uniformly random direction of 8.
+
+        Never off-grid, onto a mine or onto an active agent; it stays when no
+        move is legal. Draws 8 scores per field every step (also for fields that
+        do not move) so the random stream does not depend on other fields.
+        """
+        B, G = self.num_envs, self.grid_size
+        cand = target.unsqueeze(1) + self._deltas  # [B,8,2]
+        inside = self._inside(cand)
+        cflat = cand.clamp(0, G - 1)
+        cflat = cflat[..., 0] * G + cflat[..., 1]
+        mine = self.mines_flat.gather(1, cflat)
+        occupancy = torch.zeros(B, G * G, dtype=torch.long, device=self.device)
+        occupancy.scatter_add_(1, agent_pos[..., 0] * G + agent_pos[..., 1], agent_active.long())
+        legal = inside & ~mine & (occupancy.gather(1, cflat) == 0)
+        scores = torch.where(
+            legal, self._rand(B, 8), torch.full_like(legal, -1.0, dtype=torch.float32)
+        )
+        choice = scores.argmax(-1)
+        go = moving & legal.any(-1)
+        return torch.where(go.unsqueeze(-1), cand[self._arange_b, choice], target)

@@ -1,0 +1,263 @@
+"""``MinefieldEnv``: the batched TorchRL front end of the minefield (Tan & Xiao, section 4).
+
+All rules live in :mod:`torchrl_falcon.envs.dynamics`; this module only maps the
+dynamics' tensors to TorchRL's multi-agent key conventions and specs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .dynamics import (
+    N_ACTIONS,
+    MinefieldConfig,
+    MinefieldDynamics,
+    Outcome,
+)
+from .render import render_rgb, render_text
+
+__all__ = ["MinefieldEnv", "masked_random_action"]
+
+
+def masked_random_action(
+    action_mask: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Uniformly random allowed action per agent: ``[..., 5]`` bool mask -> ``[...]`` int64."""
+    scores = torch.rand(action_mask.shape, generator=generator).to(action_mask.device)
+    return torch.where(action_mask, scores, torch.full_like(scores, -1.0)).argmax(-1)
+
+
+class MinefieldEnv(EnvBase):
+    """Batched multi-agent minefield navigation / pursuit (Tan & Xiao, section 4).
+
+    ``batch_size=[num_envs]``: independent fields stepped together on torch
+    tensors. Keys (``B = num_envs``, ``n = n_agents``, ``D = obs_dim``):
+
+    - ``("agents", "observation")`` ``[B,n,D]`` float32 in [0, 1], plus its named
+      parts ``("agents", name)`` for ``name`` in :attr:`observation_parts`
+    - ``("agents", "action_mask")`` ``[B,n,5]`` bool, ``("agents", "mask")``
+      ``[B,n]`` bool (agent still active)
+    - ``("agents", "action")`` ``[B,n]`` int64 in 0..4 (input)
+    - ``("agents", "reward")`` ``[B,n,1]``; ``("agents", "done"|"terminated"|"truncated")``
+      ``[B,n,1]``; root ``"done"|"terminated"|"truncated"`` ``[B,1]``
+    - ``("stats", "valid")`` ``[B,1]`` (a trial ended at this step) and per-agent
+      ``("stats", "outcome"|"steps"|"start_dist")`` ``[B,n]`` int64 (see
+      :class:`~torchrl_falcon.envs.Outcome`)
+
+    Every keyword is a field of :class:`MinefieldConfig` (see there and
+    ``docs/minefield.md``). Build from a config with :meth:`from_config`.
+    """
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        n_agents: int = 1,
+        grid_size: int = 16,
+        n_mines: int = 10,
+        max_steps: int = 30,
+        task: str = "navigation",
+        reward_mode: str = "immediate",
+        agent_sonar: bool | None = None,
+        masked_action: str = "error",
+        check_actions: bool = True,
+        record_trails: bool = True,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ) -> None:
+        config = MinefieldConfig(
+            num_envs=num_envs,
+            n_agents=n_agents,
+            grid_size=grid_size,
+            n_mines=n_mines,
+            max_steps=max_steps,
+            task=task,
+            reward_mode=reward_mode,
+            agent_sonar=agent_sonar,
+            masked_action=masked_action,
+            check_actions=check_actions,
+            record_trails=record_trails,
+            device=device,
+            seed=seed,
+        )
+        super().__init__(device=config.device, batch_size=torch.Size([config.num_envs]))
+        self.config = config
+        self.dynamics = MinefieldDynamics(config)
+        self.n_agents = config.n_agents
+        self._make_specs()
+
+    @classmethod
+    def from_config(
+        cls, config: MinefieldConfig | Mapping[str, Any], **overrides: Any
+    ) -> MinefieldEnv:
+        """Build from a :class:`MinefieldConfig` or a mapping with its field names."""
+        if isinstance(config, MinefieldConfig):
+            kwargs = dataclasses.asdict(config)
+        else:
+            kwargs = dataclasses.asdict(MinefieldConfig.from_mapping(config))
+        kwargs.update(overrides)
+        return cls(**kwargs)
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def obs_dim(self) -> int:
+        """Length of one agent's flat observation."""
+        return self.config.obs_dim
+
+    @property
+    def observation_parts(self) -> dict[str, slice]:
+        """Named slices of ``("agents", "observation")``, in layout order."""
+        return self.config.observation_parts
+
+    def _make_specs(self) -> None:
+        n, D, G, T = self.n_agents, self.obs_dim, self.config.grid_size, self.config.max_steps
+        dev = self.device
+        agents_obs: dict[str, Any] = {
+            "observation": Bounded(0.0, 1.0, shape=(n, D), dtype=torch.float32, device=dev)
+        }
+        for name, sl in self.observation_parts.items():
+            width = sl.stop - sl.start
+            agents_obs[name] = Bounded(0.0, 1.0, shape=(n, width), dtype=torch.float32, device=dev)
+        agents_obs["action_mask"] = Categorical(
+            2, shape=(n, N_ACTIONS), dtype=torch.bool, device=dev
+        )
+        agents_obs["mask"] = Categorical(2, shape=(n,), dtype=torch.bool, device=dev)
+        stats = Composite(
+            valid=Categorical(2, shape=(1,), dtype=torch.bool, device=dev),
+            outcome=Bounded(0, max(Outcome), shape=(n,), dtype=torch.int64, device=dev),
+            steps=Bounded(0, T, shape=(n,), dtype=torch.int64, device=dev),
+            start_dist=Bounded(0, G - 1, shape=(n,), dtype=torch.int64, device=dev),
+            shape=(),
+            device=dev,
+        )
+        self.full_observation_spec_unbatched = Composite(
+            agents=Composite(agents_obs, shape=(n,), device=dev), stats=stats, device=dev
+        )
+        self.full_action_spec_unbatched = Composite(
+            agents=Composite(
+                action=Categorical(N_ACTIONS, shape=(n,), dtype=torch.int64, device=dev),
+                shape=(n,),
+                device=dev,
+            ),
+            device=dev,
+        )
+        self.full_reward_spec_unbatched = Composite(
+            agents=Composite(
+                reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+                shape=(n,),
+                device=dev,
+            ),
+            device=dev,
+        )
+
+        def flag(shape: tuple[int, ...]) -> Categorical:
+            return Categorical(2, shape=shape, dtype=torch.bool, device=dev)
+
+        self.full_done_spec_unbatched = Composite(
+            done=flag((1,)),
+            terminated=flag((1,)),
+            truncated=flag((1,)),
+            agents=Composite(
+                done=flag((n, 1)),
+                terminated=flag((n, 1)),
+                truncated=flag((n, 1)),
+                shape=(n,),
+                device=dev,
+            ),
+            device=dev,
+        )
+
+    # ------------------------------------------------------------------ TorchRL hooks
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self.dynamics.seed(seed)
+
+    def _output(self, reward: torch.Tensor | None) -> TensorDictBase:
+        """A fresh TensorDict of the current state (no tensor is shared with the dynamics)."""
+        d = self.dynamics
+        B = self.batch_size
+        obs = d.obs.clone()
+        agents: dict[str, torch.Tensor] = {"observation": obs}
+        for name, sl in self.observation_parts.items():
+            agents[name] = obs[..., sl].clone()
+        agents["action_mask"] = d.action_mask()
+        agents["mask"] = d.active.clone()
+        terminated = d.terminated.unsqueeze(-1)
+        truncated = d.truncated.unsqueeze(-1)
+        agents["terminated"] = terminated.clone()
+        agents["truncated"] = truncated.clone()
+        agents["done"] = terminated | truncated
+        if reward is None:
+            reward = torch.zeros_like(d.last_reward)
+        agents["reward"] = reward.unsqueeze(-1)
+        field_truncated = d.field_truncated.unsqueeze(-1)
+        field_terminated = d.field_terminated.unsqueeze(-1)
+        out = {
+            "agents": TensorDict(agents, batch_size=(*B, self.n_agents), device=self.device),
+            "done": field_truncated | field_terminated,
+            "terminated": field_terminated,
+            "truncated": field_truncated,
+            "stats": TensorDict(
+                {
+                    "valid": d.stats_valid.unsqueeze(-1).clone(),
+                    "outcome": d.outcome.clone(),
+                    "steps": d.steps.clone(),
+                    "start_dist": d.start_dist.clone(),
+                },
+                batch_size=B,
+                device=self.device,
+            ),
+        }
+        return TensorDict(out, batch_size=B, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        mask = None
+        if tensordict is not None:
+            reset = tensordict.get("_reset", None)
+            if reset is None:
+                # Only the root "_reset" is expected; a lone per-agent one asks
+                # for its whole field (TorchRL requires done=False where _reset).
+                reset = tensordict.get(("agents", "_reset"), None)
+                if reset is not None:
+                    reset = reset.reshape(*self.batch_size, -1).any(-1)
+            if reset is not None:
+                mask = reset.reshape(self.batch_size)
+        if not self.dynamics.has_been_reset:
+            mask = None  # the very first reset places every field
+        self.dynamics.reset(mask)
+        td = self._output(reward=None)
+        td.exclude(("agents", "reward"), inplace=True)
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(("agents", "action"))
+        reward = self.dynamics.step(action)
+        return self._output(reward)
+
+    def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
+        """Random *allowed* actions (the default sampler ignores the action mask)."""
+        action = masked_random_action(self.dynamics.action_mask())
+        if tensordict is None:
+            tensordict = TensorDict({}, batch_size=self.batch_size, device=self.device)
+        tensordict.set(("agents", "action"), action)
+        return tensordict
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, index: int = 0, mode: str = "rgb_array", cell: int = 12) -> np.ndarray | str:
+        """Frame of field ``index``: ``"rgb_array"`` -> ``[H,W,3]`` uint8, ``"ansi"`` -> str."""
+        if mode == "rgb_array":
+            return render_rgb(self.dynamics, index, cell=cell)
+        if mode == "ansi":
+            return render_text(self.dynamics, index)
+        raise ValueError(f"mode={mode!r} is invalid: allowed values are ['rgb_array', 'ansi']")
+
+    def render_text(self, index: int = 0) -> str:
+        """Plain-text view of field ``index`` (see :func:`~torchrl_falcon.envs.render.render_text`)."""
+        return render_text(self.dynamics, index)
