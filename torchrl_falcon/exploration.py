@@ -1,0 +1,109 @@
+"""Action selection for TD-FALCON (paper section 3.1): masked greedy and (decayed) epsilon-greedy.
+
+Greedy ties are broken uniformly at random: a public Java TD-FALCON breaks them toward the
+first action, and with bounded Q (nodes frozen at Q = 1) that bias makes runs collapse to
+circling. Infeasible actions (``action_mask`` False) are never chosen, neither greedily nor
+when exploring.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+
+
+@dataclass
+class EpsilonConfig:
+    """The decayed epsilon-greedy schedule (paper 3.1; minefield values in 4.1).
+
+    ``linear``: eps(t) = max(floor, initial - decay * t); ``exponential``:
+    eps(t) = max(floor, initial * (1 - decay) ** t); ``constant``: eps = initial.
+    ``t`` counts completed trials.
+    """
+
+    initial: float = field(default=0.6, metadata={"range": (0.0, 1.0), "help": "epsilon at trial 0"})
+    decay: float = field(default=0.002, metadata={"range": (0.0, 1.0), "help": "decay per completed trial"})
+    floor: float = field(default=0.0, metadata={"range": (0.0, 1.0), "help": "lowest epsilon"})
+    schedule: Literal["linear", "exponential", "constant"] = "linear"
+
+    def __post_init__(self) -> None:
+        if self.floor > self.initial:
+            raise ValueError(f"epsilon floor ({self.floor}) must not exceed epsilon initial ({self.initial})")
+        if self.schedule not in ("linear", "exponential", "constant"):
+            raise ValueError(f"epsilon schedule must be 'linear', 'exponential' or 'constant', got {self.schedule!r}")
+
+    def value(self, trials_completed: int) -> float:
+        """Epsilon after ``trials_completed`` trials."""
+        if trials_completed < 0:
+            raise ValueError(f"trials_completed must be >= 0, got {trials_completed}")
+        if self.schedule == "constant":
+            return self.initial
+        if self.schedule == "linear":
+            eps = self.initial - self.decay * trials_completed
+        else:
+            eps = self.initial * math.exp(trials_completed * math.log1p(-self.decay)) if self.decay < 1 else 0.0
+        return max(self.floor, eps)
+
+
+def check_action_mask(mask: torch.Tensor | None, shape: torch.Size, name: str = "action_mask") -> torch.Tensor | None:
+    """Check a feasibility mask matches ``shape`` and leaves at least one action everywhere."""
+    if mask is None:
+        return None
+    if mask.shape != shape:
+        raise ValueError(f"{name} has shape {tuple(mask.shape)}, expected {tuple(shape)} (one bool per action)")
+    mask = mask.to(torch.bool)
+    empty = ~mask.any(-1)
+    if bool(empty.any()):
+        idx = tuple(int(i) for i in empty.nonzero()[0])
+        raise ValueError(f"{name} at index {idx} marks every action infeasible; at least one action must be allowed")
+    return mask
+
+
+def masked_argmax(
+    values: torch.Tensor, mask: torch.Tensor | None = None, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Argmax over the last dim among feasible entries, ties broken uniformly at random."""
+    if mask is not None:
+        values = values.masked_fill(~mask, float("-inf"))
+    is_max = values == values.max(-1, keepdim=True).values
+    if mask is not None:
+        is_max &= mask
+    keys = torch.rand(values.shape, generator=generator).to(values.device)
+    return keys.masked_fill(~is_max, -1.0).argmax(-1)
+
+
+def random_action(
+    shape: torch.Size, n_actions: int, mask: torch.Tensor | None, generator: torch.Generator | None, device: torch.device
+) -> torch.Tensor:
+    """Uniform random feasible action of the given batch shape."""
+    keys = torch.rand((*shape, n_actions), generator=generator).to(device)
+    if mask is not None:
+        keys = keys.masked_fill(~mask, -1.0)
+    return keys.argmax(-1)
+
+
+def epsilon_greedy(
+    values: torch.Tensor,
+    epsilon: float | torch.Tensor,
+    mask: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Epsilon-greedy over the last dim (paper 3.1): returns ``(action, explored)``.
+
+    With probability ``epsilon`` a uniformly random feasible action, else the greedy one; so
+    the greedy action has total probability 1 - eps + eps/|A(s)|, as in the paper.
+    """
+    eps = torch.as_tensor(epsilon, dtype=torch.float32)
+    if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+    mask = check_action_mask(mask, values.shape)
+    batch = values.shape[:-1]
+    greedy = masked_argmax(values, mask, generator)
+    explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)
+    if not bool(explore.any()):
+        return greedy, explore
+    rand = random_action(batch, values.shape[-1], mask, generator, values.device)
+    return torch.where(explore, rand, greedy), explore

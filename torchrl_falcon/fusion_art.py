@@ -1,0 +1,608 @@
+"""Fusion ART: the K-channel self-organizing network at the heart of FALCON.
+
+Tan & Xiao, "Self-Organizing Cognitive Agents and Reinforcement Learning in Multi-Agent
+Environment", section 2. Equation numbers below refer to that paper:
+
+* (1) choice   T_j = sum_k gamma_k |x_k ^ w_jk| / (alpha_k + |w_jk|)
+* (2) winner   J = argmax_j T_j (winner-take-all)
+* (3) readout  x_k(new) = x_k ^ w_Jk
+* (4) match    m_Jk = |x_k ^ w_Jk| / |x_k| >= rho_k, else mismatch reset of J
+* (5) learning w_Jk(new) = (1 - beta_k) w_Jk + beta_k (x_k ^ w_Jk)
+
+``^`` is the fuzzy AND (element-wise min) and ``|.|`` the L1 norm.
+
+Design (see docs/architecture.md for the reasons):
+
+* **Several independent networks at once.** Every buffer has a leading network dimension
+  ``N`` (``n_networks``), so one module holds e.g. one TD-FALCON per agent and all of them
+  predict and learn in the same torch ops. Inputs are therefore ``[N, *batch, dim]``.
+* **Growing category buffer.** The cognitive field F2 is a preallocated tensor
+  ``weight[N, capacity, width]`` plus a committed count per network. Capacity doubles when
+  full (amortized O(1) per new node), up to an optional hard ``max_nodes``.
+* **The uncommitted node** (all-ones weights) is never stored: its overlap with any input is
+  ``|x|`` and its norm the channel width, so it is appended analytically as the last column
+  of every choice computation. It always resonates (its match is 1 on every channel).
+* **Tie-breaking.** Equal choice values are broken uniformly at random (seeded generator)
+  by default, so no node, and through it no action, is favoured by its index.
+  ``tie_break="index"`` takes the lowest index instead (deterministic; used by tests that
+  compare against a sequential reference).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from torchrl_falcon.validation import check_range, check_unit_tensor, per_channel
+
+TieBreak = Literal["random", "index"]
+CapacityPolicy = Literal["error", "freeze"]
+LearningRule = Literal["fuzzy_and", "average"]
+
+
+class CapacityError(RuntimeError):
+    """Raised when a network must commit a node but has reached ``max_nodes``."""
+
+
+@dataclass
+class Prediction:
+    """Result of :meth:`FusionART.predict` (eqs. 1-3).
+
+    Attributes:
+        winner: ``[N, *batch]`` index of the winning node; ``== num_nodes[n]`` means the
+            uncommitted node won.
+        committed: ``[N, *batch]`` bool, False where the uncommitted node won.
+        readout: per channel, ``[N, *batch, width_k]`` = x_k ^ w_Jk (eq. 3).
+        choice: ``[N, *batch]`` the winner's choice value T_J.
+    """
+
+    winner: torch.Tensor
+    committed: torch.Tensor
+    readout: list[torch.Tensor]
+    choice: torch.Tensor
+
+
+@dataclass
+class LearnResult:
+    """Result of one :meth:`FusionART.learn` presentation (eqs. 1, 2, 4, 5).
+
+    Attributes:
+        winner: ``[N]`` index of the node that learned (a new node's index when created).
+        created: ``[N]`` bool, a new node was committed.
+        learned: ``[N]`` bool, some node learned (False for inactive networks, and under
+            ``capacity_policy="freeze"`` when the network was full and nothing resonated).
+        resets: ``[N]`` number of mismatch resets before resonance.
+    """
+
+    winner: torch.Tensor
+    created: torch.Tensor
+    learned: torch.Tensor
+    resets: torch.Tensor
+
+
+def _complement_mask(spec: bool | Sequence[bool], dim: int, name: str) -> list[bool]:
+    if isinstance(spec, bool):
+        return [spec] * dim
+    mask = [bool(v) for v in spec]
+    if len(mask) != dim:
+        raise ValueError(f"{name} must be a bool or {dim} bools (one per input dim), got {len(mask)}")
+    return mask
+
+
+class FusionART(nn.Module):
+    """K-channel fusion ART network (FALCON's F1 fields and cognitive field F2).
+
+    Args:
+        channel_dims: raw input width of each channel (before complement coding).
+        alpha: choice parameters alpha_k > 0 (eq. 1), scalar or one per channel.
+        beta: learning rates beta_k in [0, 1] (eq. 5) for committed nodes; an uncommitted
+            node always learns with beta = 1 (it commits the input), as in the paper.
+        gamma: contribution parameters gamma_k in [0, 1] summing to 1 (eq. 1).
+        rho: vigilance parameters rho_k in [0, 1] (eq. 4).
+        complement: per channel, complement-code the input (x -> (x, 1 - x))? A bool for
+            the whole channel or a sequence of bools, one per input dim (only those dims get
+            a complement).
+        learning: per channel template learning of committed nodes: ``"fuzzy_and"`` is
+            eq. (5); ``"average"`` is w <- (1 - beta) w + beta x (beta = 1 overwrites the
+            template with the input; a choice beyond the paper, useful for the reward field
+            whose fuzzy-AND box can only widen, so its lower edge, the Q readout, only falls).
+        channel_names: names used in error messages (default ``channel0``...).
+        n_networks: number of independent networks held (leading dim of every input).
+        initial_capacity: preallocated nodes per network; doubles when full.
+        max_nodes: optional hard cap on committed nodes per network.
+        capacity_policy: at ``max_nodes``: ``"error"`` raises :class:`CapacityError`;
+            ``"freeze"`` commits nothing more (an input that only the uncommitted node would
+            take is not learned; :class:`LearnResult` ``learned`` is False for it).
+        match_tracking: on a mismatch reset raise the vigilance of ``match_tracking_channel``
+            to ``max(rho, m + match_tracking_eps)`` for the rest of the search (off in the
+            paper).
+        tie_break: ``"random"`` (default) or ``"index"`` (lowest node index).
+        seed: seed of the module's generator (tie-breaking).
+        validate: check every input is finite and in [0, 1] (raises ValueError).
+    """
+
+    weight: torch.Tensor
+    weight_norm: torch.Tensor
+    num_nodes: torch.Tensor
+
+    def __init__(
+        self,
+        channel_dims: Sequence[int],
+        *,
+        alpha: float | Sequence[float] = 0.001,
+        beta: float | Sequence[float] = 1.0,
+        gamma: float | Sequence[float] | None = None,
+        rho: float | Sequence[float] = 0.0,
+        complement: bool | Sequence[bool | Sequence[bool]] = False,
+        learning: LearningRule | Sequence[LearningRule] = "fuzzy_and",
+        channel_names: Sequence[str] | None = None,
+        n_networks: int = 1,
+        initial_capacity: int = 64,
+        max_nodes: int | None = None,
+        capacity_policy: CapacityPolicy = "error",
+        match_tracking: bool = False,
+        match_tracking_channel: int = 0,
+        match_tracking_eps: float = 1e-3,
+        tie_break: TieBreak = "random",
+        seed: int | None = None,
+        validate: bool = True,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        dims = [int(d) for d in channel_dims]
+        if not dims or any(d <= 0 for d in dims):
+            raise ValueError(f"channel_dims must be positive widths, got {list(channel_dims)}")
+        k = len(dims)
+        self.channel_dims = dims
+        self.channel_names = list(channel_names) if channel_names is not None else [f"channel{i}" for i in range(k)]
+        if len(self.channel_names) != k:
+            raise ValueError(f"channel_names needs {k} names, got {len(self.channel_names)}")
+
+        self.alpha = per_channel("alpha", alpha, k)
+        check_range("alpha", self.alpha, 0.0, None, low_inclusive=False)
+        self.beta = per_channel("beta", beta, k)
+        check_range("beta", self.beta, 0.0, 1.0)
+        self.gamma = per_channel("gamma", gamma if gamma is not None else 1.0 / k, k)
+        check_range("gamma", self.gamma, 0.0, 1.0)
+        if abs(sum(self.gamma) - 1.0) > 1e-6:
+            raise ValueError(f"gamma must sum to 1 (paper section 2), got {self.gamma} summing to {sum(self.gamma):.6g}")
+        self.rho = per_channel("rho", rho, k)
+        check_range("rho", self.rho, 0.0, 1.0)
+
+        if isinstance(learning, str):
+            learning = [learning] * k
+        self.learning = list(learning)
+        if len(self.learning) != k or any(r not in ("fuzzy_and", "average") for r in self.learning):
+            raise ValueError(f"learning must be 'fuzzy_and' or 'average' per channel ({k}), got {learning!r}")
+        if isinstance(complement, bool):
+            complement = [complement] * k
+        if len(complement) != k:
+            raise ValueError(f"complement needs one entry per channel ({k}), got {len(complement)}")
+        self.complement_masks = [
+            _complement_mask(c, d, f"complement[{i}]") for i, (c, d) in enumerate(zip(complement, dims, strict=True))
+        ]
+        self.widths = [d + sum(m) for d, m in zip(dims, self.complement_masks, strict=True)]
+        offsets = [0]
+        for w in self.widths:
+            offsets.append(offsets[-1] + w)
+        self.slices = [slice(offsets[i], offsets[i + 1]) for i in range(k)]
+        self.total_width = offsets[-1]
+
+        if n_networks < 1:
+            raise ValueError(f"n_networks must be >= 1, got {n_networks}")
+        if initial_capacity < 1:
+            raise ValueError(f"initial_capacity must be >= 1, got {initial_capacity}")
+        if max_nodes is not None and max_nodes < 1:
+            raise ValueError(f"max_nodes must be >= 1 or None, got {max_nodes}")
+        if capacity_policy not in ("error", "freeze"):
+            raise ValueError(f"capacity_policy must be 'error' or 'freeze', got {capacity_policy!r}")
+        if tie_break not in ("random", "index"):
+            raise ValueError(f"tie_break must be 'random' or 'index', got {tie_break!r}")
+        if not 0 <= match_tracking_channel < k:
+            raise ValueError(f"match_tracking_channel must be in 0..{k - 1}, got {match_tracking_channel}")
+        if match_tracking_eps < 0:
+            raise ValueError(f"match_tracking_eps must be >= 0, got {match_tracking_eps}")
+        self.n_networks = int(n_networks)
+        self.max_nodes = max_nodes
+        self.capacity_policy = capacity_policy
+        self.match_tracking = bool(match_tracking)
+        self.match_tracking_channel = int(match_tracking_channel)
+        self.match_tracking_eps = float(match_tracking_eps)
+        self.tie_break = tie_break
+        self.validate = validate
+
+        cap = initial_capacity if max_nodes is None else min(initial_capacity, max_nodes)
+        self.register_buffer("weight", torch.ones(n_networks, cap, self.total_width, dtype=dtype, device=device))
+        self.register_buffer("weight_norm", torch.zeros(n_networks, cap, k, dtype=dtype, device=device))
+        self.register_buffer("num_nodes", torch.zeros(n_networks, dtype=torch.long, device=device))
+        # Per-dim learning rate of committed nodes, laid out like the encoded input.
+        beta_vec = torch.cat([torch.full((w,), b, dtype=dtype) for w, b in zip(self.widths, self.beta, strict=True)])
+        self.register_buffer("_beta_vec", beta_vec.to(device), persistent=False)
+        fuzzy = torch.cat([torch.full((w,), r == "fuzzy_and") for w, r in zip(self.widths, self.learning, strict=True)])
+        self.register_buffer("_fuzzy_vec", fuzzy.to(device), persistent=False)
+        self.generator = torch.Generator()
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def capacity(self) -> int:
+        """Nodes preallocated per network (committed or not)."""
+        return self.weight.shape[1]
+
+    @property
+    def num_channels(self) -> int:
+        return len(self.channel_dims)
+
+    @property
+    def device(self) -> torch.device:
+        return self.weight.device
+
+    def channel_weight(self, k: int) -> torch.Tensor:
+        """``[N, capacity, width_k]`` view of channel ``k``'s templates (rows past ``num_nodes`` are ones)."""
+        return self.weight[..., self.slices[k]]
+
+    # ------------------------------------------------------------------ encoding
+    def encode(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Validate channel ``k``'s raw input ``[N, *batch, dim_k]`` and complement-code it."""
+        name = self.channel_names[k]
+        if not isinstance(x, torch.Tensor):
+            raise ValueError(f"{name} input must be a torch.Tensor, got {type(x).__name__}")
+        if x.dim() < 2 or x.shape[0] != self.n_networks or x.shape[-1] != self.channel_dims[k]:
+            raise ValueError(
+                f"{name} input has shape {tuple(x.shape)}; expected [n_networks={self.n_networks}, *batch, "
+                f"{self.channel_dims[k]}]"
+            )
+        if self.validate:
+            check_unit_tensor(name, x)
+        x = x.to(device=self.weight.device, dtype=self.weight.dtype)
+        mask = self.complement_masks[k]
+        if not any(mask):
+            return x
+        if all(mask):
+            return torch.cat([x, 1.0 - x], dim=-1)
+        idx = torch.tensor([i for i, m in enumerate(mask) if m], device=x.device)
+        return torch.cat([x, 1.0 - x.index_select(-1, idx)], dim=-1)
+
+    def encode_all(self, inputs: Sequence[torch.Tensor | None], batch_shape: torch.Size | None = None) -> list[torch.Tensor]:
+        """Encode every channel; ``None`` means "not presented": all ones (the paper's N)."""
+        if len(inputs) != self.num_channels:
+            raise ValueError(f"expected {self.num_channels} channel inputs ({self.channel_names}), got {len(inputs)}")
+        encoded: list[torch.Tensor | None] = [None if x is None else self.encode(k, x) for k, x in enumerate(inputs)]
+        shapes = {tuple(e.shape[:-1]) for e in encoded if e is not None}
+        if batch_shape is not None:
+            shapes.add((self.n_networks, *batch_shape))
+        if len(shapes) != 1:
+            raise ValueError(f"channel inputs disagree on their leading shape [n_networks, *batch]: {sorted(shapes)}")
+        lead = shapes.pop()
+        return [
+            e if e is not None else torch.ones(*lead, self.widths[k], dtype=self.weight.dtype, device=self.device)
+            for k, e in enumerate(encoded)
+        ]
+
+    # ------------------------------------------------------------------ eq. (1)
+    def channel_overlap(self, k: int, xk: torch.Tensor, n_cols: int | None = None) -> torch.Tensor:
+        """|x_k ^ w_jk| for every node, uncommitted last: ``[N, *batch, J + 1]``.
+
+        ``xk`` is an encoded input ``[N, *batch, width_k]``; ``J = n_cols`` (default: the
+        largest committed count) committed columns are scanned.
+        """
+        j = int(self.num_nodes.max()) if n_cols is None else n_cols
+        n, *batch, w = xk.shape
+        flat = xk.reshape(n, -1, w)
+        wk = self.weight[:, :j, self.slices[k]]  # [N, J, w]
+        overlap = torch.minimum(flat.unsqueeze(2), wk.unsqueeze(1)).sum(-1)  # [N, B, J]
+        uncommitted = flat.sum(-1, keepdim=True)  # |x ^ 1| = |x|
+        return torch.cat([overlap, uncommitted], dim=-1).reshape(n, *batch, j + 1)
+
+    def node_norms(self, n_cols: int | None = None) -> torch.Tensor:
+        """|w_jk| for every node, uncommitted (norm = width) last: ``[N, J + 1, K]``."""
+        j = int(self.num_nodes.max()) if n_cols is None else n_cols
+        unc = torch.tensor(self.widths, dtype=self.weight.dtype, device=self.device).expand(self.n_networks, 1, -1)
+        return torch.cat([self.weight_norm[:, :j], unc], dim=1)
+
+    def valid_columns(self, n_cols: int | None = None) -> torch.Tensor:
+        """``[N, J + 1]`` bool: committed nodes of each network, and the uncommitted one."""
+        j = int(self.num_nodes.max()) if n_cols is None else n_cols
+        cols = torch.arange(j + 1, device=self.device)
+        return (cols < self.num_nodes.unsqueeze(1)) | (cols == j)
+
+    def choice_from_overlaps(
+        self,
+        overlaps: Sequence[torch.Tensor],
+        gamma: Sequence[float] | None = None,
+        n_cols: int | None = None,
+    ) -> torch.Tensor:
+        """Eq. (1) from per-channel overlaps ``[N, *batch, J + 1]`` (broadcastable).
+
+        Columns that are not committed nodes of a network get ``-inf``.
+        """
+        gamma = self.gamma if gamma is None else gamma
+        j = int(self.num_nodes.max()) if n_cols is None else n_cols
+        norms = self.node_norms(j)  # [N, J+1, K]
+        t: torch.Tensor | None = None
+        for k, ok in enumerate(overlaps):
+            if gamma[k] == 0.0:
+                continue
+            denom = (self.alpha[k] + norms[..., k]).reshape(self.n_networks, *([1] * (ok.dim() - 2)), j + 1)
+            term = gamma[k] * ok / denom
+            t = term if t is None else t + term
+        if t is None:
+            raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
+        valid = self.valid_columns(j).reshape(self.n_networks, *([1] * (t.dim() - 2)), j + 1)
+        return t.masked_fill(~valid, float("-inf"))
+
+    def choice(self, inputs: Sequence[torch.Tensor | None]) -> torch.Tensor:
+        """Eq. (1): choice values ``[N, *batch, J + 1]`` of raw inputs (None = all ones)."""
+        enc = self.encode_all(inputs)
+        j = int(self.num_nodes.max())
+        return self.choice_from_overlaps([self.channel_overlap(k, e, j) for k, e in enumerate(enc)], n_cols=j)
+
+    # ------------------------------------------------------------------ eq. (2)
+    def argmax_ties(self, t: torch.Tensor) -> torch.Tensor:
+        """Winner-take-all over the last dim (eq. 2) with the module's tie-breaking."""
+        winner = t.argmax(-1)  # torch returns the first maximal index
+        if self.tie_break == "index":
+            return winner
+        is_max = t == t.max(-1, keepdim=True).values
+        tied = is_max.sum(-1) > 1
+        if not bool(tied.any()):
+            return winner
+        keys = torch.rand(t.shape, generator=self.generator).to(t.device)
+        random_winner = keys.masked_fill(~is_max, -1.0).argmax(-1)
+        return torch.where(tied, random_winner, winner)
+
+    # ------------------------------------------------------------------ predict, eqs. (1)-(3)
+    def gather_nodes(self, winner: torch.Tensor, j: int) -> torch.Tensor:
+        """Templates ``[N, *batch, total_width]`` of winners (index ``j`` = uncommitted: ones)."""
+        n = self.n_networks
+        flat = winner.reshape(n, -1)
+        padded = torch.cat([self.weight[:, :j], torch.ones_like(self.weight[:, :1])], dim=1)  # [N, J+1, W]
+        rows = torch.gather(padded, 1, flat.unsqueeze(-1).expand(-1, -1, self.total_width))
+        return rows.reshape(*winner.shape, self.total_width)
+
+    @torch.no_grad()
+    def predict(self, inputs: Sequence[torch.Tensor | None]) -> Prediction:
+        """Predicting mode (paper 2.1): choice (1), competition (2), readout (3).
+
+        Channels given as ``None`` are not presented (all-ones N); every committed node and
+        the uncommitted node compete.
+        """
+        enc = self.encode_all(inputs)
+        j = int(self.num_nodes.max())
+        t = self.choice_from_overlaps([self.channel_overlap(k, e, j) for k, e in enumerate(enc)], n_cols=j)
+        winner = self.argmax_ties(t)
+        rows = self.gather_nodes(winner, j)
+        readout = [torch.minimum(e, rows[..., self.slices[k]]) for k, e in enumerate(enc)]
+        committed = winner < j
+        lead = (self.n_networks,) + (1,) * (winner.dim() - 1)
+        # Public index of the uncommitted node is each network's own count.
+        index = torch.where(committed, winner, self.num_nodes.reshape(lead).expand_as(winner))
+        return Prediction(index, committed, readout, t.gather(-1, winner.unsqueeze(-1)).squeeze(-1))
+
+    # ------------------------------------------------------------------ learn, eqs. (1), (2), (4), (5)
+    def _search_order(self, t: torch.Tensor) -> torch.Tensor:
+        """Node indices by descending choice, ties by the tie-break rule: ``[N, *batch, J + 1]``."""
+        if self.tie_break == "index":
+            return torch.sort(t, dim=-1, descending=True, stable=True).indices
+        perm = torch.argsort(torch.rand(t.shape, generator=self.generator).to(t.device), dim=-1)
+        order = torch.sort(t.gather(-1, perm), dim=-1, descending=True, stable=True).indices
+        return perm.gather(-1, order)
+
+    def resonance_search(
+        self,
+        enc: Sequence[torch.Tensor],
+        rho: Sequence[float] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """The paper's sequential search (2.2), vectorized over nodes and networks.
+
+        ``enc``: encoded inputs ``[N, *batch, width_k]`` (each presentation is searched
+        independently against the current nodes; nothing is learned here). Nodes are
+        tried in order of decreasing T; a node resonates when every channel passes eq. (4);
+        the first resonating node wins and the uncommitted node always resonates. Returns
+        ``(winner [N, *batch] in 0..J with J = uncommitted, resets [N, *batch], J)``.
+
+        Exactness: "try in order, reset on failure, stop at the first success" equals "the
+        first position in the sorted order whose node passes". With match tracking the
+        vigilance at a position is ``max(rho, max over earlier positions of m + eps)``: every
+        earlier node was reset, so an exclusive cumulative max gives it.
+        """
+        rho = self.rho if rho is None else rho
+        j = int(self.num_nodes.max())
+        overlaps = [self.channel_overlap(k, e, j) for k, e in enumerate(enc)]  # each [N, *batch, J+1]
+        t = self.choice_from_overlaps(overlaps, n_cols=j)
+        order = self._search_order(t)  # [N, *batch, J+1]
+        passes = torch.ones_like(t, dtype=torch.bool)
+        for k, ok in enumerate(overlaps):
+            norm_x = enc[k].sum(-1, keepdim=True)
+            # |x| = 0 (an all-zero input without complement coding) matches everything.
+            match = torch.where(norm_x > 0, ok / norm_x.clamp_min(torch.finfo(ok.dtype).tiny), torch.ones_like(ok))
+            match = match.gather(-1, order)
+            if self.match_tracking and k == self.match_tracking_channel:
+                raised = torch.cummax(match + self.match_tracking_eps, dim=-1).values
+                raised = torch.cat([torch.full_like(raised[..., :1], -1.0), raised[..., :-1]], dim=-1)
+                vigilance = raised.clamp_min(rho[k])
+                passes &= match >= vigilance
+            elif rho[k] > 0:
+                passes &= match >= rho[k]
+        sorted_t = t.gather(-1, order)
+        passes &= sorted_t > float("-inf")  # not a node of this network
+        passes |= order == j  # the uncommitted node always resonates
+        first = passes.to(torch.int8).argmax(-1)  # first True
+        winner = order.gather(-1, first.unsqueeze(-1)).squeeze(-1)
+        return winner, first, j
+
+    def _ensure_capacity(self, needed: int) -> None:
+        """Grow the category buffer (doubling) so every network can hold ``needed`` nodes."""
+        cap = self.capacity
+        if needed <= cap:
+            return
+        new_cap = max(needed, 2 * cap)
+        if self.max_nodes is not None:
+            new_cap = min(new_cap, self.max_nodes)
+        self._resize(new_cap)
+
+    def _resize(self, new_cap: int) -> None:
+        n, cap, w = self.weight.shape
+        keep = min(cap, new_cap)
+        weight = torch.ones(n, new_cap, w, dtype=self.weight.dtype, device=self.device)
+        weight[:, :keep] = self.weight[:, :keep]
+        norm = torch.zeros(n, new_cap, self.num_channels, dtype=self.weight.dtype, device=self.device)
+        norm[:, :keep] = self.weight_norm[:, :keep]
+        self.weight = weight
+        self.weight_norm = norm
+
+    @torch.no_grad()
+    def learn(self, inputs: Sequence[torch.Tensor | None], active: torch.Tensor | None = None) -> LearnResult:
+        """Learning mode (paper 2.2): one presentation ``[N, dim_k]`` per network.
+
+        Choice over all channels (1), search with vigilance and mismatch reset (2, 4),
+        template learning (5). ``active`` ``[N]`` bool selects the networks that learn.
+        """
+        enc = self.encode_all(inputs)
+        if enc[0].dim() != 2:
+            raise ValueError(
+                f"learn takes one presentation per network, inputs [n_networks, dim]; got leading shape "
+                f"{tuple(enc[0].shape[:-1])} (use learn_sequence for several)"
+            )
+        n = self.n_networks
+        if active is None:
+            active = torch.ones(n, dtype=torch.bool, device=self.device)
+        else:
+            active = active.to(device=self.device, dtype=torch.bool).reshape(n)
+        winner, resets, j = self.resonance_search(enc)
+        uncommitted = winner == j
+        counts = self.num_nodes
+        full = counts >= (self.max_nodes if self.max_nodes is not None else torch.iinfo(torch.long).max)
+        blocked = uncommitted & active & full
+        if bool(blocked.any()) and self.capacity_policy == "error":
+            nets = blocked.nonzero().flatten().tolist()
+            raise CapacityError(
+                f"network(s) {nets} must commit a new node but hold max_nodes={self.max_nodes}; raise max_nodes, "
+                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+            )
+        create = uncommitted & active & ~full
+        learned = active & ~blocked
+        if bool(create.any()):
+            self._ensure_capacity(int((counts + create.long()).max()))
+        row = torch.where(uncommitted, counts, winner)  # a new node goes to index num_nodes
+        ar = torch.arange(n, device=self.device)
+        x = torch.cat(enc, dim=-1)  # [N, W]
+        old = self.weight[ar, row.clamp_max(self.capacity - 1)]
+        old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(old), old)
+        beta = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(self._beta_vec), self._beta_vec)
+        target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)  # eq. (5) or "average"
+        new = (1.0 - beta) * old + beta * target
+        if bool(learned.any()):
+            sel = learned.nonzero().flatten()
+            self.weight[sel, row[sel]] = new[sel]
+            norms = torch.stack([new[:, s].sum(-1) for s in self.slices], dim=-1)
+            self.weight_norm[sel, row[sel]] = norms[sel]
+        self.num_nodes += create.long()
+        return LearnResult(
+            winner=torch.where(learned, row, torch.full_like(row, -1)),
+            created=create,
+            learned=learned,
+            resets=torch.where(learned, resets, torch.zeros_like(resets)),
+        )
+
+    @torch.no_grad()
+    def learn_sequence(self, inputs: Sequence[torch.Tensor | None], active: torch.Tensor | None = None) -> LearnResult:
+        """Learn ``S`` presentations per network in order: inputs ``[N, S, dim_k]``.
+
+        Exact sequential semantics (each presentation sees the previous ones' nodes); the
+        loop runs over presentations, never over nodes. Returns results stacked ``[N, S]``.
+        """
+        seq = next(x for x in inputs if x is not None).shape[1]
+        results = [
+            self.learn(
+                [None if x is None else x[:, s] for x in inputs],
+                None if active is None else active[:, s],
+            )
+            for s in range(seq)
+        ]
+        return LearnResult(*(torch.stack([getattr(r, f) for r in results], dim=1) for f in LearnResult.__dataclass_fields__))
+
+    @torch.no_grad()
+    def insert_nodes(self, inputs: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Commit ``M`` nodes per network directly from raw inputs ``[N, M, dim_k]``.
+
+        Each node's templates are the encoded inputs (what learning an input into an
+        uncommitted node gives). Useful for rule insertion and for building large networks
+        in tests and benchmarks. Returns the new node indices ``[N, M]``.
+        """
+        if any(x is None for x in inputs):
+            raise ValueError("insert_nodes needs every channel's input (a template per channel)")
+        enc = self.encode_all(inputs)
+        if enc[0].dim() != 3:
+            raise ValueError(f"insert_nodes takes inputs [n_networks, M, dim]; got leading shape {tuple(enc[0].shape[:-1])}")
+        m = enc[0].shape[1]
+        start = self.num_nodes.clone()
+        needed = int(start.max()) + m
+        if self.max_nodes is not None and needed > self.max_nodes:
+            raise CapacityError(f"inserting {m} nodes needs {needed} > max_nodes={self.max_nodes}")
+        self._ensure_capacity(needed)
+        x = torch.cat(enc, dim=-1)
+        rows = start.unsqueeze(1) + torch.arange(m, device=self.device)
+        ar = torch.arange(self.n_networks, device=self.device).unsqueeze(1).expand_as(rows)
+        self.weight[ar, rows] = x
+        self.weight_norm[ar, rows] = torch.stack([x[..., s].sum(-1) for s in self.slices], dim=-1)
+        self.num_nodes += m
+        return rows
+
+    # ------------------------------------------------------------------ persistence
+    def committed_weights(self, network: int = 0) -> list[torch.Tensor]:
+        """Committed templates of one network, per channel: ``[num_nodes, width_k]``."""
+        c = int(self.num_nodes[network])
+        return [self.weight[network, :c, s].clone() for s in self.slices]
+
+    def get_extra_state(self) -> dict[str, Any]:
+        return {
+            "channel_dims": self.channel_dims,
+            "widths": self.widths,
+            "n_networks": self.n_networks,
+            "generator": self.generator.get_state(),
+        }
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        for key in ("channel_dims", "widths", "n_networks"):
+            if state.get(key) != getattr(self, key):
+                raise ValueError(
+                    f"checkpoint has {key}={state.get(key)} but this FusionART has {key}={getattr(self, key)}; "
+                    "build the module with the configuration the checkpoint was saved with"
+                )
+        if "generator" in state:
+            self.generator.set_state(state["generator"])
+
+    def _save_to_state_dict(self, destination: dict, prefix: str, keep_vars: bool) -> None:
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        # Save only the committed part of the buffer: a 10-node network is small on disk.
+        used = max(int(self.num_nodes.max()), 1)
+        for name in ("weight", "weight_norm"):
+            destination[prefix + name] = destination[prefix + name][:, :used].clone()
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
+        key = prefix + "weight"
+        if key in state_dict:
+            saved = state_dict[key]
+            if saved.dim() != 3 or saved.shape[0] != self.n_networks or saved.shape[2] != self.total_width:
+                raise ValueError(
+                    f"{key} has shape {tuple(saved.shape)}; this FusionART expects [n_networks={self.n_networks}, "
+                    f"nodes, total_width={self.total_width}]: the checkpoint was saved with another configuration"
+                )
+            counts = state_dict.get(prefix + "num_nodes")
+            if counts is not None and (int(counts.max()) > saved.shape[1] or int(counts.min()) < 0):
+                raise ValueError(f"{prefix}num_nodes {counts.tolist()} is inconsistent with {key} of {saved.shape[1]} rows: corrupt checkpoint")
+            if not bool(torch.isfinite(saved).all()) or bool((saved < 0).any()) or bool((saved > 1).any()):
+                raise ValueError(f"{key} holds values outside [0, 1] or non-finite: corrupt checkpoint")
+            if self.max_nodes is not None and counts is not None and int(counts.max()) > self.max_nodes:
+                raise ValueError(f"checkpoint holds {int(counts.max())} nodes, more than max_nodes={self.max_nodes}")
+            # Resize to the saved row count so the default loader's shape check passes; the
+            # buffer grows again (doubling) on the next new node.
+            self._resize(saved.shape[1])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

@@ -1,0 +1,347 @@
+"""TD-FALCON: FALCON learning Q(s, a) by temporal differences (paper section 3).
+
+Three channels on a :class:`~torchrl_falcon.fusion_art.FusionART`: state S, action A
+(one-hot), reward R = (r, 1 - r). The sense-act-learn cycle of the paper's Table 1:
+
+1. Q(s, a) for every action: present (S, one-hot a, N) and read the winner's reward
+   template (eqs. 1-3). The uncommitted node's Q is ``initial_q`` (paper: 0).
+2. Pick an action: (decayed) epsilon-greedy over feasible actions (3.1).
+3. After the step: TD error (eq. 7, or SARSA), delta Q = alpha * TD_err (eq. 6), bounded
+   form delta Q = alpha * TD_err * (1 - Q) (eq. 8); Q_new = Q + delta Q.
+4. Learn (S, A, (Q_new, 1 - Q_new)) (eqs. 1, 2, 4, 5).
+
+Option beyond the paper (Tan 2007, "direct code access"): select the action with one
+resonance search on (S, all-ones A, R = (1, 0)) and read the action from the winner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import nn
+
+from torchrl_falcon.exploration import check_action_mask, epsilon_greedy, masked_argmax, random_action
+from torchrl_falcon.fusion_art import FusionART, LearnResult
+from torchrl_falcon.validation import check_unit_tensor
+
+TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
+STATE, ACTION, REWARD = 0, 1, 2
+
+
+@dataclass
+class TDFalconConfig:
+    """TD-FALCON parameters; defaults are the paper's minefield values (section 4.1).
+
+    Channel order in the 3-tuples: (state, action, reward).
+    """
+
+    alpha: tuple[float, float, float] = field(
+        default=(0.001, 0.001, 0.001), metadata={"range": (0.0, None), "exclusive_low": True, "help": "choice alpha (eq. 1)"}
+    )
+    beta: tuple[float, float, float] = field(default=(1.0, 1.0, 1.0), metadata={"range": (0.0, 1.0), "help": "learning rate (eq. 5)"})
+    gamma: tuple[float, float, float] = field(default=(0.5, 0.5, 0.0), metadata={"range": (0.0, 1.0), "help": "contribution (eq. 1), sums to 1"})
+    rho: tuple[float, float, float] = field(default=(0.5, 0.2, 0.5), metadata={"range": (0.0, 1.0), "help": "vigilance (eq. 4)"})
+    state_complement: bool = field(default=True, metadata={"help": "complement-code the state (s, 1 - s)"})
+    action_complement: bool = field(default=False, metadata={"help": "complement-code the one-hot action"})
+    td_rule: TDRule = field(default="bounded_q", metadata={"help": "eq. 7 (q_learning), SARSA, eq. 8 (bounded_*)"})
+    td_alpha: float = field(default=0.5, metadata={"range": (0.0, 1.0), "help": "TD learning rate (eq. 6)"})
+    discount: float = field(default=0.95, metadata={"range": (0.0, 1.0), "help": "discount gamma (eq. 7)"})
+    initial_q: float = field(default=0.0, metadata={"range": (0.0, 1.0), "help": "Q of the uncommitted node"})
+    q_readout: Literal["lower", "midpoint"] = field(
+        default="lower", metadata={"help": "Q from the reward template (w_r, w_rbar): w_r (paper), or the box midpoint"}
+    )
+    reward_learning: Literal["fuzzy_and", "overwrite"] = field(
+        default="fuzzy_and",
+        metadata={"help": "reward template learning: eq. 5 (paper), or (1-beta_r) w + beta_r (Q, 1-Q) (beyond the paper)"},
+    )
+    predict_vigilance: Literal["none", "action", "state_action"] = field(
+        default="none",
+        metadata={"help": "when predicting Q, nodes failing these channels' vigilance do not compete (beyond the paper)"},
+    )
+    match_tracking: bool = field(default=False, metadata={"help": "raise state vigilance on reset (off in the paper)"})
+    match_tracking_eps: float = field(default=0.001, metadata={"range": (0.0, 1.0)})
+    action_selection: Literal["per_action", "direct_access"] = "per_action"
+    tie_break: Literal["random", "index"] = "random"
+    initial_capacity: int = field(default=64, metadata={"range": (1, None)})
+    max_nodes: int | None = field(default=None, metadata={"range": (1, None)})
+    capacity_policy: Literal["error", "freeze"] = "error"
+
+    def __post_init__(self) -> None:
+        self.alpha, self.beta, self.gamma, self.rho = (tuple(float(v) for v in t) for t in (self.alpha, self.beta, self.gamma, self.rho))
+        if abs(sum(self.gamma) - 1.0) > 1e-6:
+            raise ValueError(f"gamma must sum to 1, got {list(self.gamma)} (sum {sum(self.gamma):.6g})")
+        valid = ("q_learning", "sarsa", "bounded_q", "bounded_sarsa")
+        if self.td_rule not in valid:
+            raise ValueError(f"td_rule must be one of {valid}, got {self.td_rule!r}")
+
+
+@dataclass
+class TDUpdate:
+    """What one TD-FALCON update did, per network (``[N]`` tensors, or ``[N, S]`` for sequences)."""
+
+    q: torch.Tensor  # Q(s, a) before the update
+    target: torch.Tensor  # Q_new presented to the reward field
+    td_error: torch.Tensor  # r + discount * Q(s', .) - Q(s, a), 0 where inactive
+    clipped: torch.Tensor  # Q_new fell outside [0, 1] and was clipped into it
+    learn: LearnResult
+
+
+class TDFalcon(nn.Module):
+    """One or several (``n_networks``) independent TD-FALCON agents in one module.
+
+    All methods take a leading network dim: states are ``[N, *batch, state_dim]``.
+    With ``n_networks=1`` use ``state.unsqueeze(0)``.
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        n_actions: int,
+        config: TDFalconConfig | None = None,
+        *,
+        n_networks: int = 1,
+        state_complement_mask: list[bool] | None = None,
+        seed: int | None = None,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__()
+        cfg = config if config is not None else TDFalconConfig()
+        if n_actions < 2:
+            raise ValueError(f"n_actions must be >= 2, got {n_actions}")
+        self.config = cfg
+        self.state_dim = int(state_dim)
+        self.n_actions = int(n_actions)
+        complement_state = state_complement_mask if state_complement_mask is not None else cfg.state_complement
+        self.art = FusionART(
+            [state_dim, n_actions, 2],
+            alpha=cfg.alpha,
+            beta=cfg.beta,
+            gamma=cfg.gamma,
+            rho=cfg.rho,
+            complement=[complement_state, cfg.action_complement, False],
+            learning=["fuzzy_and", "fuzzy_and", "fuzzy_and" if cfg.reward_learning == "fuzzy_and" else "average"],
+            channel_names=["state", "action", "reward"],
+            n_networks=n_networks,
+            initial_capacity=cfg.initial_capacity,
+            max_nodes=cfg.max_nodes,
+            capacity_policy=cfg.capacity_policy,
+            match_tracking=cfg.match_tracking,
+            match_tracking_channel=STATE,
+            match_tracking_eps=cfg.match_tracking_eps,
+            tie_break=cfg.tie_break,
+            seed=seed,
+            dtype=dtype,
+            device=device,
+        )
+        self.register_buffer("_eye", torch.eye(n_actions, dtype=dtype, device=device), persistent=False)
+
+    @property
+    def n_networks(self) -> int:
+        return self.art.n_networks
+
+    @property
+    def generator(self) -> torch.Generator:
+        return self.art.generator
+
+    @property
+    def num_nodes(self) -> torch.Tensor:
+        """Committed category nodes per network ``[N]``."""
+        return self.art.num_nodes
+
+    # ------------------------------------------------------------------ Q values (eqs. 1-3)
+    def node_q(self, n_cols: int) -> torch.Tensor:
+        """Q read from each node's reward template, uncommitted (``initial_q``) last: ``[N, J + 1]``."""
+        w = self.art.weight[:, :n_cols, self.art.slices[REWARD]]
+        q = w[..., 0] if self.config.q_readout == "lower" else 0.5 * (w[..., 0] + 1.0 - w[..., 1])
+        unc = torch.full((q.shape[0], 1), self.config.initial_q, dtype=q.dtype, device=q.device)
+        return torch.cat([q, unc], dim=1)
+
+    @torch.no_grad()
+    def q_values(self, state: torch.Tensor) -> torch.Tensor:
+        """Q(s, a) for every action: ``[N, *batch, state_dim] -> [N, *batch, n_actions]``.
+
+        One scan of the state channel per state; the action channel's overlap with each
+        one-hot action is shared by all states, and the reward channel is not presented (N).
+        """
+        art = self.art
+        s = art.encode(STATE, state)
+        batch = s.shape[1:-1]
+        j = int(art.num_nodes.max())
+        o_s = art.channel_overlap(STATE, s, j).unsqueeze(-2)  # [N, *B, 1, J+1]
+        actions = art.encode(ACTION, self._eye.expand(self.n_networks, -1, -1))
+        o_a = art.channel_overlap(ACTION, actions, j)  # [N, A, J+1]
+        o_a = o_a.reshape(self.n_networks, *([1] * len(batch)), self.n_actions, j + 1)
+        ones_r = torch.ones(self.n_networks, 1, art.widths[REWARD], dtype=s.dtype, device=s.device)
+        o_r = art.channel_overlap(REWARD, ones_r, j).reshape(self.n_networks, *([1] * (len(batch) + 1)), j + 1)
+        t = art.choice_from_overlaps([o_s, o_a, o_r], n_cols=j)  # [N, *B, A, J+1]
+        if self.config.predict_vigilance != "none":
+            # Vigilance (eq. 4) in predict mode: a node that fails it does not answer; the
+            # uncommitted node always passes, so Q falls back to initial_q.
+            fails = o_a / float(actions[0, 0].sum()) < self.config.rho[ACTION]
+            if self.config.predict_vigilance == "state_action":
+                fails = fails | (o_s / s.sum(-1, keepdim=True).unsqueeze(-1) < self.config.rho[STATE])
+            fails[..., -1] = False
+            t = t.masked_fill(fails, float("-inf"))
+        winner = art.argmax_ties(t)
+        q = self.node_q(j)
+        return torch.gather(q, 1, winner.reshape(self.n_networks, -1)).reshape(winner.shape)
+
+    # ------------------------------------------------------------------ acting (3.1)
+    @torch.no_grad()
+    def act(
+        self,
+        state: torch.Tensor,
+        epsilon: float = 0.0,
+        action_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Choose actions ``[N, *batch]``; returns ``(action, q_values [N, *batch, n_actions])``.
+
+        ``per_action`` (default): epsilon-greedy over Q(s, .). ``direct_access``: with
+        probability 1 - epsilon the action read from one resonance search (see module doc),
+        a random feasible action when nothing but the uncommitted node resonates.
+        """
+        q = self.q_values(state)
+        mask = check_action_mask(action_mask, q.shape)
+        if self.config.action_selection == "per_action":
+            action, _ = epsilon_greedy(q, epsilon, mask, self.generator)
+            return action, q
+        greedy = self.direct_access(state, mask)
+        action, explored = epsilon_greedy(q, epsilon, mask, self.generator)
+        return torch.where(explored, action, greedy), q
+
+    @torch.no_grad()
+    def direct_access(self, state: torch.Tensor, action_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Direct code access (Tan 2007): search (S, all-ones A, R = (1, 0)), read the action."""
+        art = self.art
+        s = art.encode(STATE, state)
+        lead = s.shape[:-1]
+        a = art.encode(ACTION, torch.ones(*lead, self.n_actions, dtype=s.dtype, device=s.device))
+        r = art.encode(REWARD, torch.tensor([1.0, 0.0], dtype=s.dtype, device=s.device).expand(*lead, 2))
+        winner, _, j = art.resonance_search([s, a, r])
+        rows = art.gather_nodes(winner, j)[..., art.slices[ACTION]][..., : self.n_actions]
+        rows = rows.masked_fill(winner.unsqueeze(-1) == j, 0.0)
+        if action_mask is not None:
+            rows = rows.masked_fill(~action_mask, 0.0)
+        read = masked_argmax(rows, action_mask, self.generator)
+        nothing = rows.amax(-1) <= 0
+        rand = random_action(lead, self.n_actions, action_mask, self.generator, s.device)
+        return torch.where(nothing, rand, read)
+
+    # ------------------------------------------------------------------ TD target (eqs. 6-8)
+    def td_target(
+        self,
+        q: torch.Tensor,
+        reward: torch.Tensor,
+        next_value: torch.Tensor,
+        terminated: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Q_new from eqs. (6)-(8); returns ``(q_new, td_error, clipped)``.
+
+        ``next_value`` is max_a' Q(s', a') (Q-learning, eq. 7) or Q(s', a') of the next
+        chosen action (SARSA); it is ignored where ``terminated``. The reward field holds
+        values in [0, 1]: a Q_new outside it (possible with the unbounded rules) is clipped
+        into it and reported in ``clipped``, never silently.
+        """
+        cfg = self.config
+        bootstrap = torch.where(terminated.bool(), torch.zeros_like(next_value), cfg.discount * next_value)
+        td_error = reward + bootstrap - q  # eq. (7)
+        delta = cfg.td_alpha * td_error  # eq. (6)
+        if cfg.td_rule.startswith("bounded"):
+            delta = delta * (1.0 - q)  # eq. (8)
+        q_new = q + delta
+        clipped = (q_new < 0) | (q_new > 1)
+        return q_new.clamp(0.0, 1.0), td_error, clipped
+
+    def _check_action(self, action: torch.Tensor, shape: torch.Size, name: str = "action") -> torch.Tensor:
+        if action.shape != shape:
+            raise ValueError(f"{name} has shape {tuple(action.shape)}, expected {tuple(shape)}")
+        if action.dtype.is_floating_point or action.dtype == torch.bool:
+            raise ValueError(f"{name} must be an integer tensor of action indices, got dtype {action.dtype}")
+        bad = (action < 0) | (action >= self.n_actions)
+        if bool(bad.any()):
+            idx = tuple(int(i) for i in bad.nonzero()[0])
+            raise ValueError(f"{name} {int(action[idx])} at index {idx} is out of range; allowed 0..{self.n_actions - 1}")
+        return action.long()
+
+    def learn_target(self, state: torch.Tensor, action: torch.Tensor, q_new: torch.Tensor, active: torch.Tensor | None = None) -> LearnResult:
+        """Present (S, one-hot A, (Q_new, 1 - Q_new)) for learning (step 6 of Table 1): ``[N, ...]``."""
+        action = self._check_action(action, state.shape[:-1])
+        onehot = self._eye[action]
+        reward = torch.stack([q_new, 1.0 - q_new], dim=-1)
+        return self.art.learn([state, onehot, reward.to(onehot.dtype)], active)
+
+    @torch.no_grad()
+    def update(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_state: torch.Tensor,
+        terminated: torch.Tensor,
+        next_action_mask: torch.Tensor | None = None,
+        next_action: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+    ) -> TDUpdate:
+        """One sense-act-learn update per network (steps 5-6 of Table 1): tensors ``[N, ...]``.
+
+        ``state``/``next_state`` ``[N, state_dim]``; ``action``/``reward``/``terminated``
+        ``[N]``; ``next_action_mask`` ``[N, n_actions]`` honoured in the max over next
+        actions; ``next_action`` ``[N]`` for the SARSA rules; ``active`` ``[N]`` bool.
+        """
+        n = self.n_networks
+        lead = torch.Size([n])
+        action = self._check_action(action, lead)
+        reward = reward.reshape(lead).to(self.art.weight.dtype)
+        check_unit_tensor("reward", reward)
+        terminated = terminated.reshape(lead).bool()
+        q_all = self.q_values(state.reshape(n, 1, -1)).squeeze(1)  # [N, A]
+        q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        q_next = self.q_values(next_state.reshape(n, 1, -1)).squeeze(1)
+        if self.config.td_rule.endswith("sarsa"):
+            if next_action is None:
+                raise ValueError(f"td_rule={self.config.td_rule!r} needs next_action (the action taken in s')")
+            next_action = self._check_action(next_action, lead, "next_action")
+            next_value = q_next.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
+        else:
+            if next_action_mask is not None:
+                next_action_mask = next_action_mask.reshape(n, self.n_actions).bool()
+                # A terminal next state needs no feasible action: its value is not used.
+                next_action_mask = next_action_mask | terminated.unsqueeze(-1)
+                check_action_mask(next_action_mask, q_next.shape, "next_action_mask")
+                q_next = q_next.masked_fill(~next_action_mask, float("-inf"))
+            next_value = q_next.amax(-1)
+        q_new, td_error, clipped = self.td_target(q, reward, next_value, terminated)
+        result = self.learn_target(state, action, q_new, active)
+        learned = result.learned
+        return TDUpdate(q=q, target=q_new, td_error=torch.where(learned, td_error, 0.0), clipped=clipped & learned, learn=result)
+
+    @torch.no_grad()
+    def update_sequence(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_state: torch.Tensor,
+        terminated: torch.Tensor,
+        next_action_mask: torch.Tensor | None = None,
+        next_action: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+    ) -> TDUpdate:
+        """``S`` transitions per network learned in order (exact sequential semantics): ``[N, S, ...]``."""
+        steps = state.shape[1]
+
+        def pick(x: torch.Tensor | None, s: int) -> torch.Tensor | None:
+            return None if x is None else x[:, s]
+
+        outs = [
+            self.update(
+                state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
+                pick(next_action_mask, s), pick(next_action, s), pick(active, s),
+            )
+            for s in range(steps)
+        ]
+        learn = LearnResult(*(torch.stack([getattr(o.learn, f) for o in outs], 1) for f in LearnResult.__dataclass_fields__))
+        return TDUpdate(*(torch.stack([getattr(o, f) for o in outs], 1) for f in ("q", "target", "td_error", "clipped")), learn=learn)

@@ -1,0 +1,64 @@
+"""Input checks shared by the FALCON modules.
+
+Every check raises a ``ValueError`` that names the offending argument and the allowed
+range: nothing is silently clamped (see the developers' guide, "Bad input").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+
+def per_channel(name: str, value: float | Sequence[float], n: int) -> tuple[float, ...]:
+    """Broadcast a scalar to ``n`` channels or check a sequence has ``n`` entries."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return (float(value),) * n
+    try:
+        values = tuple(float(v) for v in value)  # type: ignore[union-attr]
+    except TypeError as exc:
+        raise ValueError(f"{name} must be a number or a sequence of {n} numbers, got {value!r}") from exc
+    if len(values) != n:
+        raise ValueError(f"{name} must have one entry per channel ({n}), got {len(values)}: {value!r}")
+    return values
+
+
+def check_range(
+    name: str,
+    values: Sequence[float],
+    low: float,
+    high: float | None,
+    *,
+    low_inclusive: bool = True,
+) -> None:
+    """Check every entry lies in [low, high] (or (low, high] when ``low_inclusive`` is False)."""
+    for i, v in enumerate(values):
+        bad_low = v < low if low_inclusive else v <= low
+        bad_high = high is not None and v > high
+        if bad_low or bad_high or v != v:  # v != v catches NaN
+            lo = "[" if low_inclusive else "("
+            hi = f"{high}]" if high is not None else "inf)"
+            raise ValueError(f"{name}[{i}] = {v} is out of range; allowed {lo}{low}, {hi}")
+
+
+def check_unit_tensor(name: str, x: torch.Tensor) -> None:
+    """Check a tensor is finite and lies in [0, 1] (fuzzy ART inputs must)."""
+    if not torch.is_floating_point(x):
+        raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    if x.numel() == 0:
+        return
+    finite = torch.isfinite(x)
+    if not bool(finite.all()):
+        idx = tuple(int(i) for i in (~finite).nonzero()[0])
+        raise ValueError(
+            f"{name} contains a non-finite value ({x[idx].item()}) at index {idx}; "
+            "FALCON inputs must be finite values in [0, 1]"
+        )
+    outside = (x < 0) | (x > 1)
+    if bool(outside.any()):
+        idx = tuple(int(i) for i in outside.nonzero()[0])
+        raise ValueError(
+            f"{name} has value {x[idx].item():.6g} at index {idx} outside the allowed range [0, 1]; "
+            "scale the input into [0, 1] before presenting it (nothing is clamped for you)"
+        )
