@@ -195,7 +195,7 @@ class MinefieldConfig:
 
     @property
     def obs_dim(self) -> int:
-        """Length of one agent's flat observation (18 without agent sonars, 23 with)."""
+        """Length of one agent's flat observation (14 without agent sonars, 19 with)."""
         return N_SONARS * (2 if self.use_agent_sonar else 1) + N_BEARINGS + 1
 
     @property
