@@ -22,7 +22,12 @@ from typing import Literal
 import torch
 from torch import nn
 
-from torchrl_falcon.exploration import check_action_mask, epsilon_greedy, masked_argmax, random_action
+from torchrl_falcon.exploration import (
+    check_action_mask,
+    epsilon_greedy,
+    masked_argmax,
+    random_action,
+)
 from torchrl_falcon.fusion_art import FusionART, LearnResult
 from torchrl_falcon.validation import check_unit_tensor
 

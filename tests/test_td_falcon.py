@@ -1,0 +1,190 @@
+"""TD-FALCON: eqs. (6)-(8) by hand, Q readout, masks, exploration, direct access, learning."""
+
+import pytest
+import torch
+
+from torchrl_falcon import EpsilonConfig, TDFalcon, TDFalconConfig, epsilon_greedy, masked_argmax
+
+S = torch.tensor([[0.0, 0.25, 1.0]])  # [N=1, state_dim=3]
+S2 = torch.tensor([[1.0, 0.5, 0.0]])
+
+
+def agent(**kw):
+    return TDFalcon(3, 4, TDFalconConfig(**kw), seed=0)
+
+
+@pytest.mark.parametrize(
+    ("rule", "expected"),
+    [
+        # TD_err = r + .95 * .6 - .2 = .47 (eq. 7); delta = .5 * .47 (eq. 6)
+        ("q_learning", 0.2 + 0.5 * 0.47),
+        ("sarsa", 0.2 + 0.5 * 0.47),
+        # bounded (eq. 8): delta = .5 * .47 * (1 - .2)
+        ("bounded_q", 0.2 + 0.5 * 0.47 * 0.8),
+    ],
+)
+def test_td_target_by_hand(rule, expected):
+    a = agent(td_rule=rule)
+    q_new, err, clipped = a.td_target(torch.tensor([0.2]), torch.tensor([0.1]), torch.tensor([0.6]), torch.tensor([False]))
+    assert q_new.item() == pytest.approx(expected)
+    assert err.item() == pytest.approx(0.47)
+    assert not clipped.item()
+
+
+def test_td_target_terminal_ignores_next_and_clip_is_reported():
+    a = agent(td_rule="q_learning", td_alpha=1.0)
+    q_new, err, _ = a.td_target(torch.tensor([0.2]), torch.tensor([1.0]), torch.tensor([0.9]), torch.tensor([True]))
+    assert q_new.item() == pytest.approx(1.0) and err.item() == pytest.approx(0.8)
+    # not terminal: target 1 + .95 * .9 = 1.855 > 1 is clipped to 1 and flagged
+    q_new, _, clipped = a.td_target(torch.tensor([0.2]), torch.tensor([1.0]), torch.tensor([0.9]), torch.tensor([False]))
+    assert q_new.item() == 1.0 and clipped.item()
+
+
+def test_uncommitted_q_is_initial_q():
+    assert agent().q_values(S.unsqueeze(0)).tolist() == [[[0.0] * 4]]
+    assert agent(initial_q=0.3).q_values(S.unsqueeze(0))[0, 0].tolist() == pytest.approx([0.3] * 4)
+
+
+def test_update_learns_state_action_reward_and_reads_q_back():
+    a = agent(td_rule="bounded_q")
+    # Q(s, 2) = 0 (uncommitted); terminal reward 1: Q_new = 0 + .5 * 1 * (1 - 0) = .5 (eq. 8)
+    u = a.update(S, torch.tensor([2]), torch.tensor([1.0]), S2, torch.tensor([True]))
+    assert u.q.item() == 0.0 and u.target.item() == pytest.approx(0.5) and u.learn.created.item()
+    node = a.art.weight[0, 0]
+    assert node.tolist() == pytest.approx([0.0, 0.25, 1.0, 1.0, 0.75, 0.0, 0, 0, 1, 0, 0.5, 0.5])
+    assert a.q_values(S.unsqueeze(0))[0, 0, 2].item() == pytest.approx(0.5)
+    # again: Q_new = .5 + .5 * .5 * .5 = .625; reward match 1 - |.625 - .5| passes rho .5, so the
+    # node learns (.625, .375) ^ (.5, .5) = (.5, .375): the paper's readout (lower edge) stays .5
+    u = a.update(S, torch.tensor([2]), torch.tensor([1.0]), S2, torch.tensor([True]))
+    assert u.target.item() == pytest.approx(0.625) and not u.learn.created.item()
+    assert a.art.weight[0, 0, -2:].tolist() == pytest.approx([0.5, 0.375])
+    assert a.q_values(S.unsqueeze(0))[0, 0, 2].item() == pytest.approx(0.5)
+
+
+def test_reward_readout_variants():
+    mid = agent(q_readout="midpoint")
+    over = agent(reward_learning="overwrite")
+    for a in (mid, over):
+        for _ in range(2):
+            a.update(S, torch.tensor([2]), torch.tensor([1.0]), S2, torch.tensor([True]))
+    assert mid.q_values(S.unsqueeze(0))[0, 0, 2].item() == pytest.approx((0.5 + 1 - 0.375) / 2)
+    assert over.q_values(S.unsqueeze(0))[0, 0, 2].item() == pytest.approx(0.625)
+
+
+def _insert(a, state, action, q):
+    a.art.insert_nodes([state.unsqueeze(1), torch.eye(a.n_actions)[action].reshape(1, 1, -1), torch.tensor([[[q, 1 - q]]])])
+
+
+def test_next_max_honours_the_next_action_mask():
+    a = agent(td_rule="q_learning", td_alpha=1.0, rho=(0.99, 0.2, 0.5), predict_vigilance="action")
+    _insert(a, S2, 0, 0.8)
+    _insert(a, S2, 1, 0.4)
+    mask = torch.tensor([[False, True, True, True]])
+    u = a.update(S, torch.tensor([3]), torch.tensor([0.0]), S2, torch.tensor([False]), next_action_mask=mask)
+    assert u.target.item() == pytest.approx(0.95 * 0.4)  # max over feasible next actions only
+    b = agent(td_rule="q_learning", td_alpha=1.0, rho=(0.99, 0.2, 0.5), predict_vigilance="action")
+    _insert(b, S2, 0, 0.8)
+    u = b.update(S, torch.tensor([3]), torch.tensor([0.0]), S2, torch.tensor([False]))
+    assert u.target.item() == pytest.approx(0.95 * 0.8)
+
+
+def test_sarsa_uses_the_next_action():
+    a = agent(td_rule="sarsa", td_alpha=1.0, rho=(0.99, 0.2, 0.5))
+    _insert(a, S2, 0, 0.8)
+    _insert(a, S2, 1, 0.4)
+    u = a.update(S, torch.tensor([3]), torch.tensor([0.0]), S2, torch.tensor([False]), next_action=torch.tensor([1]))
+    assert u.target.item() == pytest.approx(0.95 * 0.4)
+    with pytest.raises(ValueError, match="needs next_action"):
+        a.update(S, torch.tensor([3]), torch.tensor([0.0]), S2, torch.tensor([False]))
+
+
+def test_predict_vigilance_keeps_other_actions_nodes_from_answering():
+    # Paper-literal predict: with only an action-0 node, Q(s, 1) is read from it when its state
+    # term beats the uncommitted node. predict_vigilance="action" makes it fall back to initial_q.
+    lit, vig = agent(), agent(predict_vigilance="action")
+    for a in (lit, vig):
+        _insert(a, S, 0, 0.7)
+    assert lit.q_values(S.unsqueeze(0))[0, 0].tolist() == pytest.approx([0.7] * 4)
+    assert vig.q_values(S.unsqueeze(0))[0, 0].tolist() == pytest.approx([0.7, 0.0, 0.0, 0.0])
+
+
+def test_independent_networks_have_independent_q():
+    a = TDFalcon(3, 4, TDFalconConfig(), n_networks=2, seed=0)
+    states = torch.stack([S[0], S2[0]])
+    a.update(states, torch.tensor([1, 2]), torch.tensor([1.0, 1.0]), states, torch.tensor([True, True]),
+             active=torch.tensor([True, False]))
+    q = a.q_values(states.unsqueeze(1))[:, 0]
+    assert a.num_nodes.tolist() == [1, 0]
+    assert q[0, 1].item() == pytest.approx(0.5) and q[1].tolist() == [0.0] * 4
+
+
+def test_epsilon_schedules():
+    lin = EpsilonConfig()
+    assert lin.value(0) == 0.6 and lin.value(100) == pytest.approx(0.4) and lin.value(1000) == 0.0
+    assert EpsilonConfig(floor=0.05).value(1000) == 0.05
+    assert EpsilonConfig(schedule="exponential", decay=0.01).value(100) == pytest.approx(0.6 * 0.99**100)
+    assert EpsilonConfig(schedule="constant").value(500) == 0.6
+    with pytest.raises(ValueError, match="floor"):
+        EpsilonConfig(initial=0.1, floor=0.2)
+
+
+def test_greedy_ties_are_uniform_not_first_action():
+    g = torch.Generator().manual_seed(0)
+    q = torch.zeros(4000, 5)
+    counts = torch.bincount(masked_argmax(q, None, g), minlength=5).double() / 4000
+    assert counts.min() > 0.16 and counts.max() < 0.24  # uniform 0.2 each (5 sigma ~ 0.03)
+
+
+def test_epsilon_greedy_respects_mask_and_rate():
+    g = torch.Generator().manual_seed(1)
+    q = torch.tensor([[0.9, 0.1, 0.5, 0.2, 0.3]]).expand(6000, 5)
+    mask = torch.tensor([[False, True, True, True, False]]).expand(6000, 5)
+    act, explored = epsilon_greedy(q, 0.3, mask, g)
+    assert set(act.unique().tolist()) <= {1, 2, 3}
+    assert abs(explored.double().mean().item() - 0.3) < 0.03
+    # greedy share: 1 - eps + eps / |A(s)| (paper 3.1)
+    assert abs((act == 2).double().mean().item() - (0.7 + 0.3 / 3)) < 0.03
+    greedy, _ = epsilon_greedy(q, 0.0, mask, g)
+    assert bool((greedy == 2).all())
+
+
+def test_direct_code_access_reads_the_action_of_the_best_node():
+    a = agent(action_selection="direct_access", rho=(0.9, 0.2, 0.5))
+    _insert(a, S, 3, 0.9)
+    _insert(a, S, 1, 0.2)  # fails the reward vigilance with R = (1, 0): match .2 < .5
+    assert a.direct_access(S).tolist() == [3]
+    mask = torch.tensor([[True, True, True, False]])
+    picked = {a.direct_access(S, mask).item() for _ in range(30)}
+    assert 3 not in picked and picked <= {0, 1, 2}  # infeasible read -> random feasible action
+    action, q = a.act(S, epsilon=0.0)
+    assert action.tolist() == [3] and q.shape == (1, 4)
+
+
+def _corridor_success(cfg, length=6, trials=150, seed=0):
+    """1-D corridor, start at 0, goal at the right end, delayed reward 1, 2*length steps."""
+    a = TDFalcon(length, 2, cfg, seed=seed)
+    eps = EpsilonConfig(initial=0.5, decay=0.005)
+    eye = torch.eye(length)
+    wins = []
+    for trial in range(trials):
+        pos, won = 0, False
+        for _ in range(2 * length):
+            s = eye[pos].unsqueeze(0)
+            action, _ = a.act(s, eps.value(trial))
+            nxt = min(length - 1, max(0, pos + (1 if action.item() == 1 else -1)))
+            done = nxt == length - 1
+            a.update(s, action, torch.tensor([float(done)]), eye[nxt].unsqueeze(0), torch.tensor([done]))
+            pos = nxt
+            if done:
+                won = True
+                break
+        wins.append(won)
+    return sum(wins[-50:]) / 50
+
+
+@pytest.mark.parametrize("rule", ["bounded_q", "q_learning"])
+def test_learns_a_delayed_reward_corridor(rule):
+    # Paper parameters except: state vigilance .95 (one-hot positions must not merge), the
+    # reward template overwritten, and predict-mode action vigilance (see docs/architecture.md).
+    cfg = TDFalconConfig(td_rule=rule, rho=(0.95, 0.2, 0.5), reward_learning="overwrite", predict_vigilance="action")
+    assert _corridor_success(cfg) >= 0.9
