@@ -69,7 +69,7 @@ def run(
         mask = dyn.action_mask().reshape(n, 1, 5)
         active = dyn.active.reshape(n).clone()
         epsilon = torch.tensor([sched.value(int(t)) for t in done_trials]).repeat_interleave(agents).unsqueeze(1)
-        action, _ = net.act(obs, epsilon, mask)
+        action, q = net.act(obs, epsilon, mask)
         reward = dyn.step(action.reshape(seeds, agents))
         decisions += int(active.sum())
         nobs = dyn.obs.reshape(n, d)
@@ -78,7 +78,7 @@ def run(
             term = term | dyn.truncated.reshape(n)
         net.update(
             obs.reshape(n, d), action.reshape(n), reward.reshape(n), nobs, term,
-            next_action_mask=dyn.action_mask().reshape(n, 5), active=active,
+            next_action_mask=dyn.action_mask().reshape(n, 5), active=active, q_values=q.reshape(n, 5),
         )
         ended = dyn.stats_valid.clone()
         if bool(ended.any()):

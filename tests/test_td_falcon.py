@@ -188,3 +188,17 @@ def test_learns_a_delayed_reward_corridor(rule):
     # reward template overwritten, and predict-mode action vigilance (see docs/architecture.md).
     cfg = TDFalconConfig(td_rule=rule, rho=(0.95, 0.2, 0.5), reward_learning="overwrite", predict_vigilance="action")
     assert _corridor_success(cfg) >= 0.9
+
+
+def test_update_with_q_from_acting_equals_recomputing():
+    a, b = agent(rho=(0.9, 0.2, 0.5)), agent(rho=(0.9, 0.2, 0.5))
+    g = torch.Generator().manual_seed(3)
+    for _ in range(30):
+        s, s2 = torch.rand(1, 3, generator=g), torch.rand(1, 3, generator=g)
+        act = torch.randint(0, 4, (1,), generator=g)
+        r = torch.rand(1, generator=g)
+        q = a.q_values(s.unsqueeze(0))[:, 0]
+        ua = a.update(s, act, r, s2, torch.tensor([False]), q_values=q)
+        ub = b.update(s, act, r, s2, torch.tensor([False]))
+        assert torch.equal(ua.target, ub.target)
+    assert torch.equal(a.art.weight, b.art.weight)

@@ -289,12 +289,15 @@ class TDFalcon(nn.Module):
         next_action_mask: torch.Tensor | None = None,
         next_action: torch.Tensor | None = None,
         active: torch.Tensor | None = None,
+        q_values: torch.Tensor | None = None,
     ) -> TDUpdate:
         """One sense-act-learn update per network (steps 5-6 of Table 1): tensors ``[N, ...]``.
 
         ``state``/``next_state`` ``[N, state_dim]``; ``action``/``reward``/``terminated``
         ``[N]``; ``next_action_mask`` ``[N, n_actions]`` honoured in the max over next
         actions; ``next_action`` ``[N]`` for the SARSA rules; ``active`` ``[N]`` bool.
+        ``q_values`` ``[N, n_actions]``: Q(s, .) as computed when acting; pass it when the
+        network has not learned since (the paper's cycle), to skip recomputing it.
         """
         n = self.n_networks
         lead = torch.Size([n])
@@ -302,7 +305,10 @@ class TDFalcon(nn.Module):
         reward = reward.reshape(lead).to(self.art.weight.dtype)
         check_unit_tensor("reward", reward)
         terminated = terminated.reshape(lead).bool()
-        q_all = self.q_values(state.reshape(n, 1, -1)).squeeze(1)  # [N, A]
+        if q_values is None:
+            q_all = self.q_values(state.reshape(n, 1, -1)).squeeze(1)  # [N, A]
+        else:
+            q_all = q_values.reshape(n, self.n_actions).to(self.art.weight.dtype)
         q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         q_next = self.q_values(next_state.reshape(n, 1, -1)).squeeze(1)
         if self.config.td_rule.endswith("sarsa"):
