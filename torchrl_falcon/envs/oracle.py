@@ -41,60 +41,84 @@ __all__ = [
     "solvable_share",
 ]
 
-INF = 1 << 20  # "unreachable"; far above any path length on a grid
+INF = 30_000  # "unreachable"; far above any path length, and INF + 2 still fits int16
+_DTYPE = torch.int16  # distances are small: int16 halves the memory traffic of the sweeps
+_DELTAS = (
+    (-1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+    (1, 0),
+    (1, -1),
+    (0, -1),
+    (-1, -1),
+)  # same numbering as dynamics.HEADING_DELTAS (checked by the tests)
 
 
-def _shift(values: torch.Tensor, d_row: int, d_col: int, fill: int) -> torch.Tensor:
-    """``out[b, r, c, ...] = values[b, r + d_row, c + d_col, ...]`` (``fill`` off-grid)."""
-    B, G = values.shape[0], values.shape[1]
-    padded = torch.full(
-        (B, G + 2, G + 2, *values.shape[3:]), fill, dtype=values.dtype, device=values.device
-    )
-    padded[:, 1 : G + 1, 1 : G + 1] = values
-    return padded[:, 1 + d_row : 1 + d_row + G, 1 + d_col : 1 + d_col + G]
+def _init(mines: torch.Tensor, target: torch.Tensor, *tail: int) -> torch.Tensor:
+    B, G = mines.shape[0], mines.shape[1]
+    dist = torch.full((B, G, G, *tail), INF, dtype=_DTYPE, device=mines.device)
+    dist[torch.arange(B, device=mines.device), target[:, 0], target[:, 1]] = 0
+    return dist
 
 
-def grid_distance(dyn: MinefieldDynamics) -> torch.Tensor:
-    """``[B,G,G]`` BFS steps from every cell to the target over 8-connected mine-free cells."""
-    B, G = dyn.num_envs, dyn.grid_size
-    dist = torch.full((B, G, G), INF, dtype=torch.long, device=dyn.device)
-    dist[torch.arange(B, device=dyn.device), dyn.target[:, 0], dyn.target[:, 1]] = 0
-    deltas = dyn._deltas.tolist()
+def _padded(dist: torch.Tensor) -> torch.Tensor:
+    """``dist`` inside a one-cell ``INF`` border, so off-grid neighbours read INF."""
+    B, G = dist.shape[0], dist.shape[1]
+    out = torch.full((B, G + 2, G + 2, *dist.shape[3:]), INF, dtype=dist.dtype, device=dist.device)
+    out[:, 1 : G + 1, 1 : G + 1] = dist
+    return out
+
+
+def grid_distance(mines: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``[B,G,G]`` BFS steps from every cell to the target over 8-connected mine-free cells.
+
+    ``mines`` is ``[B,G,G]`` bool and ``target`` ``[B,2]`` (e.g. ``dyn.mines, dyn.target``).
+    """
+    G = mines.shape[1]
+    dist = _init(mines, target)
     while True:
-        best = torch.stack([_shift(dist, dr, dc, INF) for dr, dc in deltas]).amin(0)
-        new = torch.minimum(dist, best + 1)
-        new = torch.where(dyn.mines, INF, new)
+        pad = _padded(dist)
+        best = torch.stack([pad[:, 1 + dr : 1 + dr + G, 1 + dc : 1 + dc + G] for dr, dc in _DELTAS])
+        best = best.amin(0)
+        new = torch.minimum(dist, best + 1).masked_fill_(mines, INF)
         if torch.equal(new, dist):
-            return dist
+            return dist.long()
         dist = new
 
 
-def heading_distance(dyn: MinefieldDynamics) -> torch.Tensor:
+def heading_distance(mines: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``[B,G,G,8]`` fewest actions from (cell, heading) to the target, obeying the 5-action rule.
 
     Includes the env's corner rule (a stuck agent turns in place), so the
     result is exact for the dynamics, not only for paths that avoid corners.
     """
-    B, G, dev = dyn.num_envs, dyn.grid_size, dyn.device
-    deltas = dyn._deltas.tolist()
-    dist = torch.full((B, G, G, 8), INF, dtype=torch.long, device=dev)
-    dist[torch.arange(B, device=dev), dyn.target[:, 0], dyn.target[:, 1]] = 0
-    mines = dyn.mines.unsqueeze(-1)
+    G = mines.shape[1]
+    dist = _init(mines, target, 8)
+    mines8 = mines.unsqueeze(-1).expand_as(dist)
     # Stuck states: a corner cell facing its corner (all 5 moves leave the grid).
-    stuck = torch.zeros(G, G, 8, dtype=torch.bool, device=dev)
-    stuck[0, 0, 7] = stuck[0, G - 1, 1] = stuck[G - 1, G - 1, 3] = stuck[G - 1, 0, 5] = True
+    corners = ((0, 0, 7), (0, G - 1, 1), (G - 1, G - 1, 3), (G - 1, 0, 5))
     while True:
+        pad = _padded(dist)
         # arrive[b, p, h'] = dist of the state reached by moving from p along h'.
         arrive = torch.stack(
-            [_shift(dist[..., h], dr, dc, INF) for h, (dr, dc) in enumerate(deltas)], dim=-1
+            [
+                pad[:, 1 + dr : 1 + dr + G, 1 + dc : 1 + dc + G, h]
+                for h, (dr, dc) in enumerate(_DELTAS)
+            ],
+            dim=-1,
         )
-        # From heading h the reachable new headings are h-2..h+2.
-        by_move = torch.stack([arrive.roll(-k, dims=-1) for k in range(-2, 3)]).amin(0)
-        by_turn = torch.stack([dist.roll(-k, dims=-1) for k in range(-2, 3)]).amin(0)
-        best = torch.where(stuck, by_turn, by_move)
-        new = torch.where(mines, INF, torch.minimum(dist, best + 1))
+        # From heading h the new heading is one of h-2..h+2: a cyclic window of 5.
+        ext = torch.cat((arrive[..., 6:], arrive, arrive[..., :2]), dim=-1)  # index i <-> h = i - 2
+        m2 = torch.minimum(ext[..., :-1], ext[..., 1:])
+        m4 = torch.minimum(m2[..., :-2], m2[..., 2:])
+        best = torch.minimum(m4[..., :8], ext[..., 4:12])
+        for r, c, h in corners:
+            turn = dist[:, r, c, [(h + k) % 8 for k in range(-2, 3)]].amin(-1)
+            best[:, r, c, h] = turn
+        new = torch.minimum(dist, best + 1).masked_fill_(mines8, INF)
         if torch.equal(new, dist):
-            return dist
+            return dist.long()
         dist = new
 
 
@@ -105,13 +129,13 @@ def _gather_cells(table: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
 
 
 def oracle_actions(dyn: MinefieldDynamics, dist: torch.Tensor | None = None) -> torch.Tensor:
-    """``[B,n]`` greedy actions on :func:`heading_distance` (recomputed unless given).
+    """``[B,n]`` greedy actions on :func:`heading_distance` (computed unless given).
 
     Ties go to the lowest action index. On unsolvable fields the agent takes any
     on-grid move that avoids a mine if one exists (then any allowed action).
     Done agents get action 2; it is ignored.
     """
-    dist = heading_distance(dyn) if dist is None else dist
+    dist = heading_distance(dyn.mines, dyn.target) if dist is None else dist
     G = dyn.grid_size
     dirs = dyn._sensor_dirs(dyn.heading)  # [B,n,5]
     cand = dyn.pos.unsqueeze(-2) + dyn._deltas[dirs]  # [B,n,5,2]
@@ -134,16 +158,35 @@ def oracle_actions(dyn: MinefieldDynamics, dist: torch.Tensor | None = None) -> 
 class OraclePolicy:
     """Callable policy for :class:`~torchrl_falcon.envs.MinefieldEnv`: writes ``("agents","action")``.
 
-    Re-plans every call (cheap: one batched relaxation), so it also chases a
-    moving prey. Reads ``env.dynamics`` rather than the observations, so it
-    works on the env object itself, not through ``SerialEnv``/``ParallelEnv``.
+    Keeps :func:`heading_distance` per field and recomputes it only for fields
+    whose mines or target changed (a new trial, or a prey move in pursuit).
+    Reads ``env.dynamics`` rather than the observations, so it works on the
+    env object itself, not through ``SerialEnv``/``ParallelEnv``.
     """
 
     def __init__(self, env: Any) -> None:
         self.env = env
+        self._mines: torch.Tensor | None = None
+        self._target: torch.Tensor | None = None
+        self._dist: torch.Tensor | None = None
+
+    def distances(self) -> torch.Tensor:
+        """``[B,G,G,8]`` heading-aware distances for the env's current fields."""
+        d = self.env.dynamics
+        if self._dist is None:
+            self._dist = heading_distance(d.mines, d.target)
+        else:
+            changed = (self._target != d.target).any(-1) | (self._mines != d.mines).flatten(1).any(
+                -1
+            )
+            if bool(changed.any()):
+                idx = changed.nonzero().squeeze(-1)
+                self._dist[idx] = heading_distance(d.mines[idx], d.target[idx])
+        self._mines, self._target = d.mines.clone(), d.target.clone()
+        return self._dist
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(("agents", "action"), oracle_actions(self.env.dynamics))
+        tensordict.set(("agents", "action"), oracle_actions(self.env.dynamics, self.distances()))
         return tensordict
 
 
@@ -162,8 +205,8 @@ def solvable_share(num_fields: int = 10_000, seed: int = 0, **config: Any) -> di
     while total < num_fields:
         dyn.reset()
         take = min(chunk, num_fields - total)
-        grid = _gather_cells(grid_distance(dyn), dyn.pos)[:take]
-        head = heading_distance(dyn)
+        grid = _gather_cells(grid_distance(dyn.mines, dyn.target), dyn.pos)[:take]
+        head = heading_distance(dyn.mines, dyn.target)
         b = torch.arange(chunk, device=dyn.device).unsqueeze(-1)
         start = head[b, dyn.pos[..., 0], dyn.pos[..., 1], dyn.heading][:take]
         solvable = start <= cfg.max_steps
