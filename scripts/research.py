@@ -62,6 +62,7 @@ def run(
     done_trials = torch.zeros(seeds, dtype=torch.long)
     succ = [[] for _ in range(seeds)]
     nstep = [[] for _ in range(seeds)]
+    outcomes = [[] for _ in range(seeds)]
     t0 = time.time()
     decisions = 0
     while int(done_trials.min()) < trials:
@@ -86,6 +87,7 @@ def run(
                 if int(done_trials[b]) >= trials:
                     continue
                 out = dyn.outcome[b]
+                outcomes[b].extend(out.tolist())
                 if task == "navigation":
                     s = float((out == Outcome.SUCCESS).float().mean())
                 else:
@@ -104,6 +106,8 @@ def run(
     res["success"] = per_seed.mean(0).mul(100).round().tolist()
     res["success_min"] = per_seed.min(0).values.mul(100).round().tolist()
     res["per_seed_last"] = per_seed[:, -1].mul(100).round().tolist()
+    last = torch.tensor([o[-block * agents :] for o in outcomes]).flatten()
+    res["last_block_outcomes"] = {k.name: round(float((last == k.value).float().mean()) * 100, 1) for k in Outcome if k.value}
     res["normalized_step_last"] = sum(sum(x[-100:]) / max(1, len(x[-100:])) for x in nstep) / seeds
     res["wall_s"] = round(wall, 1)
     res["decisions_per_s"] = round(decisions / wall)
