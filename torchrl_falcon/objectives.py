@@ -1,0 +1,197 @@
+"""``FalconLoss``: the TD-FALCON update as a TorchRL ``LossModule`` without gradients.
+
+``FalconLoss(policy)(batch)`` takes a batch of transitions (root: s, a, active mask;
+``"next"``: r, s', terminated/truncated, next action mask), computes the TD target of the
+configured rule (``TDFalconConfig.td_rule``: Q-learning eq. 7, SARSA, or the bounded forms
+eq. 8) and applies ART learning *in place* on the policy's :class:`TDFalcon`. It returns a
+TensorDict of metrics and no ``loss_*`` key: there is nothing to back-propagate.
+
+Semantics:
+
+- Transitions are learned one after another in the batch's order (exact sequential
+  semantics, :meth:`TDFalcon.update_sequence`): time-major if the batch has a dim named
+  ``"time"`` (TorchRL collectors), then env order. Independent networks learn their own
+  agent's transitions (all agents in parallel, one network each); a shared network learns
+  the agents of one env step in agent order.
+- Only agents active at s (``("agents", "mask")``) learn; an env step where no agent of
+  any network is active is skipped.
+- Terminal (no bootstrap) = ``("next", "agents", "terminated")``. A timeout
+  (``"truncated"``) bootstraps from s' by default; ``bootstrap_on_truncation=False``
+  treats it as terminal.
+- The max over next actions honours ``("next", "agents", "action_mask")``; the SARSA
+  rules need the next action at ``("next", "agents", "action")`` (``FalconCollector``
+  writes it with ``next_action=True``).
+
+:class:`FalconStepper` is the thin adapter that runs the loss under
+``torchrl.trainers.Trainer(optimizer=None, optimization_stepper=FalconStepper())``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+from torchrl.trainers import OptimizationStepper
+
+from torchrl_falcon.policy import FalconPolicy
+from torchrl_falcon.td_falcon import TDUpdate
+
+__all__ = ["FalconLoss", "FalconStepper", "flatten_transitions"]
+
+NestedKey = str | tuple[str, ...]
+
+
+def _next(key: NestedKey) -> tuple[str, ...]:
+    return ("next", key) if isinstance(key, str) else ("next", *key)
+
+
+def flatten_transitions(batch: TensorDictBase) -> TensorDictBase:
+    """A ``[M]`` view of a batch in learning order: time-major (dim named ``"time"``), then env."""
+    if batch.ndim == 0:
+        return batch.unsqueeze(0)
+    names = list(batch.names)
+    if "time" in names and names.index("time") != 0:
+        batch = batch.transpose(0, names.index("time"))
+    return batch.reshape(-1)
+
+
+class FalconLoss(LossModule):
+    """TD-FALCON update (paper Table 1, steps 5-6) over a batch of transitions.
+
+    Args:
+        policy: the :class:`FalconPolicy` whose networks learn (in place).
+        bootstrap_on_truncation: a timeout bootstraps from s' (default) or is terminal.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        observation: NestedKey = ("agents", "observation")
+        action: NestedKey = ("agents", "action")
+        action_mask: NestedKey = ("agents", "action_mask")
+        mask: NestedKey = ("agents", "mask")
+        reward: NestedKey = ("agents", "reward")
+        terminated: NestedKey = ("agents", "terminated")
+        truncated: NestedKey = ("agents", "truncated")
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, policy: FalconPolicy, *, bootstrap_on_truncation: bool = True) -> None:
+        super().__init__()
+        self.policy = policy
+        self.bootstrap_on_truncation = bool(bootstrap_on_truncation)
+        self.last_update: TDUpdate | None = None
+
+    def _forward_value_estimator_keys(self, **kwargs: object) -> None:  # no value estimator
+        return None
+
+    @property
+    def falcon(self):
+        return self.policy.falcon
+
+    @property
+    def needs_next_action(self) -> bool:
+        """The SARSA rules bootstrap from the next action actually taken."""
+        return self.falcon.config.td_rule.endswith("sarsa")
+
+    def _net(self, x: torch.Tensor) -> torch.Tensor:
+        """``[M, n, ...]`` agent layout -> ``[N, S, ...]`` network layout (S = M or M * n)."""
+        return self.policy.to_networks(x)
+
+    def _net1(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-agent scalars ``[M, n]`` or ``[M, n, 1]`` -> ``[N, S]``."""
+        x = x.reshape(*x.shape[:2], 1)
+        return self._net(x).squeeze(-1)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        flat = flatten_transitions(tensordict)
+        obs = flat.get(keys.observation)
+        m, n = obs.shape[0], obs.shape[1]
+        dtype = self.falcon.art.weight.dtype
+        state = self._net(obs.to(dtype))
+        next_state = self._net(flat.get(_next(keys.observation)).to(dtype))
+        action = self._net1(flat.get(keys.action))
+        reward = self._net1(flat.get(_next(keys.reward))).to(dtype)
+        terminal = self._net1(flat.get(_next(keys.terminated)).bool())
+        truncated = flat.get(_next(keys.truncated), None)
+        if truncated is not None and not self.bootstrap_on_truncation:
+            terminal = terminal | self._net1(truncated.bool())
+        active = flat.get(keys.mask, None)
+        active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else active.bool()
+        active = self._net1(active)
+        next_mask = flat.get(_next(keys.action_mask), None)
+        next_mask = None if next_mask is None else self._net(next_mask.bool())
+        next_action = None
+        if self.needs_next_action:
+            next_action = flat.get(_next(keys.action), None)
+            if next_action is None:
+                raise KeyError(
+                    f"td_rule={self.falcon.config.td_rule!r} needs the next action at {_next(keys.action)}; "
+                    "collect with FalconCollector(..., next_action=True)"
+                )
+            next_action = self._net1(next_action)
+
+        # Skip sequence positions where no network learns (dead agents, finished fields).
+        keep = active.any(0)
+        if not bool(keep.all()):
+            idx = keep.nonzero().squeeze(-1)
+
+            def pick(x: torch.Tensor | None) -> torch.Tensor | None:
+                return None if x is None else x.index_select(1, idx)
+
+            state, next_state, action, reward, terminal, active, next_mask, next_action = (
+                pick(x) for x in (state, next_state, action, reward, terminal, active, next_mask, next_action)
+            )
+        if state.shape[1] == 0:
+            self.last_update = None
+            return self._metrics(None)
+        out = self.falcon.update_sequence(
+            state, action.long(), reward, next_state, terminal, next_mask, next_action, active
+        )
+        self.last_update = out
+        return self._metrics(out)
+
+    def _metrics(self, out: TDUpdate | None) -> TensorDictBase:
+        dev = self.falcon.art.device
+        nodes = self.falcon.num_nodes.to(torch.float32)
+        if out is None:
+            zero = torch.zeros((), device=dev)
+            vals = dict(td_error=zero, td_error_abs=zero, q=zero, target=zero, nodes_created=zero,
+                        q_clipped=zero, resets=zero, num_updates=zero)
+        else:
+            learned = out.learn.learned
+            count = learned.sum().to(torch.float32)
+            denom = count.clamp_min(1.0)
+
+            def mean(x: torch.Tensor) -> torch.Tensor:
+                return torch.where(learned, x.to(torch.float32), 0.0).sum() / denom
+
+            vals = dict(
+                td_error=mean(out.td_error),
+                td_error_abs=mean(out.td_error.abs()),
+                q=mean(out.q),
+                target=mean(out.target),
+                nodes_created=out.learn.created.sum().to(torch.float32),
+                q_clipped=out.clipped.sum().to(torch.float32),
+                resets=mean(out.learn.resets),
+                num_updates=count,
+            )
+        vals["num_nodes"] = nodes
+        vals["num_nodes_mean"] = nodes.mean()
+        return TensorDict(vals, batch_size=[], device=dev)
+
+
+class FalconStepper(OptimizationStepper):
+    """Runs :class:`FalconLoss` as the "optimization" step of ``torchrl.trainers.Trainer``.
+
+    Use ``Trainer(..., loss_module=FalconLoss(policy), optimizer=None,
+    optimization_stepper=FalconStepper())``. Returns the scalar metrics (the per-network
+    ``num_nodes`` vector is dropped so the Trainer can average and log them).
+    """
+
+    def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        metrics = trainer.loss_module(sub_batch)
+        return metrics.exclude("num_nodes")

@@ -1,0 +1,185 @@
+"""``FalconPolicy``: TD-FALCON as a TorchRL policy module (TensorDict in, TensorDict out).
+
+Reads ``("agents", "observation")`` ``[*B, n, d]`` and ``("agents", "action_mask")``
+``[*B, n, A]``; writes ``("agents", "action")`` ``[*B, n]`` (int64) and
+``("agents", "action_value")`` ``[*B, n, A]`` (Q of every action, paper 3.1).
+
+Agents map onto the networks of one :class:`~torchrl_falcon.td_falcon.TDFalcon` (no Python
+list of networks):
+
+- independent (the paper): ``n_networks = n_agents``; agent ``i`` is network ``i`` and the
+  env batch becomes the network's batch: ``[*B, n, d] -> [n, prod(B), d]``;
+- ``shared=True``: one network for every agent: ``[*B, n, d] -> [1, prod(B) * n, d]``.
+
+``epsilon`` is a registered buffer (a 0-d float tensor), so it travels with the weights
+when a multi-process collector syncs them (see ``docs/training.md``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_falcon.td_falcon import TDFalcon, TDFalconConfig
+
+__all__ = ["FalconPolicy"]
+
+NestedKey = str | tuple[str, ...]
+
+
+class FalconPolicy(TensorDictModuleBase):
+    """Epsilon-greedy TD-FALCON policy over ``n_agents`` agents (independent or shared).
+
+    Args:
+        falcon: the networks; ``falcon.n_networks`` must be ``n_agents`` (independent) or 1
+            (``shared=True``).
+        n_agents: agents per field.
+        shared: one network for all agents.
+        epsilon: exploration rate in [0, 1] (settable later: ``policy.epsilon = 0.1``).
+        observation_key, action_mask_key, action_key, action_value_key: TensorDict keys.
+    """
+
+    def __init__(
+        self,
+        falcon: TDFalcon,
+        n_agents: int,
+        *,
+        shared: bool = False,
+        epsilon: float = 0.0,
+        observation_key: NestedKey = ("agents", "observation"),
+        action_mask_key: NestedKey | None = ("agents", "action_mask"),
+        action_key: NestedKey = ("agents", "action"),
+        action_value_key: NestedKey = ("agents", "action_value"),
+    ) -> None:
+        super().__init__()
+        expected = 1 if shared else n_agents
+        if falcon.n_networks != expected:
+            mode = "shared=True needs 1 network" if shared else f"independent agents need n_networks = n_agents = {n_agents}"
+            raise ValueError(f"FalconPolicy: {mode}, but the TDFalcon has {falcon.n_networks}")
+        self.falcon = falcon
+        self.n_agents = int(n_agents)
+        self.shared = bool(shared)
+        self.observation_key = observation_key
+        self.action_mask_key = action_mask_key
+        self.action_key = action_key
+        self.action_value_key = action_value_key
+        self.in_keys = [observation_key] + ([action_mask_key] if action_mask_key is not None else [])
+        self.out_keys = [action_key, action_value_key]
+        self.register_buffer("_epsilon", torch.tensor(0.0, dtype=torch.float32, device=falcon.art.device))
+        self.epsilon = epsilon
+
+    @classmethod
+    def build(
+        cls,
+        state_dim: int,
+        n_actions: int,
+        n_agents: int,
+        config: TDFalconConfig | None = None,
+        *,
+        shared: bool = False,
+        epsilon: float = 0.0,
+        state_complement_mask: Sequence[bool] | None = None,
+        seed: int | None = None,
+        device: torch.device | str | None = None,
+        **keys: Any,
+    ) -> FalconPolicy:
+        """Build the TDFalcon (``n_agents`` networks, or one if ``shared``) and wrap it."""
+        falcon = TDFalcon(
+            state_dim,
+            n_actions,
+            config,
+            n_networks=1 if shared else n_agents,
+            state_complement_mask=None if state_complement_mask is None else list(state_complement_mask),
+            seed=seed,
+            device=device,
+        )
+        return cls(falcon, n_agents, shared=shared, epsilon=epsilon, **keys)
+
+    # ------------------------------------------------------------------ epsilon
+    @property
+    def epsilon(self) -> float:
+        return float(self._epsilon)
+
+    @epsilon.setter
+    def epsilon(self, value: float) -> None:
+        value = float(value)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {value}")
+        self._epsilon.fill_(value)
+
+    @property
+    def num_nodes(self) -> torch.Tensor:
+        """Committed nodes per network ``[N]`` (``N = n_agents``, or 1 if shared)."""
+        return self.falcon.num_nodes
+
+    # ------------------------------------------------------------------ layout
+    def to_networks(self, x: torch.Tensor) -> torch.Tensor:
+        """Agent layout ``[*B, n, ...]`` -> network layout ``[N, M, ...]`` (see module doc)."""
+        n = self.n_agents
+        if x.dim() < 2 or x.shape[-2] != n:
+            # Per-agent tensors have the agent dim right before the feature dim.
+            raise ValueError(f"expected a per-agent tensor [..., n_agents={n}, features], got shape {tuple(x.shape)}")
+        feat = x.shape[-1:]
+        if self.shared:
+            return x.reshape(1, -1, *feat)
+        return x.reshape(-1, n, *feat).transpose(0, 1)
+
+    def from_networks(self, y: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+        """Inverse of :meth:`to_networks` for outputs ``[N, M, *tail]`` -> ``[*batch, n, *tail]``."""
+        tail = y.shape[2:]
+        if self.shared:
+            return y.reshape(*batch, self.n_agents, *tail)
+        return y.transpose(0, 1).reshape(*batch, self.n_agents, *tail)
+
+    # ------------------------------------------------------------------ acting
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.observation_key)
+        batch = obs.shape[:-2]
+        mask = None if self.action_mask_key is None else tensordict.get(self.action_mask_key, None)
+        state = self.to_networks(obs.to(self.falcon.art.weight.dtype))
+        net_mask = None if mask is None else self.to_networks(mask.bool())
+        action, q = self.falcon.act(state, self.epsilon, net_mask)
+        # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
+        tensordict.set(self.action_key, self.from_networks(action.unsqueeze(-1), batch).squeeze(-1))
+        tensordict.set(self.action_value_key, self.from_networks(q, batch))
+        return tensordict
+
+    # ------------------------------------------------------------------ persistence
+    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
+        """Load weights of any node count; keep at least the configured preallocated capacity.
+
+        FusionART's loader shrinks its buffer to the saved rows; a policy whose buffers are
+        shared with collector workers (``initial_capacity = max_nodes``) must keep the full
+        preallocated shape, so it is grown back here.
+        """
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self.reserve_capacity()
+        return out
+
+    def check_fixed_shape(self) -> None:
+        """Raise unless the node buffers can never change shape (needed by multi-process collectors).
+
+        TorchRL's weight sync copies tensors in place into buffers of a fixed shape; a
+        FusionART buffer that grows (doubling) makes ``update_policy_weights_()`` fail with a
+        shape error. Preallocate: ``initial_capacity = max_nodes``.
+        """
+        cfg = self.falcon.config
+        if cfg.max_nodes is None or cfg.initial_capacity < cfg.max_nodes or self.falcon.art.capacity != cfg.max_nodes:
+            raise ValueError(
+                "multi-process weight sync needs fixed-shape node buffers: set falcon.initial_capacity = "
+                f"falcon.max_nodes (got initial_capacity={cfg.initial_capacity}, max_nodes={cfg.max_nodes}, "
+                f"current capacity {self.falcon.art.capacity}); choose capacity_policy 'freeze' or 'error' for a full network"
+            )
+
+    def reserve_capacity(self) -> None:
+        """Grow the node buffers to ``initial_capacity`` (capped by ``max_nodes``) if smaller."""
+        cfg = self.falcon.config
+        want = cfg.initial_capacity if cfg.max_nodes is None else min(cfg.initial_capacity, cfg.max_nodes)
+        art = self.falcon.art
+        if art.capacity < want:
+            art._resize(want)  # FusionART has no public reserve(); _resize keeps the committed rows

@@ -1,0 +1,111 @@
+"""The training config schema: ``TrainConfig`` and its sections (YAML via ``config.load_config``).
+
+Every key is documented in ``docs/training.md`` (generated with ``config.describe``). The
+``falcon``, ``epsilon`` and ``env`` sections are the library's own dataclasses
+(:class:`TDFalconConfig`, :class:`EpsilonConfig`, :class:`MinefieldConfig`), so a new
+parameter there is a config key here without any change to this file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from torchrl_falcon.envs import MinefieldConfig
+from torchrl_falcon.exploration import EpsilonConfig
+from torchrl_falcon.td_falcon import TDFalconConfig
+
+__all__ = [
+    "OBS_PARTS",
+    "AgentsConfig",
+    "CheckpointConfig",
+    "CollectorConfig",
+    "LoggerConfig",
+    "RunConfig",
+    "TDConfig",
+    "TrainConfig",
+]
+
+#: Names of the observation parts (``MinefieldConfig.observation_parts``).
+OBS_PARTS = ("mine_sonar", "agent_sonar", "target_bearing", "target_range")
+
+
+@dataclass
+class RunConfig:
+    name: str = field(default="run", metadata={"help": "run name: output goes to <logdir>/<name>/<timestamp>/"})
+    seed: int = field(default=0, metadata={"range": (0, None), "help": "seeds the env, the networks and every RNG"})
+    trials: int = field(default=2000, metadata={"range": (1, None), "help": "trials (one field's episode) to train"})
+    device: str = field(default="cpu", metadata={"help": "torch device of the networks and the env"})
+    threads: int = field(default=1, metadata={"range": (1, None), "help": "torch.set_num_threads"})
+    logdir: str = field(default="runs", metadata={"help": "root of the run directories (--logdir overrides)"})
+
+    def __post_init__(self) -> None:
+        if not self.name or any(c in self.name for c in "/\\") or self.name in (".", ".."):
+            raise ValueError(f"run.name={self.name!r} is invalid: allowed values are a non-empty name without '/' or '\\'")
+
+
+@dataclass
+class AgentsConfig:
+    shared: bool = field(default=False, metadata={"help": "one network for all agents (false: one per agent, the paper)"})
+    complement_parts: list[str] | None = field(
+        default=None,
+        metadata={
+            "choices": OBS_PARTS,
+            "help": "observation parts to complement-code; null: all or none per falcon.state_complement",
+        },
+    )
+
+
+@dataclass
+class TDConfig:
+    bootstrap_on_truncation: bool = field(
+        default=True, metadata={"help": "a timeout bootstraps from s' (true) or is terminal (false)"}
+    )
+
+
+@dataclass
+class CollectorConfig:
+    kind: Literal["falcon", "torchrl"] = field(
+        default="falcon",
+        metadata={"help": "falcon: FalconCollector (exact resume); torchrl: torchrl.collectors.Collector (resume restarts trials)"},
+    )
+
+
+@dataclass
+class LoggerConfig:
+    block_trials: int = field(default=100, metadata={"range": (1, None), "help": "trials per metrics block (metrics.csv row, scalars)"})
+    tensorboard: bool = field(default=True, metadata={"help": "write TensorBoard event files"})
+    image_every_trials: int = field(
+        default=500, metadata={"range": (0, None), "help": "log a rendered field with trails every K trials (0: never)"}
+    )
+    image_cell: int = field(default=12, metadata={"range": (2, 64), "help": "pixels per grid cell of the image"})
+    progress_every_steps: int = field(default=20, metadata={"range": (1, None), "help": "progress bar refresh period (env steps)"})
+
+
+@dataclass
+class CheckpointConfig:
+    every_trials: int = field(default=500, metadata={"range": (0, None), "help": "checkpoint every N trials (0: only at the end)"})
+    enabled: bool = field(default=True, metadata={"help": "write checkpoints at all"})
+
+
+@dataclass
+class TrainConfig:
+    algo: Literal["falcon"] = field(default="falcon", metadata={"help": "learner (a later issue adds dqn)"})
+    run: RunConfig = field(default_factory=RunConfig)
+    env: MinefieldConfig = field(default_factory=MinefieldConfig)
+    falcon: TDFalconConfig = field(default_factory=TDFalconConfig)
+    epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
+    agents: AgentsConfig = field(default_factory=AgentsConfig)
+    td: TDConfig = field(default_factory=TDConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+    def __post_init__(self) -> None:
+        parts = self.agents.complement_parts
+        if parts is not None and "agent_sonar" in parts and not self.env.use_agent_sonar:
+            raise ValueError(
+                "agents.complement_parts lists 'agent_sonar' but the observation has no agent sonars "
+                f"(env.n_agents={self.env.n_agents}, env.agent_sonar={self.env.agent_sonar}); "
+                f"allowed parts here: {[p for p in OBS_PARTS if p != 'agent_sonar']}"
+            )

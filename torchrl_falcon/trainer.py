@@ -1,0 +1,670 @@
+"""Training TD-FALCON on the minefield: builders, trial statistics and the training loop.
+
+Layout (as TorchRL's ``sota-implementations``): the ``make_*`` builders first, then the
+per-trial bookkeeping, then :class:`FalconTrainer` whose :meth:`~FalconTrainer.train` is the
+readable top-level loop::
+
+    for batch in collector:          # one step of every env (sense, act)
+        loss(batch)                  # learn, in place (TD target + ART learning)
+        stats.add(batch)             # trials that ended at this step
+        policy.epsilon = eps(trials) # decays per completed trial
+        ... log a block every 100 trials, checkpoint every N trials
+
+A run directory holds ``config.yaml``, ``metrics.csv``, TensorBoard event files and
+``checkpoints/checkpoint.pt`` (see ``docs/training.md``).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import datetime as _dt
+import math
+import os
+import random
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_falcon.collector import FalconCollector
+from torchrl_falcon.config import load_config, save_config, to_dict
+from torchrl_falcon.envs import MinefieldEnv, Outcome
+from torchrl_falcon.objectives import FalconLoss, flatten_transitions
+from torchrl_falcon.policy import FalconPolicy
+from torchrl_falcon.train_config import TrainConfig
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "METRICS_COLUMNS",
+    "BlockStats",
+    "FalconTrainer",
+    "TrainResult",
+    "load_train_config",
+    "make_collector",
+    "make_env",
+    "make_loss",
+    "make_policy",
+    "new_run_dir",
+    "seed_everything",
+]
+
+CHECKPOINT_NAME = "checkpoints/checkpoint.pt"
+METRICS_COLUMNS = (
+    "trials",
+    "success",
+    "hit_mine",
+    "collision",
+    "timeout",
+    "normalized_step",
+    "nodes",
+    "epsilon",
+    "wall_s",
+    "env_steps",
+    "decisions_per_s",
+)
+#: Columns that depend on the machine's speed, not on the run's randomness.
+TIMING_COLUMNS = ("wall_s", "decisions_per_s")
+_REQUIRED_KEYS = ("trainer", "policy", "collector", "rng", "config")
+
+
+# ============================================================================================
+# Builders
+# ============================================================================================
+
+
+def load_train_config(path: str | os.PathLike[str] | None, overrides: Sequence[str] = ()) -> TrainConfig:
+    """Load and validate a training config (raises ``ConfigError`` before any work)."""
+    return load_config(TrainConfig, path, overrides)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch's, Python's and numpy's global RNGs (components have their own generators)."""
+    torch.manual_seed(seed)
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+
+
+def make_env(cfg: TrainConfig) -> MinefieldEnv:
+    """The batched minefield of ``cfg.env``; device from ``run.device``, seed from ``run.seed``."""
+    kwargs = dataclasses.asdict(cfg.env)
+    kwargs["device"] = cfg.run.device
+    if kwargs["seed"] is None:
+        kwargs["seed"] = cfg.run.seed
+    return MinefieldEnv(**kwargs)
+
+
+def complement_mask(cfg: TrainConfig, env: MinefieldEnv) -> list[bool] | None:
+    """Per-dimension state complement coding from ``agents.complement_parts`` (None: config)."""
+    parts = cfg.agents.complement_parts
+    if parts is None:
+        return None
+    mask = [False] * env.obs_dim
+    for name, sl in env.observation_parts.items():
+        if name in parts:
+            mask[sl] = [True] * (sl.stop - sl.start)
+    return mask
+
+
+def make_policy(cfg: TrainConfig, env: MinefieldEnv) -> FalconPolicy:
+    """One TD-FALCON network per agent (or one shared), epsilon at its trial-0 value."""
+    return FalconPolicy.build(
+        env.obs_dim,
+        int(env.full_action_spec["agents", "action"].space.n),
+        env.n_agents,
+        cfg.falcon,
+        shared=cfg.agents.shared,
+        epsilon=cfg.epsilon.value(0),
+        state_complement_mask=complement_mask(cfg, env),
+        seed=cfg.run.seed + 1,
+        device=cfg.run.device,
+    )
+
+
+def make_loss(cfg: TrainConfig, policy: FalconPolicy) -> FalconLoss:
+    return FalconLoss(policy, bootstrap_on_truncation=cfg.td.bootstrap_on_truncation)
+
+
+def make_collector(
+    cfg: TrainConfig,
+    env: MinefieldEnv,
+    policy: FalconPolicy,
+    pre_reset_hook: Callable[[Any, TensorDictBase], None] | None = None,
+):
+    """``FalconCollector`` (default) or ``torchrl.collectors.Collector``, one env step per batch."""
+    sarsa = cfg.falcon.td_rule.endswith("sarsa")
+    if cfg.collector.kind == "falcon":
+        return FalconCollector(env, policy, next_action=sarsa, pre_reset_hook=pre_reset_hook)
+    if sarsa:
+        raise ValueError("collector.kind='torchrl' cannot provide the next action SARSA needs; use collector.kind='falcon'")
+    from torchrl.collectors import Collector
+
+    frames = int(env.batch_size.numel())
+    return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False)
+
+
+def new_run_dir(logdir: str | os.PathLike[str], name: str) -> Path:
+    """``<logdir>/<name>/<timestamp>/`` (a ``-k`` suffix if that second is taken)."""
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path(logdir) / name
+    path, k = base / stamp, 1
+    while path.exists():
+        path, k = base / f"{stamp}-{k}", k + 1
+    path.mkdir(parents=True)
+    return path
+
+
+# ============================================================================================
+# Trial statistics
+# ============================================================================================
+
+
+@dataclasses.dataclass
+class BlockStats:
+    """Sums over the trials of the current block (rates are means over trials)."""
+
+    trials: int = 0
+    success: float = 0.0
+    hit_mine: float = 0.0
+    collision: float = 0.0
+    timeout: float = 0.0
+    nstep_sum: float = 0.0
+    nstep_count: int = 0
+    decisions: int = 0
+    env_steps: int = 0
+    wall_s: float = 0.0
+    abs_td_error: float = 0.0
+    updates: int = 0
+    nodes_created: int = 0
+    q_clipped: int = 0
+
+    def rates(self) -> dict[str, float]:
+        t = max(self.trials, 1)
+        return {
+            "success": self.success / t,
+            "hit_mine": self.hit_mine / t,
+            "collision": self.collision / t,
+            "timeout": self.timeout / t,
+            "normalized_step": self.nstep_sum / self.nstep_count if self.nstep_count else math.nan,
+        }
+
+
+def trial_records(next_td: TensorDictBase, pursuit: bool) -> list[dict[str, float]]:
+    """One record per trial that ended at this step (env order): rates and normalized steps.
+
+    Navigation: success = share of the team's agents that reached the target (paper 4.1).
+    Pursuit: success = 1 if any predator captured the prey (paper 4.2). hit_mine, collision
+    and timeout are shares of agents in both tasks. Normalized step = steps / shortest
+    distance, over the successful agents.
+    """
+    stats = next_td.get("stats")
+    valid = stats.get("valid").reshape(-1)
+    if not bool(valid.any()):
+        return []
+    idx = valid.nonzero().squeeze(-1)
+    outcome = stats.get("outcome").reshape(valid.shape[0], -1)[idx].cpu()
+    steps = stats.get("steps").reshape(valid.shape[0], -1)[idx].cpu().double()
+    dist = stats.get("start_dist").reshape(valid.shape[0], -1)[idx].cpu().double()
+    ok = outcome == Outcome.SUCCESS
+    share = lambda code: (outcome == code).double().mean(-1)  # noqa: E731
+    success = ok.any(-1).double() if pursuit else ok.double().mean(-1)
+    mine, coll, tout = share(Outcome.MINE), share(Outcome.COLLISION), share(Outcome.TIMEOUT)
+    nstep = torch.where(ok, steps / dist.clamp_min(1.0), 0.0)
+    out = []
+    for i in range(idx.numel()):
+        out.append(
+            {
+                "success": float(success[i]),
+                "hit_mine": float(mine[i]),
+                "collision": float(coll[i]),
+                "timeout": float(tout[i]),
+                "nstep_sum": float(nstep[i].sum()),
+                "nstep_count": int(ok[i].sum()),
+            }
+        )
+    return out
+
+
+@dataclasses.dataclass
+class TrainResult:
+    status: str  # "completed" | "interrupted"
+    run_dir: Path
+    trials: int
+    env_steps: int
+    checkpoint: Path | None
+    rows: list[dict[str, float]]
+
+
+class _StopRequested(Exception):
+    pass
+
+
+# ============================================================================================
+# The trainer
+# ============================================================================================
+
+
+class FalconTrainer:
+    """Runs one training run of ``cfg`` in ``run_dir`` (new, or resumed from its checkpoint).
+
+    Args:
+        cfg: validated :class:`TrainConfig`.
+        run_dir: the run directory (created by :func:`new_run_dir`, or an existing one to
+            resume).
+        resume: load ``run_dir/checkpoints/checkpoint.pt`` and continue.
+        quiet: no progress bar; one log line per block instead.
+        callbacks: ``fn(trainer)`` called after every env step (at a consistent state);
+            may call :meth:`request_stop` (or raise ``KeyboardInterrupt``) to stop with a
+            checkpoint.
+        handle_sigint: the first Ctrl-C stops at the next step boundary with a checkpoint.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        run_dir: str | os.PathLike[str],
+        *,
+        resume: bool = False,
+        quiet: bool = False,
+        callbacks: Sequence[Callable[[FalconTrainer], None]] = (),
+        handle_sigint: bool = True,
+        stream: Any = None,
+    ) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.quiet = quiet
+        self.callbacks = list(callbacks)
+        self.handle_sigint = handle_sigint
+        self.stream = stream if stream is not None else sys.stderr
+        self._stop_reason: str | None = None
+
+        torch.set_num_threads(cfg.run.threads)
+        seed_everything(cfg.run.seed)
+        self.env = make_env(cfg)
+        self.policy = make_policy(cfg, self.env)
+        self.loss = make_loss(cfg, self.policy)
+        self.collector = make_collector(cfg, self.env, self.policy, self._pre_reset)
+        self.pursuit = cfg.env.task == "pursuit"
+
+        # counters (all in the checkpoint)
+        self.trials = 0
+        self.env_steps = 0
+        self.decisions = 0
+        self.wall_s = 0.0
+        self.block = BlockStats()
+        self.next_image_trial = cfg.logger.image_every_trials or 0
+        self.next_checkpoint_trial = cfg.checkpoint.every_trials or 0
+        self.rows: list[dict[str, float]] = []
+        self._image_due = False
+
+        self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
+        self.metrics_path = self.run_dir / "metrics.csv"
+        if resume:
+            self.load(self.checkpoint_path)
+        else:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(cfg, self.run_dir / "config.yaml")
+        self._truncate_metrics()
+        self.logger = self._make_logger() if cfg.logger.tensorboard else None
+
+    # ------------------------------------------------------------------ the loop
+    def train(self) -> TrainResult:
+        """Train until ``run.trials`` trials; returns how it ended (completed/interrupted)."""
+        cfg = self.cfg
+        total = cfg.run.trials
+        pbar = self._progress_bar()
+        old_handler = self._install_sigint()
+        status = "completed"
+        t_last = time.perf_counter()
+        try:
+            collector = iter(self.collector)
+            while self.trials < total:
+                batch = next(collector)                    # sense + act (every env, one step)
+                metrics = self.loss(batch)                 # learn: TD target + ART, in place
+                self._account(batch, metrics, total)       # trials ended, blocks, epsilon
+                now = time.perf_counter()
+                self.block.wall_s += now - t_last
+                self.wall_s += now - t_last
+                t_last = now
+                if self.block.trials >= cfg.logger.block_trials or (self.trials >= total and self.block.trials):
+                    self._end_block()
+                if self._checkpoint_due(total):
+                    self.save()
+                if pbar is not None and (self.env_steps % cfg.logger.progress_every_steps == 0 or self.trials >= total):
+                    self._update_bar(pbar)
+                self._run_callbacks()
+                if self._stop_reason is not None:
+                    raise _StopRequested
+            self.save()
+        except _StopRequested:
+            status = "interrupted"
+            self.save()
+            self._say(
+                f"{self._stop_reason}: stopped at trial {self.trials} (step {self.env_steps}); "
+                f"checkpoint saved to {self.checkpoint_path}; continue with --resume {self.run_dir}"
+            )
+        finally:
+            self._restore_sigint(old_handler)
+            if pbar is not None:
+                pbar.close()
+            if self.logger is not None:
+                self._log_hparams()
+                self.logger.experiment.flush()
+                self.logger.experiment.close()
+            self.collector.shutdown(close_env=False)
+        if status == "completed":
+            last = self.rows[-1] if self.rows else {}
+            self._say(
+                f"done: {self.trials} trials in {self.wall_s:.1f} s; last block success "
+                f"{100 * last.get('success', float('nan')):.1f}%; run dir {self.run_dir}"
+            )
+        return TrainResult(status, self.run_dir, self.trials, self.env_steps, self.checkpoint_path, list(self.rows))
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Stop at the next step boundary, with a checkpoint (what Ctrl-C does)."""
+        self._stop_reason = reason
+
+    # ------------------------------------------------------------------ per step
+    def _account(self, batch: TensorDictBase, metrics: TensorDictBase, total: int) -> None:
+        flat = flatten_transitions(batch)
+        self.env_steps += 1
+        active = flat.get(("agents", "mask"), None)
+        n_dec = int(active.sum()) if active is not None else int(flat.get(("agents", "action")).numel())
+        self.decisions += n_dec
+        b = self.block
+        b.decisions += n_dec
+        b.env_steps += 1
+        b.abs_td_error += float(metrics["td_error_abs"] * metrics["num_updates"])
+        b.updates += int(metrics["num_updates"])
+        b.nodes_created += int(metrics["nodes_created"])
+        b.q_clipped += int(metrics["q_clipped"])
+        for rec in trial_records(flat.get("next"), self.pursuit):
+            if self.trials >= total:
+                break  # several fields may finish in the last step: count only `total` trials
+            self.trials += 1
+            b.trials += 1
+            b.success += rec["success"]
+            b.hit_mine += rec["hit_mine"]
+            b.collision += rec["collision"]
+            b.timeout += rec["timeout"]
+            b.nstep_sum += rec["nstep_sum"]
+            b.nstep_count += rec["nstep_count"]
+            if self.next_image_trial and self.trials >= self.next_image_trial:
+                self._image_due = True
+        self.policy.epsilon = self.cfg.epsilon.value(self.trials)
+
+    def _pre_reset(self, env: MinefieldEnv, step_td: TensorDictBase) -> None:
+        """After a step, before reset: render a field whose trial just ended, if an image is due."""
+        if not self._image_due or self.logger is None:
+            return
+        valid = step_td.get(("next", "stats", "valid")).reshape(-1)
+        if not bool(valid.any()):
+            return
+        field = int(valid.nonzero()[0, 0])
+        img = env.render(index=field, mode="rgb_array", cell=self.cfg.logger.image_cell)
+        step = self.trials + 1
+        self.logger.experiment.add_image("field/trails", img, global_step=step, dataformats="HWC")
+        self._image_due = False
+        every = self.cfg.logger.image_every_trials
+        while self.next_image_trial <= step:
+            self.next_image_trial += every
+
+    def _end_block(self) -> None:
+        b = self.block
+        nodes = self.policy.num_nodes.to(torch.float64)
+        row = {"trials": self.trials, **b.rates()}
+        row.update(
+            nodes=float(nodes.mean()),
+            epsilon=self.policy.epsilon,
+            wall_s=self.wall_s,
+            env_steps=self.env_steps,
+            decisions_per_s=b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
+        )
+        self.rows.append(row)
+        self._write_row(row)
+        if self.logger is not None:
+            step = self.trials
+            log = self.logger.log_scalar
+            log("train/success_rate", row["success"], step)
+            log("train/hit_mine_rate", row["hit_mine"], step)
+            log("train/collision_rate", row["collision"], step)
+            log("train/timeout_rate", row["timeout"], step)
+            if not math.isnan(row["normalized_step"]):
+                log("train/normalized_step", row["normalized_step"], step)
+            log("falcon/num_nodes", row["nodes"], step)
+            if not self.policy.shared and nodes.numel() > 1:
+                for i, v in enumerate(nodes.tolist()):
+                    log(f"falcon/num_nodes/agent_{i}", v, step)
+            log("falcon/abs_td_error", b.abs_td_error / max(b.updates, 1), step)
+            log("falcon/nodes_created", b.nodes_created, step)
+            log("falcon/q_clipped", b.q_clipped, step)
+            log("policy/epsilon", row["epsilon"], step)
+            if not math.isnan(row["decisions_per_s"]):
+                log("perf/decisions_per_s", row["decisions_per_s"], step)
+        if self.quiet:
+            self._say(self._row_text(row))
+        self.block = BlockStats()
+
+    def _checkpoint_due(self, total: int) -> bool:
+        every = self.cfg.checkpoint.every_trials
+        if not self.cfg.checkpoint.enabled or not every or self.trials >= total:
+            return False
+        if self.trials >= self.next_checkpoint_trial:
+            while self.next_checkpoint_trial <= self.trials:
+                self.next_checkpoint_trial += every
+            return True
+        return False
+
+    def _run_callbacks(self) -> None:
+        for cb in self.callbacks:
+            try:
+                cb(self)
+            except KeyboardInterrupt:
+                self.request_stop("interrupted (KeyboardInterrupt)")
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "trainer": {
+                "trials": self.trials,
+                "env_steps": self.env_steps,
+                "decisions": self.decisions,
+                "wall_s": self.wall_s,
+                "block": dataclasses.asdict(self.block),
+                "next_image_trial": self.next_image_trial,
+                "next_checkpoint_trial": self.next_checkpoint_trial,
+                "image_due": self._image_due,
+                "rows": [dict(r) for r in self.rows],
+            },
+            "policy": self.policy.state_dict(),
+            "collector": self._collector_state(),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "python": random.getstate(),
+                "numpy": np.random.get_state(),
+            },
+            "config": to_dict(self.cfg),
+        }
+
+    def save(self, path: str | os.PathLike[str] | None = None) -> Path | None:
+        """Write the checkpoint atomically (the previous one is kept as ``.prev``)."""
+        if not self.cfg.checkpoint.enabled and path is None:
+            return None
+        return save_checkpoint(self.state_dict(), Path(path) if path is not None else self.checkpoint_path)
+
+    def load(self, path: str | os.PathLike[str]) -> None:
+        """Continue from a checkpoint (raises ``CheckpointError`` with what is wrong)."""
+        data = load_checkpoint(path, map_location=self.cfg.run.device, required_keys=_REQUIRED_KEYS)
+        try:
+            self.policy.load_state_dict(data["policy"])
+        except (RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint {path}: the networks do not fit this config ({exc})") from exc
+        t = data["trainer"]
+        self.trials, self.env_steps, self.decisions = int(t["trials"]), int(t["env_steps"]), int(t["decisions"])
+        self.wall_s = float(t["wall_s"])
+        self.block = BlockStats(**t["block"])
+        self.next_image_trial = int(t["next_image_trial"])
+        self.next_checkpoint_trial = int(t["next_checkpoint_trial"])
+        self._image_due = bool(t["image_due"])
+        self.rows = [dict(r) for r in t["rows"]]
+        if isinstance(self.collector, FalconCollector):
+            try:
+                self.collector.load_state_dict(data["collector"])
+            except (KeyError, ValueError, RuntimeError) as exc:
+                raise CheckpointError(f"checkpoint {path}: the env state does not fit this config ({exc})") from exc
+        else:
+            self._say("note: collector.kind='torchrl' cannot restore the trials in flight; they restart")
+        rng = data["rng"]
+        torch.set_rng_state(rng["torch"])
+        random.setstate(_as_random_state(rng["python"]))
+        np.random.set_state(rng["numpy"])
+        self.policy.epsilon = self.cfg.epsilon.value(self.trials)
+
+    def _collector_state(self) -> dict[str, Any]:
+        if isinstance(self.collector, FalconCollector):
+            return dict(self.collector.state_dict())
+        return {}
+
+    # ------------------------------------------------------------------ outputs
+    def _make_logger(self):
+        from torchrl.record.loggers import TensorboardLogger
+
+        purge = self.trials if self.trials > 0 else None
+
+        class _Logger(TensorboardLogger):
+            """TensorboardLogger writing into the run dir; on resume, events after the checkpoint are purged."""
+
+            def _create_experiment(self):
+                from torch.utils.tensorboard import SummaryWriter
+
+                return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge)
+
+        return _Logger(exp_name=self.run_dir.name, log_dir=str(self.run_dir.parent))
+
+    def _log_hparams(self) -> None:
+        flat = _flatten_hparams(to_dict(self.cfg))
+        last = self.rows[-1] if self.rows else None
+        metrics = {}
+        if last is not None:
+            metrics["hparam/success_rate"] = last["success"]
+            if not math.isnan(last["normalized_step"]):
+                metrics["hparam/normalized_step"] = last["normalized_step"]
+        metrics["hparam/trials"] = float(self.trials)
+        try:
+            self.logger.experiment.add_hparams(flat, metrics, run_name=".", global_step=self.trials)
+        except TypeError:  # older torch: no global_step
+            self.logger.experiment.add_hparams(flat, metrics, run_name=".")
+
+    def _truncate_metrics(self) -> None:
+        """Rewrite metrics.csv with exactly the rows of the current state (after a resume too)."""
+        tmp = self.metrics_path.with_name(".metrics.csv.tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRICS_COLUMNS)
+            w.writeheader()
+            for r in self.rows:
+                w.writerow({k: _fmt_num(r[k]) for k in METRICS_COLUMNS})
+        os.replace(tmp, self.metrics_path)
+
+    def _write_row(self, row: dict[str, float]) -> None:
+        with self.metrics_path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=METRICS_COLUMNS).writerow({k: _fmt_num(row[k]) for k in METRICS_COLUMNS})
+
+    def _row_text(self, row: dict[str, float]) -> str:
+        ns = row["normalized_step"]
+        return (
+            f"trials {row['trials']:>6d}  success {100 * row['success']:5.1f}%  mine {100 * row['hit_mine']:5.1f}%  "
+            f"collision {100 * row['collision']:5.1f}%  timeout {100 * row['timeout']:5.1f}%  "
+            f"norm_step {'  n/a' if math.isnan(ns) else f'{ns:5.3f}'}  nodes {row['nodes']:7.1f}  "
+            f"eps {row['epsilon']:.3f}  {row['decisions_per_s']:7.0f} dec/s  {row['wall_s']:7.1f} s"
+        )
+
+    def _say(self, text: str) -> None:
+        print(text, file=self.stream, flush=True)
+
+    def _progress_bar(self):
+        if self.quiet:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(
+            total=self.cfg.run.trials,
+            initial=self.trials,
+            unit="trial",
+            desc=self.cfg.run.name,
+            file=self.stream,
+            dynamic_ncols=True,
+        )
+
+    def _update_bar(self, pbar) -> None:
+        b = self.block
+        if b.trials:
+            success = b.success / b.trials
+        elif self.rows:
+            success = self.rows[-1]["success"]
+        else:
+            success = math.nan
+        dps = b.decisions / b.wall_s if b.wall_s > 0 else math.nan
+        pbar.n = self.trials
+        pbar.set_postfix(
+            success=f"{100 * success:.1f}%",
+            eps=f"{self.policy.epsilon:.3f}",
+            nodes=f"{float(self.policy.num_nodes.double().mean()):.0f}",
+            dec_s=f"{dps:.0f}",
+            refresh=False,
+        )
+        pbar.refresh()
+
+    # ------------------------------------------------------------------ Ctrl-C
+    def _install_sigint(self):
+        if not self.handle_sigint or threading.current_thread() is not threading.main_thread():
+            return None
+
+        def handler(signum, frame):
+            if self._stop_reason is not None:  # second Ctrl-C: give up at once
+                raise KeyboardInterrupt
+            self.request_stop("interrupted (Ctrl-C)")
+
+        return signal.signal(signal.SIGINT, handler)
+
+    def _restore_sigint(self, old) -> None:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
+
+
+# ============================================================================================
+# helpers
+# ============================================================================================
+
+
+def _fmt_num(v: Any) -> str:
+    if isinstance(v, (bool, int)):
+        return str(v)
+    v = float(v)
+    return "nan" if math.isnan(v) else repr(v)
+
+
+def _flatten_hparams(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten_hparams(v, key + "."))
+        elif isinstance(v, (bool, int, float, str)):
+            out[key] = v
+        else:
+            out[key] = str(v)
+    return out
+
+
+def _as_random_state(state: Any) -> tuple:
+    """``random.setstate`` wants tuples; a checkpoint round trip keeps them, but be lenient."""
+    version, internal, gauss = state
+    return (version, tuple(internal), gauss)
