@@ -82,7 +82,7 @@ def test_loss_equals_sequential_updates(bootstrap: bool) -> None:
     saw_inactive = saw_trunc = False
     for batch in batches:
         metrics = loss(batch)
-        assert not [k for k in metrics if k.startswith("loss")]
+        assert not [k for k in metrics.keys() if k.startswith("loss")]  # noqa: SIM118 (TensorDict)
         updates = 0
         for b in range(batch.batch_size[0]):
             t = batch[b]
