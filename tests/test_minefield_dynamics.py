@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -351,3 +353,53 @@ def test_field_done_exactly_when_all_agents_done():
         )
         assert torch.equal(~td["agents", "mask"], td["agents", "done"].squeeze(-1))
     assert td["done"].all()  # nobody outlives the 30-step limit
+
+
+def _reference_obs(d, b: int) -> torch.Tensor:
+    """Plain-Python observation of field ``b``, straight from the paper's definitions."""
+    G, n = d.grid_size, d.n_agents
+    mines = d.mines[b].tolist()
+    pos = [tuple(p) for p in d.pos[b].tolist()]
+    heads, active = d.heading[b].tolist(), d.active[b].tolist()
+    tr, tc = d.target[b].tolist()
+    rows = []
+    for i in range(n):
+        (r, c), h = pos[i], heads[i]
+        mine_s, agent_s = [], []
+        for k in range(-2, 3):
+            dr, dc = HEADING_DELTAS[(h + k) % 8]
+            dist, hit_agent = None, None
+            for step in range(1, 2 * G):
+                rr, cc = r + step * dr, c + step * dc
+                if not (0 <= rr < G and 0 <= cc < G):
+                    dist = dist or step
+                    break
+                if hit_agent is None and any(
+                    active[j] and j != i and pos[j] == (rr, cc) for j in range(n)
+                ):
+                    hit_agent = step
+                if dist is None and mines[rr][cc]:
+                    dist = step
+            mine_s.append(1 / (1 + dist))
+            agent_s.append(0.0 if hit_agent is None else 1 / (1 + hit_agent))
+        dr, dc = tr - r, tc - c
+        absolute = round(math.atan2(dc, -dr) / (math.pi / 4)) % 8  # clockwise from N
+        rel = 0 if (dr, dc) == (0, 0) else (absolute - h) % 8
+        bearing = [1.0 if k == rel else 0.0 for k in range(8)]
+        rng = 1 / (1 + max(abs(dr), abs(dc)))
+        rows.append(mine_s + (agent_s if d.agent_sonar else []) + bearing + [rng])
+    return torch.tensor(rows, dtype=torch.float32)
+
+
+@pytest.mark.parametrize(
+    ("n_agents", "grid_size", "n_mines"), [(8, 16, 10), (4, 7, 12), (1, 16, 40)]
+)
+def test_observations_match_a_plain_python_reference(n_agents, grid_size, n_mines):
+    env = MinefieldEnv(num_envs=6, n_agents=n_agents, grid_size=grid_size, n_mines=n_mines, seed=9)
+    td = env.reset()
+    d = env.dynamics
+    for _ in range(6):
+        fresh = d.observe()
+        for b in range(6):
+            torch.testing.assert_close(fresh[b], _reference_obs(d, b))
+        td = env.step(env.rand_action(td))["next"]

@@ -285,7 +285,7 @@ def test_observation_matches_recomputation_from_state():
     for _ in range(8):
         td = env.step(env.rand_action(td))["next"]
         d = env.dynamics
-        fresh = d.compute_obs(d.pos, d.heading, d.target, d.mines_flat, d.active)
+        fresh = d.observe()
         active = d.active
         torch.testing.assert_close(td["agents", "observation"][active], fresh[active])
         assert current(env)["agents", "observation"].shape == (16, 4, 19)

@@ -279,8 +279,13 @@ class MinefieldDynamics:
         self._ray = torch.arange(1, G + 1, device=dev)  # a ray of G cells always leaves the grid
         self._arange_b = torch.arange(B, device=dev)
         self._eye = torch.eye(n, dtype=torch.bool, device=dev)
+        self._one_hot8 = torch.eye(N_BEARINGS, dtype=torch.float32, device=dev)
+        self._build_tables()
 
         self.mines = torch.zeros(B, G, G, dtype=torch.bool, device=dev)
+        # The same mines as a list of cells (what the sonars use); valid=False pads.
+        self.mine_cells = torch.zeros(B, self.n_mines, dtype=torch.long, device=dev)
+        self.mine_valid = torch.zeros(B, self.n_mines, dtype=torch.bool, device=dev)
         self.target = torch.zeros(B, 2, dtype=torch.long, device=dev)
         self.target_start = torch.zeros(B, 2, dtype=torch.long, device=dev)
         self.pos = torch.zeros(B, n, 2, dtype=torch.long, device=dev)
@@ -300,6 +305,73 @@ class MinefieldDynamics:
         self.trail = torch.zeros(B, T, n, 2, dtype=torch.long, device=dev)
         self.target_trail = torch.zeros(B, T, 2, dtype=torch.long, device=dev)
         self.has_been_reset = False
+        # In-place edits (reset, set_state) bump _version so cached masks are rebuilt.
+        self._version = 0
+        self._mask_key: tuple | None = None
+        self._mask = torch.ones(B, n, N_ACTIONS, dtype=torch.bool, device=dev)
+
+    def _build_tables(self) -> None:
+        """Lookup tables over (cell, heading) and over target offsets.
+
+        The grid is small, so moves, wall distances and "which ray does this
+        offset lie on, how far" are precomputed once; per step the sonars then
+        cost table lookups on ``[B,n,M]`` and ``[B,n,n]`` pairs instead of
+        walking ``[B,n,5,G]`` rays (profiled: ~10x less time on CPU). Cell
+        ``G*G`` is a sentinel for "off the grid".
+        """
+        G, dev = self.grid_size, self.device
+        self._NO_HIT = G + 1  # "nothing on this ray": farther than any cell or wall
+        cells = torch.arange(G * G)
+        r, c = (cells // G)[:, None, None], (cells % G)[:, None, None]
+        k = torch.arange(1, G + 1)[None, None, :]
+        deltas = torch.tensor(HEADING_DELTAS)
+        ray_r = r + k * deltas[None, :, None, 0]
+        ray_c = c + k * deltas[None, :, None, 1]
+        inside = (ray_r >= 0) & (ray_r < G) & (ray_c >= 0) & (ray_c < G)
+        # ray[cell * 8 + h, k - 1]: the cell k steps from `cell` along h (or the sentinel).
+        ray = torch.where(inside, ray_r * G + ray_c, G * G).view(G * G * 8, G)
+        self._move_table = ray[:, 0].contiguous().to(dev)  # one move along h
+        dirs = (torch.arange(8)[:, None] + torch.arange(-2, 3)) % 8  # [heading, action]
+        state_dirs = cells[:, None, None] * 8 + dirs[None]  # [cell, heading, action]
+        feasible = ray[:, 0][state_dirs] != G * G
+        self._feasible_table = feasible.view(G * G * 8, N_ACTIONS).to(dev)
+        self._stuck_table = ~self._feasible_table.any(-1)  # corner cell facing its corner
+        # Target offsets (d_row, d_col) in [-(G-1), G-1]^2 -> absolute bearing and range.
+        span = torch.arange(-(G - 1), G)
+        offsets = torch.stack(torch.meshgrid(span, span, indexing="ij"), dim=-1).view(-1, 2)
+        self._bearing_table = bearing_index(offsets).to(dev)
+        cheb = offsets.abs().amax(-1)
+        self._range_table = (1.0 / (1.0 + cheb.to(torch.float64))).to(torch.float32).to(dev)
+        self._on_target_table = (cheb == 0).to(dev)
+        # Sonar code of an object at offset `off` from an agent with heading h, at
+        # row 8 * off + h: length * 8 + sonar (0..4) if the offset lies on one of
+        # the agent's 5 rays, else UNSEEN. A second, all-UNSEEN half serves
+        # objects that must not be sensed (padding, done agents).
+        aligned = (offsets[:, 0] == 0) | (offsets[:, 1] == 0)
+        aligned = (aligned | (offsets[:, 0].abs() == offsets[:, 1].abs())) & (cheb > 0)
+        ray_dir = torch.where(aligned, bearing_index(offsets), -1)
+        sonar = (ray_dir[:, None] - torch.arange(8)[None, :] + 2) % 8
+        seen = aligned[:, None] & (sonar < N_SONARS)
+        unseen = self._NO_HIT * 8 + N_SONARS
+        code = torch.where(seen, cheb[:, None] * 8 + sonar, unseen).view(-1)
+        self._sonar_code_table = torch.cat((code, torch.full_like(code, unseen))).to(dev)
+        self._offset_rows = code.numel()  # offset of the all-UNSEEN half
+        # Distance to the first off-grid cell along each (cell, heading).
+        self._wall_table = ((ray == G * G).to(torch.uint8).argmax(-1) + 1).to(dev)
+        inv = 1.0 / (1.0 + torch.arange(G + 2, dtype=torch.float64))
+        self._inv_dist = inv.to(torch.float32).to(dev)
+
+    def _flat(self, pos: torch.Tensor) -> torch.Tensor:
+        return pos[..., 0] * self.grid_size + pos[..., 1]
+
+    def _unflat(self, flat: torch.Tensor) -> torch.Tensor:
+        return torch.stack((flat // self.grid_size, flat % self.grid_size), dim=-1)
+
+    def _offset_index(self, pos: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Row of the offset tables for ``target - pos`` (``pos [b,n,2]``, ``target [b,2]``)."""
+        G = self.grid_size
+        off = target.unsqueeze(-2) - pos + (G - 1)
+        return off[..., 0] * (2 * G - 1) + off[..., 1]
 
     # ------------------------------------------------------------------ seeding
     def seed(self, seed: int) -> None:
@@ -307,6 +379,7 @@ class MinefieldDynamics:
         self.generator.manual_seed(int(seed) % (2**64))
 
     def _rand(self, *shape: int) -> torch.Tensor:
+        """Uniform [0, 1) draws of ``shape`` on the device."""
         # Drawn on the CPU so that the same seed gives the same stream on any device.
         return torch.rand(shape, generator=self.generator).to(self.device)
 
@@ -343,8 +416,7 @@ class MinefieldDynamics:
         """``[B,n,5]`` bool: the move of each action stays on the grid."""
         pos = self.pos if pos is None else pos
         heading = self.heading if heading is None else heading
-        cand = pos.unsqueeze(-2) + self._deltas[self._sensor_dirs(heading)]
-        return self._inside(cand)
+        return self._feasible_table[self._flat(pos) * 8 + heading]
 
     def action_mask(self) -> torch.Tensor:
         """``[B,n,5]`` bool mask of allowed actions.
@@ -354,27 +426,52 @@ class MinefieldDynamics:
         take any action, which then turns it in place; a done agent's actions
         are ignored, so its mask is all True (a masked policy always has a choice).
         """
-        feasible = self.feasible_moves()
-        free = (~feasible.any(-1) | ~self.active).unsqueeze(-1)
-        return feasible | free
+        # Cached per state (the env asks for it several times a step); rebuilt
+        # after every step/reset. Callers get a fresh tensor each time.
+        key = (self.pos, self.heading, self.active, self._version)
+        if self._mask_key is None or any(
+            a is not b for a, b in zip(key, self._mask_key, strict=True)
+        ):
+            feasible = self.feasible_moves()
+            free = (~feasible.any(-1) | ~self.active).unsqueeze(-1)
+            self._mask, self._mask_key = feasible | free, key
+        return self._mask.clone()
 
     # ------------------------------------------------------------------ observation
-    def _rays(self, pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cells along the 5 sonar rays: flat index ``[b, n*5*G]`` and inside ``[b,n,5,G]``."""
+    def _nearest_on_rays(
+        self,
+        pos: torch.Tensor,
+        heading: torch.Tensor,
+        obj_flat: torch.Tensor,
+        obj_valid: torch.Tensor,
+    ) -> torch.Tensor:
+        """``[b,n,5]`` distance from each agent to the nearest valid object on each sonar ray.
+
+        ``obj_flat``/``obj_valid`` are ``[b,m]``; no object on a ray gives
+        ``G + 1``. The pair work is one subtraction, one table lookup and one
+        scatter-min on ``[b,n,m]``: all offsets are folded into the row index.
+        """
         G = self.grid_size
-        delta = self._deltas[self._sensor_dirs(heading)]  # [b,n,5,2]
-        cells = pos[:, :, None, None, :] + self._ray[:, None] * delta[:, :, :, None, :]
-        inside = self._inside(cells)
-        cells = cells.clamp(0, G - 1)
-        flat = (cells[..., 0] * G + cells[..., 1]).flatten(1)
-        return flat, inside
+        b, n = pos.shape[0], pos.shape[1]
+        wide = 2 * G - 1  # offsets live on a (2G-1)^2 board
+        centre = (G - 1) * wide + (G - 1)
+        obj_key = ((obj_flat // G) * wide + obj_flat % G) * 8
+        obj_key = torch.where(obj_valid, obj_key, obj_key + self._offset_rows)
+        agent_key = (pos[..., 0] * wide + pos[..., 1] - centre) * 8 - heading
+        code = self._sonar_code_table[obj_key.unsqueeze(1) - agent_key.unsqueeze(-1)]
+        nearest = torch.full(
+            (b, n, N_SONARS + 1), self._NO_HIT, dtype=torch.long, device=pos.device
+        )
+        nearest.scatter_reduce_(2, code & 7, code >> 3, reduce="amin")
+        return nearest[..., :N_SONARS]
 
     def compute_obs(
         self,
         pos: torch.Tensor,
         heading: torch.Tensor,
         target: torch.Tensor,
-        mines_flat: torch.Tensor,
+        mine_cells: torch.Tensor,
+        mine_valid: torch.Tensor,
         active: torch.Tensor,
     ) -> torch.Tensor:
         """Observations ``[b,n,D]`` for the given (sub-batch of) state.
@@ -387,32 +484,26 @@ class MinefieldDynamics:
         front-right, ..., 4 = behind, ..., 7 = front-left; on the target cell it
         reads 0). Range: ``1/(1 + Chebyshev distance)``.
         """
-        b = pos.shape[0]
-        G = self.grid_size
-        flat, inside = self._rays(pos, heading)
-        shape = inside.shape  # [b,n,5,G]
-        mine_on_ray = mines_flat.gather(1, flat).view(shape) & inside
-        blocked = mine_on_ray | ~inside
-        # argmax returns the first maximal index: the nearest blocking cell.
-        d = blocked.to(torch.uint8).argmax(-1) + 1
-        parts = [1.0 / (1.0 + d.to(torch.float32))]
+        dirs = self._sensor_dirs(heading)
+        wall = self._wall_table[self._flat(pos).unsqueeze(-1) * 8 + dirs]
+        mine = self._nearest_on_rays(pos, heading, mine_cells, mine_valid)
+        parts = [self._inv_dist[torch.minimum(wall, mine)]]
         if self.agent_sonar:
-            pos_flat = pos[..., 0] * G + pos[..., 1]
-            occupancy = torch.zeros(b, G * G, dtype=torch.long, device=pos.device)
-            occupancy.scatter_add_(1, pos_flat, active.to(torch.long))
-            # An agent is never on its own rays (they start one cell away).
-            agent_on_ray = (occupancy.gather(1, flat).view(shape) > 0) & inside
-            d_agent = agent_on_ray.to(torch.uint8).argmax(-1) + 1
-            sonar = 1.0 / (1.0 + d_agent.to(torch.float32))
-            parts.append(torch.where(agent_on_ray.any(-1), sonar, torch.zeros_like(sonar)))
-        offset = target.unsqueeze(1) - pos
-        on_target = (offset == 0).all(-1)
-        rel = (bearing_index(offset) - heading) % 8
-        rel = torch.where(on_target, torch.zeros_like(rel), rel)
-        parts.append(torch.nn.functional.one_hot(rel, N_BEARINGS).to(torch.float32))
-        rng = 1.0 / (1.0 + chebyshev(pos, target.unsqueeze(1)).to(torch.float32))
-        parts.append(rng.unsqueeze(-1))
+            # An agent's own offset is 0, which lies on no ray: no need to exclude it.
+            near = self._nearest_on_rays(pos, heading, self._flat(pos), active)
+            parts.append(torch.where(near < self._NO_HIT, self._inv_dist[near], 0.0))
+        off = self._offset_index(pos, target)
+        rel = (self._bearing_table[off] - heading) % 8
+        rel = torch.where(self._on_target_table[off], 0, rel)
+        parts.append(self._one_hot8[rel])
+        parts.append(self._range_table[off].unsqueeze(-1))
         return torch.cat(parts, dim=-1)
+
+    def observe(self) -> torch.Tensor:
+        """Fresh observations ``[B,n,D]`` of the current state (done agents included, unfrozen)."""
+        return self.compute_obs(
+            self.pos, self.heading, self.target, self.mine_cells, self.mine_valid, self.active
+        )
 
     # ------------------------------------------------------------------ reset
     def reset(self, mask: torch.Tensor | None = None) -> None:
@@ -428,6 +519,7 @@ class MinefieldDynamics:
         else:
             idx = mask.to(self.device).reshape(self.num_envs).nonzero().squeeze(-1)
         self.has_been_reset = True
+        self._version += 1
         k = int(idx.numel())
         if k == 0:
             return
@@ -442,6 +534,8 @@ class MinefieldDynamics:
         active = torch.ones(k, n, dtype=torch.bool, device=self.device)
 
         self.mines[idx] = mines.view(k, G, G)
+        self.mine_cells[idx] = mine_cells
+        self.mine_valid[idx] = True
         self.target[idx] = target
         self.target_start[idx] = target
         self.pos[idx] = pos
@@ -455,7 +549,8 @@ class MinefieldDynamics:
         self.t[idx] = 0
         self.stats_valid[idx] = False
         self.last_reward[idx] = 0.0
-        self.obs[idx] = self.compute_obs(pos, heading, target, mines, active)
+        valid = torch.ones(k, M, dtype=torch.bool, device=self.device)
+        self.obs[idx] = self.compute_obs(pos, heading, target, mine_cells, valid, active)
         self.trail[idx] = pos.unsqueeze(1).expand(-1, self.trail.shape[1], -1, -1)
         self.target_trail[idx] = target.unsqueeze(1).expand(-1, self.trail.shape[1], -1)
 
@@ -494,6 +589,7 @@ class MinefieldDynamics:
             heading = bearing_index(target - pos)
         heading = torch.as_tensor(heading, dtype=torch.long, device=dev).reshape(n) % 8
         self.has_been_reset = True
+        self._version += 1
         self.mines[field] = mines
         self.target[field] = target
         self.target_start[field] = target
@@ -508,8 +604,28 @@ class MinefieldDynamics:
         self.t[field] = 0
         self.stats_valid[field] = False
         self.last_reward[field] = 0.0
+        cells_list = mines.view(-1).nonzero().squeeze(-1)
+        count = int(cells_list.numel())
+        if count > self.mine_cells.shape[1]:
+            # A hand-built field may hold more mines than n_mines: widen the list.
+            extra = count - self.mine_cells.shape[1]
+            self.mine_cells = torch.cat(
+                (self.mine_cells, self.mine_cells.new_zeros(self.num_envs, extra)), 1
+            )
+            self.mine_valid = torch.cat(
+                (self.mine_valid, self.mine_valid.new_zeros(self.num_envs, extra)), 1
+            )
+        self.mine_cells[field] = 0
+        self.mine_cells[field, :count] = cells_list
+        self.mine_valid[field] = False
+        self.mine_valid[field, :count] = True
         self.obs[field] = self.compute_obs(
-            pos[None], heading[None], target[None], mines.view(1, -1), self.active[field][None]
+            pos[None],
+            heading[None],
+            target[None],
+            self.mine_cells[field][None],
+            self.mine_valid[field][None],
+            self.active[field][None],
         )[0]
         self.trail[field] = pos
         self.target_trail[field] = target
@@ -572,33 +688,34 @@ class MinefieldDynamics:
         was_active = self.active
         pos, heading = self.pos, self.heading
 
+        pos_flat = self._flat(pos)
         turned = (heading + action - 2) % 8
-        cand = pos + self._deltas[turned]
-        inside = self._inside(cand)
-        stuck = ~self.feasible_moves().any(-1)
+        dest = self._move_table[pos_flat * 8 + turned]
+        inside = dest != G * G  # not the off-grid sentinel
+        stuck = self._stuck_table[pos_flat * 8 + heading]
         moves = was_active & inside
         # A stuck agent (corner, facing it) turns in place; a masked move in
         # "noop" mode neither turns nor moves.
         turns = was_active & (inside | stuck)
-        new_pos = torch.where(moves.unsqueeze(-1), cand, pos)
+        flat = torch.where(moves, dest, pos_flat)
+        new_pos = self._unflat(flat)
         new_heading = torch.where(turns, turned, heading)
 
         running = was_active.any(-1)
         t = self.t + running.long()
         steps = self.steps + was_active.long()
 
-        flat = new_pos[..., 0] * G + new_pos[..., 1]
         on_mine = self.mines_flat.gather(1, flat) & was_active
-        at_target = (new_pos == self.target.unsqueeze(1)).all(-1) & was_active & ~on_mine
+        at_target = (flat == self._flat(self.target).unsqueeze(-1)) & was_active & ~on_mine
         eligible = was_active & ~on_mine & ~at_target
-        occupancy = torch.zeros(B, G * G, dtype=torch.long, device=self.device)
-        occupancy.scatter_add_(1, flat, eligible.long())
+        occupancy = torch.zeros(B, G * G, dtype=torch.uint8, device=self.device)
+        occupancy.scatter_add_(1, flat, eligible.to(torch.uint8))
         same_cell = eligible & (occupancy.gather(1, flat) >= 2)
         # swap[b,i,j]: i moved onto j's old cell while j moved onto i's old cell.
-        swap = (new_pos.unsqueeze(2) == pos.unsqueeze(1)).all(-1)
+        swap = flat.unsqueeze(2) == pos_flat.unsqueeze(1)
         swap = swap & swap.transpose(1, 2) & ~self._eye
-        pair_ok = (eligible & moves).unsqueeze(2) & (eligible & moves).unsqueeze(1)
-        swapped = (swap & pair_ok).any(-1)
+        mover = eligible & moves
+        swapped = (swap & mover.unsqueeze(2) & mover.unsqueeze(1)).any(-1)
         collide = same_cell | swapped
 
         outcome = self.outcome
@@ -620,13 +737,15 @@ class MinefieldDynamics:
         outcome = torch.where(timeout, Outcome.TIMEOUT, outcome)
         still = still & ~timeout
 
-        utility = 1.0 / (1.0 + chebyshev(new_pos, target.unsqueeze(1)).to(torch.float32))
+        utility = self._range_table[self._offset_index(new_pos, target)]  # 1 / (1 + rd)
         zero = torch.zeros_like(utility)
         reward = torch.where(still, utility, zero) if self.immediate else zero
         reward = torch.where(timeout | team, utility, reward)
         reward = torch.where(at_target, torch.ones_like(utility), reward)
 
-        new_obs = self.compute_obs(new_pos, new_heading, target, self.mines_flat, still)
+        new_obs = self.compute_obs(
+            new_pos, new_heading, target, self.mine_cells, self.mine_valid, still
+        )
 
         # Rebind (never mutate) so tensors handed out earlier keep their values.
         self.pos, self.heading, self.target = new_pos, new_heading, target
@@ -656,17 +775,20 @@ class MinefieldDynamics:
         do not move) so the random stream does not depend on other fields.
         """
         B, G = self.num_envs, self.grid_size
-        cand = target.unsqueeze(1) + self._deltas  # [B,8,2]
-        inside = self._inside(cand)
-        cflat = cand.clamp(0, G - 1)
-        cflat = cflat[..., 0] * G + cflat[..., 1]
-        mine = self.mines_flat.gather(1, cflat)
-        occupancy = torch.zeros(B, G * G, dtype=torch.long, device=self.device)
-        occupancy.scatter_add_(1, agent_pos[..., 0] * G + agent_pos[..., 1], agent_active.long())
-        legal = inside & ~mine & (occupancy.gather(1, cflat) == 0)
+        dest = self._move_table[
+            self._flat(target).unsqueeze(-1) * 8 + torch.arange(8, device=self.device)
+        ]
+        # Sentinel column True: moving off the grid is as illegal as moving onto a mine.
+        blocked = torch.cat((self.mines_flat, self.mines_flat.new_ones(B, 1)), dim=1).gather(
+            1, dest
+        )
+        occupancy = torch.zeros(B, G * G + 1, dtype=torch.uint8, device=self.device)
+        occupancy.scatter_add_(1, self._flat(agent_pos), agent_active.to(torch.uint8))
+        legal = ~blocked & (occupancy.gather(1, dest) == 0)
         scores = torch.where(
             legal, self._rand(B, 8), torch.full_like(legal, -1.0, dtype=torch.float32)
         )
         choice = scores.argmax(-1)
         go = moving & legal.any(-1)
-        return torch.where(go.unsqueeze(-1), cand[self._arange_b, choice], target)
+        new = self._unflat(dest[self._arange_b, choice])
+        return torch.where(go.unsqueeze(-1), new, target)

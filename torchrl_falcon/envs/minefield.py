@@ -186,7 +186,8 @@ class MinefieldEnv(EnvBase):
         obs = d.obs.clone()
         agents: dict[str, torch.Tensor] = {"observation": obs}
         for name, sl in self.observation_parts.items():
-            agents[name] = obs[..., sl].clone()
+            # Views of the fresh `obs` copy: no later step writes into it.
+            agents[name] = obs[..., sl]
         agents["action_mask"] = d.action_mask()
         agents["mask"] = d.active.clone()
         terminated = d.terminated.unsqueeze(-1)
