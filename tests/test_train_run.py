@@ -1,0 +1,221 @@
+"""End-to-end training runs: outputs, config errors, resume equivalence, corrupt checkpoints, Ctrl-C."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_falcon.checkpoint import CheckpointError, previous_path
+from torchrl_falcon.config import ConfigError
+from torchrl_falcon.trainer import CHECKPOINT_NAME, TIMING_COLUMNS, FalconTrainer, load_train_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = [
+    "run.name=tiny",
+    "run.trials=30",
+    "env.num_envs=2",
+    "env.n_agents=2",
+    "env.grid_size=8",
+    "env.n_mines=3",
+    "env.max_steps=8",
+    "logger.block_trials=10",
+    "logger.image_every_trials=10",
+    "checkpoint.every_trials=10",
+    "epsilon.decay=0.02",
+]
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+train_script = _load_script()
+
+
+def tiny_cfg(*extra: str):
+    return load_train_config(None, [*TINY, *extra])
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def strip_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+# --------------------------------------------------------------------------- config errors
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "cfg.yaml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    ("text", "overrides", "expect"),
+    [
+        ("run:\n  trials: 10\nfalcon:\n  rhoo: [0.5, 0.2, 0.5]\n", [], ["falcon.rhoo", "did you mean 'falcon.rho'"]),
+        ("run:\n  trials: ten\n", [], ["run.trials", "expected int", "'ten'"]),
+        ("falcon:\n  td_alpha: 1.5\n", [], ["falcon.td_alpha", "1.5", "0.0 <= value <= 1.0"]),
+        ("{}\n", ["falcon.td_rule=bounded_qq"], ["falcon.td_rule", "did you mean 'bounded_q'"]),
+        ("env:\n  n_agents: 0\n", [], ["n_agents=0", "allowed values"]),
+        ("{}\n", ["logger.block_trial=10"], ["did you mean 'logger.block_trials'"]),
+    ],
+)
+def test_config_errors_stop_before_any_work(tmp_path, capsys, text, overrides, expect) -> None:
+    cfg = write(tmp_path, text)
+    logdir = tmp_path / "runs"
+    args = ["--config", str(cfg), "--logdir", str(logdir), "--quiet"]
+    for o in overrides:
+        args += ["--set", o]
+    assert train_script.main(args) == train_script.EXIT_CONFIG
+    err = capsys.readouterr().err
+    for e in expect:
+        assert e in err
+    assert not logdir.exists()  # nothing was created
+
+
+def test_shipped_configs_validate() -> None:
+    names = sorted(p.name for p in (ROOT / "configs").glob("*.yaml"))
+    expected = {"quick.yaml"} | {f"{t}_{n}agents.yaml" for t in ("navigation", "pursuit") for n in (1, 2, 4, 8)}
+    assert expected <= set(names)
+    for name in names:
+        cfg = load_train_config(ROOT / "configs" / name)
+        if name.startswith("navigation"):
+            assert cfg.run.trials == 2000 and cfg.env.task == "navigation"
+        if name.startswith("pursuit"):
+            assert cfg.env.task == "pursuit"
+        if name != "quick.yaml":
+            n = int(name.split("_")[1][0])
+            assert cfg.env.n_agents == n
+            assert cfg.falcon.rho == (0.5, 0.2, 0.5) and cfg.falcon.td_rule == "bounded_q"
+            assert cfg.epsilon.initial == 0.6 and cfg.epsilon.decay == 0.002
+
+
+def test_resume_refuses_config_and_missing_dir(tmp_path, capsys) -> None:
+    assert train_script.main(["--resume", str(tmp_path / "nope")]) == train_script.EXIT_CONFIG
+    assert "no config.yaml" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- end to end
+def test_tiny_run_writes_outputs(tmp_path, capsys) -> None:
+    cfg_path = tmp_path / "tiny.yaml"
+    cfg_path.write_text("run:\n  name: tiny\n")
+    args = ["--config", str(cfg_path), "--logdir", str(tmp_path / "runs"), "--quiet"]
+    for o in TINY[1:]:
+        args += ["--set", o]
+    assert train_script.main(args) == train_script.EXIT_OK
+    (run_dir,) = (tmp_path / "runs" / "tiny").iterdir()
+    assert (run_dir / "config.yaml").is_file()
+    assert load_train_config(run_dir / "config.yaml").env.n_agents == 2  # the resolved config
+    rows = read_rows(run_dir / "metrics.csv")
+    assert [int(r["trials"]) for r in rows] == [10, 20, 30]
+    assert set(rows[0]) >= {"trials", "success", "hit_mine", "collision", "timeout", "normalized_step", "nodes", "epsilon", "wall_s"}
+    for r in rows:
+        total = sum(float(r[k]) for k in ("success", "hit_mine", "collision", "timeout"))
+        assert total == pytest.approx(1.0)  # navigation: every agent ends in exactly one way
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    assert (run_dir / CHECKPOINT_NAME).is_file() and previous_path(run_dir / CHECKPOINT_NAME).is_file()
+    out = capsys.readouterr().err
+    assert "trials     10" in out and "done: 30 trials" in out
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"images": 0, "scalars": 0})
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in ("train/success_rate", "train/hit_mine_rate", "train/collision_rate", "train/timeout_rate",
+                "falcon/num_nodes", "falcon/num_nodes/agent_0", "falcon/num_nodes/agent_1", "policy/epsilon",
+                "perf/decisions_per_s"):
+        assert tag in tags, tag
+    assert [e.step for e in acc.Scalars("train/success_rate")] == [10, 20, 30]
+    assert "field/trails" in acc.Tags()["images"]
+
+
+def _uninterrupted(tmp_path: Path, extra=()) -> tuple[list, FalconTrainer]:
+    trainer = FalconTrainer(tiny_cfg(*extra), tmp_path / "full", quiet=True, stream=sys.stdout)
+    result = trainer.train()
+    assert result.status == "completed"
+    return read_rows(tmp_path / "full" / "metrics.csv"), trainer
+
+
+@pytest.mark.parametrize("stop_step", [37])  # mid-trial, mid-block, after the first checkpoint
+def test_resume_gives_the_same_run(tmp_path, stop_step) -> None:
+    full_rows, full = _uninterrupted(tmp_path)
+
+    def stop(tr: FalconTrainer) -> None:
+        if tr.env_steps == stop_step:
+            tr.request_stop("test stop")
+
+    run_dir = tmp_path / "part"
+    part = FalconTrainer(tiny_cfg(), run_dir, quiet=True, callbacks=[stop], stream=sys.stdout)
+    assert part.train().status == "interrupted"
+    assert 0 < part.trials < 30
+    resumed = FalconTrainer(tiny_cfg(), run_dir, resume=True, quiet=True, stream=sys.stdout)
+    assert resumed.env_steps == stop_step
+    assert resumed.train().status == "completed"
+    assert strip_timing(read_rows(run_dir / "metrics.csv")) == strip_timing(full_rows)
+    assert resumed.env_steps == full.env_steps
+    n = int(full.policy.num_nodes.max())
+    assert torch.equal(resumed.policy.num_nodes, full.policy.num_nodes)
+    assert torch.equal(resumed.policy.falcon.art.weight[:, :n], full.policy.falcon.art.weight[:, :n])
+
+
+def test_corrupt_checkpoint_is_reported_and_previous_kept(tmp_path, capsys) -> None:
+    run_dir = tmp_path / "run"
+    FalconTrainer(tiny_cfg(), run_dir, quiet=True, stream=sys.stdout).train()
+    ckpt = run_dir / CHECKPOINT_NAME
+    prev = previous_path(ckpt)
+    good = prev.read_bytes()
+    ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])  # truncated
+    with pytest.raises(CheckpointError, match="truncated") as info:
+        FalconTrainer(tiny_cfg(), run_dir, resume=True, quiet=True)
+    assert str(prev) in str(info.value)  # tells where the previous good one is
+    assert prev.read_bytes() == good
+    assert train_script.main(["--resume", str(run_dir), "--quiet"]) == train_script.EXIT_ERROR
+    assert "truncated" in capsys.readouterr().err
+    # the kept previous checkpoint is usable
+    prev.replace(ckpt)
+    resumed = FalconTrainer(tiny_cfg("run.trials=40"), run_dir, resume=True, quiet=True, stream=sys.stdout)
+    assert resumed.trials == 20 and resumed.train().status == "completed"
+
+
+def test_ctrl_c_saves_checkpoint_and_exits_cleanly(tmp_path) -> None:
+    """A real SIGINT (first Ctrl-C) and a KeyboardInterrupt at a step boundary both checkpoint."""
+
+    def sigint(tr: FalconTrainer) -> None:
+        if tr.env_steps == 15:
+            signal.raise_signal(signal.SIGINT)
+
+    run_dir = tmp_path / "sig"
+    tr = FalconTrainer(tiny_cfg(), run_dir, quiet=True, callbacks=[sigint], stream=sys.stdout)
+    result = tr.train()
+    assert result.status == "interrupted" and tr.env_steps == 15
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    again = FalconTrainer(tiny_cfg(), run_dir, resume=True, quiet=True)
+    assert again.env_steps == 15 and again.trials == tr.trials
+
+    def kbi(tr: FalconTrainer) -> None:
+        if tr.env_steps == 5:
+            raise KeyboardInterrupt
+
+    run_dir = tmp_path / "kbi"
+    tr = FalconTrainer(tiny_cfg(), run_dir, quiet=True, callbacks=[kbi], stream=sys.stdout)
+    assert tr.train().status == "interrupted"
+    assert FalconTrainer(tiny_cfg(), run_dir, resume=True, quiet=True).env_steps == 5
+
+
+def test_config_error_type() -> None:
+    with pytest.raises(ConfigError):
+        tiny_cfg("run.trials=0")
