@@ -218,6 +218,12 @@ def observation_parts(agent_sonar: bool) -> dict[str, slice]:
     return parts
 
 
+def _lookup(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``table[index]`` via ``index_select`` (about 2x faster than advanced indexing on CPU)."""
+    rows = torch.index_select(table, 0, index.reshape(-1))
+    return rows.view(*index.shape, *table.shape[1:])
+
+
 def chebyshev(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Chebyshev (king-move) distance between cells ``[..., 2]``: the steps of 8-connected moves."""
     return (a - b).abs().amax(-1)
@@ -416,7 +422,7 @@ class MinefieldDynamics:
         """``[B,n,5]`` bool: the move of each action stays on the grid."""
         pos = self.pos if pos is None else pos
         heading = self.heading if heading is None else heading
-        return self._feasible_table[self._flat(pos) * 8 + heading]
+        return _lookup(self._feasible_table, self._flat(pos) * 8 + heading)
 
     def action_mask(self) -> torch.Tensor:
         """``[B,n,5]`` bool mask of allowed actions.
@@ -458,7 +464,7 @@ class MinefieldDynamics:
         obj_key = ((obj_flat // G) * wide + obj_flat % G) * 8
         obj_key = torch.where(obj_valid, obj_key, obj_key + self._offset_rows)
         agent_key = (pos[..., 0] * wide + pos[..., 1] - centre) * 8 - heading
-        code = self._sonar_code_table[obj_key.unsqueeze(1) - agent_key.unsqueeze(-1)]
+        code = _lookup(self._sonar_code_table, obj_key.unsqueeze(1) - agent_key.unsqueeze(-1))
         nearest = torch.full(
             (b, n, N_SONARS + 1), self._NO_HIT, dtype=torch.long, device=pos.device
         )
@@ -485,18 +491,18 @@ class MinefieldDynamics:
         reads 0). Range: ``1/(1 + Chebyshev distance)``.
         """
         dirs = self._sensor_dirs(heading)
-        wall = self._wall_table[self._flat(pos).unsqueeze(-1) * 8 + dirs]
+        wall = _lookup(self._wall_table, self._flat(pos).unsqueeze(-1) * 8 + dirs)
         mine = self._nearest_on_rays(pos, heading, mine_cells, mine_valid)
-        parts = [self._inv_dist[torch.minimum(wall, mine)]]
+        parts = [_lookup(self._inv_dist, torch.minimum(wall, mine))]
         if self.agent_sonar:
             # An agent's own offset is 0, which lies on no ray: no need to exclude it.
             near = self._nearest_on_rays(pos, heading, self._flat(pos), active)
-            parts.append(torch.where(near < self._NO_HIT, self._inv_dist[near], 0.0))
+            parts.append(torch.where(near < self._NO_HIT, _lookup(self._inv_dist, near), 0.0))
         off = self._offset_index(pos, target)
-        rel = (self._bearing_table[off] - heading) % 8
-        rel = torch.where(self._on_target_table[off], 0, rel)
-        parts.append(self._one_hot8[rel])
-        parts.append(self._range_table[off].unsqueeze(-1))
+        rel = (_lookup(self._bearing_table, off) - heading) % 8
+        rel = torch.where(_lookup(self._on_target_table, off), 0, rel)
+        parts.append(_lookup(self._one_hot8, rel))
+        parts.append(_lookup(self._range_table, off).unsqueeze(-1))
         return torch.cat(parts, dim=-1)
 
     def observe(self) -> torch.Tensor:
@@ -690,9 +696,9 @@ class MinefieldDynamics:
 
         pos_flat = self._flat(pos)
         turned = (heading + action - 2) % 8
-        dest = self._move_table[pos_flat * 8 + turned]
+        dest = _lookup(self._move_table, pos_flat * 8 + turned)
         inside = dest != G * G  # not the off-grid sentinel
-        stuck = self._stuck_table[pos_flat * 8 + heading]
+        stuck = _lookup(self._stuck_table, pos_flat * 8 + heading)
         moves = was_active & inside
         # A stuck agent (corner, facing it) turns in place; a masked move in
         # "noop" mode neither turns nor moves.
@@ -737,7 +743,7 @@ class MinefieldDynamics:
         outcome = torch.where(timeout, Outcome.TIMEOUT, outcome)
         still = still & ~timeout
 
-        utility = self._range_table[self._offset_index(new_pos, target)]  # 1 / (1 + rd)
+        utility = _lookup(self._range_table, self._offset_index(new_pos, target))  # 1 / (1 + rd)
         zero = torch.zeros_like(utility)
         reward = torch.where(still, utility, zero) if self.immediate else zero
         reward = torch.where(timeout | team, utility, reward)
@@ -775,9 +781,10 @@ class MinefieldDynamics:
         do not move) so the random stream does not depend on other fields.
         """
         B, G = self.num_envs, self.grid_size
-        dest = self._move_table[
-            self._flat(target).unsqueeze(-1) * 8 + torch.arange(8, device=self.device)
-        ]
+        dest = _lookup(
+            self._move_table,
+            self._flat(target).unsqueeze(-1) * 8 + torch.arange(8, device=self.device),
+        )
         # Sentinel column True: moving off the grid is as illegal as moving onto a mine.
         blocked = torch.cat((self.mines_flat, self.mines_flat.new_ones(B, 1)), dim=1).gather(
             1, dest
