@@ -403,3 +403,15 @@ def test_observations_match_a_plain_python_reference(n_agents, grid_size, n_mine
         for b in range(6):
             torch.testing.assert_close(fresh[b], _reference_obs(d, b))
         td = env.step(env.rand_action(td))["next"]
+
+
+def test_random_reset_after_a_hand_built_field_with_extra_mines():
+    env = make_env(num_envs=2, n_mines=3)
+    ring = [(r, c) for r in range(4, 7) for c in range(4, 7) if (r, c) != (5, 5)]
+    place(env, pos=[(12, 12)], target=(5, 5), mines=ring, headings=["NW"], field=1)
+    assert env.dynamics.mine_valid[1].sum().item() == 8
+    td = env.reset(current(env).set("_reset", torch.tensor([[True], [True]])))
+    d = env.dynamics
+    assert d.mine_valid.sum(-1).tolist() == [3, 3]
+    assert (d.mines.flatten(1).sum(-1) == 3).all()
+    torch.testing.assert_close(td["agents", "observation"], d.observe())

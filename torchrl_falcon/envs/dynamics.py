@@ -282,7 +282,6 @@ class MinefieldDynamics:
         B, n, G = self.num_envs, self.n_agents, self.grid_size
         self._deltas = torch.tensor(HEADING_DELTAS, dtype=torch.long, device=dev)
         self._turns = torch.arange(-2, 3, device=dev)  # action offsets in 45-degree units
-        self._ray = torch.arange(1, G + 1, device=dev)  # a ray of G cells always leaves the grid
         self._arange_b = torch.arange(B, device=dev)
         self._eye = torch.eye(n, dtype=torch.bool, device=dev)
         self._one_hot8 = torch.eye(N_BEARINGS, dtype=torch.float32, device=dev)
@@ -536,12 +535,17 @@ class MinefieldDynamics:
         target = torch.stack((target_cell // G, target_cell % G), dim=-1)
         mines = torch.zeros(k, G * G, dtype=torch.bool, device=self.device)
         mines.scatter_(1, mine_cells, True)
-        heading = bearing_index(target.unsqueeze(1) - pos)
+        heading = _lookup(self._bearing_table, self._offset_index(pos, target))
         active = torch.ones(k, n, dtype=torch.bool, device=self.device)
+        valid = torch.ones(k, M, dtype=torch.bool, device=self.device)
+        extra = self.mine_cells.shape[1] - M  # > 0 after set_state widened the list
+        if extra > 0:
+            mine_cells = torch.cat((mine_cells, mine_cells.new_zeros(k, extra)), dim=1)
+            valid = torch.cat((valid, valid.new_zeros(k, extra)), dim=1)
 
         self.mines[idx] = mines.view(k, G, G)
         self.mine_cells[idx] = mine_cells
-        self.mine_valid[idx] = True
+        self.mine_valid[idx] = valid
         self.target[idx] = target
         self.target_start[idx] = target
         self.pos[idx] = pos
@@ -555,7 +559,6 @@ class MinefieldDynamics:
         self.t[idx] = 0
         self.stats_valid[idx] = False
         self.last_reward[idx] = 0.0
-        valid = torch.ones(k, M, dtype=torch.bool, device=self.device)
         self.obs[idx] = self.compute_obs(pos, heading, target, mine_cells, valid, active)
         self.trail[idx] = pos.unsqueeze(1).expand(-1, self.trail.shape[1], -1, -1)
         self.target_trail[idx] = target.unsqueeze(1).expand(-1, self.trail.shape[1], -1)
@@ -592,7 +595,7 @@ class MinefieldDynamics:
         if flat.unique().numel() != n + 1 or mines.view(-1)[flat].any():
             raise ValueError("set_state: agents, target and mines must be on distinct cells")
         if heading is None:
-            heading = bearing_index(target - pos)
+            heading = _lookup(self._bearing_table, self._offset_index(pos[None], target[None]))[0]
         heading = torch.as_tensor(heading, dtype=torch.long, device=dev).reshape(n) % 8
         self.has_been_reset = True
         self._version += 1
