@@ -202,3 +202,33 @@ def test_update_with_q_from_acting_equals_recomputing():
         ub = b.update(s, act, r, s2, torch.tensor([False]))
         assert torch.equal(ua.target, ub.target)
     assert torch.equal(a.art.weight, b.art.weight)
+
+
+def test_state_groups_give_each_part_its_own_vigilance():
+    # State = (part A: 2 dims, part B: 1 dim), complement-coded. Learned (.5, .5 | 0), then
+    # (.5, .5 | 1): one state channel with rho .6 merges them (match 2 / 3 >= .6); split with
+    # rho_B = .9, part B's match is 0 / 1 < .9: a second node.
+    first, second = torch.tensor([[0.5, 0.5, 0.0]]), torch.tensor([[0.5, 0.5, 1.0]])
+    one = agent(rho=(0.6, 0.2, 0.0))
+    split = agent(rho=(0.6, 0.2, 0.0), state_groups=[2, 1], state_rho=[0.6, 0.9])
+    for a in (one, split):
+        for s in (first, second):
+            a.update(s, torch.tensor([1]), torch.tensor([1.0]), s, torch.tensor([True]))
+    assert one.num_nodes.tolist() == [1] and split.num_nodes.tolist() == [2]
+    assert split.art.channel_names[:2] == ["state0", "state1"]
+    assert split.art.gamma[:2] == (0.25, 0.25)  # the state's gamma .5 shared by its groups
+    with pytest.raises(ValueError, match=r"state_groups \[2, 2\] sum to 4, but the state has 3 dims"):
+        TDFalcon(3, 4, TDFalconConfig(state_groups=[2, 2]))
+    with pytest.raises(ValueError, match=r"state_rho needs one vigilance per state group \(2\)"):
+        TDFalconConfig(state_groups=[2, 1], state_rho=[0.5])
+
+
+def test_one_state_group_equals_no_split():
+    a, b = agent(rho=(0.8, 0.2, 0.5)), agent(rho=(0.8, 0.2, 0.5), state_groups=[3])
+    g = torch.Generator().manual_seed(5)
+    for _ in range(25):
+        s, s2 = torch.rand(1, 3, generator=g), torch.rand(1, 3, generator=g)
+        act, r = torch.randint(0, 4, (1,), generator=g), torch.rand(1, generator=g)
+        a.update(s, act, r, s2, torch.tensor([False]))
+        b.update(s, act, r, s2, torch.tensor([False]))
+    assert torch.equal(a.art.weight, b.art.weight)

@@ -32,7 +32,7 @@ from torchrl_falcon.fusion_art import FusionART, LearnResult
 from torchrl_falcon.validation import check_unit_tensor
 
 TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
-STATE, ACTION, REWARD = 0, 1, 2
+STATE, ACTION, REWARD = 0, 1, 2  # indices into TDFalconConfig's (state, action, reward) tuples
 
 
 @dataclass
@@ -67,6 +67,13 @@ class TDFalconConfig:
     )
     match_tracking: bool = field(default=False, metadata={"help": "raise state vigilance on reset (off in the paper)"})
     match_tracking_eps: float = field(default=0.001, metadata={"range": (0.0, 1.0)})
+    state_groups: list[int] | None = field(
+        default=None,
+        metadata={"range": (1, None), "help": "split the state into consecutive channels of these sizes, each with its own vigilance (beyond the paper); null: one state channel"},
+    )
+    state_rho: list[float] | None = field(
+        default=None, metadata={"range": (0.0, 1.0), "help": "vigilance per state group (null: rho[0] for each)"}
+    )
     action_selection: Literal["per_action", "direct_access"] = "per_action"
     tie_break: Literal["random", "index"] = "random"
     initial_capacity: int = field(default=64, metadata={"range": (1, None)})
@@ -77,6 +84,15 @@ class TDFalconConfig:
         self.alpha, self.beta, self.gamma, self.rho = (tuple(float(v) for v in t) for t in (self.alpha, self.beta, self.gamma, self.rho))
         if abs(sum(self.gamma) - 1.0) > 1e-6:
             raise ValueError(f"gamma must sum to 1, got {list(self.gamma)} (sum {sum(self.gamma):.6g})")
+        if self.state_groups is not None:
+            self.state_groups = [int(g) for g in self.state_groups]
+            if not self.state_groups or any(g < 1 for g in self.state_groups):
+                raise ValueError(f"state_groups must be positive sizes, got {self.state_groups}")
+        if self.state_rho is not None:
+            self.state_rho = [float(r) for r in self.state_rho]
+            n_groups = len(self.state_groups) if self.state_groups is not None else 1
+            if len(self.state_rho) != n_groups:
+                raise ValueError(f"state_rho needs one vigilance per state group ({n_groups}), got {self.state_rho}")
         valid = ("q_learning", "sarsa", "bounded_q", "bounded_sarsa")
         if self.td_rule not in valid:
             raise ValueError(f"td_rule must be one of {valid}, got {self.td_rule!r}")
@@ -119,22 +135,37 @@ class TDFalcon(nn.Module):
         self.config = cfg
         self.state_dim = int(state_dim)
         self.n_actions = int(n_actions)
+        groups = list(cfg.state_groups) if cfg.state_groups is not None else [self.state_dim]
+        if sum(groups) != self.state_dim:
+            raise ValueError(f"state_groups {groups} sum to {sum(groups)}, but the state has {self.state_dim} dims")
+        self.state_groups = groups
+        n_groups = len(groups)
+        self.action_channel, self.reward_channel = n_groups, n_groups + 1
         complement_state = state_complement_mask if state_complement_mask is not None else cfg.state_complement
+        if isinstance(complement_state, bool):
+            state_masks: list = [complement_state] * n_groups
+        else:
+            if len(complement_state) != self.state_dim:
+                raise ValueError(f"state_complement_mask needs {self.state_dim} bools, got {len(complement_state)}")
+            bounds = [sum(groups[:g]) for g in range(n_groups + 1)]
+            state_masks = [list(complement_state[bounds[g] : bounds[g + 1]]) for g in range(n_groups)]
+        state_rho = cfg.state_rho if cfg.state_rho is not None else [cfg.rho[STATE]] * n_groups
         self.art = FusionART(
-            [state_dim, n_actions, 2],
-            alpha=cfg.alpha,
-            beta=cfg.beta,
-            gamma=cfg.gamma,
-            rho=cfg.rho,
-            complement=[complement_state, cfg.action_complement, False],
-            learning=["fuzzy_and", "fuzzy_and", "fuzzy_and" if cfg.reward_learning == "fuzzy_and" else "average"],
-            channel_names=["state", "action", "reward"],
+            [*groups, n_actions, 2],
+            alpha=[cfg.alpha[STATE]] * n_groups + [cfg.alpha[ACTION], cfg.alpha[REWARD]],
+            beta=[cfg.beta[STATE]] * n_groups + [cfg.beta[ACTION], cfg.beta[REWARD]],
+            # The state's contribution is shared equally by its groups.
+            gamma=[cfg.gamma[STATE] / n_groups] * n_groups + [cfg.gamma[ACTION], cfg.gamma[REWARD]],
+            rho=[*state_rho, cfg.rho[ACTION], cfg.rho[REWARD]],
+            complement=[*state_masks, cfg.action_complement, False],
+            learning=["fuzzy_and"] * (n_groups + 1) + ["fuzzy_and" if cfg.reward_learning == "fuzzy_and" else "average"],
+            channel_names=(["state"] if n_groups == 1 else [f"state{g}" for g in range(n_groups)]) + ["action", "reward"],
             n_networks=n_networks,
             initial_capacity=cfg.initial_capacity,
             max_nodes=cfg.max_nodes,
             capacity_policy=cfg.capacity_policy,
             match_tracking=cfg.match_tracking,
-            match_tracking_channel=STATE,
+            match_tracking_channel=0,
             match_tracking_eps=cfg.match_tracking_eps,
             tie_break=cfg.tie_break,
             seed=seed,
@@ -151,6 +182,14 @@ class TDFalcon(nn.Module):
     def generator(self) -> torch.Generator:
         return self.art.generator
 
+    def encode_state(self, state: torch.Tensor) -> list[torch.Tensor]:
+        """Validate and complement-code a state ``[N, *batch, state_dim]``, one tensor per state group."""
+        if not isinstance(state, torch.Tensor) or state.shape[-1:] != (self.state_dim,):
+            shape = tuple(state.shape) if isinstance(state, torch.Tensor) else type(state).__name__
+            raise ValueError(f"state input has shape {shape}; expected [n_networks={self.n_networks}, *batch, {self.state_dim}]")
+        parts = torch.split(state, self.state_groups, dim=-1)
+        return [self.art.encode(g, p) for g, p in enumerate(parts)]
+
     @property
     def num_nodes(self) -> torch.Tensor:
         """Committed category nodes per network ``[N]``."""
@@ -159,7 +198,7 @@ class TDFalcon(nn.Module):
     # ------------------------------------------------------------------ Q values (eqs. 1-3)
     def node_q(self, n_cols: int) -> torch.Tensor:
         """Q read from each node's reward template, uncommitted (``initial_q``) last: ``[N, J + 1]``."""
-        w = self.art.weight[:, :n_cols, self.art.slices[REWARD]]
+        w = self.art.weight[:, :n_cols, self.art.slices[self.reward_channel]]
         q = w[..., 0] if self.config.q_readout == "lower" else 0.5 * (w[..., 0] + 1.0 - w[..., 1])
         unc = torch.full((q.shape[0], 1), self.config.initial_q, dtype=q.dtype, device=q.device)
         return torch.cat([q, unc], dim=1)
@@ -172,22 +211,24 @@ class TDFalcon(nn.Module):
         one-hot action is shared by all states, and the reward channel is not presented (N).
         """
         art = self.art
-        s = art.encode(STATE, state)
-        batch = s.shape[1:-1]
+        enc = self.encode_state(state)
+        batch = enc[0].shape[1:-1]
         j = int(art.num_nodes.max())
-        o_s = art.channel_overlap(STATE, s, j).unsqueeze(-2)  # [N, *B, 1, J+1]
-        actions = art.encode(ACTION, self._eye.expand(self.n_networks, -1, -1))
-        o_a = art.channel_overlap(ACTION, actions, j)  # [N, A, J+1]
+        o_s = [art.channel_overlap(g, e, j).unsqueeze(-2) for g, e in enumerate(enc)]  # [N, *B, 1, J+1]
+        actions = art.encode(self.action_channel, self._eye.expand(self.n_networks, -1, -1))
+        o_a = art.channel_overlap(self.action_channel, actions, j)  # [N, A, J+1]
         o_a = o_a.reshape(self.n_networks, *([1] * len(batch)), self.n_actions, j + 1)
-        ones_r = torch.ones(self.n_networks, 1, art.widths[REWARD], dtype=s.dtype, device=s.device)
-        o_r = art.channel_overlap(REWARD, ones_r, j).reshape(self.n_networks, *([1] * (len(batch) + 1)), j + 1)
-        t = art.choice_from_overlaps([o_s, o_a, o_r], n_cols=j)  # [N, *B, A, J+1]
+        ones_r = torch.ones(self.n_networks, 1, art.widths[self.reward_channel], dtype=enc[0].dtype, device=enc[0].device)
+        o_r = art.channel_overlap(self.reward_channel, ones_r, j)
+        o_r = o_r.reshape(self.n_networks, *([1] * (len(batch) + 1)), j + 1)
+        t = art.choice_from_overlaps([*o_s, o_a, o_r], n_cols=j)  # [N, *B, A, J+1]
         if self.config.predict_vigilance != "none":
             # Vigilance (eq. 4) in predict mode: a node that fails it does not answer; the
             # uncommitted node always passes, so Q falls back to initial_q.
-            fails = o_a / float(actions[0, 0].sum()) < self.config.rho[ACTION]
+            fails = o_a / float(actions[0, 0].sum()) < art.rho[self.action_channel]
             if self.config.predict_vigilance == "state_action":
-                fails = fails | (o_s / s.sum(-1, keepdim=True).unsqueeze(-1) < self.config.rho[STATE])
+                for g, (o, e) in enumerate(zip(o_s, enc, strict=True)):
+                    fails = fails | (o / e.sum(-1, keepdim=True).unsqueeze(-1) < art.rho[g])
             fails[..., -1] = False
             t = t.masked_fill(fails, float("-inf"))
         winner = art.argmax_ties(t)
@@ -221,18 +262,18 @@ class TDFalcon(nn.Module):
     def direct_access(self, state: torch.Tensor, action_mask: torch.Tensor | None = None) -> torch.Tensor:
         """Direct code access (Tan 2007): search (S, all-ones A, R = (1, 0)), read the action."""
         art = self.art
-        s = art.encode(STATE, state)
-        lead = s.shape[:-1]
-        a = art.encode(ACTION, torch.ones(*lead, self.n_actions, dtype=s.dtype, device=s.device))
-        r = art.encode(REWARD, torch.tensor([1.0, 0.0], dtype=s.dtype, device=s.device).expand(*lead, 2))
-        winner, _, j = art.resonance_search([s, a, r])
-        rows = art.gather_nodes(winner, j)[..., art.slices[ACTION]][..., : self.n_actions]
+        enc = self.encode_state(state)
+        lead, dt, dev = enc[0].shape[:-1], enc[0].dtype, enc[0].device
+        a = art.encode(self.action_channel, torch.ones(*lead, self.n_actions, dtype=dt, device=dev))
+        r = art.encode(self.reward_channel, torch.tensor([1.0, 0.0], dtype=dt, device=dev).expand(*lead, 2))
+        winner, _, j = art.resonance_search([*enc, a, r])
+        rows = art.gather_nodes(winner, j)[..., art.slices[self.action_channel]][..., : self.n_actions]
         rows = rows.masked_fill(winner.unsqueeze(-1) == j, 0.0)
         if action_mask is not None:
             rows = rows.masked_fill(~action_mask, 0.0)
         read = masked_argmax(rows, action_mask, self.generator)
         nothing = rows.amax(-1) <= 0
-        rand = random_action(lead, self.n_actions, action_mask, self.generator, s.device)
+        rand = random_action(lead, self.n_actions, action_mask, self.generator, dev)
         return torch.where(nothing, rand, read)
 
     # ------------------------------------------------------------------ TD target (eqs. 6-8)
@@ -276,7 +317,8 @@ class TDFalcon(nn.Module):
         action = self._check_action(action, state.shape[:-1])
         onehot = self._eye[action]
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1)
-        return self.art.learn([state, onehot, reward.to(onehot.dtype)], active)
+        parts = torch.split(state, self.state_groups, dim=-1)
+        return self.art.learn([*parts, onehot, reward.to(onehot.dtype)], active)
 
     @torch.no_grad()
     def update(
