@@ -1,17 +1,21 @@
-# Quick demo (the README's default): 1 agent, minefield navigation, a few hundred trials.
-# Finishes in about a minute on 2 CPU cores and visibly learns (success per 100-trial block
-# rises). Every key is listed in docs/training.md; change any with --set key=value.
+# Quick demo (the README's default): 1 agent, minefield navigation, 300 trials.
+# About a minute on 2 CPU cores. PROVISIONAL parameters: the paper's values (see
+# configs/navigation_1agents.yaml) learn slowly here; Q-learning with state match
+# tracking rose fastest in a short comparison (success per 100-trial block ~12% -> ~36%).
+# Every key is listed in docs/training.md; change any with --set key=value.
 algo: falcon
 run:
   name: quick
   seed: 0
-  trials: 400
+  trials: 300
   device: cpu
   threads: 1
 env:
   n_agents: 1
   task: navigation
-falcon: {}        # the paper's TD-FALCON parameters (TDFalconConfig defaults)
+falcon:
+  td_rule: q_learning
+  match_tracking: true
 epsilon: {}       # the paper's decayed epsilon-greedy: 0.6, -0.002 per trial
 logger:
   block_trials: 100

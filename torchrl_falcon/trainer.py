@@ -423,7 +423,7 @@ class FalconTrainer:
         row = {"trials": self.trials, **b.rates()}
         row.update(
             nodes=float(nodes.mean()),
-            epsilon=self.policy.epsilon,
+            epsilon=self.cfg.epsilon.value(self.trials),
             wall_s=self.wall_s,
             env_steps=self.env_steps,
             decisions_per_s=b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
