@@ -192,11 +192,12 @@ def test_action_out_of_range_names_agent_and_field(bad):
         torch.zeros(3, 2, 1, dtype=torch.int64),
         torch.zeros(3, 5, dtype=torch.int64),
         torch.zeros(3, 2, 5, dtype=torch.int64),
+        torch.zeros(3, dtype=torch.int64),
     ],
 )
 def test_action_of_wrong_shape_raises(action):
     env = make_env(num_envs=3, n_agents=2)
-    with pytest.raises((ValueError, RuntimeError), match=r"shape|batch"):
+    with pytest.raises(ValueError, match=r"shape \[num_envs, n_agents\] = \[3, 2\]"):
         env.step(TensorDict({("agents", "action"): action}, batch_size=[3]))
 
 
