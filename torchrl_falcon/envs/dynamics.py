@@ -251,7 +251,9 @@ class MinefieldDynamics:
     ``target [B,2]``, ``mines [B,G,G]``, ``active [B,n]``, ``outcome [B,n]``,
     ``steps [B,n]``, ``start_dist [B,n]``, ``terminated``/``truncated [B,n]``,
     ``t [B]`` (steps of the current trial), ``obs [B,n,D]``,
-    ``stats_valid [B]`` (a trial ended at the last step).
+    ``stats_valid [B]`` (a trial ended at the last step). :meth:`step` rebinds
+    them to new tensors, but :meth:`reset` and :meth:`set_state` write the
+    reset rows in place: clone what you keep across a reset.
 
     Randomness comes from one CPU ``torch.Generator`` (seeded by :meth:`seed`);
     draws are moved to the device afterwards so one seed gives the same fields
