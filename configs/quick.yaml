@@ -1,21 +1,23 @@
-# Quick demo (the README's default): 1 agent, minefield navigation, 300 trials.
-# About a minute on 2 CPU cores. PROVISIONAL parameters: the paper's values (see
-# configs/navigation_1agents.yaml) learn slowly here; Q-learning with state match
-# tracking rose fastest in a short comparison (success per 100-trial block ~12% -> ~36%).
-# Every key is listed in docs/training.md; change any with --set key=value.
+# Quick demo (the README's default run): 1 agent, minefield navigation, 400 trials, about a
+# minute on 2 CPU cores. It uses the tuned setting of docs/results.md (the paper's
+# parameters, read literally, barely learn: see there), so success per 100-trial block rises
+# visibly, to ~80-90% in the last block. Every key: docs/training.md; change any with --set.
 algo: falcon
 run:
   name: quick
   seed: 0
-  trials: 300
+  trials: 400
   device: cpu
   threads: 1
 env:
   n_agents: 1
   task: navigation
+  reward_mode: delayed
 falcon:
-  td_rule: q_learning
-  match_tracking: true
+  alpha: [0.1, 0.1, 0.1]
+  rho: [0.85, 0.2, 0.8]
+  reward_learning: overwrite
+  predict_vigilance: action
 epsilon: {}       # the paper's decayed epsilon-greedy: 0.6, -0.002 per trial
 logger:
   block_trials: 100

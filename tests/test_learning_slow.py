@@ -1,0 +1,30 @@
+"""Learning-curve checks through the real training path (marked slow; CI runs them).
+
+Issue 4: one agent, minefield navigation, 500 trials, one seed: success over trials 401-500
+of at least 85%. The config is the shipped tuned one (docs/results.md, section 2); the
+paper's parameters read literally reach ~35% (docs/results.md, section 1).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from torchrl_falcon.trainer import FalconTrainer, load_train_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_one_agent_navigation_reaches_85_percent_by_trial_500(tmp_path):
+    cfg = load_train_config(
+        ROOT / "configs" / "tuned_navigation_1agents.yaml",
+        ["run.trials=500", "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0"],
+    )
+    result = FalconTrainer(cfg, tmp_path / "run", quiet=True, handle_sigint=False).train()
+    assert result.status == "completed" and result.trials == 500
+    success = [row["success"] for row in result.rows]
+    assert len(success) == 5
+    assert success[-1] >= 0.85, f"success per 100-trial block: {success}"
+    assert success[-1] > success[0] + 0.4  # it learned, it did not start there
