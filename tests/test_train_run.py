@@ -88,19 +88,24 @@ def test_config_errors_stop_before_any_work(tmp_path, capsys, text, overrides, e
 
 def test_shipped_configs_validate() -> None:
     names = sorted(p.name for p in (ROOT / "configs").glob("*.yaml"))
-    expected = {"quick.yaml"} | {f"{t}_{n}agents.yaml" for t in ("navigation", "pursuit") for n in (1, 2, 4, 8)}
-    assert expected <= set(names)
+    paper = {f"{t}_{n}agents.yaml" for t in ("navigation", "pursuit") for n in (1, 2, 4, 8)}
+    assert {"quick.yaml"} | paper | {f"tuned_{p}" for p in paper} <= set(names)
     for name in names:
         cfg = load_train_config(ROOT / "configs" / name)
-        if name.startswith("navigation"):
-            assert cfg.run.trials == 2000 and cfg.env.task == "navigation"
-        if name.startswith("pursuit"):
-            assert cfg.env.task == "pursuit"
-        if name != "quick.yaml":
-            n = int(name.split("_")[1][0])
-            assert cfg.env.n_agents == n
-            assert cfg.falcon.rho == (0.5, 0.2, 0.5) and cfg.falcon.td_rule == "bounded_q"
-            assert cfg.epsilon.initial == 0.6 and cfg.epsilon.decay == 0.002
+        if name not in paper and not name.startswith("tuned_"):
+            continue  # quick.yaml and other algorithms' configs: validating is the check
+        task, agents = name.removeprefix("tuned_").split("_")[:2]
+        assert cfg.env.task == task and cfg.env.n_agents == int(agents.removesuffix("agents.yaml"))
+        if task == "navigation":
+            assert cfg.run.trials == 2000
+        assert cfg.falcon.td_rule == "bounded_q" and cfg.epsilon.initial == 0.6 and cfg.epsilon.decay == 0.002
+        if name in paper:  # the paper's parameters, read literally (section 4.1)
+            assert cfg.falcon.rho == (0.5, 0.2, 0.5) and cfg.falcon.alpha == (0.001,) * 3
+            assert cfg.env.reward_mode == "immediate" and cfg.falcon.reward_learning == "fuzzy_and"
+        else:  # the documented changes of docs/results.md, section 2
+            assert cfg.falcon.rho == (0.85, 0.2, 0.8) and cfg.falcon.alpha == (0.1,) * 3
+            assert cfg.env.reward_mode == "delayed" and cfg.falcon.reward_learning == "overwrite"
+            assert cfg.falcon.predict_vigilance == "action"
 
 
 def test_resume_refuses_config_and_missing_dir(tmp_path, capsys) -> None:
