@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Train TD-FALCON on the minefield.
+"""Train TD-FALCON (or the TorchRL DQN baseline, ``algo: dqn``) on the minefield.
 
     python scripts/train.py --config configs/quick.yaml [--set key.sub=value ...]
                             [--logdir DIR] [--resume RUN_DIR] [--quiet] [--describe]
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         print(describe(TrainConfig))
         return EXIT_OK
 
-    from torchrl_falcon.trainer import FalconTrainer, load_train_config, new_run_dir
+    from torchrl_falcon.trainer import load_train_config, make_trainer, new_run_dir
 
     try:
         if args.resume is not None:
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.resume is not None:
-            trainer = FalconTrainer(cfg, args.resume, resume=True, quiet=args.quiet)
+            trainer = make_trainer(cfg, args.resume, resume=True, quiet=args.quiet)
             if args.overrides:
                 from torchrl_falcon.config import save_config
 
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             run_dir = new_run_dir(args.logdir or cfg.run.logdir, cfg.run.name)
             print(f"run dir: {run_dir}", file=sys.stderr)
-            trainer = FalconTrainer(cfg, run_dir, quiet=args.quiet)
+            trainer = make_trainer(cfg, run_dir, quiet=args.quiet)
         result = trainer.train()
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)

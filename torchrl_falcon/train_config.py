@@ -20,6 +20,7 @@ __all__ = [
     "AgentsConfig",
     "CheckpointConfig",
     "CollectorConfig",
+    "DQNConfig",
     "LoggerConfig",
     "RunConfig",
     "TDConfig",
@@ -89,8 +90,45 @@ class CheckpointConfig:
 
 
 @dataclass
+class DQNConfig:
+    """The TorchRL DQN baseline (``algo: dqn``; see ``docs/baselines.md``). Ignored by FALCON."""
+
+    lr: float = field(default=1e-3, metadata={"range": (0.0, None), "exclusive_low": True, "help": "Adam learning rate"})
+    hidden: list[int] = field(default_factory=lambda: [64, 64], metadata={"range": (1, None), "help": "hidden layer widths of the Q MLP (MultiAgentMLP num_cells)"})
+    activation: Literal["relu", "tanh"] = field(default="relu", metadata={"help": "hidden activation"})
+    batch_size: int = field(default=64, metadata={"range": (1, None), "help": "transitions per gradient update"})
+    buffer_size: int = field(default=50_000, metadata={"range": (1, None), "help": "replay capacity in transitions (LazyTensorStorage)"})
+    learning_starts: int = field(default=500, metadata={"range": (1, None), "help": "transitions stored before the first update"})
+    updates_per_step: float = field(default=1.0, metadata={"range": (0.0, None), "help": "gradient updates per env step (fractions accumulate: 0.25 = one every 4 steps)"})
+    gamma: float = field(default=0.95, metadata={"range": (0.0, 1.0), "help": "discount (TD0 value estimator)"})
+    loss: Literal["l2", "smooth_l1"] = field(default="smooth_l1", metadata={"help": "DQNLoss loss_function"})
+    double_dqn: bool = field(default=True, metadata={"help": "double DQN: online net picks a', target net values it"})
+    target_update: Literal["soft", "hard"] = field(default="soft", metadata={"help": "SoftUpdate (tau) or HardUpdate (hard_update_every)"})
+    tau: float = field(default=0.01, metadata={"range": (0.0, 1.0), "exclusive_low": True, "help": "SoftUpdate: target <- (1-tau) target + tau online"})
+    hard_update_every: int = field(default=500, metadata={"range": (1, None), "help": "HardUpdate: copy every N gradient updates"})
+    grad_clip: float = field(default=10.0, metadata={"range": (0.0, None), "help": "max gradient norm (0: no clipping)"})
+    eps_init: float = field(default=1.0, metadata={"range": (0.0, 1.0), "help": "EGreedyModule epsilon at the start"})
+    eps_end: float = field(default=0.05, metadata={"range": (0.0, 1.0), "help": "epsilon after annealing"})
+    eps_anneal: int = field(default=500, metadata={"range": (1, None), "help": "annealing length, in eps_unit"})
+    eps_unit: Literal["trials", "frames"] = field(default="trials", metadata={"help": "eps_anneal counts completed trials or frames (fields stepped)"})
+    checkpoint_buffer: bool = field(default=True, metadata={"help": "save the replay buffer in checkpoints (exact resume; larger files)"})
+
+    def __post_init__(self) -> None:
+        if not self.hidden:
+            raise ValueError("dqn.hidden=[] is invalid: allowed values are a non-empty list of widths, e.g. [64, 64]")
+        if self.eps_end > self.eps_init:
+            raise ValueError(f"dqn.eps_end={self.eps_end} is invalid: allowed values are <= dqn.eps_init={self.eps_init}")
+        if self.learning_starts > self.buffer_size:
+            raise ValueError(
+                f"dqn.learning_starts={self.learning_starts} is invalid: allowed values are <= dqn.buffer_size={self.buffer_size}"
+            )
+
+
+@dataclass
 class TrainConfig:
-    algo: Literal["falcon"] = field(default="falcon", metadata={"help": "learner (a later issue adds dqn)"})
+    algo: Literal["falcon", "dqn"] = field(
+        default="falcon", metadata={"help": "learner: falcon (TD-FALCON) or dqn (TorchRL DQN baseline, section dqn)"}
+    )
     run: RunConfig = field(default_factory=RunConfig)
     env: MinefieldConfig = field(default_factory=MinefieldConfig)
     falcon: TDFalconConfig = field(default_factory=TDFalconConfig)
@@ -100,6 +138,7 @@ class TrainConfig:
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    dqn: DQNConfig = field(default_factory=DQNConfig)
 
     def __post_init__(self) -> None:
         parts = self.agents.complement_parts

@@ -53,6 +53,7 @@ __all__ = [
     "make_env",
     "make_loss",
     "make_policy",
+    "make_trainer",
     "new_run_dir",
     "seed_everything",
 ]
@@ -140,7 +141,7 @@ def make_collector(
     pre_reset_hook: Callable[[Any, TensorDictBase], None] | None = None,
 ):
     """``FalconCollector`` (default) or ``torchrl.collectors.Collector``, one env step per batch."""
-    sarsa = cfg.falcon.td_rule.endswith("sarsa")
+    sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
     if cfg.collector.kind == "falcon":
         return FalconCollector(env, policy, next_action=sarsa, pre_reset_hook=pre_reset_hook)
     if sarsa:
@@ -185,6 +186,7 @@ class BlockStats:
     updates: int = 0
     nodes_created: int = 0
     q_clipped: int = 0
+    learner: dict[str, float] = dataclasses.field(default_factory=dict)  # other learners' sums (DQN)
 
     def rates(self) -> dict[str, float]:
         t = max(self.trials, 1)
@@ -252,8 +254,23 @@ class _StopRequested(Exception):
 # ============================================================================================
 
 
+def make_trainer(cfg: TrainConfig, run_dir: str | os.PathLike[str], **kwargs: Any) -> FalconTrainer:
+    """The trainer of ``cfg.algo``: :class:`FalconTrainer` or :class:`~torchrl_falcon.dqn.DQNTrainer`."""
+    if cfg.algo == "dqn":
+        from torchrl_falcon.dqn import DQNTrainer
+
+        return DQNTrainer(cfg, run_dir, **kwargs)
+    return FalconTrainer(cfg, run_dir, **kwargs)
+
+
 class FalconTrainer:
     """Runs one training run of ``cfg`` in ``run_dir`` (new, or resumed from its checkpoint).
+
+    The loop, trial statistics, metrics, TensorBoard, checkpoints and progress bar serve every
+    learner: a subclass (:class:`~torchrl_falcon.dqn.DQNTrainer`) overrides only the
+    learner hooks (``_build_learner``, ``_learn``, ``_account_learner``, ``_set_exploration``,
+    ``_epsilon``, ``_model_size``, ``_log_learner``, ``_bar_learner``, ``_learner_state``,
+    ``_load_learner_state``).
 
     Args:
         cfg: validated :class:`TrainConfig`.
@@ -289,9 +306,7 @@ class FalconTrainer:
         torch.set_num_threads(cfg.run.threads)
         seed_everything(cfg.run.seed)
         self.env = make_env(cfg)
-        self.policy = make_policy(cfg, self.env)
-        self.loss = make_loss(cfg, self.policy)
-        self.collector = make_collector(cfg, self.env, self.policy, self._pre_reset)
+        self._build_learner()  # policy, loss, collector
         self.pursuit = cfg.env.task == "pursuit"
 
         # counters (all in the checkpoint)
@@ -328,7 +343,7 @@ class FalconTrainer:
             collector = iter(self.collector)
             while self.trials < total:
                 batch = next(collector)                    # sense + act (every env, one step)
-                metrics = self.loss(batch)                 # learn: TD target + ART, in place
+                metrics = self._learn(batch)               # learn (FALCON: TD target + ART, in place)
                 self._account(batch, metrics, total)       # trials ended, blocks, epsilon
                 now = time.perf_counter()
                 self.block.wall_s += now - t_last
@@ -382,10 +397,7 @@ class FalconTrainer:
         b = self.block
         b.decisions += n_dec
         b.env_steps += 1
-        b.abs_td_error += float(metrics["td_error_abs"] * metrics["num_updates"])
-        b.updates += int(metrics["num_updates"])
-        b.nodes_created += int(metrics["nodes_created"])
-        b.q_clipped += int(metrics["q_clipped"])
+        self._account_learner(metrics)
         for rec in trial_records(flat.get("next"), self.pursuit):
             if self.trials >= total:
                 break  # several fields may finish in the last step: count only `total` trials
@@ -399,7 +411,63 @@ class FalconTrainer:
             b.nstep_count += rec["nstep_count"]
             if self.next_image_trial and self.trials >= self.next_image_trial:
                 self._image_due = True
+        self._set_exploration()
+
+    # ------------------------------------------------------------------ learner hooks (FALCON)
+    def _build_learner(self) -> None:
+        """Set ``self.policy`` (what the collector runs), ``self.loss`` and ``self.collector``."""
+        self.policy = make_policy(self.cfg, self.env)
+        self.loss = make_loss(self.cfg, self.policy)
+        self.collector = make_collector(self.cfg, self.env, self.policy, self._pre_reset)
+
+    def _learn(self, batch: TensorDictBase) -> Any:
+        """Learn from one collector batch; returns the learner's metrics."""
+        return self.loss(batch)
+
+    def _account_learner(self, metrics: Any) -> None:
+        b = self.block
+        b.abs_td_error += float(metrics["td_error_abs"] * metrics["num_updates"])
+        b.updates += int(metrics["num_updates"])
+        b.nodes_created += int(metrics["nodes_created"])
+        b.q_clipped += int(metrics["q_clipped"])
+
+    def _set_exploration(self) -> None:
+        """Bring epsilon up to date with the counters (after every step and after a load)."""
         self.policy.epsilon = self.cfg.epsilon.value(self.trials)
+
+    def _epsilon(self) -> float:
+        return self.cfg.epsilon.value(self.trials)
+
+    def _model_size(self) -> float:
+        """The ``nodes`` column: mean committed nodes per network (nan for a learner without nodes)."""
+        return float(self.policy.num_nodes.to(torch.float64).mean())
+
+    def model_size(self) -> dict[str, Any]:
+        """What the model holds: ``kind`` ('nodes' / 'parameters'), ``value``, ``floats``."""
+        art = self.policy.falcon.art
+        nodes = self.policy.num_nodes.to(torch.float64)
+        return {"kind": "nodes", "value": float(nodes.mean()), "floats": float(nodes.sum()) * art.total_width}
+
+    def _log_learner(self, log: Callable[[str, float, int], Any], step: int, row: dict[str, float]) -> None:
+        b = self.block
+        nodes = self.policy.num_nodes.to(torch.float64)
+        log("falcon/num_nodes", row["nodes"], step)
+        if not self.policy.shared and nodes.numel() > 1:
+            for i, v in enumerate(nodes.tolist()):
+                log(f"falcon/num_nodes/agent_{i}", v, step)
+        log("falcon/abs_td_error", b.abs_td_error / max(b.updates, 1), step)
+        log("falcon/nodes_created", b.nodes_created, step)
+        log("falcon/q_clipped", b.q_clipped, step)
+
+    def _bar_learner(self) -> dict[str, str]:
+        return {"eps": f"{self.policy.epsilon:.3f}", "nodes": f"{float(self.policy.num_nodes.double().mean()):.0f}"}
+
+    def _learner_state(self) -> dict[str, Any]:
+        """Checkpoint entries besides ``policy`` (FALCON: none)."""
+        return {}
+
+    def _load_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
+        pass
 
     def _pre_reset(self, env: MinefieldEnv, step_td: TensorDictBase) -> None:
         """After a step, before reset: render a field whose trial just ended, if an image is due."""
@@ -419,11 +487,10 @@ class FalconTrainer:
 
     def _end_block(self) -> None:
         b = self.block
-        nodes = self.policy.num_nodes.to(torch.float64)
         row = {"trials": self.trials, **b.rates()}
         row.update(
-            nodes=float(nodes.mean()),
-            epsilon=self.cfg.epsilon.value(self.trials),
+            nodes=self._model_size(),
+            epsilon=self._epsilon(),
             wall_s=self.wall_s,
             env_steps=self.env_steps,
             decisions_per_s=b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
@@ -439,13 +506,7 @@ class FalconTrainer:
             log("train/timeout_rate", row["timeout"], step)
             if not math.isnan(row["normalized_step"]):
                 log("train/normalized_step", row["normalized_step"], step)
-            log("falcon/num_nodes", row["nodes"], step)
-            if not self.policy.shared and nodes.numel() > 1:
-                for i, v in enumerate(nodes.tolist()):
-                    log(f"falcon/num_nodes/agent_{i}", v, step)
-            log("falcon/abs_td_error", b.abs_td_error / max(b.updates, 1), step)
-            log("falcon/nodes_created", b.nodes_created, step)
-            log("falcon/q_clipped", b.q_clipped, step)
+            self._log_learner(log, step, row)
             log("policy/epsilon", row["epsilon"], step)
             if not math.isnan(row["decisions_per_s"]):
                 log("perf/decisions_per_s", row["decisions_per_s"], step)
@@ -492,6 +553,7 @@ class FalconTrainer:
                 "numpy": np.random.get_state(),
             },
             "config": to_dict(self.cfg),
+            **self._learner_state(),
         }
 
     def save(self, path: str | os.PathLike[str] | None = None) -> Path | None:
@@ -522,11 +584,12 @@ class FalconTrainer:
                 raise CheckpointError(f"checkpoint {path}: the env state does not fit this config ({exc})") from exc
         else:
             self._say("note: collector.kind='torchrl' cannot restore the trials in flight; they restart")
+        self._load_learner_state(data, path)
         rng = data["rng"]
         torch.set_rng_state(rng["torch"])
         random.setstate(_as_random_state(rng["python"]))
         np.random.set_state(rng["numpy"])
-        self.policy.epsilon = self.cfg.epsilon.value(self.trials)
+        self._set_exploration()
 
     def _collector_state(self) -> dict[str, Any]:
         if isinstance(self.collector, FalconCollector):
@@ -615,8 +678,7 @@ class FalconTrainer:
         pbar.n = self.trials
         pbar.set_postfix(
             success=f"{100 * success:.1f}%",
-            eps=f"{self.policy.epsilon:.3f}",
-            nodes=f"{float(self.policy.num_nodes.double().mean()):.0f}",
+            **self._bar_learner(),
             dec_s=f"{dps:.0f}",
             refresh=False,
         )
