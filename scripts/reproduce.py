@@ -141,6 +141,11 @@ def main() -> None:
     p.add_argument("--configs", nargs="*", default=DEFAULT)
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--trials", type=int, default=None, help="override every config's run.trials")
+    p.add_argument(
+        "--trials-map",
+        default="",
+        help="per-config trial budgets 'substring=trials,...' (first substring found in the config name wins)",
+    )
     p.add_argument("--set", dest="overrides", action="append", default=[], help="override applied to every config")
     p.add_argument("--out", default=str(ROOT / "docs"))
     p.add_argument("--threads", type=int, default=1)
@@ -153,7 +158,13 @@ def main() -> None:
     for path in a.configs:
         cfg = load_train_config(path, a.overrides)
         label = Path(path).stem
-        runs = run_seeds(cfg, a.seeds, trials=a.trials)
+        trials = a.trials
+        for item in filter(None, a.trials_map.split(",")):
+            key, _, value = item.partition("=")
+            if key in label:
+                trials = int(value)
+                break
+        runs = run_seeds(cfg, a.seeds, trials=trials)
         results[label] = (cfg, runs)
         write_csv(fig_dir / f"{label}.csv", runs)
         mean = " ".join(f"{v:.0f}" for v in (runs.block_means() * 100).nanmean(0).tolist())
