@@ -90,16 +90,25 @@ def epsilon_greedy(
     epsilon: float | torch.Tensor,
     mask: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    *,
+    mask_checked: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Epsilon-greedy over the last dim (paper 3.1): returns ``(action, explored)``.
 
     With probability ``epsilon`` a uniformly random feasible action, else the greedy one; so
     the greedy action has total probability 1 - eps + eps/|A(s)|, as in the paper.
+    ``mask_checked=True``: the caller already ran :func:`check_action_mask` on ``mask``.
     """
-    eps = torch.as_tensor(epsilon, dtype=torch.float32)
-    if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
-        raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
-    mask = check_action_mask(mask, values.shape)
+    if isinstance(epsilon, (int, float)) and not isinstance(epsilon, bool):
+        if not 0.0 <= epsilon <= 1.0:  # NaN fails too
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        eps = torch.tensor(float(epsilon), dtype=torch.float32)
+    else:
+        eps = torch.as_tensor(epsilon, dtype=torch.float32)
+        if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+    if not mask_checked:
+        mask = check_action_mask(mask, values.shape)
     batch = values.shape[:-1]
     greedy = masked_argmax(values, mask, generator)
     explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)

@@ -30,6 +30,7 @@ Design (see docs/architecture.md for the reasons):
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -220,6 +221,11 @@ class FusionART(nn.Module):
         self.register_buffer("weight", torch.ones(n_networks, cap, self.total_width, dtype=dtype, device=device))
         self.register_buffer("weight_norm", torch.zeros(n_networks, cap, k, dtype=dtype, device=device))
         self.register_buffer("num_nodes", torch.zeros(n_networks, dtype=torch.long, device=device))
+        # Random token replaced on every change this module makes to its nodes. Not in the
+        # state_dict, but a buffer: whole-module weight copies (TorchRL weight sync writes
+        # through ``.data``, which bumps no version counter) carry it along, so the derived
+        # caches below see that the nodes changed.
+        self.register_buffer("_token", torch.zeros((), dtype=torch.long, device=device), persistent=False)
         # Per-dim learning rate of committed nodes, laid out like the encoded input.
         beta_vec = torch.cat([torch.full((w,), b, dtype=dtype) for w, b in zip(self.widths, self.beta, strict=True)])
         self.register_buffer("_beta_vec", beta_vec.to(device), persistent=False)
@@ -228,6 +234,88 @@ class FusionART(nn.Module):
         self.generator = torch.Generator()
         if seed is not None:
             self.generator.manual_seed(int(seed))
+        # Elements of the [chunk, nodes, width] min temporary of one overlap chunk: big
+        # batches are scanned in cache-sized chunks instead of one [N, B, J, w] tensor.
+        self.overlap_chunk_elems = 1 << 16
+        self._invalidate_caches()
+        self._new_token()
+
+    # ------------------------------------------------------------------ derived caches
+    # Kept between calls, rebuilt from the buffers whenever they may be stale:
+    # * ``_counts``/``_jmax``/``_uniform``: Python mirror of ``num_nodes`` (no host sync
+    #   per call for the committed count);
+    # * ``_den`` ``[N, capacity + 1, K]``: alpha_k + |w_jk| per node and channel, rows past a
+    #   network's count (and the extra last row) holding the uncommitted node's
+    #   alpha_k + width_k.
+    # A cache is valid while the buffers are the same tensors at the same version counters
+    # and the token holds the same value: an in-place change (load_state_dict, a manual
+    # edit) bumps a counter, _resize/_apply replace the tensors, this module's learning
+    # replaces the token, and a whole-module copy (weight sync, also across processes
+    # through shared memory) copies the token. Not detected: writing node buffers through
+    # ``.data`` alone, without the token.
+    def _invalidate_caches(self) -> None:
+        self._counts_key: tuple | None = None
+        self._counts: list[int] = [0] * self.n_networks
+        self._jmax = 0
+        self._uniform = True
+        self._den: torch.Tensor | None = None
+        self._den_key: tuple | None = None
+        self._arange_n: torch.Tensor | None = None
+
+    def _apply(self, fn: Any, recurse: bool = True) -> FusionART:
+        self._invalidate_caches()
+        return super()._apply(fn, recurse)
+
+    def _new_token(self) -> None:
+        self._token.fill_(int.from_bytes(os.urandom(7), "little"))
+
+    def _buffers_key(self) -> tuple | None:
+        """Token value, identity and version of the node buffers (None: do not cache)."""
+        w, wn, c, tok = self.weight, self.weight_norm, self.num_nodes, self._token
+        try:
+            return (int(tok), id(tok), tok._version, id(w), w._version, id(wn), wn._version, id(c), c._version)
+        except RuntimeError:  # inference tensors have no version counter
+            return None
+
+    def _sync_counts(self) -> int:
+        """Largest committed count (refreshing the Python mirror of ``num_nodes`` if stale)."""
+        key = self._buffers_key()
+        if key is None or key != self._counts_key:
+            self._set_counts(self.num_nodes.tolist())
+            self._counts_key = key
+        return self._jmax
+
+    def _set_counts(self, counts: list[int]) -> None:
+        self._counts = counts
+        self._jmax = max(counts)
+        self._uniform = min(counts) == self._jmax
+
+    def _stamp(self) -> None:
+        """After this module's own edit (mirror and den table already updated): new token, restamp."""
+        self._new_token()
+        key = self._buffers_key()
+        self._counts_key = key
+        self._den_key = key
+
+    def _den_table(self) -> torch.Tensor:
+        """``[N, capacity + 1, K]`` choice denominators alpha_k + |w_jk| (see the cache notes)."""
+        key = self._buffers_key()
+        if key is None or key != self._den_key or self._den is None:
+            n, cap, k = self.weight_norm.shape
+            rows = torch.arange(cap + 1, device=self.device)
+            committed = (rows < self.num_nodes.unsqueeze(1)).unsqueeze(-1)  # [N, cap+1, 1]
+            norms = torch.cat([self.weight_norm, self.weight_norm.new_zeros(n, 1, k)], dim=1)
+            widths = torch.tensor(self.widths, dtype=self.weight.dtype, device=self.device)
+            eff = torch.where(committed, norms, widths)
+            # Same scalar-plus-tensor op per channel as the plain computation (bitwise equal).
+            self._den = torch.stack([self.alpha[c] + eff[..., c] for c in range(k)], dim=-1)
+            self._den_key = key
+        return self._den
+
+    def _ar(self) -> torch.Tensor:
+        if self._arange_n is None or self._arange_n.device != self.device:
+            self._arange_n = torch.arange(self.n_networks, device=self.device)
+        return self._arange_n
 
     # ------------------------------------------------------------------ properties
     @property
@@ -260,6 +348,10 @@ class FusionART(nn.Module):
             )
         if self.validate:
             check_unit_tensor(name, x)
+        return self._complement(k, x)
+
+    def _complement(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Complement-code channel ``k``'s raw input (no checks: :meth:`encode` without validation)."""
         x = x.to(device=self.weight.device, dtype=self.weight.dtype)
         mask = self.complement_masks[k]
         if not any(mask):
@@ -292,25 +384,73 @@ class FusionART(nn.Module):
         ``xk`` is an encoded input ``[N, *batch, width_k]``; ``J = n_cols`` (default: the
         largest committed count) committed columns are scanned.
         """
-        j = int(self.num_nodes.max()) if n_cols is None else n_cols
+        jmax = self._sync_counts()
+        j = jmax if n_cols is None else n_cols
         n, *batch, w = xk.shape
         flat = xk.reshape(n, -1, w)
-        wk = self.weight[:, :j, self.slices[k]]  # [N, J, w]
-        overlap = torch.minimum(flat.unsqueeze(2), wk.unsqueeze(1)).sum(-1)  # [N, B, J]
-        uncommitted = flat.sum(-1, keepdim=True)  # |x ^ 1| = |x|
-        return torch.cat([overlap, uncommitted], dim=-1).reshape(n, *batch, j + 1)
+        # Rows past a network's count are all ones (the uncommitted template), and
+        # min(x, 1) = x: when row J exists and J is the largest count, scanning it gives the
+        # uncommitted column |x ^ 1| = |x| bitwise as flat.sum(-1) does, without a cat.
+        spare = j == jmax and j < self.capacity
+        rows = j + 1 if spare else j
+        overlap = self._min_sum(flat, self.weight[:, :rows, self.slices[k]])  # [N, B, rows]
+        if not spare:
+            overlap = torch.cat([overlap, flat.sum(-1, keepdim=True)], dim=-1)
+        return overlap.reshape(n, *batch, j + 1)
+
+    def _min_sum(self, flat: torch.Tensor, wk: torch.Tensor) -> torch.Tensor:
+        """``sum(min(x, w))`` of queries ``[N, B, w]`` against nodes ``[N, J, w]``: ``[N, B, J]``.
+
+        The plain broadcast ``minimum(x[:, :, None], w[:, None]).sum(-1)``, run in chunks of
+        whole networks or of queries so the min temporary stays about
+        ``overlap_chunk_elems`` elements. Each output is the same row reduction in every
+        chunking, so the result is bitwise the unchunked one.
+        """
+        n, b, w = flat.shape
+        j = wk.shape[1]
+        per_net = b * j * w
+        budget = self.overlap_chunk_elems
+        if n * per_net <= budget or j == 0:
+            return torch.minimum(flat.unsqueeze(2), wk.unsqueeze(1)).sum(-1)
+        out = torch.empty(n, b, j, dtype=flat.dtype, device=flat.device)
+        if per_net <= budget:
+            step = max(1, budget // per_net)
+            for i in range(0, n, step):
+                torch.sum(torch.minimum(flat[i : i + step].unsqueeze(2), wk[i : i + step].unsqueeze(1)), -1, out=out[i : i + step])
+            return out
+        step = max(1, budget // (j * w))
+        for i in range(n):
+            wi = wk[i].unsqueeze(0)
+            for s0 in range(0, b, step):
+                torch.sum(torch.minimum(flat[i, s0 : s0 + step].unsqueeze(1), wi), -1, out=out[i, s0 : s0 + step])
+        return out
 
     def node_norms(self, n_cols: int | None = None) -> torch.Tensor:
         """|w_jk| for every node, uncommitted (norm = width) last: ``[N, J + 1, K]``."""
-        j = int(self.num_nodes.max()) if n_cols is None else n_cols
+        j = self._sync_counts() if n_cols is None else n_cols
         unc = torch.tensor(self.widths, dtype=self.weight.dtype, device=self.device).expand(self.n_networks, 1, -1)
         return torch.cat([self.weight_norm[:, :j], unc], dim=1)
 
+    def _denominators(self, j: int) -> torch.Tensor:
+        """``[N, J + 1, K]`` alpha_k + |w_jk|, uncommitted (alpha_k + width_k) in column J.
+
+        Read from the cached table when ``J`` is the largest count (its row J is the
+        uncommitted node's); otherwise built like the plain formula.
+        """
+        if j == self._sync_counts():
+            return self._den_table()[:, : j + 1]
+        norms = self.node_norms(j)
+        return torch.stack([self.alpha[c] + norms[..., c] for c in range(self.num_channels)], dim=-1)
+
     def valid_columns(self, n_cols: int | None = None) -> torch.Tensor:
         """``[N, J + 1]`` bool: committed nodes of each network, and the uncommitted one."""
-        j = int(self.num_nodes.max()) if n_cols is None else n_cols
+        j = self._sync_counts() if n_cols is None else n_cols
         cols = torch.arange(j + 1, device=self.device)
         return (cols < self.num_nodes.unsqueeze(1)) | (cols == j)
+
+    def _all_columns_valid(self, j: int) -> bool:
+        """Every column 0..J is a node of every network (all counts equal J)."""
+        return self._uniform and j == self._sync_counts()
 
     def choice_from_overlaps(
         self,
@@ -323,36 +463,43 @@ class FusionART(nn.Module):
         Columns that are not committed nodes of a network get ``-inf``.
         """
         gamma = self.gamma if gamma is None else gamma
-        j = int(self.num_nodes.max()) if n_cols is None else n_cols
-        norms = self.node_norms(j)  # [N, J+1, K]
+        j = self._sync_counts() if n_cols is None else n_cols
+        den = self._denominators(j)  # [N, J+1, K]
         t: torch.Tensor | None = None
         for k, ok in enumerate(overlaps):
             if gamma[k] == 0.0:
                 continue
-            denom = (self.alpha[k] + norms[..., k]).reshape(self.n_networks, *([1] * (ok.dim() - 2)), j + 1)
+            denom = den[..., k].reshape(self.n_networks, *([1] * (ok.dim() - 2)), j + 1)
             term = gamma[k] * ok / denom
             t = term if t is None else t + term
         if t is None:
             raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
+        return self._mask_invalid(t, j)
+
+    def _mask_invalid(self, t: torch.Tensor, j: int) -> torch.Tensor:
+        """``-inf`` in the columns of ``t [N, ..., J + 1]`` that are not nodes of a network."""
+        if self._all_columns_valid(j):
+            return t
         valid = self.valid_columns(j).reshape(self.n_networks, *([1] * (t.dim() - 2)), j + 1)
         return t.masked_fill(~valid, float("-inf"))
 
     def choice(self, inputs: Sequence[torch.Tensor | None]) -> torch.Tensor:
         """Eq. (1): choice values ``[N, *batch, J + 1]`` of raw inputs (None = all ones)."""
         enc = self.encode_all(inputs)
-        j = int(self.num_nodes.max())
+        j = self._sync_counts()
         return self.choice_from_overlaps([self.channel_overlap(k, e, j) for k, e in enumerate(enc)], n_cols=j)
 
     # ------------------------------------------------------------------ eq. (2)
     def argmax_ties(self, t: torch.Tensor) -> torch.Tensor:
         """Winner-take-all over the last dim (eq. 2) with the module's tie-breaking."""
-        winner = t.argmax(-1)  # torch returns the first maximal index
         if self.tie_break == "index":
+            return t.argmax(-1)  # torch returns the first maximal index
+        best, winner = t.max(-1)  # values and the first maximal index
+        is_max = t == best.unsqueeze(-1)
+        # One host read: some row is tied iff there are more maxima than rows.
+        if int(is_max.sum()) <= best.numel():
             return winner
-        is_max = t == t.max(-1, keepdim=True).values
         tied = is_max.sum(-1) > 1
-        if not bool(tied.any()):
-            return winner
         keys = torch.rand(t.shape, generator=self.generator).to(t.device)
         random_winner = keys.masked_fill(~is_max, -1.0).argmax(-1)
         return torch.where(tied, random_winner, winner)
@@ -374,7 +521,7 @@ class FusionART(nn.Module):
         the uncommitted node compete.
         """
         enc = self.encode_all(inputs)
-        j = int(self.num_nodes.max())
+        j = self._sync_counts()
         t = self.choice_from_overlaps([self.channel_overlap(k, e, j) for k, e in enumerate(enc)], n_cols=j)
         winner = self.argmax_ties(t)
         rows = self.gather_nodes(winner, j)
@@ -413,9 +560,24 @@ class FusionART(nn.Module):
         earlier node was reset, so an exclusive cumulative max gives it.
         """
         rho = self.rho if rho is None else rho
-        j = int(self.num_nodes.max())
+        j = self._sync_counts()
         overlaps = [self.channel_overlap(k, e, j) for k, e in enumerate(enc)]  # each [N, *batch, J+1]
         t = self.choice_from_overlaps(overlaps, n_cols=j)
+        if not self.match_tracking:
+            winner, resets = self._first_resonating(t, enc, overlaps, rho, j)
+        else:
+            winner, resets = self._sorted_search(t, enc, overlaps, rho, j)
+        return winner, resets, j
+
+    def _sorted_search(
+        self,
+        t: torch.Tensor,
+        enc: Sequence[torch.Tensor],
+        overlaps: Sequence[torch.Tensor],
+        rho: Sequence[float],
+        j: int,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The search by sorting (any vigilance rule, match tracking included): ``(winner, resets)``."""
         order = self._search_order(t)  # [N, *batch, J+1]
         passes = torch.ones_like(t, dtype=torch.bool)
         for k, ok in enumerate(overlaps):
@@ -435,7 +597,58 @@ class FusionART(nn.Module):
         passes |= order == j  # the uncommitted node always resonates
         first = passes.to(torch.int8).argmax(-1)  # first True
         winner = order.gather(-1, first.unsqueeze(-1)).squeeze(-1)
-        return winner, first, j
+        return winner, first
+
+    def _matches(self, enc: Sequence[torch.Tensor], overlaps: Sequence[torch.Tensor], rho: Sequence[float]) -> torch.Tensor | None:
+        """``[N, *batch, J + 1]`` bool: every channel passes its vigilance (eq. 4); None if all pass."""
+        passes: torch.Tensor | None = None
+        for k, ok in enumerate(overlaps):
+            if rho[k] <= 0:
+                continue  # match >= 0 always holds
+            norm_x = enc[k].sum(-1, keepdim=True)
+            match = torch.where(norm_x > 0, ok / norm_x.clamp_min(torch.finfo(ok.dtype).tiny), torch.ones_like(ok))
+            p = match >= rho[k]
+            passes = p if passes is None else passes & p
+        return passes
+
+    def _first_resonating(
+        self,
+        t: torch.Tensor,
+        enc: Sequence[torch.Tensor],
+        overlaps: Sequence[torch.Tensor],
+        rho: Sequence[float],
+        j: int,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The search without match tracking, without sorting: ``(winner, resets)``.
+
+        Without match tracking the vigilance does not change during the search, so the
+        first resonating node in the search order is the best resonating node under that
+        order's key (T descending, then the tie-break key), and the resets are the nodes
+        ranked ahead of it. ``random`` draws the same keys as the sorting search
+        (``rand(t.shape)``: a lower key is tried first); equal keys, which that search's
+        unstable argsort leaves in an unspecified order, go by index here (two tied nodes
+        drawing one 24-bit float32 key: probability about 6e-8 per tied pair).
+        """
+        passes = self._matches(enc, overlaps, rho)
+        if passes is None:
+            cand_t = t
+        else:
+            passes[..., j] = True  # the uncommitted node always resonates
+            cand_t = t.masked_fill(~passes, float("-inf"))  # invalid columns are -inf already
+        best = cand_t.amax(-1, keepdim=True)  # finite: the uncommitted node competes
+        cand = cand_t == best
+        idx = torch.arange(j + 1, device=t.device)
+        if self.tie_break == "index":
+            winner = cand.to(torch.int8).argmax(-1)  # first maximal index
+            w = winner.unsqueeze(-1)
+            ahead = (t > best) | ((t == best) & (idx < w))
+        else:
+            keys = torch.rand(t.shape, generator=self.generator).to(t.device)
+            winner = keys.masked_fill(~cand, 2.0).argmin(-1)  # lowest key; equal keys: first index
+            w = winner.unsqueeze(-1)
+            kw = keys.gather(-1, w)
+            ahead = (t > best) | ((t == best) & ((keys < kw) | ((keys == kw) & (idx < w))))
+        return winner, ahead.sum(-1)
 
     def _ensure_capacity(self, needed: int) -> None:
         """Grow the category buffer (doubling) so every network can hold ``needed`` nodes."""
@@ -447,6 +660,21 @@ class FusionART(nn.Module):
             new_cap = min(new_cap, self.max_nodes)
         self._resize(new_cap)
 
+    def reserve(self, capacity: int) -> None:
+        """Preallocate node rows so every network can hold ``capacity`` nodes without growing.
+
+        Never shrinks (committed rows are kept) and never exceeds ``max_nodes``: a
+        ``capacity`` above it raises ``ValueError``. Use it before a run whose buffers must
+        keep a fixed shape (multi-process weight sync) or to avoid regrowth copies.
+        """
+        capacity = int(capacity)
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        if self.max_nodes is not None and capacity > self.max_nodes:
+            raise ValueError(f"capacity {capacity} exceeds max_nodes={self.max_nodes}; reserve at most max_nodes rows")
+        if capacity > self.capacity:
+            self._resize(capacity)
+
     def _resize(self, new_cap: int) -> None:
         n, cap, w = self.weight.shape
         keep = min(cap, new_cap)
@@ -456,6 +684,9 @@ class FusionART(nn.Module):
         norm[:, :keep] = self.weight_norm[:, :keep]
         self.weight = weight
         self.weight_norm = norm
+        self._den = None
+        self._den_key = None
+        self._new_token()
 
     @torch.no_grad()
     def learn(self, inputs: Sequence[torch.Tensor | None], active: torch.Tensor | None = None) -> LearnResult:
@@ -470,40 +701,79 @@ class FusionART(nn.Module):
                 f"learn takes one presentation per network, inputs [n_networks, dim]; got leading shape "
                 f"{tuple(enc[0].shape[:-1])} (use learn_sequence for several)"
             )
+        return self._learn_encoded(enc, active)
+
+    def _learn_encoded(
+        self,
+        enc: Sequence[torch.Tensor],
+        active: torch.Tensor | None = None,
+        overlaps: Sequence[torch.Tensor] | None = None,
+    ) -> LearnResult:
+        """:meth:`learn` on encoded inputs ``[N, width_k]``, optionally with their overlaps ``[N, J + 1]``."""
         n = self.n_networks
-        if active is None:
+        all_active = active is None
+        if all_active:
             active = torch.ones(n, dtype=torch.bool, device=self.device)
         else:
             active = active.to(device=self.device, dtype=torch.bool).reshape(n)
-        winner, resets, j = self.resonance_search(enc)
+        j = self._sync_counts()
+        if overlaps is None:
+            overlaps = [self.channel_overlap(k, e, j) for k, e in enumerate(enc)]
+        t = self.choice_from_overlaps(overlaps, n_cols=j)
+        if self.match_tracking:
+            winner, resets = self._sorted_search(t, enc, overlaps, self.rho, j)
+        else:
+            winner, resets = self._first_resonating(t, enc, overlaps, self.rho, j)
         uncommitted = winner == j
         counts = self.num_nodes
-        full = counts >= (self.max_nodes if self.max_nodes is not None else torch.iinfo(torch.long).max)
-        blocked = uncommitted & active & full
-        if bool(blocked.any()) and self.capacity_policy == "error":
-            nets = blocked.nonzero().flatten().tolist()
-            raise CapacityError(
-                f"network(s) {nets} must commit a new node but hold max_nodes={self.max_nodes}; raise max_nodes, "
-                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
-            )
-        create = uncommitted & active & ~full
-        learned = active & ~blocked
-        if bool(create.any()):
-            self._ensure_capacity(int((counts + create.long()).max()))
+        if self.max_nodes is None:
+            blocked = None
+            create = uncommitted if all_active else uncommitted & active
+            learned = active
+            any_create = bool(create.any())
+        else:
+            full = counts >= self.max_nodes
+            blocked = uncommitted & active & full
+            create = uncommitted & active & ~full
+            learned = active & ~blocked
+            any_blocked, any_create = torch.stack((blocked.any(), create.any())).tolist()
+            if any_blocked and self.capacity_policy == "error":
+                nets = blocked.nonzero().flatten().tolist()
+                raise CapacityError(
+                    f"network(s) {nets} must commit a new node but hold max_nodes={self.max_nodes}; raise max_nodes, "
+                    "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+                )
+        new_counts = (counts + create.long()).tolist() if any_create else None
+        if new_counts is not None:
+            self._ensure_capacity(max(new_counts))
         row = torch.where(uncommitted, counts, winner)  # a new node goes to index num_nodes
-        ar = torch.arange(n, device=self.device)
-        x = torch.cat(enc, dim=-1)  # [N, W]
-        old = self.weight[ar, row.clamp_max(self.capacity - 1)]
-        old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(old), old)
+        rowc = row.clamp_max(self.capacity - 1)
+        ar = self._ar()
+        x = torch.cat(list(enc), dim=-1)  # [N, W]
+        cur = self.weight[ar, rowc]
+        old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(cur), cur)
         beta = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(self._beta_vec), self._beta_vec)
         target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)  # eq. (5) or "average"
         new = (1.0 - beta) * old + beta * target
-        if bool(learned.any()):
-            sel = learned.nonzero().flatten()
-            self.weight[sel, row[sel]] = new[sel]
-            norms = torch.stack([new[:, s].sum(-1) for s in self.slices], dim=-1)
-            self.weight_norm[sel, row[sel]] = norms[sel]
-        self.num_nodes += create.long()
+        norms = torch.stack([new[:, sl].sum(-1) for sl in self.slices], dim=-1)
+        den = self._den_table()  # valid for the buffers before this write
+        den_new = torch.stack([self.alpha[c] + norms[:, c] for c in range(self.num_channels)], dim=-1)
+        every = all_active and blocked is None
+        if not every:
+            # Networks that do not learn write their row back unchanged (no host sync).
+            keep = ~learned.unsqueeze(-1)
+            new = torch.where(keep, cur, new)
+            norms = torch.where(keep, self.weight_norm[ar, rowc], norms)
+            den_new = torch.where(keep, den[ar, rowc], den_new)
+        self.weight[ar, rowc] = new
+        self.weight_norm[ar, rowc] = norms
+        den[ar, rowc] = den_new
+        if new_counts is not None:
+            self.num_nodes += create.long()
+            self._set_counts(new_counts)
+        self._stamp()
+        if every:
+            return LearnResult(winner=row, created=create, learned=learned, resets=resets)
         return LearnResult(
             winner=torch.where(learned, row, torch.full_like(row, -1)),
             created=create,
@@ -543,7 +813,7 @@ class FusionART(nn.Module):
             raise ValueError(f"insert_nodes takes inputs [n_networks, M, dim]; got leading shape {tuple(enc[0].shape[:-1])}")
         m = enc[0].shape[1]
         start = self.num_nodes.clone()
-        needed = int(start.max()) + m
+        needed = self._sync_counts() + m
         if self.max_nodes is not None and needed > self.max_nodes:
             raise CapacityError(f"inserting {m} nodes needs {needed} > max_nodes={self.max_nodes}")
         self._ensure_capacity(needed)
@@ -553,6 +823,7 @@ class FusionART(nn.Module):
         self.weight[ar, rows] = x
         self.weight_norm[ar, rows] = torch.stack([x[..., s].sum(-1) for s in self.slices], dim=-1)
         self.num_nodes += m
+        self._new_token()
         return rows
 
     # ------------------------------------------------------------------ persistence
@@ -606,3 +877,11 @@ class FusionART(nn.Module):
             # buffer grows again (doubling) on the next new node.
             self._resize(saved.shape[1])
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        if key in state_dict:
+            # Rows past each network's count are the uncommitted template (ones, norm 0);
+            # the choice computation relies on it, so a checkpoint cannot break it.
+            with torch.no_grad():
+                spare = torch.arange(self.capacity, device=self.device) >= self.num_nodes.unsqueeze(1)
+                self.weight.masked_fill_(spare.unsqueeze(-1), 1.0)
+                self.weight_norm.masked_fill_(spare.unsqueeze(-1), 0.0)
+            self._new_token()

@@ -182,4 +182,4 @@ class FalconPolicy(TensorDictModuleBase):
         want = cfg.initial_capacity if cfg.max_nodes is None else min(cfg.initial_capacity, cfg.max_nodes)
         art = self.falcon.art
         if art.capacity < want:
-            art._resize(want)  # FusionART has no public reserve(); _resize keeps the committed rows
+            art.reserve(want)

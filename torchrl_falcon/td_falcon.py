@@ -17,7 +17,7 @@ resonance search on (S, all-ones A, R = (1, 0)) and read the action from the win
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -173,6 +173,147 @@ class TDFalcon(nn.Module):
             device=device,
         )
         self.register_buffer("_eye", torch.eye(n_actions, dtype=dtype, device=device), persistent=False)
+        # Largest [N, batch, actions, J + 1] choice tensor built at once; bigger batches are
+        # done in chunks of queries.
+        self.choice_chunk_elems = 1 << 20
+        self._drop_caches()
+
+    # ------------------------------------------------------------------ derived caches
+    # Two caches, both valid while the FusionART buffers are unchanged (see
+    # FusionART._buffers_key) and patched in place after this module's own learning:
+    # * per-node tables: the action channel's overlap with every one-hot action
+    #   ``o_a [N, A, cap + 1]``, its choice term ``gamma_a o_a / (alpha_a + |w_a|)``, the
+    #   unpresented reward channel's term and the Q readout ``q [N, cap + 1]`` (rows past a
+    #   network's count: the uncommitted node's values, initial_q);
+    # * the state scans of the last two small queries (state, encoding, overlaps): the
+    #   next state scanned for the TD target is the state of the next decision, and the
+    #   state acted on is the state learned; a learning step changes one row per network,
+    #   so the cached scans get that one column recomputed instead of a new full scan.
+    def _drop_caches(self) -> None:
+        self._tab: dict[str, Any] | None = None
+        self._tab_key: tuple | None = None
+        self._scans: list[dict[str, Any]] = []
+
+    def _apply(self, fn: Any, recurse: bool = True) -> TDFalcon:
+        self._drop_caches()
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        self._drop_caches()
+        super()._load_from_state_dict(*args, **kwargs)
+
+    def _encoded_actions(self) -> torch.Tensor:
+        art = self.art
+        eye = self._eye.expand(self.n_networks, -1, -1)
+        mask = art.complement_masks[self.action_channel]
+        return art._complement(self.action_channel, eye) if any(mask) else eye
+
+    def _node_tables(self) -> dict[str, Any]:
+        """Per-node action/reward terms and Q readout (see the cache notes), rebuilt when stale."""
+        art = self.art
+        key = art._buffers_key()
+        if key is not None and key == self._tab_key and self._tab is not None:
+            return self._tab
+        n, cap, width = art.weight.shape
+        committed = torch.arange(cap + 1, device=art.device) < art.num_nodes.unsqueeze(1)  # [N, cap+1]
+        weff = torch.cat([art.weight, art.weight.new_ones(n, 1, width)], dim=1)
+        weff = torch.where(committed.unsqueeze(-1), weff, 1.0)  # uncommitted rows: all ones
+        den = art._den_table()
+        acts = self._encoded_actions()
+        tab: dict[str, Any] = {"acts": acts}
+        tab["o_a"] = art._min_sum(acts, weff[..., art.slices[self.action_channel]])  # [N, A, cap+1]
+        self._fill_terms(tab, weff, committed, den, slice(None))
+        self._tab, self._tab_key = tab, key
+        return tab
+
+    def _fill_terms(self, tab: dict[str, Any], weff: torch.Tensor, committed: torch.Tensor, den: torch.Tensor, rows: Any) -> None:
+        """Terms and Q of the table from ``o_a`` and effective rows ``weff [N, R, W]`` (R rows at ``rows``)."""
+        art, cfg = self.art, self.config
+        ka, kr = self.action_channel, self.reward_channel
+        ar = art._ar()
+        o_a = tab["o_a"] if isinstance(rows, slice) else tab["o_a"][ar, :, rows].unsqueeze(-1)
+        ones_r = weff.new_ones(self.n_networks, 1, art.widths[kr])
+        o_r = art._min_sum(ones_r, weff[..., art.slices[kr]])  # [N, 1, R]: |1 ^ w_r|
+        d = den if isinstance(rows, slice) else den[ar, rows].unsqueeze(1)  # [N, R, K]
+        term_a = art.gamma[ka] * o_a / d[..., ka].unsqueeze(1) if art.gamma[ka] != 0.0 else None
+        term_r = art.gamma[kr] * o_r / d[..., kr].unsqueeze(1) if art.gamma[kr] != 0.0 else None
+        w = weff[..., art.slices[kr]]
+        q = w[..., 0] if cfg.q_readout == "lower" else 0.5 * (w[..., 0] + 1.0 - w[..., 1])
+        q = torch.where(committed, q, cfg.initial_q)
+        if isinstance(rows, slice):
+            tab["term_a"], tab["term_r"], tab["q"] = term_a, term_r, q
+            return
+        if term_a is not None:
+            tab["term_a"][ar, :, rows] = term_a[..., 0]
+        if term_r is not None:
+            tab["term_r"][ar, :, rows] = term_r[..., 0]
+        tab["q"][ar, rows] = q[:, 0]
+
+    def _after_learn(self, result: LearnResult, key_before: tuple | None, cap_before: int) -> None:
+        """Patch the caches for the rows one learning step wrote (one per network)."""
+        art = self.art
+        key_after = art._buffers_key()
+        if key_before is None or key_after is None or art.capacity != cap_before:
+            self._drop_caches()
+            return
+        ar = art._ar()
+        rows = torch.where(result.learned, result.winner, 0)  # others: row 0, rewritten unchanged
+        committed = rows < art.num_nodes
+        weff = torch.where(committed.unsqueeze(-1), art.weight[ar, rows], 1.0).unsqueeze(1)  # [N, 1, W]
+        if self._tab is not None and self._tab_key == key_before:
+            tab = self._tab
+            o_a = art._min_sum(tab["acts"], weff[..., art.slices[self.action_channel]])  # [N, A, 1]
+            tab["o_a"][ar, :, rows] = o_a[..., 0]
+            self._fill_terms(tab, weff, committed.unsqueeze(1), art._den_table(), rows)
+            self._tab_key = key_after
+        else:
+            self._tab, self._tab_key = None, None
+        keep = []
+        for scan in self._scans:
+            if scan["key"] != key_before:
+                continue
+            j = art._jmax
+            for g, (e, o) in enumerate(zip(scan["enc"], scan["o_s"], strict=True)):
+                grow = j + 1 - o.shape[-1]
+                if grow > 0:  # new uncommitted column(s): |x|, as the old last column
+                    o = torch.cat([o, o[..., -1:].expand(*o.shape[:-1], grow)], dim=-1)
+                o[ar, :, rows] = art._min_sum(e, weff[..., art.slices[g]])[..., 0]
+                scan["o_s"][g] = o
+            scan["key"], scan["j"] = key_after, j
+            keep.append(scan)
+        self._scans = keep
+
+    def _state_scan(self, state: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor], int]:
+        """Encoded state groups ``[N, *B, w_g]`` and their overlaps ``[N, *B, J + 1]`` (cached)."""
+        art = self.art
+        key = art._buffers_key()
+        n = self.n_networks
+        small = (
+            isinstance(state, torch.Tensor) and state.numel() <= 4096 and state.dim() >= 2
+            and state.shape[0] == n and state.shape[-1] == self.state_dim
+        )
+        if key is not None and small:
+            flat = state.reshape(n, -1, self.state_dim)
+            batch = state.shape[1:-1]
+            for scan in self._scans:
+                st = scan["state"]
+                if scan["key"] == key and st.shape == flat.shape and st.dtype == flat.dtype and st.device == flat.device and torch.equal(st, flat):
+                    j = scan["j"]
+                    enc = [e.reshape(n, *batch, e.shape[-1]) for e in scan["enc"]]
+                    return enc, [o.reshape(n, *batch, j + 1) for o in scan["o_s"]], j
+        enc = self.encode_state(state)
+        j = art._sync_counts()
+        o_s = [art.channel_overlap(g, e, j) for g, e in enumerate(enc)]
+        if key is not None and small:
+            scan = {
+                "state": flat.clone(),
+                "enc": [e.reshape(n, -1, e.shape[-1]) for e in enc],
+                "o_s": [o.reshape(n, -1, j + 1) for o in o_s],
+                "j": j,
+                "key": key,
+            }
+            self._scans = [scan, *self._scans[:1]]
+        return enc, o_s, j
 
     @property
     def n_networks(self) -> int:
@@ -207,33 +348,97 @@ class TDFalcon(nn.Module):
     def q_values(self, state: torch.Tensor) -> torch.Tensor:
         """Q(s, a) for every action: ``[N, *batch, state_dim] -> [N, *batch, n_actions]``.
 
-        One scan of the state channel per state; the action channel's overlap with each
-        one-hot action is shared by all states, and the reward channel is not presented (N).
+        One scan of the state channel per state (reused from the previous call when the
+        same state comes again and nothing else changed the network); the action channel's
+        overlap with each one-hot action and the unpresented reward channel (N) are per-node
+        tables kept between calls, so Q for every action costs one (nodes x state-dims)
+        scan plus (actions x nodes) adds.
         """
+        enc, o_s, j = self._state_scan(state)
+        return self._q_from_scan(enc, o_s, j)
+
+    def _choice_terms(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int, tab: dict[str, Any]) -> torch.Tensor:
+        """Eq. (1) for every action ``[N, *B, A, J + 1]`` (invalid columns -inf, predict vigilance applied)."""
         art = self.art
-        enc = self.encode_state(state)
-        batch = enc[0].shape[1:-1]
-        j = int(art.num_nodes.max())
-        o_s = [art.channel_overlap(g, e, j).unsqueeze(-2) for g, e in enumerate(enc)]  # [N, *B, 1, J+1]
-        actions = art.encode(self.action_channel, self._eye.expand(self.n_networks, -1, -1))
-        o_a = art.channel_overlap(self.action_channel, actions, j)  # [N, A, J+1]
-        o_a = o_a.reshape(self.n_networks, *([1] * len(batch)), self.n_actions, j + 1)
-        ones_r = torch.ones(self.n_networks, 1, art.widths[self.reward_channel], dtype=enc[0].dtype, device=enc[0].device)
-        o_r = art.channel_overlap(self.reward_channel, ones_r, j)
-        o_r = o_r.reshape(self.n_networks, *([1] * (len(batch) + 1)), j + 1)
-        t = art.choice_from_overlaps([*o_s, o_a, o_r], n_cols=j)  # [N, *B, A, J+1]
+        n, nb = self.n_networks, o_s[0].dim() - 2
+        den = art._denominators(j)
+        ones = [1] * nb
+        t: torch.Tensor | None = None
+        for g, o in enumerate(o_s):
+            if art.gamma[g] == 0.0:
+                continue
+            term = art.gamma[g] * o.unsqueeze(-2) / den[..., g].reshape(n, *ones, 1, j + 1)
+            t = term if t is None else t + term
+        if tab["term_a"] is not None:
+            term = tab["term_a"][..., : j + 1].reshape(n, *ones, self.n_actions, j + 1)
+            t = term if t is None else t + term
+        if tab["term_r"] is not None:
+            term = tab["term_r"][..., : j + 1].reshape(n, *ones, 1, j + 1)
+            t = term if t is None else t + term
+        if t is None:
+            raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
+        t = art._mask_invalid(t, j)
         if self.config.predict_vigilance != "none":
             # Vigilance (eq. 4) in predict mode: a node that fails it does not answer; the
             # uncommitted node always passes, so Q falls back to initial_q.
-            fails = o_a / float(actions[0, 0].sum()) < art.rho[self.action_channel]
+            o_a = tab["o_a"][..., : j + 1].reshape(n, *ones, self.n_actions, j + 1)
+            fails = o_a / float(tab["acts"][0, 0].sum()) < art.rho[self.action_channel]
             if self.config.predict_vigilance == "state_action":
                 for g, (o, e) in enumerate(zip(o_s, enc, strict=True)):
-                    fails = fails | (o / e.sum(-1, keepdim=True).unsqueeze(-1) < art.rho[g])
+                    fails = fails | (o.unsqueeze(-2) / e.sum(-1, keepdim=True).unsqueeze(-1) < art.rho[g])
             fails[..., -1] = False
             t = t.masked_fill(fails, float("-inf"))
-        winner = art.argmax_ties(t)
-        q = self.node_q(j)
-        return torch.gather(q, 1, winner.reshape(self.n_networks, -1)).reshape(winner.shape)
+        return t
+
+    def _q_from_scan(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int) -> torch.Tensor:
+        art = self.art
+        tab = self._node_tables()
+        n, a = self.n_networks, self.n_actions
+        lead = o_s[0].shape[:-1]  # [N, *B]
+        q_node = tab["q"][:, : j + 1]
+        b = lead[1:].numel()
+        step = max(1, self.choice_chunk_elems // (n * a * (j + 1)))
+        if b <= step:
+            winner = art.argmax_ties(self._choice_terms(enc, o_s, j, tab))
+            return torch.gather(q_node, 1, winner.reshape(n, -1)).reshape(winner.shape)
+        return self._q_chunked(enc, o_s, j, tab, step).reshape(*lead, a)
+
+    def _q_chunked(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int, tab: dict[str, Any], step: int) -> torch.Tensor:
+        """Q for a big batch in chunks of ``step`` queries: ``[N, B, A]``.
+
+        Same winners and random stream as one :meth:`FusionART.argmax_ties` over the whole
+        ``[N, B, A, J + 1]`` choice tensor: it draws keys of that shape only if some row is
+        tied; so a first pass finds the first maxima and whether any row ties, and only then
+        a second pass draws the keys (chunk by chunk when N = 1, where that is the same
+        stream; else all at once) and breaks the ties.
+        """
+        art = self.art
+        n, a = self.n_networks, self.n_actions
+        enc = [e.reshape(n, -1, e.shape[-1]) for e in enc]
+        o_s = [o.reshape(n, -1, j + 1) for o in o_s]
+        b = o_s[0].shape[1]
+        chunks = [slice(i, min(i + step, b)) for i in range(0, b, step)]
+
+        def choice(c: slice) -> torch.Tensor:
+            return self._choice_terms([e[:, c] for e in enc], [o[:, c] for o in o_s], j, tab)
+
+        winners, tied = [], False
+        for c in chunks:
+            t = choice(c)
+            best, win = t.max(-1)
+            winners.append(win)
+            if art.tie_break == "random" and not tied:
+                tied = int((t == best.unsqueeze(-1)).sum()) > best.numel()
+        if tied:
+            full_keys = None if n == 1 else torch.rand((n, b, a, j + 1), generator=art.generator)
+            for i, c in enumerate(chunks):
+                t = choice(c)
+                is_max = t == t.amax(-1, keepdim=True)
+                keys = torch.rand(t.shape, generator=art.generator) if full_keys is None else full_keys[:, c]
+                random_winner = keys.to(t.device).masked_fill(~is_max, -1.0).argmax(-1)
+                winners[i] = torch.where(is_max.sum(-1) > 1, random_winner, winners[i])
+        winner = torch.cat(winners, dim=1)  # [N, B, A]
+        return torch.gather(tab["q"][:, : j + 1], 1, winner.reshape(n, -1)).reshape(n, b, a)
 
     # ------------------------------------------------------------------ acting (3.1)
     @torch.no_grad()
@@ -252,10 +457,10 @@ class TDFalcon(nn.Module):
         q = self.q_values(state)
         mask = check_action_mask(action_mask, q.shape)
         if self.config.action_selection == "per_action":
-            action, _ = epsilon_greedy(q, epsilon, mask, self.generator)
+            action, _ = epsilon_greedy(q, epsilon, mask, self.generator, mask_checked=True)
             return action, q
         greedy = self.direct_access(state, mask)
-        action, explored = epsilon_greedy(q, epsilon, mask, self.generator)
+        action, explored = epsilon_greedy(q, epsilon, mask, self.generator, mask_checked=True)
         return torch.where(explored, action, greedy), q
 
     @torch.no_grad()
@@ -306,6 +511,11 @@ class TDFalcon(nn.Module):
             raise ValueError(f"{name} has shape {tuple(action.shape)}, expected {tuple(shape)}")
         if action.dtype.is_floating_point or action.dtype == torch.bool:
             raise ValueError(f"{name} must be an integer tensor of action indices, got dtype {action.dtype}")
+        if action.numel() == 0:
+            return action.long()
+        lo, hi = torch.aminmax(action)  # one fused check; the detailed one only on failure
+        if int(lo) >= 0 and int(hi) < self.n_actions:
+            return action.long()
         bad = (action < 0) | (action >= self.n_actions)
         if bool(bad.any()):
             idx = tuple(int(i) for i in bad.nonzero()[0])
@@ -318,7 +528,11 @@ class TDFalcon(nn.Module):
         onehot = self._eye[action]
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1)
         parts = torch.split(state, self.state_groups, dim=-1)
-        return self.art.learn([*parts, onehot, reward.to(onehot.dtype)], active)
+        art = self.art
+        key_before, cap_before = art._buffers_key(), art.capacity
+        result = art.learn([*parts, onehot, reward.to(onehot.dtype)], active)
+        self._after_learn(result, key_before, cap_before)
+        return result
 
     @torch.no_grad()
     def update(
@@ -343,16 +557,23 @@ class TDFalcon(nn.Module):
         """
         n = self.n_networks
         lead = torch.Size([n])
+        art = self.art
         action = self._check_action(action, lead)
-        reward = reward.reshape(lead).to(self.art.weight.dtype)
+        reward = reward.reshape(lead).to(art.weight.dtype)
         check_unit_tensor("reward", reward)
         terminated = terminated.reshape(lead).bool()
+        if not isinstance(state, torch.Tensor) or state.shape[-1:] != (self.state_dim,):
+            self.encode_state(state)  # raises the shape error
+        # The state's scan is usually cached from acting on it; the next state's scan is
+        # kept for the next decision (see the cache notes).
+        enc, o_s, j = self._state_scan(state.reshape(n, 1, -1))
         if q_values is None:
-            q_all = self.q_values(state.reshape(n, 1, -1)).squeeze(1)  # [N, A]
+            q_all = self._q_from_scan(enc, o_s, j).squeeze(1)  # [N, A]
         else:
-            q_all = q_values.reshape(n, self.n_actions).to(self.art.weight.dtype)
+            q_all = q_values.reshape(n, self.n_actions).to(art.weight.dtype)
         q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        q_next = self.q_values(next_state.reshape(n, 1, -1)).squeeze(1)
+        enc_next, o_next, j_next = self._state_scan(next_state.reshape(n, 1, -1))
+        q_next = self._q_from_scan(enc_next, o_next, j_next).squeeze(1)
         if self.config.td_rule.endswith("sarsa"):
             if next_action is None:
                 raise ValueError(f"td_rule={self.config.td_rule!r} needs next_action (the action taken in s')")
@@ -367,9 +588,40 @@ class TDFalcon(nn.Module):
                 q_next = q_next.masked_fill(~next_action_mask, float("-inf"))
             next_value = q_next.amax(-1)
         q_new, td_error, clipped = self.td_target(q, reward, next_value, terminated)
-        result = self.learn_target(state, action, q_new, active)
+        result = self._learn_scanned(enc, o_s, j, action, q_new, active)
         learned = result.learned
         return TDUpdate(q=q, target=q_new, td_error=torch.where(learned, td_error, 0.0), clipped=clipped & learned, learn=result)
+
+    def _learn_scanned(
+        self,
+        enc: list[torch.Tensor],
+        o_s: list[torch.Tensor],
+        j: int,
+        action: torch.Tensor,
+        q_new: torch.Tensor,
+        active: torch.Tensor | None,
+    ) -> LearnResult:
+        """:meth:`learn_target` for one presentation per network whose state was scanned.
+
+        The state's overlaps come from the scan, the one-hot action's from the node table
+        (a gather), so only the 2-dim reward channel is scanned here. Inputs are the
+        validated state and internally built action/reward fields: no re-validation.
+        """
+        art = self.art
+        n = self.n_networks
+        tab = self._node_tables()
+        ka, kr = self.action_channel, self.reward_channel
+        enc_a = art._complement(ka, self._eye[action])  # [N, w_a]
+        reward = torch.stack([q_new, 1.0 - q_new], dim=-1).to(art.weight.dtype)
+        enc_r = art._complement(kr, reward)
+        o_a = tab["o_a"][..., : j + 1].gather(1, action.view(n, 1, 1).expand(n, 1, j + 1)).squeeze(1)
+        o_r = art.channel_overlap(kr, enc_r.unsqueeze(1), j).squeeze(1)
+        key_before, cap_before = art._buffers_key(), art.capacity
+        result = art._learn_encoded(
+            [*(e.reshape(n, -1) for e in enc), enc_a, enc_r], active, [*(o.reshape(n, -1) for o in o_s), o_a, o_r]
+        )
+        self._after_learn(result, key_before, cap_before)
+        return result
 
     @torch.no_grad()
     def update_sequence(

@@ -43,11 +43,24 @@ def check_range(
 
 
 def check_unit_tensor(name: str, x: torch.Tensor) -> None:
-    """Check a tensor is finite and lies in [0, 1] (fuzzy ART inputs must)."""
+    """Check a tensor is finite and lies in [0, 1] (fuzzy ART inputs must).
+
+    One fused reduction and one host read on the fast path: ``aminmax`` propagates NaN, and
+    NaN or +-inf fail ``0 <= min`` and ``max <= 1``; only then are the detailed checks below
+    run to name the offending entry.
+    """
     if not torch.is_floating_point(x):
         raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
     if x.numel() == 0:
         return
+    lo, hi = torch.aminmax(x)
+    if float(lo) >= 0.0 and float(hi) <= 1.0:
+        return
+    _explain_unit_tensor(name, x)
+
+
+def _explain_unit_tensor(name: str, x: torch.Tensor) -> None:
+    """The detailed (slow) form of :func:`check_unit_tensor`: raise naming the bad entry."""
     finite = torch.isfinite(x)
     if not bool(finite.all()):
         idx = tuple(int(i) for i in (~finite).nonzero()[0])
