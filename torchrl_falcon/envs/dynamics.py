@@ -20,9 +20,9 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from enum import IntEnum
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -134,19 +134,23 @@ class MinefieldConfig:
         seed: seed of the env's ``torch.Generator``; ``None`` draws a random one.
     """
 
-    num_envs: int = 1
-    n_agents: int = 1
-    grid_size: int = 16
-    n_mines: int = 10
-    max_steps: int = 30
-    task: str = "navigation"
-    reward_mode: str = "immediate"
-    agent_sonar: bool | None = None
-    masked_action: str = "error"
-    check_actions: bool = True
-    record_trails: bool = True
-    device: str | torch.device = "cpu"
-    seed: int | None = None
+    # The metadata feeds the YAML loader (torchrl_falcon.config): ranges and help text in its
+    # error messages and in `scripts/train.py --describe`; __post_init__ still checks all.
+    num_envs: int = field(default=1, metadata={"range": (1, None), "help": "independent fields stepped at once"})
+    n_agents: int = field(default=1, metadata={"range": (1, None), "help": "agents per field (paper: 1, 2, 4, 8)"})
+    grid_size: int = field(default=16, metadata={"range": (2, None), "help": "side of the square grid (paper: 16)"})
+    n_mines: int = field(default=10, metadata={"range": (0, None), "help": "mines per field (paper: 10)"})
+    max_steps: int = field(default=30, metadata={"range": (1, None), "help": "steps per trial before a timeout (paper: 30)"})
+    task: Literal["navigation", "pursuit"] = field(default="navigation", metadata={"help": "paper 4.1 or 4.2"})
+    reward_mode: Literal["immediate", "delayed"] = field(
+        default="immediate", metadata={"help": "immediate: utility 1/(1+rd) each step (paper); delayed: 0 except terminal rewards"}
+    )
+    agent_sonar: bool | None = field(default=None, metadata={"help": "5 agent sonars; null: on iff n_agents > 1"})
+    masked_action: Literal["error", "noop"] = field(default="error", metadata={"help": "what an off-grid move does"})
+    check_actions: bool = field(default=True, metadata={"help": "validate every action tensor"})
+    record_trails: bool = field(default=True, metadata={"help": "keep positions for rendering trails"})
+    device: str | torch.device = field(default="cpu", metadata={"help": "torch device of the state tensors"})
+    seed: int | None = field(default=None, metadata={"range": (0, None), "help": "env generator seed (null: random)"})
 
     def __post_init__(self) -> None:
         self.num_envs = _check_int("num_envs", self.num_envs, 1)
