@@ -1,5 +1,5 @@
 # TorchRL DQN baseline (algo: dqn, docs/baselines.md) on the task of navigation_1agents.yaml:
-# same env (reward_mode: immediate, as the FALCON configs), same trial budget, same outputs.
+# same env as the tuned FALCON config (tuned_navigation_Nagents.yaml: reward_mode: delayed), same trial budget, same outputs.
 algo: dqn
 run:
   name: navigation_1agents_dqn
@@ -13,7 +13,7 @@ env:
   grid_size: 16
   n_mines: 10
   max_steps: 30
-  reward_mode: immediate    # utility 1/(1+rd) each step (paper; what the FALCON configs use)
+  reward_mode: delayed      # as configs/tuned_navigation_*.yaml (FALCON): 0 except 1 at the target
   agent_sonar: null         # on iff n_agents > 1 (paper)
   num_envs: 1               # one field at a time, as FALCON
 agents:
@@ -26,7 +26,7 @@ dqn:
   buffer_size: 50000
   learning_starts: 500
   updates_per_step: 1.0
-  gamma: 0.95
+  gamma: 0.9
   loss: smooth_l1
   double_dqn: true
   target_update: soft
@@ -34,7 +34,7 @@ dqn:
   grad_clip: 10.0
   eps_init: 1.0
   eps_end: 0.05
-  eps_anneal: 500
+  eps_anneal: 200
   eps_unit: trials
   checkpoint_buffer: true
 logger:

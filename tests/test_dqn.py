@@ -93,8 +93,11 @@ def test_shipped_dqn_configs_validate() -> None:
     for name in names:
         cfg = load_train_config(ROOT / "configs" / name)
         assert cfg.algo == "dqn"
-        falcon_twin = load_train_config(ROOT / "configs" / f"{cfg.env.task}_{cfg.env.n_agents}agents.yaml")
-        # the same task, reward and trial budget as the FALCON config
+        twin = ROOT / "configs" / f"tuned_{cfg.env.task}_{cfg.env.n_agents}agents.yaml"
+        if not twin.is_file():
+            twin = ROOT / "configs" / f"{cfg.env.task}_{cfg.env.n_agents}agents.yaml"
+        falcon_twin = load_train_config(twin)
+        # the same task, reward and trial budget as the FALCON config it is compared with
         assert cfg.env == falcon_twin.env
         assert cfg.run.trials == falcon_twin.run.trials
 
