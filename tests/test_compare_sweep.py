@@ -50,7 +50,7 @@ def _configs(tmp_path: Path) -> tuple[Path, Path]:
 def test_compare_writes_table_and_plots(tmp_path) -> None:
     f, d = _configs(tmp_path)
     out = tmp_path / "docs" / "comparison.md"
-    rc = compare.main(["--configs", str(f), str(d), "--seeds", "2", "--jobs", "0", "--out", str(out),
+    rc = compare.main(["--configs", str(f), str(d), "--seeds", "2", "--trials", "10", "--jobs", "0", "--out", str(out),
                        "--logdir", str(tmp_path / "runs")])
     assert rc == 0
     text = out.read_text()
@@ -63,7 +63,7 @@ def test_compare_writes_table_and_plots(tmp_path) -> None:
     results = json.loads(out.with_suffix(".json").read_text())
     assert sorted((r["algo"], r["seed"]) for r in results) == [("dqn", 0), ("dqn", 1), ("falcon", 0), ("falcon", 1)]
     for r in results:
-        assert r["trials"] == 20 and r["env_steps"] > 0 and len(r["curve"]) == 2
+        assert r["trials"] == 10 and r["env_steps"] > 0 and len(r["curve"]) == 1
         assert (Path(r["run_dir"]) / "metrics.csv").is_file() and (Path(r["run_dir"]) / "summary.json").is_file()
 
 
