@@ -14,7 +14,7 @@ env:
   task: navigation
   reward_mode: delayed
 falcon:
-  alpha: [0.1, 0.1, 0.1]
+  alpha: [1.0, 1.0, 1.0]
   rho: [0.85, 0.2, 0.8]
   reward_learning: overwrite
   predict_vigilance: action

@@ -21,7 +21,7 @@ agents:
   shared: false             # one TD-FALCON per agent (paper)
   complement_parts: null    # null: falcon.state_complement for the whole state
 falcon:
-  alpha: [0.1, 0.1, 0.1]         # CHANGED (paper 0.001): specific nodes can win near their input
+  alpha: [1.0, 1.0, 1.0]         # CHANGED (paper 0.001): specific nodes can win near their input
   beta: [1.0, 1.0, 1.0]          # learning rate (eq. 5)
   gamma: [0.5, 0.5, 0.0]         # contribution (eq. 1)
   rho: [0.85, 0.2, 0.8]          # CHANGED (paper 0.5, 0.2, 0.5): finer states, exceptions get own nodes

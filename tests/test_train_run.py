@@ -103,7 +103,7 @@ def test_shipped_configs_validate() -> None:
             assert cfg.falcon.rho == (0.5, 0.2, 0.5) and cfg.falcon.alpha == (0.001,) * 3
             assert cfg.env.reward_mode == "immediate" and cfg.falcon.reward_learning == "fuzzy_and"
         else:  # the documented changes of docs/results.md, section 2
-            assert cfg.falcon.rho == (0.85, 0.2, 0.8) and cfg.falcon.alpha == (0.1,) * 3
+            assert cfg.falcon.rho == (0.85, 0.2, 0.8) and cfg.falcon.alpha == (1.0,) * 3
             assert cfg.env.reward_mode == "delayed" and cfg.falcon.reward_learning == "overwrite"
             assert cfg.falcon.predict_vigilance == "action"
 
