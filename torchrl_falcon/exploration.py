@@ -54,12 +54,53 @@ def check_action_mask(mask: torch.Tensor | None, shape: torch.Size, name: str = 
         return None
     if mask.shape != shape:
         raise ValueError(f"{name} has shape {tuple(mask.shape)}, expected {tuple(shape)} (one bool per action)")
-    mask = mask.to(torch.bool)
+    if mask.dtype != torch.bool:
+        mask = mask.to(torch.bool)
+    # Small masks: one host read instead of three ops and a sync.
+    if mask.numel() <= _SMALL and all(any(row) for row in mask.reshape(-1, mask.shape[-1]).tolist()):
+        return mask
     empty = ~mask.any(-1)
     if bool(empty.any()):
         idx = tuple(int(i) for i in empty.nonzero()[0])
         raise ValueError(f"{name} at index {idx} marks every action infeasible; at least one action must be allowed")
     return mask
+
+
+# Inputs with at most this many entries (a single decision) take the small paths: the same
+# random draws (same shapes, same order) and the same decisions, decided on host lists
+# instead of in a dozen tiny tensor ops.
+_SMALL = 64
+
+
+def _argmax_keys(keys: list[float], allowed: list[bool]) -> int:
+    """``keys.masked_fill(~allowed, -1.0).argmax()`` on lists (first index among equal keys)."""
+    best, idx = -2.0, 0
+    for i, (k, ok) in enumerate(zip(keys, allowed, strict=True)):
+        k = k if ok else -1.0
+        if k > best:
+            best, idx = k, i
+    return idx
+
+
+def _epsilon_greedy_small(
+    values: torch.Tensor, eps: torch.Tensor, mask: torch.Tensor | None, generator: torch.Generator | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    n_act = values.shape[-1]
+    batch = values.shape[:-1]
+    rows = values.reshape(-1, n_act).tolist()
+    masks = [[True] * n_act] * len(rows) if mask is None else mask.reshape(-1, n_act).tolist()
+    keys = torch.rand(values.shape, generator=generator).reshape(-1, n_act).tolist()  # masked_argmax's draw
+    greedy = []
+    for v, m, k in zip(rows, masks, keys, strict=True):
+        vm = [x if ok else float("-inf") for x, ok in zip(v, m, strict=True)]
+        top = max(vm)
+        greedy.append(_argmax_keys(k, [x == top and ok for x, ok in zip(vm, m, strict=True)]))
+    explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)
+    flags = explore.reshape(-1).tolist()
+    if any(flags):
+        rand = torch.rand((*batch, n_act), generator=generator).reshape(-1, n_act).tolist()  # random_action's draw
+        greedy = [_argmax_keys(r, m) if f else g for r, m, f, g in zip(rand, masks, flags, greedy, strict=True)]
+    return torch.tensor(greedy, dtype=torch.long, device=values.device).reshape(batch), explore
 
 
 def masked_argmax(
@@ -100,15 +141,17 @@ def epsilon_greedy(
     ``mask_checked=True``: the caller already ran :func:`check_action_mask` on ``mask``.
     """
     if isinstance(epsilon, (int, float)) and not isinstance(epsilon, bool):
-        if not 0.0 <= epsilon <= 1.0:  # NaN fails too
-            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
         eps = torch.tensor(float(epsilon), dtype=torch.float32)
+        if not 0.0 <= eps.item() <= 1.0:  # NaN fails too
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
     else:
         eps = torch.as_tensor(epsilon, dtype=torch.float32)
         if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
     if not mask_checked:
         mask = check_action_mask(mask, values.shape)
+    if values.numel() <= _SMALL and torch.broadcast_shapes(values.shape[:-1], eps.shape) == values.shape[:-1]:
+        return _epsilon_greedy_small(values, eps, mask, generator)
     batch = values.shape[:-1]
     greedy = masked_argmax(values, mask, generator)
     explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)

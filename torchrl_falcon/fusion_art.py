@@ -30,8 +30,9 @@ Design (see docs/architecture.md for the reasons):
 
 from __future__ import annotations
 
+import functools
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -43,6 +44,27 @@ from torchrl_falcon.validation import check_range, check_unit_tensor, per_channe
 TieBreak = Literal["random", "index"]
 CapacityPolicy = Literal["error", "freeze"]
 LearningRule = Literal["fuzzy_and", "average"]
+
+
+def keyed(fn: Callable) -> Callable:
+    """Compute the FusionART buffer key once for a whole public call (see the cache notes).
+
+    ``self`` is a FusionART or has one in ``.art``. Nested keyed calls reuse the outer key;
+    this module's own learning replaces it (``_stamp``).
+    """
+
+    @functools.wraps(fn)
+    def wrapper(self: Any, *args: Any, **kwargs: Any) -> Any:
+        art = self if isinstance(self, FusionART) else self.art
+        if art._key_now is not None:
+            return fn(self, *args, **kwargs)
+        art._key_now = art._buffers_key()
+        try:
+            return fn(self, *args, **kwargs)
+        finally:
+            art._key_now = None
+
+    return wrapper
 
 
 class CapacityError(RuntimeError):
@@ -231,6 +253,7 @@ class FusionART(nn.Module):
         self.register_buffer("_beta_vec", beta_vec.to(device), persistent=False)
         fuzzy = torch.cat([torch.full((w,), r == "fuzzy_and") for w, r in zip(self.widths, self.learning, strict=True)])
         self.register_buffer("_fuzzy_vec", fuzzy.to(device), persistent=False)
+        self.register_buffer("_alpha_vec", torch.tensor(self.alpha, dtype=dtype, device=device), persistent=False)
         self.generator = torch.Generator()
         if seed is not None:
             self.generator.manual_seed(int(seed))
@@ -261,6 +284,7 @@ class FusionART(nn.Module):
         self._den: torch.Tensor | None = None
         self._den_key: tuple | None = None
         self._arange_n: torch.Tensor | None = None
+        self._key_now: tuple | None = None
 
     def _apply(self, fn: Any, recurse: bool = True) -> FusionART:
         self._invalidate_caches()
@@ -277,9 +301,13 @@ class FusionART(nn.Module):
         except RuntimeError:  # inference tensors have no version counter
             return None
 
+    def _key(self) -> tuple | None:
+        """The buffer key: computed once per keyed public call, else now."""
+        return self._key_now if self._key_now is not None else self._buffers_key()
+
     def _sync_counts(self) -> int:
         """Largest committed count (refreshing the Python mirror of ``num_nodes`` if stale)."""
-        key = self._buffers_key()
+        key = self._key()
         if key is None or key != self._counts_key:
             self._set_counts(self.num_nodes.tolist())
             self._counts_key = key
@@ -296,10 +324,12 @@ class FusionART(nn.Module):
         key = self._buffers_key()
         self._counts_key = key
         self._den_key = key
+        if self._key_now is not None:
+            self._key_now = key
 
     def _den_table(self) -> torch.Tensor:
         """``[N, capacity + 1, K]`` choice denominators alpha_k + |w_jk| (see the cache notes)."""
-        key = self._buffers_key()
+        key = self._key()
         if key is None or key != self._den_key or self._den is None:
             n, cap, k = self.weight_norm.shape
             rows = torch.arange(cap + 1, device=self.device)
@@ -352,7 +382,9 @@ class FusionART(nn.Module):
 
     def _complement(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Complement-code channel ``k``'s raw input (no checks: :meth:`encode` without validation)."""
-        x = x.to(device=self.weight.device, dtype=self.weight.dtype)
+        w = self.weight
+        if x.dtype != w.dtype or x.device != w.device:
+            x = x.to(device=w.device, dtype=w.dtype)
         mask = self.complement_masks[k]
         if not any(mask):
             return x
@@ -483,6 +515,7 @@ class FusionART(nn.Module):
         valid = self.valid_columns(j).reshape(self.n_networks, *([1] * (t.dim() - 2)), j + 1)
         return t.masked_fill(~valid, float("-inf"))
 
+    @keyed
     def choice(self, inputs: Sequence[torch.Tensor | None]) -> torch.Tensor:
         """Eq. (1): choice values ``[N, *batch, J + 1]`` of raw inputs (None = all ones)."""
         enc = self.encode_all(inputs)
@@ -514,6 +547,7 @@ class FusionART(nn.Module):
         return rows.reshape(*winner.shape, self.total_width)
 
     @torch.no_grad()
+    @keyed
     def predict(self, inputs: Sequence[torch.Tensor | None]) -> Prediction:
         """Predicting mode (paper 2.1): choice (1), competition (2), readout (3).
 
@@ -541,6 +575,7 @@ class FusionART(nn.Module):
         order = torch.sort(t.gather(-1, perm), dim=-1, descending=True, stable=True).indices
         return perm.gather(-1, order)
 
+    @keyed
     def resonance_search(
         self,
         enc: Sequence[torch.Tensor],
@@ -599,13 +634,23 @@ class FusionART(nn.Module):
         winner = order.gather(-1, first.unsqueeze(-1)).squeeze(-1)
         return winner, first
 
-    def _matches(self, enc: Sequence[torch.Tensor], overlaps: Sequence[torch.Tensor], rho: Sequence[float]) -> torch.Tensor | None:
-        """``[N, *batch, J + 1]`` bool: every channel passes its vigilance (eq. 4); None if all pass."""
+    def _matches(
+        self, enc: Sequence[torch.Tensor], overlaps: Sequence[torch.Tensor], rho: Sequence[float], norms_positive: bool = False
+    ) -> torch.Tensor | None:
+        """``[N, *batch, J + 1]`` bool: every channel passes its vigilance (eq. 4); None if all pass.
+
+        ``norms_positive``: the caller knows every |x_k| > 0 (then the guard for |x| = 0,
+        which does not change the quotient of a positive norm, is skipped).
+        """
         passes: torch.Tensor | None = None
         for k, ok in enumerate(overlaps):
             if rho[k] <= 0:
                 continue  # match >= 0 always holds
             norm_x = enc[k].sum(-1, keepdim=True)
+            if norms_positive:
+                p = ok / norm_x >= rho[k]
+                passes = p if passes is None else passes & p
+                continue
             match = torch.where(norm_x > 0, ok / norm_x.clamp_min(torch.finfo(ok.dtype).tiny), torch.ones_like(ok))
             p = match >= rho[k]
             passes = p if passes is None else passes & p
@@ -618,6 +663,7 @@ class FusionART(nn.Module):
         overlaps: Sequence[torch.Tensor],
         rho: Sequence[float],
         j: int,
+        norms_positive: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The search without match tracking, without sorting: ``(winner, resets)``.
 
@@ -629,7 +675,7 @@ class FusionART(nn.Module):
         unstable argsort leaves in an unspecified order, go by index here (two tied nodes
         drawing one 24-bit float32 key: probability about 6e-8 per tied pair).
         """
-        passes = self._matches(enc, overlaps, rho)
+        passes = self._matches(enc, overlaps, rho, norms_positive)
         if passes is None:
             cand_t = t
         else:
@@ -689,6 +735,7 @@ class FusionART(nn.Module):
         self._new_token()
 
     @torch.no_grad()
+    @keyed
     def learn(self, inputs: Sequence[torch.Tensor | None], active: torch.Tensor | None = None) -> LearnResult:
         """Learning mode (paper 2.2): one presentation ``[N, dim_k]`` per network.
 
@@ -708,6 +755,7 @@ class FusionART(nn.Module):
         enc: Sequence[torch.Tensor],
         active: torch.Tensor | None = None,
         overlaps: Sequence[torch.Tensor] | None = None,
+        norms_positive: bool = False,
     ) -> LearnResult:
         """:meth:`learn` on encoded inputs ``[N, width_k]``, optionally with their overlaps ``[N, J + 1]``."""
         n = self.n_networks
@@ -723,7 +771,9 @@ class FusionART(nn.Module):
         if self.match_tracking:
             winner, resets = self._sorted_search(t, enc, overlaps, self.rho, j)
         else:
-            winner, resets = self._first_resonating(t, enc, overlaps, self.rho, j)
+            winner, resets = self._first_resonating(t, enc, overlaps, self.rho, j, norms_positive)
+        if n == 1 and all_active and self.max_nodes is None:
+            return self._commit_one(enc, winner, resets, j)
         uncommitted = winner == j
         counts = self.num_nodes
         if self.max_nodes is None:
@@ -781,7 +831,39 @@ class FusionART(nn.Module):
             resets=torch.where(learned, resets, torch.zeros_like(resets)),
         )
 
+    def _commit_one(self, enc: Sequence[torch.Tensor], winner: torch.Tensor, resets: torch.Tensor, j: int) -> LearnResult:
+        """Eq. (5) for one always-active network without a node limit: one host read, Python branches.
+
+        The same arithmetic as the batched commit: a new node takes ``1 ^ x = x`` (beta = 1),
+        a resonating node ``(1 - beta) w + beta target``.
+        """
+        w = int(winner)
+        x = torch.cat(list(enc), dim=-1)[0]  # [W]
+        created = w == j
+        if created:
+            row = self._counts[0]
+            self._ensure_capacity(row + 1)
+            new = x
+        else:
+            row = w
+            old = self.weight[0, row]
+            target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)
+            new = (1.0 - self._beta_vec) * old + self._beta_vec * target
+        norms = torch.stack([new[sl].sum(-1) for sl in self.slices], dim=-1)
+        den = self._den_table()
+        self.weight[0, row] = new
+        self.weight_norm[0, row] = norms
+        den[0, row] = self._alpha_vec + norms  # = alpha_k + |w_k| per channel, bitwise
+        if created:
+            self.num_nodes += 1
+            self._set_counts([row + 1])
+        self._stamp()
+        # With one network the new node's index is the count J, the uncommitted index: the
+        # winner tensor is the row either way.
+        return LearnResult(winner=winner, created=winner == j, learned=torch.ones_like(winner, dtype=torch.bool), resets=resets)
+
     @torch.no_grad()
+    @keyed
     def learn_sequence(self, inputs: Sequence[torch.Tensor | None], active: torch.Tensor | None = None) -> LearnResult:
         """Learn ``S`` presentations per network in order: inputs ``[N, S, dim_k]``.
 

@@ -28,7 +28,7 @@ from torchrl_falcon.exploration import (
     masked_argmax,
     random_action,
 )
-from torchrl_falcon.fusion_art import FusionART, LearnResult
+from torchrl_falcon.fusion_art import FusionART, LearnResult, keyed
 from torchrl_falcon.validation import check_unit_tensor
 
 TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
@@ -176,22 +176,22 @@ class TDFalcon(nn.Module):
         # Largest [N, batch, actions, J + 1] choice tensor built at once; bigger batches are
         # done in chunks of queries.
         self.choice_chunk_elems = 1 << 20
+        self._action_complemented = any(self.art.complement_masks[self.action_channel])
+        # |e_a| of an encoded one-hot action (the plain path's float(actions[0, 0].sum())).
+        self._action_norm = float(self._encoded_actions()[0, 0].sum())
         self._drop_caches()
 
-    # ------------------------------------------------------------------ derived caches
-    # Two caches, both valid while the FusionART buffers are unchanged (see
-    # FusionART._buffers_key) and patched in place after this module's own learning:
-    # * per-node tables: the action channel's overlap with every one-hot action
-    #   ``o_a [N, A, cap + 1]``, its choice term ``gamma_a o_a / (alpha_a + |w_a|)``, the
-    #   unpresented reward channel's term and the Q readout ``q [N, cap + 1]`` (rows past a
-    #   network's count: the uncommitted node's values, initial_q);
-    # * the state scans of the last two small queries (state, encoding, overlaps): the
-    #   next state scanned for the TD target is the state of the next decision, and the
-    #   state acted on is the state learned; a learning step changes one row per network,
-    #   so the cached scans get that one column recomputed instead of a new full scan.
+    # ------------------------------------------------------------------ per-node terms, scan cache
+    # Per call, the action and reward channels need no scan: with one-hot actions and no
+    # action complement, |e_a ^ w_j| = w_ja exactly (min(1, w) = w, min(0, w) = 0, and
+    # adding zeros is exact), a view of the templates; the unpresented reward channel's
+    # |1 ^ w_r| is its cached norm... computed by the same min-sum as the plain path. The
+    # state scans of the last two small queries are cached (state, encoding, overlaps): the
+    # next state scanned for the TD target is the state of the next decision, and the state
+    # acted on is the state learned; a learning step changes one row per network, so a
+    # cached scan gets that one column recomputed instead of a new full scan. The cache is
+    # keyed on FusionART's buffer key (token, identities, version counters).
     def _drop_caches(self) -> None:
-        self._tab: dict[str, Any] | None = None
-        self._tab_key: tuple | None = None
         self._scans: list[dict[str, Any]] = []
 
     def _apply(self, fn: Any, recurse: bool = True) -> TDFalcon:
@@ -205,114 +205,120 @@ class TDFalcon(nn.Module):
     def _encoded_actions(self) -> torch.Tensor:
         art = self.art
         eye = self._eye.expand(self.n_networks, -1, -1)
-        mask = art.complement_masks[self.action_channel]
-        return art._complement(self.action_channel, eye) if any(mask) else eye
+        return art._complement(self.action_channel, eye) if self._action_complemented else eye
 
-    def _node_tables(self) -> dict[str, Any]:
-        """Per-node action/reward terms and Q readout (see the cache notes), rebuilt when stale."""
+    def _node_rows(self, j: int, channel: int) -> torch.Tensor:
+        """Templates ``[N, J + 1, w]`` of ``channel``, row J the uncommitted node's (ones)."""
         art = self.art
-        key = art._buffers_key()
-        if key is not None and key == self._tab_key and self._tab is not None:
-            return self._tab
-        n, cap, width = art.weight.shape
-        committed = torch.arange(cap + 1, device=art.device) < art.num_nodes.unsqueeze(1)  # [N, cap+1]
-        weff = torch.cat([art.weight, art.weight.new_ones(n, 1, width)], dim=1)
-        weff = torch.where(committed.unsqueeze(-1), weff, 1.0)  # uncommitted rows: all ones
-        den = art._den_table()
-        acts = self._encoded_actions()
-        tab: dict[str, Any] = {"acts": acts}
-        tab["o_a"] = art._min_sum(acts, weff[..., art.slices[self.action_channel]])  # [N, A, cap+1]
-        self._fill_terms(tab, weff, committed, den, slice(None))
-        self._tab, self._tab_key = tab, key
-        return tab
+        sl = art.slices[channel]
+        if j < art.capacity:  # row J exists and is all ones (rows past a count are)
+            return art.weight[:, : j + 1, sl]
+        w = art.weight[:, :j, sl]
+        return torch.cat([w, w.new_ones(w.shape[0], 1, w.shape[2])], dim=1)
 
-    def _fill_terms(self, tab: dict[str, Any], weff: torch.Tensor, committed: torch.Tensor, den: torch.Tensor, rows: Any) -> None:
-        """Terms and Q of the table from ``o_a`` and effective rows ``weff [N, R, W]`` (R rows at ``rows``)."""
-        art, cfg = self.art, self.config
+    def _action_overlaps(self, j: int) -> torch.Tensor:
+        """``[N, A, J + 1]``: |a ^ w_ja| of every one-hot action with every node (uncommitted last)."""
+        if not self._action_complemented:
+            return self._node_rows(j, self.action_channel).transpose(1, 2)  # exact: see above
+        return self.art.channel_overlap(self.action_channel, self._encoded_actions(), j)
+
+    def _node_terms(self, j: int) -> dict[str, Any]:
+        art = self.art
         ka, kr = self.action_channel, self.reward_channel
-        ar = art._ar()
-        o_a = tab["o_a"] if isinstance(rows, slice) else tab["o_a"][ar, :, rows].unsqueeze(-1)
-        ones_r = weff.new_ones(self.n_networks, 1, art.widths[kr])
-        o_r = art._min_sum(ones_r, weff[..., art.slices[kr]])  # [N, 1, R]: |1 ^ w_r|
-        d = den if isinstance(rows, slice) else den[ar, rows].unsqueeze(1)  # [N, R, K]
-        term_a = art.gamma[ka] * o_a / d[..., ka].unsqueeze(1) if art.gamma[ka] != 0.0 else None
-        term_r = art.gamma[kr] * o_r / d[..., kr].unsqueeze(1) if art.gamma[kr] != 0.0 else None
-        w = weff[..., art.slices[kr]]
-        q = w[..., 0] if cfg.q_readout == "lower" else 0.5 * (w[..., 0] + 1.0 - w[..., 1])
-        q = torch.where(committed, q, cfg.initial_q)
-        if isinstance(rows, slice):
-            tab["term_a"], tab["term_r"], tab["q"] = term_a, term_r, q
-            return
-        if term_a is not None:
-            tab["term_a"][ar, :, rows] = term_a[..., 0]
-        if term_r is not None:
-            tab["term_r"][ar, :, rows] = term_r[..., 0]
-        tab["q"][ar, rows] = q[:, 0]
+        den = art._denominators(j)  # [N, J+1, K]
+        terms: dict[str, Any] = {"den": den, "o_a": self._action_overlaps(j), "term_a": None, "term_r": None}
+        if art.gamma[ka] != 0.0:
+            terms["term_a"] = art.gamma[ka] * terms["o_a"] / den[..., ka].unsqueeze(1)
+        if art.gamma[kr] != 0.0:
+            ones_r = art.weight.new_ones(self.n_networks, 1, art.widths[kr])
+            terms["term_r"] = art.gamma[kr] * art.channel_overlap(kr, ones_r, j) / den[..., kr].unsqueeze(1)
+        return terms
 
-    def _after_learn(self, result: LearnResult, key_before: tuple | None, cap_before: int) -> None:
-        """Patch the caches for the rows one learning step wrote (one per network)."""
+    def _q_of_winner(self, winner: torch.Tensor, j: int) -> torch.Tensor:
+        """Q read from the winners' reward templates; the uncommitted node (index J) gives initial_q."""
+        art, cfg = self.art, self.config
+        n = self.n_networks
+        flat = winner.reshape(n, -1)
+        w = art.weight[:, :, art.slices[self.reward_channel]]
+        idx = flat if j < art.capacity else flat.clamp_max(art.capacity - 1)
+        if cfg.q_readout == "lower":
+            q = w[..., 0].gather(1, idx)
+        else:
+            q = 0.5 * (w[..., 0].gather(1, idx) + 1.0 - w[..., 1].gather(1, idx))
+        return torch.where(flat == j, cfg.initial_q, q).reshape(winner.shape)
+
+    def _patch_scans(self, result: LearnResult, key_before: tuple | None) -> None:
+        """After one learning step: recompute the learned row's column of the cached scans."""
         art = self.art
-        key_after = art._buffers_key()
-        if key_before is None or key_after is None or art.capacity != cap_before:
-            self._drop_caches()
+        key_after = art._key()
+        if key_before is None or key_after is None or not self._scans:
+            self._scans = []
+            return
+        keep = [sc for sc in self._scans if sc["key"] == key_before]
+        if not keep:
+            self._scans = []
+            return
+        j = art._jmax
+        if self.n_networks == 1:
+            if not bool(result.learned[0]):
+                for sc in keep:
+                    sc["key"] = key_after
+                self._scans = keep
+                return
+            r = int(result.winner[0])
+            wrow = art.weight[0, r]
+            for sc in keep:
+                for g, (e, o) in enumerate(zip(sc["enc"], sc["o_s"], strict=True)):
+                    if j + 1 > o.shape[-1]:  # a new node: the old last column (|x|) is copied on
+                        o = torch.cat([o, o[..., -1:]], dim=-1)
+                    o[0, :, r] = torch.minimum(e[0], wrow[art.slices[g]]).sum(-1)
+                    sc["o_s"][g] = o
+                sc["key"], sc["j"] = key_after, j
+            self._scans = keep
             return
         ar = art._ar()
-        rows = torch.where(result.learned, result.winner, 0)  # others: row 0, rewritten unchanged
+        rows = torch.where(result.learned, result.winner, 0)  # others: row 0, unchanged
         committed = rows < art.num_nodes
         weff = torch.where(committed.unsqueeze(-1), art.weight[ar, rows], 1.0).unsqueeze(1)  # [N, 1, W]
-        if self._tab is not None and self._tab_key == key_before:
-            tab = self._tab
-            o_a = art._min_sum(tab["acts"], weff[..., art.slices[self.action_channel]])  # [N, A, 1]
-            tab["o_a"][ar, :, rows] = o_a[..., 0]
-            self._fill_terms(tab, weff, committed.unsqueeze(1), art._den_table(), rows)
-            self._tab_key = key_after
-        else:
-            self._tab, self._tab_key = None, None
-        keep = []
-        for scan in self._scans:
-            if scan["key"] != key_before:
-                continue
-            j = art._jmax
-            for g, (e, o) in enumerate(zip(scan["enc"], scan["o_s"], strict=True)):
+        for sc in keep:
+            for g, (e, o) in enumerate(zip(sc["enc"], sc["o_s"], strict=True)):
                 grow = j + 1 - o.shape[-1]
-                if grow > 0:  # new uncommitted column(s): |x|, as the old last column
+                if grow > 0:
                     o = torch.cat([o, o[..., -1:].expand(*o.shape[:-1], grow)], dim=-1)
                 o[ar, :, rows] = art._min_sum(e, weff[..., art.slices[g]])[..., 0]
-                scan["o_s"][g] = o
-            scan["key"], scan["j"] = key_after, j
-            keep.append(scan)
+                sc["o_s"][g] = o
+            sc["key"], sc["j"] = key_after, j
         self._scans = keep
 
     def _state_scan(self, state: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor], int]:
         """Encoded state groups ``[N, *B, w_g]`` and their overlaps ``[N, *B, J + 1]`` (cached)."""
         art = self.art
-        key = art._buffers_key()
+        key = art._key()
         n = self.n_networks
         small = (
-            isinstance(state, torch.Tensor) and state.numel() <= 4096 and state.dim() >= 2
-            and state.shape[0] == n and state.shape[-1] == self.state_dim
+            isinstance(state, torch.Tensor) and state.dim() >= 2 and state.shape[0] == n
+            and state.shape[-1] == self.state_dim and state.numel() <= 4096
         )
         if key is not None and small:
             flat = state.reshape(n, -1, self.state_dim)
-            batch = state.shape[1:-1]
-            for scan in self._scans:
-                st = scan["state"]
-                if scan["key"] == key and st.shape == flat.shape and st.dtype == flat.dtype and st.device == flat.device and torch.equal(st, flat):
-                    j = scan["j"]
-                    enc = [e.reshape(n, *batch, e.shape[-1]) for e in scan["enc"]]
-                    return enc, [o.reshape(n, *batch, j + 1) for o in scan["o_s"]], j
+            for sc in self._scans:
+                st = sc["state"]
+                if sc["key"] == key and st.shape == flat.shape and st.dtype == flat.dtype and st.device == flat.device and torch.equal(st, flat):
+                    j = sc["j"]
+                    batch = state.shape[1:-1]
+                    return [e.view(n, *batch, e.shape[-1]) for e in sc["enc"]], [o.view(n, *batch, j + 1) for o in sc["o_s"]], j
         enc = self.encode_state(state)
         j = art._sync_counts()
         o_s = [art.channel_overlap(g, e, j) for g, e in enumerate(enc)]
         if key is not None and small:
-            scan = {
+            sc = {
                 "state": flat.clone(),
                 "enc": [e.reshape(n, -1, e.shape[-1]) for e in enc],
                 "o_s": [o.reshape(n, -1, j + 1) for o in o_s],
                 "j": j,
                 "key": key,
             }
-            self._scans = [scan, *self._scans[:1]]
+            self._scans = [sc, *self._scans[:1]]
         return enc, o_s, j
 
     @property
@@ -345,6 +351,7 @@ class TDFalcon(nn.Module):
         return torch.cat([q, unc], dim=1)
 
     @torch.no_grad()
+    @keyed
     def q_values(self, state: torch.Tensor) -> torch.Tensor:
         """Q(s, a) for every action: ``[N, *batch, state_dim] -> [N, *batch, n_actions]``.
 
@@ -357,11 +364,11 @@ class TDFalcon(nn.Module):
         enc, o_s, j = self._state_scan(state)
         return self._q_from_scan(enc, o_s, j)
 
-    def _choice_terms(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int, tab: dict[str, Any]) -> torch.Tensor:
+    def _choice_terms(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int, terms: dict[str, Any]) -> torch.Tensor:
         """Eq. (1) for every action ``[N, *B, A, J + 1]`` (invalid columns -inf, predict vigilance applied)."""
         art = self.art
         n, nb = self.n_networks, o_s[0].dim() - 2
-        den = art._denominators(j)
+        den = terms["den"]
         ones = [1] * nb
         t: torch.Tensor | None = None
         for g, o in enumerate(o_s):
@@ -369,11 +376,11 @@ class TDFalcon(nn.Module):
                 continue
             term = art.gamma[g] * o.unsqueeze(-2) / den[..., g].reshape(n, *ones, 1, j + 1)
             t = term if t is None else t + term
-        if tab["term_a"] is not None:
-            term = tab["term_a"][..., : j + 1].reshape(n, *ones, self.n_actions, j + 1)
+        if terms["term_a"] is not None:
+            term = terms["term_a"][(slice(None), *([None] * nb))]  # a view: the term is transposed
             t = term if t is None else t + term
-        if tab["term_r"] is not None:
-            term = tab["term_r"][..., : j + 1].reshape(n, *ones, 1, j + 1)
+        if terms["term_r"] is not None:
+            term = terms["term_r"][(slice(None), *([None] * nb))]
             t = term if t is None else t + term
         if t is None:
             raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
@@ -381,8 +388,8 @@ class TDFalcon(nn.Module):
         if self.config.predict_vigilance != "none":
             # Vigilance (eq. 4) in predict mode: a node that fails it does not answer; the
             # uncommitted node always passes, so Q falls back to initial_q.
-            o_a = tab["o_a"][..., : j + 1].reshape(n, *ones, self.n_actions, j + 1)
-            fails = o_a / float(tab["acts"][0, 0].sum()) < art.rho[self.action_channel]
+            o_a = terms["o_a"][(slice(None), *([None] * nb))]
+            fails = o_a / self._action_norm < art.rho[self.action_channel]
             if self.config.predict_vigilance == "state_action":
                 for g, (o, e) in enumerate(zip(o_s, enc, strict=True)):
                     fails = fails | (o.unsqueeze(-2) / e.sum(-1, keepdim=True).unsqueeze(-1) < art.rho[g])
@@ -392,18 +399,16 @@ class TDFalcon(nn.Module):
 
     def _q_from_scan(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int) -> torch.Tensor:
         art = self.art
-        tab = self._node_tables()
+        terms = self._node_terms(j)
         n, a = self.n_networks, self.n_actions
         lead = o_s[0].shape[:-1]  # [N, *B]
-        q_node = tab["q"][:, : j + 1]
         b = lead[1:].numel()
         step = max(1, self.choice_chunk_elems // (n * a * (j + 1)))
         if b <= step:
-            winner = art.argmax_ties(self._choice_terms(enc, o_s, j, tab))
-            return torch.gather(q_node, 1, winner.reshape(n, -1)).reshape(winner.shape)
-        return self._q_chunked(enc, o_s, j, tab, step).reshape(*lead, a)
+            return self._q_of_winner(art.argmax_ties(self._choice_terms(enc, o_s, j, terms)), j)
+        return self._q_chunked(enc, o_s, j, terms, step).reshape(*lead, a)
 
-    def _q_chunked(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int, tab: dict[str, Any], step: int) -> torch.Tensor:
+    def _q_chunked(self, enc: list[torch.Tensor], o_s: list[torch.Tensor], j: int, terms: dict[str, Any], step: int) -> torch.Tensor:
         """Q for a big batch in chunks of ``step`` queries: ``[N, B, A]``.
 
         Same winners and random stream as one :meth:`FusionART.argmax_ties` over the whole
@@ -420,7 +425,7 @@ class TDFalcon(nn.Module):
         chunks = [slice(i, min(i + step, b)) for i in range(0, b, step)]
 
         def choice(c: slice) -> torch.Tensor:
-            return self._choice_terms([e[:, c] for e in enc], [o[:, c] for o in o_s], j, tab)
+            return self._choice_terms([e[:, c] for e in enc], [o[:, c] for o in o_s], j, terms)
 
         winners, tied = [], False
         for c in chunks:
@@ -437,11 +442,11 @@ class TDFalcon(nn.Module):
                 keys = torch.rand(t.shape, generator=art.generator) if full_keys is None else full_keys[:, c]
                 random_winner = keys.to(t.device).masked_fill(~is_max, -1.0).argmax(-1)
                 winners[i] = torch.where(is_max.sum(-1) > 1, random_winner, winners[i])
-        winner = torch.cat(winners, dim=1)  # [N, B, A]
-        return torch.gather(tab["q"][:, : j + 1], 1, winner.reshape(n, -1)).reshape(n, b, a)
+        return self._q_of_winner(torch.cat(winners, dim=1), j)  # [N, B, A]
 
     # ------------------------------------------------------------------ acting (3.1)
     @torch.no_grad()
+    @keyed
     def act(
         self,
         state: torch.Tensor,
@@ -464,6 +469,7 @@ class TDFalcon(nn.Module):
         return torch.where(explored, action, greedy), q
 
     @torch.no_grad()
+    @keyed
     def direct_access(self, state: torch.Tensor, action_mask: torch.Tensor | None = None) -> torch.Tensor:
         """Direct code access (Tan 2007): search (S, all-ones A, R = (1, 0)), read the action."""
         art = self.art
@@ -522,6 +528,7 @@ class TDFalcon(nn.Module):
             raise ValueError(f"{name} {int(action[idx])} at index {idx} is out of range; allowed 0..{self.n_actions - 1}")
         return action.long()
 
+    @keyed
     def learn_target(self, state: torch.Tensor, action: torch.Tensor, q_new: torch.Tensor, active: torch.Tensor | None = None) -> LearnResult:
         """Present (S, one-hot A, (Q_new, 1 - Q_new)) for learning (step 6 of Table 1): ``[N, ...]``."""
         action = self._check_action(action, state.shape[:-1])
@@ -529,12 +536,13 @@ class TDFalcon(nn.Module):
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1)
         parts = torch.split(state, self.state_groups, dim=-1)
         art = self.art
-        key_before, cap_before = art._buffers_key(), art.capacity
+        key_before = art._key()
         result = art.learn([*parts, onehot, reward.to(onehot.dtype)], active)
-        self._after_learn(result, key_before, cap_before)
+        self._patch_scans(result, key_before)
         return result
 
     @torch.no_grad()
+    @keyed
     def update(
         self,
         state: torch.Tensor,
@@ -609,21 +617,25 @@ class TDFalcon(nn.Module):
         """
         art = self.art
         n = self.n_networks
-        tab = self._node_tables()
         ka, kr = self.action_channel, self.reward_channel
         enc_a = art._complement(ka, self._eye[action])  # [N, w_a]
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1).to(art.weight.dtype)
         enc_r = art._complement(kr, reward)
-        o_a = tab["o_a"][..., : j + 1].gather(1, action.view(n, 1, 1).expand(n, 1, j + 1)).squeeze(1)
+        if self._action_complemented:
+            o_a = art.channel_overlap(ka, enc_a.unsqueeze(1), j).squeeze(1)
+        else:  # |e_a ^ w_j| = w_ja exactly (see the notes above)
+            o_a = self._node_rows(j, ka).gather(2, action.view(n, 1, 1).expand(n, j + 1, 1)).squeeze(2)
         o_r = art.channel_overlap(kr, enc_r.unsqueeze(1), j).squeeze(1)
-        key_before, cap_before = art._buffers_key(), art.capacity
+        key_before = art._key()
         result = art._learn_encoded(
-            [*(e.reshape(n, -1) for e in enc), enc_a, enc_r], active, [*(o.reshape(n, -1) for o in o_s), o_a, o_r]
+            [*(e.reshape(n, -1) for e in enc), enc_a, enc_r], active, [*(o.reshape(n, -1) for o in o_s), o_a, o_r],
+            norms_positive=True,
         )
-        self._after_learn(result, key_before, cap_before)
+        self._patch_scans(result, key_before)
         return result
 
     @torch.no_grad()
+    @keyed
     def update_sequence(
         self,
         state: torch.Tensor,

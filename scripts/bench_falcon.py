@@ -1,0 +1,378 @@
+"""FALCON performance benchmark (issue 6): numbers, not timed tests.
+
+Prints, in one run, medians over repeated calls on one thread (``torch.set_num_threads``):
+
+1. ``latency``: per-decision latency, single stream (Q for 5 actions + epsilon-greedy + TD
+   target + learn, i.e. ``TDFalcon.act`` + ``TDFalcon.update(q_values=...)``) at 100,
+   1,000 and 10,000 nodes, next to a naive eager-torch TD-FALCON written below (the
+   broadcast version: ``[actions, nodes, dims]`` min per Q, norms re-summed, a sort per
+   search), as a ratio; and artlib's TD-FALCON if ``artlib`` is importable (optional).
+2. ``batched``: ``TDFalcon.q_values`` on ``[1, B, state_dim]`` states, B in {64, 1024,
+   8192}, at 1,000 and 10,000 nodes, as state-queries x nodes x state-dims per second,
+   next to this machine's measured peak for a fused min-sum over the same bytes (a small
+   C++ loop compiled with ``torch.utils.cpp_extension`` when a compiler is there, else
+   ``torch.cdist(p=1)``, the closest fused kernel in torch), as a fraction of that peak.
+3. ``navigation``: a full 1-agent minefield navigation run of 2,000 trials with the paper's
+   parameters (``MinefieldDynamics`` + ``TDFalcon`` in a lean loop): wall seconds,
+   decisions per second, final node count; with ``--trainer`` also
+   ``scripts/train.py --config configs/navigation_1agents.yaml --quiet`` (wall, whole process).
+4. ``memory``: bytes per node (buffers and caches) and peak RSS of a process holding a
+   network of 10,000 and 100,000 nodes that has made decisions.
+
+Networks are built with ``FusionART.insert_nodes`` (rule insertion): ``J / 5`` random
+states, each with every one of the 5 actions, so decisions on those states resonate with
+an existing node and the node count stays at ``J`` while timing.
+
+    python scripts/bench_falcon.py                 # everything
+    python scripts/bench_falcon.py --only latency batched --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchrl_falcon import TDFalcon, TDFalconConfig  # noqa: E402
+from torchrl_falcon.envs.dynamics import MinefieldConfig, MinefieldDynamics, Outcome  # noqa: E402
+
+STATE_DIM, N_ACTIONS = 14, 5  # 1-agent minefield observation; 5 moves
+
+
+def median_us(fn, reps: int, warmup: int = 5) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter_ns()
+        fn()
+        times.append(time.perf_counter_ns() - t0)
+    return statistics.median(times) / 1e3
+
+
+def node_pool(nodes: int, seed: int = 0) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``nodes / 5`` random states x 5 actions: (states [P, D], insert_nodes inputs [1, J, .])."""
+    g = torch.Generator().manual_seed(seed)
+    p = max(1, nodes // N_ACTIONS)
+    states = torch.rand(p, STATE_DIM, generator=g)
+    s = states.repeat_interleave(N_ACTIONS, 0)[:nodes]
+    a = torch.eye(N_ACTIONS).repeat(p, 1)[:nodes]
+    q = torch.rand(nodes, 1, generator=g)
+    return states, [s.unsqueeze(0), a.unsqueeze(0), torch.cat([q, 1 - q], -1).unsqueeze(0)]
+
+
+def build_falcon(nodes: int, seed: int = 0) -> tuple[TDFalcon, torch.Tensor]:
+    cfg = TDFalconConfig(initial_capacity=max(64, nodes + 64))
+    net = TDFalcon(STATE_DIM, N_ACTIONS, cfg, seed=seed)
+    states, rows = node_pool(nodes, seed)
+    if nodes:
+        net.art.insert_nodes(rows)
+    return net, states
+
+
+# ---------------------------------------------------------------------------- naive reference
+class NaiveTDFalcon:
+    """A plain eager-torch TD-FALCON, the broadcast version (paper defaults, bounded Q).
+
+    Q: present (S, one-hot a, N) for all actions at once, ``min`` over [actions, nodes,
+    dims], norms re-summed every call, argmax per action; learn: choice over all channels,
+    sort by T, first node passing vigilance, eq. (5). Ties go to the lowest index.
+    """
+
+    def __init__(self, weights: torch.Tensor, seed: int = 0) -> None:
+        self.w = weights.clone()  # [J, 2*14 + 5 + 2]
+        self.alpha, self.gamma, self.rho = 0.001, (0.5, 0.5, 0.0), (0.5, 0.2, 0.5)
+        self.sl = [slice(0, 28), slice(28, 33), slice(33, 35)]
+        self.g = torch.Generator().manual_seed(seed)
+
+    def _t(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        w = torch.cat([self.w, torch.ones(1, self.w.shape[1])])  # uncommitted node last
+        t, ov = 0.0, []
+        for k, s in enumerate(self.sl):
+            o = torch.minimum(x[:, None, s], w[None, :, s]).sum(-1)  # [B, J+1]
+            ov.append(o)
+            t = t + self.gamma[k] * o / (self.alpha + w[:, s].sum(-1))
+        return t, ov
+
+    def q(self, s: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([torch.cat([s, 1 - s]).expand(N_ACTIONS, -1), torch.eye(N_ACTIONS), torch.ones(N_ACTIONS, 2)], -1)
+        t, _ = self._t(x)
+        win = t.argmax(-1)
+        qn = torch.cat([self.w[:, 33], torch.zeros(1)])
+        return qn[win]
+
+    def decide(self, s: torch.Tensor, s2: torch.Tensor, eps: float = 0.1) -> None:
+        q = self.q(s)
+        a = int(torch.randint(0, N_ACTIONS, (1,), generator=self.g)) if float(torch.rand(1, generator=self.g)) < eps else int(q.argmax())
+        r = 0.5
+        qn = float(self.q(s2).max())
+        qa = float(q[a])
+        target = min(1.0, max(0.0, qa + 0.5 * (r + 0.95 * qn - qa) * (1 - qa)))
+        x = torch.cat([s, 1 - s, torch.eye(N_ACTIONS)[a], torch.tensor([target, 1 - target])]).unsqueeze(0)
+        t, ov = self._t(x)
+        order = torch.argsort(t[0], descending=True)
+        j = self.w.shape[0]
+        for idx in order.tolist():
+            if idx == j:
+                self.w = torch.cat([self.w, x])
+                return
+            if all(float(ov[k][0, idx]) / float(x[0, sl].sum()) >= self.rho[k] for k, sl in enumerate(self.sl)):
+                self.w[idx] = torch.minimum(self.w[idx], x[0])
+                return
+
+
+# ---------------------------------------------------------------------------- 1. latency
+def bench_latency(node_counts: list[int], reps: int, artlib_on: bool) -> list[dict]:
+    out = []
+    for nodes in node_counts:
+        net, states = build_falcon(nodes)
+        g = torch.Generator().manual_seed(1)
+        mask = torch.ones(1, 1, N_ACTIONS, dtype=torch.bool)
+        next_mask = torch.ones(1, N_ACTIONS, dtype=torch.bool)
+        term = torch.tensor([False])
+        cur = [states[0].reshape(1, 1, -1)]
+
+        def decision(net: TDFalcon = net, states: torch.Tensor = states, g: torch.Generator = g, cur: list = cur,
+                     mask: torch.Tensor = mask, next_mask: torch.Tensor = next_mask, term: torch.Tensor = term) -> None:
+            s = cur[0]
+            action, q = net.act(s, 0.1, mask)
+            nxt = states[int(torch.randint(0, len(states), (1,), generator=g))].reshape(1, 1, -1)
+            net.update(s.reshape(1, -1), action.reshape(1), torch.tensor([0.5]), nxt.reshape(1, -1), term,
+                       next_action_mask=next_mask, q_values=q.reshape(1, -1))
+            cur[0] = nxt
+
+        ours = median_us(decision, reps)
+        grown = int(net.num_nodes[0]) - nodes
+        w = torch.cat([x[0] for x in net.art.encode_all(node_pool(nodes)[1])], -1) if nodes else torch.ones(0, 35)
+        naive = NaiveTDFalcon(w)
+
+        def naive_decision(naive: NaiveTDFalcon = naive, states: torch.Tensor = states, g: torch.Generator = g) -> None:
+            i, k = (int(v) for v in torch.randint(0, len(states), (2,), generator=g))
+            naive.decide(states[i], states[k])
+
+        ref = median_us(naive_decision, max(20, reps // 4))
+        row = {"nodes": nodes, "ours_us": round(ours, 1), "naive_us": round(ref, 1), "speedup": round(ref / ours, 1), "nodes_grown": grown}
+        if artlib_on:
+            row["artlib_us"] = bench_artlib(nodes, states)
+        out.append(row)
+        extra = f", artlib {row['artlib_us']} us" if artlib_on else ""
+        print(f"latency nodes={nodes}: ours {ours:.1f} us, naive {ref:.1f} us, x{ref / ours:.1f}{extra}", flush=True)
+    return out
+
+
+def bench_artlib(nodes: int, states: torch.Tensor) -> float | None:
+    """artlib's TD-FALCON Q for 5 actions (optional; None when its API differs)."""
+    try:
+        import numpy as np
+        from artlib import TD_FALCON  # type: ignore[import-not-found]
+        from artlib.elementary.FuzzyART import FuzzyART  # type: ignore[import-not-found]
+
+        mods = [FuzzyART(0.5, 0.001, 1.0), FuzzyART(0.2, 0.001, 1.0), FuzzyART(0.5, 0.001, 1.0)]
+        agent = TD_FALCON(mods[0], mods[1], mods[2], gamma_values=np.array([0.5, 0.5, 0.0]), channel_dims=[STATE_DIM, N_ACTIONS, 2])
+        s = states[: max(1, nodes // N_ACTIONS)].numpy().repeat(N_ACTIONS, 0)[:nodes]
+        a = np.tile(np.eye(N_ACTIONS), (max(1, nodes // N_ACTIONS), 1))[:nodes]
+        r = np.random.rand(nodes, 1)
+        agent.fit(s, a, r)
+        probe = states[:1].numpy()
+        return round(median_us(lambda: agent.calculate_SARSA(probe, np.eye(N_ACTIONS), np.zeros((1,))), 5, 1), 1)
+    except Exception as exc:  # an optional peer: report, never fail the benchmark
+        print(f"  artlib: skipped ({type(exc).__name__}: {exc})", flush=True)
+        return None
+
+
+# ---------------------------------------------------------------------------- 2. batched
+_CPP = r"""
+#include <torch/extension.h>
+// out[b, j] = sum_d min(x[b, d], w[j, d]): one pass, nothing materialised.
+torch::Tensor min_sum(torch::Tensor x, torch::Tensor w) {
+  auto B = x.size(0), J = w.size(0), D = x.size(1);
+  auto out = torch::empty({B, J}, x.options());
+  const float* xp = x.data_ptr<float>(); const float* wp = w.data_ptr<float>(); float* op = out.data_ptr<float>();
+  for (int64_t b = 0; b < B; ++b) {
+    const float* xb = xp + b * D;
+    for (int64_t j = 0; j < J; ++j) {
+      const float* wj = wp + j * D; float s = 0.f;
+      #pragma omp simd reduction(+:s)
+      for (int64_t d = 0; d < D; ++d) s += xb[d] < wj[d] ? xb[d] : wj[d];
+      op[b * J + j] = s;
+    }
+  }
+  return out;
+}
+"""
+
+
+def fused_peak_kernel():
+    """(name, fn(x [B, D], w [J, D]) -> [B, J]): a compiled fused min-sum, or cdist(p=1)."""
+    if shutil.which("c++") or shutil.which("g++"):
+        try:
+            from torch.utils.cpp_extension import load_inline
+
+            mod = load_inline("falcon_bench_min_sum", cpp_sources=_CPP, functions=["min_sum"],
+                              extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
+            return "C++ fused min-sum (-O3 -march=native)", mod.min_sum
+        except Exception as exc:  # no working toolchain: fall back
+            print(f"  C++ peak kernel unavailable ({type(exc).__name__}); using torch.cdist(p=1)", flush=True)
+    return "torch.cdist(p=1)", lambda x, w: torch.cdist(x.unsqueeze(0), w.unsqueeze(0), p=1)[0]
+
+
+def bench_batched(node_counts: list[int], batches: list[int], max_elems: float) -> tuple[str, list[dict]]:
+    name, kernel = fused_peak_kernel()
+    out = []
+    for nodes in node_counts:
+        net, states = build_falcon(nodes)
+        w = net.art.weight[0, : nodes + 1, net.art.slices[0]].contiguous()  # the scanned bytes
+        dims = w.shape[1]
+        for b in batches:
+            if b * nodes * dims > max_elems:
+                print(f"batched nodes={nodes} B={b}: skipped (--max-elems)", flush=True)
+                continue
+            g = torch.Generator().manual_seed(2)
+            x = states[torch.randint(0, len(states), (b,), generator=g)]
+            x = (x + 0.01 * torch.rand(x.shape, generator=g)).clamp(0, 1).reshape(1, b, STATE_DIM)
+            reps = max(3, min(50, int(2e8 / (b * nodes * dims))))
+            t_ours = median_us(lambda net=net, x=x: net.q_values(x), reps, warmup=1)
+            xe = torch.cat([x[0], 1 - x[0]], -1).contiguous()
+            t_peak = median_us(lambda xe=xe, w=w: kernel(xe, w), reps, warmup=1)
+            work = b * (nodes + 1) * dims
+            row = {"nodes": nodes, "queries": b, "ours_Gops": round(work / t_ours / 1e3, 3), "peak_Gops": round(work / t_peak / 1e3, 3),
+                   "fraction_of_peak": round(t_peak / t_ours, 3), "ours_ms": round(t_ours / 1e3, 2)}
+            out.append(row)
+            print(f"batched nodes={nodes} B={b}: ours {row['ours_Gops']} G(q*n*d)/s, peak {row['peak_Gops']}, "
+                  f"fraction {row['fraction_of_peak']:.2f}", flush=True)
+    return name, out
+
+
+# ---------------------------------------------------------------------------- 3. navigation
+def bench_navigation(trials: int, seed: int = 0) -> dict:
+    env = MinefieldConfig(num_envs=1, n_agents=1, task="navigation", grid_size=16, n_mines=10, max_steps=30,
+                          reward_mode="immediate", seed=seed, record_trails=False)
+    dyn = MinefieldDynamics(env)
+    dyn.reset()
+    net = TDFalcon(env.obs_dim, 5, TDFalconConfig(), seed=seed)  # the paper's parameters
+    d = env.obs_dim
+    trials_done, decisions, successes = 0, 0, 0
+    t0 = time.perf_counter()
+    while trials_done < trials:
+        obs = dyn.obs.reshape(1, 1, d)
+        eps = max(0.0, 0.6 - 0.002 * trials_done)
+        active = dyn.active.reshape(1).clone()
+        action, q = net.act(obs, eps, dyn.action_mask().reshape(1, 1, 5))
+        reward = dyn.step(action.reshape(1, 1))
+        decisions += 1
+        net.update(obs.reshape(1, d), action.reshape(1), reward.reshape(1), dyn.obs.reshape(1, d), dyn.terminated.reshape(1),
+                   next_action_mask=dyn.action_mask().reshape(1, 5), active=active,
+                   q_values=q.reshape(1, 5))
+        if bool(dyn.stats_valid[0]):
+            successes += int((dyn.outcome[0] == Outcome.SUCCESS).all())
+            trials_done += 1
+            dyn.reset(dyn.stats_valid.clone())
+    wall = time.perf_counter() - t0
+    return {"trials": trials, "wall_s": round(wall, 2), "decisions": decisions, "decisions_per_s": round(decisions / wall),
+            "final_nodes": int(net.num_nodes[0]), "success_rate_all_trials": round(successes / trials, 3)}
+
+
+def bench_trainer() -> dict:
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts/train.py"), "--config", str(ROOT / "configs/navigation_1agents.yaml"), "--quiet"],
+                          cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    return {"wall_s": round(wall, 1), "returncode": proc.returncode, "tail": (proc.stdout + proc.stderr)[-400:]}
+
+
+# ---------------------------------------------------------------------------- 4. memory
+def memory_child(nodes: int) -> None:
+    torch.set_num_threads(1)
+    net, states = build_falcon(nodes)
+    for i in range(5):  # decisions build the caches too
+        s = states[i].reshape(1, 1, -1)
+        a, q = net.act(s, 0.0)
+        net.update(s.reshape(1, -1), a.reshape(1), torch.tensor([0.5]), states[i + 1].reshape(1, -1), torch.tensor([False]), q_values=q.reshape(1, -1))
+    bufs = sum(t.numel() * t.element_size() for t in net.buffers())
+    cache = net.art._den.numel() * net.art._den.element_size() if net.art._den is not None else 0
+    for sc in net._scans:  # the cached state scans: 2 x (J + 1) overlaps
+        cache += sum(o.numel() * o.element_size() for o in sc["o_s"])
+    cap = net.art.capacity
+    print(json.dumps({"nodes": nodes, "capacity": cap, "buffer_bytes_per_row": round(bufs / cap, 1), "cache_bytes_per_row": round(cache / cap, 1),
+                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}))
+
+
+def bench_memory(node_counts: list[int]) -> list[dict]:
+    out = []
+    base = subprocess.run([sys.executable, __file__, "--memory-child", "0"], capture_output=True, text=True, check=True)
+    base_rss = json.loads(base.stdout.strip().splitlines()[-1])["peak_rss_mb"]
+    for nodes in node_counts:
+        proc = subprocess.run([sys.executable, __file__, "--memory-child", str(nodes)], capture_output=True, text=True, check=True)
+        row = json.loads(proc.stdout.strip().splitlines()[-1])
+        row["rss_over_empty_mb"] = round(row["peak_rss_mb"] - base_rss, 1)
+        row["rss_bytes_per_node"] = round(row["rss_over_empty_mb"] * 2**20 / nodes, 1)
+        out.append(row)
+        print(f"memory nodes={nodes}: {row}", flush=True)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", nargs="*", default=["latency", "batched", "navigation", "memory"])
+    p.add_argument("--nodes", nargs="*", type=int, default=[100, 1000, 10000])
+    p.add_argument("--reps", type=int, default=300)
+    p.add_argument("--batch-nodes", nargs="*", type=int, default=[1000, 10000])
+    p.add_argument("--batches", nargs="*", type=int, default=[64, 1024, 8192])
+    p.add_argument("--max-elems", type=float, default=4e9, help="skip batched cases with more queries*nodes*dims")
+    p.add_argument("--trials", type=int, default=2000)
+    p.add_argument("--trainer", action="store_true", help="also time scripts/train.py on configs/navigation_1agents.yaml")
+    p.add_argument("--memory-nodes", nargs="*", type=int, default=[10000, 100000])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", default=None, help="write the results here")
+    p.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.memory_child is not None:
+        memory_child(a.memory_child)
+        return
+    torch.set_num_threads(a.threads)
+    try:
+        import artlib  # type: ignore[import-not-found]  # noqa: F401
+
+        artlib_on = True
+    except ImportError:
+        artlib_on = False
+        print("artlib not installed: its column is skipped", flush=True)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--", "torchrl_falcon"], cwd=ROOT, capture_output=True, text=True).stdout.strip())
+    res: dict = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+                            f"python {platform.python_version()}, threads {a.threads}",
+                 "commit": commit + ("+dirty" if dirty else ""), "load_before": os.getloadavg()}
+    print(json.dumps({k: res[k] for k in ("machine", "commit", "load_before")}), flush=True)
+    if "latency" in a.only:
+        res["latency"] = bench_latency(a.nodes, a.reps, artlib_on)
+    if "batched" in a.only:
+        res["peak_kernel"], res["batched"] = bench_batched(a.batch_nodes, a.batches, a.max_elems)
+    if "navigation" in a.only:
+        res["navigation"] = bench_navigation(a.trials)
+        print(f"navigation: {res['navigation']}", flush=True)
+        if a.trainer:
+            res["trainer"] = bench_trainer()
+            print(f"trainer: {res['trainer']}", flush=True)
+    if "memory" in a.only:
+        res["memory"] = bench_memory(a.memory_nodes)
+    res["load_after"] = os.getloadavg()
+    print(json.dumps({"load_after": res["load_after"]}), flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
