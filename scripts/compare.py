@@ -308,6 +308,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--logdir", default="runs/compare", help="root of the run directories")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override for every config")
     p.add_argument("--notes", default="", help="text added under the table")
+    p.add_argument("--reuse", type=Path, metavar="JSON",
+                   help="take the completed runs of the same (config, overrides) from a previous report's .json instead of rerunning them")
     p.add_argument("--run-one", type=Path, metavar="CONFIG", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
@@ -335,8 +337,17 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"{len(spec)} runs ({len(args.configs)} configs x {args.seeds} seeds), {max(args.jobs, 1)} at a time", file=sys.stderr)
-    results = run_many(spec, args.logdir, args.jobs, say=lambda s: print(s, file=sys.stderr, flush=True))
+    say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    reused: dict[tuple[str, tuple[str, ...]], dict[str, Any]] = {}
+    if args.reuse is not None:
+        for r in json.loads(args.reuse.read_text()):
+            if r.get("status") == "completed":
+                reused[(r["config"], tuple(r["overrides"]))] = r
+    todo = [s for s in spec if (s[0], tuple(s[1])) not in reused]
+    print(f"{len(spec)} runs ({len(args.configs)} configs x {args.seeds} seeds), {len(spec) - len(todo)} reused from "
+          f"{args.reuse}, {max(args.jobs, 1)} at a time", file=sys.stderr)
+    fresh = iter(run_many(todo, args.logdir, args.jobs, say=say))
+    results = [reused[key] if (key := (s[0], tuple(s[1]))) in reused else next(fresh) for s in spec]
     command = "python scripts/compare.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     out = write_report(results, args.out, command, args.notes)
     print(f"wrote {out}", file=sys.stderr)
