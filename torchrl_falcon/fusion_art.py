@@ -285,6 +285,7 @@ class FusionART(nn.Module):
         self._den_key: tuple | None = None
         self._arange_n: torch.Tensor | None = None
         self._key_now: tuple | None = None
+        self._last_row: int | None = None  # row the last one-network commit wrote (host int)
 
     def _apply(self, fn: Any, recurse: bool = True) -> FusionART:
         self._invalidate_caches()
@@ -772,6 +773,7 @@ class FusionART(nn.Module):
             winner, resets = self._sorted_search(t, enc, overlaps, self.rho, j)
         else:
             winner, resets = self._first_resonating(t, enc, overlaps, self.rho, j, norms_positive)
+        self._last_row = None
         if n == 1 and all_active and self.max_nodes is None:
             return self._commit_one(enc, winner, resets, j)
         uncommitted = winner == j
@@ -858,6 +860,7 @@ class FusionART(nn.Module):
             self.num_nodes += 1
             self._set_counts([row + 1])
         self._stamp()
+        self._last_row = row
         # With one network the new node's index is the count J, the uncommitted index: the
         # winner tensor is the row either way.
         return LearnResult(winner=winner, created=winner == j, learned=torch.ones_like(winner, dtype=torch.bool), resets=resets)

@@ -260,12 +260,12 @@ class TDFalcon(nn.Module):
             return
         j = art._jmax
         if self.n_networks == 1:
-            if not bool(result.learned[0]):
+            r = art._last_row if art._last_row is not None else int(result.winner[0])
+            if r < 0:  # nothing learned
                 for sc in keep:
                     sc["key"] = key_after
                 self._scans = keep
                 return
-            r = int(result.winner[0])
             wrow = art.weight[0, r]
             for sc in keep:
                 for g, (e, o) in enumerate(zip(sc["enc"], sc["o_s"], strict=True)):
@@ -519,9 +519,13 @@ class TDFalcon(nn.Module):
             raise ValueError(f"{name} must be an integer tensor of action indices, got dtype {action.dtype}")
         if action.numel() == 0:
             return action.long()
-        lo, hi = torch.aminmax(action)  # one fused check; the detailed one only on failure
-        if int(lo) >= 0 and int(hi) < self.n_actions:
-            return action.long()
+        if action.numel() <= 64:  # one host read; the detailed check only on failure
+            if all(0 <= v < self.n_actions for v in action.reshape(-1).tolist()):
+                return action if action.dtype == torch.long else action.long()
+        else:
+            lo, hi = torch.aminmax(action)
+            if int(lo) >= 0 and int(hi) < self.n_actions:
+                return action.long()
         bad = (action < 0) | (action >= self.n_actions)
         if bool(bad.any()):
             idx = tuple(int(i) for i in bad.nonzero()[0])
@@ -567,9 +571,13 @@ class TDFalcon(nn.Module):
         lead = torch.Size([n])
         art = self.art
         action = self._check_action(action, lead)
-        reward = reward.reshape(lead).to(art.weight.dtype)
+        reward = reward.reshape(lead)
+        if reward.dtype != art.weight.dtype:
+            reward = reward.to(art.weight.dtype)
         check_unit_tensor("reward", reward)
-        terminated = terminated.reshape(lead).bool()
+        terminated = terminated.reshape(lead)
+        if terminated.dtype != torch.bool:
+            terminated = terminated.bool()
         if not isinstance(state, torch.Tensor) or state.shape[-1:] != (self.state_dim,):
             self.encode_state(state)  # raises the shape error
         # The state's scan is usually cached from acting on it; the next state's scan is
@@ -578,7 +586,9 @@ class TDFalcon(nn.Module):
         if q_values is None:
             q_all = self._q_from_scan(enc, o_s, j).squeeze(1)  # [N, A]
         else:
-            q_all = q_values.reshape(n, self.n_actions).to(art.weight.dtype)
+            q_all = q_values.reshape(n, self.n_actions)
+            if q_all.dtype != art.weight.dtype:
+                q_all = q_all.to(art.weight.dtype)
         q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         enc_next, o_next, j_next = self._state_scan(next_state.reshape(n, 1, -1))
         q_next = self._q_from_scan(enc_next, o_next, j_next).squeeze(1)
@@ -589,7 +599,9 @@ class TDFalcon(nn.Module):
             next_value = q_next.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
         else:
             if next_action_mask is not None:
-                next_action_mask = next_action_mask.reshape(n, self.n_actions).bool()
+                next_action_mask = next_action_mask.reshape(n, self.n_actions)
+                if next_action_mask.dtype != torch.bool:
+                    next_action_mask = next_action_mask.bool()
                 # A terminal next state needs no feasible action: its value is not used.
                 next_action_mask = next_action_mask | terminated.unsqueeze(-1)
                 check_action_mask(next_action_mask, q_next.shape, "next_action_mask")
@@ -597,6 +609,8 @@ class TDFalcon(nn.Module):
             next_value = q_next.amax(-1)
         q_new, td_error, clipped = self.td_target(q, reward, next_value, terminated)
         result = self._learn_scanned(enc, o_s, j, action, q_new, active)
+        if active is None and art.max_nodes is None:  # every network learned
+            return TDUpdate(q=q, target=q_new, td_error=td_error, clipped=clipped, learn=result)
         learned = result.learned
         return TDUpdate(q=q, target=q_new, td_error=torch.where(learned, td_error, 0.0), clipped=clipped & learned, learn=result)
 

@@ -53,9 +53,13 @@ def check_unit_tensor(name: str, x: torch.Tensor) -> None:
         raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
     if x.numel() == 0:
         return
-    lo, hi = torch.aminmax(x)
-    if float(lo) >= 0.0 and float(hi) <= 1.0:
-        return
+    if x.numel() <= 64:  # a single decision's input: one host read
+        if all(0.0 <= v <= 1.0 for v in x.reshape(-1).tolist()):
+            return
+    else:
+        lo, hi = torch.aminmax(x)
+        if float(lo) >= 0.0 and float(hi) <= 1.0:
+            return
     _explain_unit_tensor(name, x)
 
 
