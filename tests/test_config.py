@@ -513,3 +513,9 @@ def test_init_false_fields_are_not_keys() -> None:
     assert x.b == 8
     assert to_dict(x) == {"a": 4}
     assert dataclasses.replace(x) == x
+
+
+def test_yaml_round_trip_of_line_separator_characters() -> None:
+    # Found by the round-trip property: NEL (U+0085) written raw came back as a space.
+    for text in ("\x85", "a\u2028b", "caf\u00e9"):
+        assert load_yaml(dump_yaml({"name": text}))["name"] == text

@@ -160,9 +160,13 @@ def load_yaml(text: str) -> Any:
 
 
 def dump_yaml(data: Any) -> str:
-    """Dump plain data as block-style YAML, keeping key order."""
+    """Dump plain data as block-style YAML, keeping key order.
+
+    Non-ASCII characters are escaped (``allow_unicode=False``): PyYAML writes some of them
+    (NEL, U+0085) raw inside a quoted scalar, where its reader then folds them into a space.
+    """
     return yaml.dump(
-        data, Dumper=_Dumper, sort_keys=False, default_flow_style=None, allow_unicode=True
+        data, Dumper=_Dumper, sort_keys=False, default_flow_style=None, allow_unicode=False
     )
 
 
