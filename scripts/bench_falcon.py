@@ -298,9 +298,9 @@ def memory_child(nodes: int) -> None:
     torch.set_num_threads(1)
     net, states = build_falcon(nodes)
     for i in range(5):  # decisions build the caches too
-        s = states[i].reshape(1, 1, -1)
+        s = states[i % len(states)].reshape(1, 1, -1)
         a, q = net.act(s, 0.0)
-        net.update(s.reshape(1, -1), a.reshape(1), torch.tensor([0.5]), states[i + 1].reshape(1, -1), torch.tensor([False]), q_values=q.reshape(1, -1))
+        net.update(s.reshape(1, -1), a.reshape(1), torch.tensor([0.5]), states[(i + 1) % len(states)].reshape(1, -1), torch.tensor([False]), q_values=q.reshape(1, -1))
     bufs = sum(t.numel() * t.element_size() for t in net.buffers())
     cache = net.art._den.numel() * net.art._den.element_size() if net.art._den is not None else 0
     for sc in net._scans:  # the cached state scans: 2 x (J + 1) overlaps
@@ -324,6 +324,35 @@ def bench_memory(node_counts: list[int]) -> list[dict]:
     return out
 
 
+def plot(after: str, before: str | None, out: str) -> None:
+    """Latency against node count (log-log) from the ``--json`` files of this script."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [("this code", json.loads(Path(after).read_text()))]
+    if before:
+        runs.append(("before (eager, issue-6 start)", json.loads(Path(before).read_text())))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, res in runs:
+        rows = res["latency"]
+        ax.plot([r["nodes"] for r in rows], [r["ours_us"] for r in rows], "o-", label=f"{label} ({res['commit']})")
+    rows = runs[0][1]["latency"]
+    ax.plot([r["nodes"] for r in rows], [r["naive_us"] for r in rows], "s--", label="naive eager broadcast (same run)")
+    ax.plot([1000, 10000], [45, 200], "k*", markersize=12, label="targets (45 us @ 1k, 200 us @ 10k)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("category nodes")
+    ax.set_ylabel("median us per decision (act + update)")
+    load = runs[0][1].get("load_before")
+    ax.set_title(f"TD-FALCON single stream, 1 thread (load {load[0]:.1f} on 2 cores)" if load else "TD-FALCON single stream")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--only", nargs="*", default=["latency", "batched", "navigation", "memory"])
@@ -338,7 +367,13 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--plot", nargs="+", metavar=("AFTER_JSON", "BEFORE_JSON"), default=None,
+                   help="only draw docs/falcon_latency.png (or --plot-out) from earlier --json files")
+    p.add_argument("--plot-out", default=str(ROOT / "docs/falcon_latency.png"))
     a = p.parse_args()
+    if a.plot:
+        plot(a.plot[0], a.plot[1] if len(a.plot) > 1 else None, a.plot_out)
+        return
     if a.memory_child is not None:
         memory_child(a.memory_child)
         return

@@ -204,6 +204,8 @@ CONFIGS = {
     "sarsa_high_rho": dict(td_rule="bounded_sarsa", rho=(0.95, 0.5, 0.5)),
     "small_capacity_freeze": dict(initial_capacity=1, max_nodes=24, capacity_policy="freeze", rho=(0.9, 0.2, 0.5)),
 }
+CONFIGS["paper_x3"] = CONFIGS["paper"]  # names ending in _x3: three networks in one module
+CONFIGS["small_capacity_freeze_x3"] = CONFIGS["small_capacity_freeze"]
 
 STATE_DIM, N_ACTIONS = 5, 4
 
@@ -234,7 +236,7 @@ def assert_same_network(fast, plain):
 @pytest.mark.parametrize(("dtype", "grid"), [(torch.float32, False), (torch.float64, True), (torch.float32, True)])
 def test_sense_act_learn_stream_equals_plain(name, dtype, grid):
     """Acting and learning on a random stream: bitwise the plain implementation."""
-    n = 3 if name in ("paper", "small_capacity_freeze") else 1
+    n = 3 if name.endswith("_x3") else 1
     fast, plain = make_pair(CONFIGS[name], n, dtype, seed=7)
     g = torch.Generator().manual_seed(11)
     sarsa = fast.config.td_rule.endswith("sarsa")
@@ -250,7 +252,7 @@ def test_sense_act_learn_stream_equals_plain(name, dtype, grid):
         nxt = state.clone() if step % 7 == 3 else draw_state(g, (n, 1, STATE_DIM), dtype, grid)
         reward = (torch.randint(0, 5, (n,), generator=g) / 4).to(dtype)
         term = torch.rand(n, generator=g) < 0.2
-        active = torch.rand(n, generator=g) < 0.8 if n > 1 else None
+        active = torch.rand(n, generator=g) < 0.8 if n > 1 or step % 3 == 1 else None
         nmask = torch.rand(n, N_ACTIONS, generator=g) < 0.6
         nmask[:, 1] = True
         nact = torch.randint(0, N_ACTIONS, (n,), generator=g) if sarsa else None

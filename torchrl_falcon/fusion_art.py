@@ -774,8 +774,8 @@ class FusionART(nn.Module):
         else:
             winner, resets = self._first_resonating(t, enc, overlaps, self.rho, j, norms_positive)
         self._last_row = None
-        if n == 1 and all_active and self.max_nodes is None:
-            return self._commit_one(enc, winner, resets, j)
+        if n == 1:
+            return self._commit_one(enc, winner, resets, j, None if all_active else active)
         uncommitted = winner == j
         counts = self.num_nodes
         if self.max_nodes is None:
@@ -833,15 +833,31 @@ class FusionART(nn.Module):
             resets=torch.where(learned, resets, torch.zeros_like(resets)),
         )
 
-    def _commit_one(self, enc: Sequence[torch.Tensor], winner: torch.Tensor, resets: torch.Tensor, j: int) -> LearnResult:
-        """Eq. (5) for one always-active network without a node limit: one host read, Python branches.
+    def _commit_one(
+        self, enc: Sequence[torch.Tensor], winner: torch.Tensor, resets: torch.Tensor, j: int, active: torch.Tensor | None
+    ) -> LearnResult:
+        """Eq. (5) for a single network: host reads of the winner (and ``active``), Python branches.
 
-        The same arithmetic as the batched commit: a new node takes ``1 ^ x = x`` (beta = 1),
-        a resonating node ``(1 - beta) w + beta target``.
+        The same arithmetic and outcomes as the batched commit: a new node takes
+        ``1 ^ x = x`` (beta = 1), a resonating node ``(1 - beta) w + beta target``; an inactive
+        network, or one at ``max_nodes`` under ``"freeze"`` that only the uncommitted node
+        takes, learns nothing.
         """
         w = int(winner)
-        x = torch.cat(list(enc), dim=-1)[0]  # [W]
         created = w == j
+        is_active = active is None or bool(active[0])
+        blocked = is_active and created and self.max_nodes is not None and self._counts[0] >= self.max_nodes
+        if not is_active or blocked:
+            if blocked and self.capacity_policy == "error":
+                raise CapacityError(
+                    f"network(s) [0] must commit a new node but hold max_nodes={self.max_nodes}; raise max_nodes, "
+                    "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+                )
+            self._stamp()
+            self._last_row = -1
+            no = torch.zeros_like(winner, dtype=torch.bool)
+            return LearnResult(winner=torch.full_like(winner, -1), created=no, learned=no.clone(), resets=torch.zeros_like(resets))
+        x = torch.cat(list(enc), dim=-1)[0]  # [W]
         if created:
             row = self._counts[0]
             self._ensure_capacity(row + 1)
