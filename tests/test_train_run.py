@@ -204,10 +204,11 @@ def test_ctrl_c_saves_checkpoint_and_exits_cleanly(tmp_path) -> None:
             signal.raise_signal(signal.SIGINT)
 
     run_dir = tmp_path / "sig"
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN when the suite runs in a background job
     tr = FalconTrainer(tiny_cfg(), run_dir, quiet=True, callbacks=[sigint], stream=sys.stdout)
     result = tr.train()
     assert result.status == "interrupted" and tr.env_steps == 15
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is before  # the caller's handler is restored
     again = FalconTrainer(tiny_cfg(), run_dir, resume=True, quiet=True)
     assert again.env_steps == 15 and again.trials == tr.trials
 
