@@ -256,6 +256,30 @@ def bench_batched(node_counts: list[int], batches: list[int], max_elems: float) 
     return name, out
 
 
+def bench_batched_cuda(node_counts: list[int], batches: list[int]) -> list[dict] | None:
+    """The batched ``q_values`` on a CUDA GPU, when there is one (optional; None without)."""
+    if not torch.cuda.is_available():
+        print("batched on CUDA: skipped (no CUDA device)", flush=True)
+        return None
+    out = []
+    for nodes in node_counts:
+        net, states = build_falcon(nodes)
+        net = net.to("cuda")
+        for b in batches:
+            g = torch.Generator().manual_seed(2)
+            x = states[torch.randint(0, len(states), (b,), generator=g)].reshape(1, b, STATE_DIM).to("cuda")
+
+            def call(net: TDFalcon = net, x: torch.Tensor = x) -> None:
+                net.q_values(x)
+                torch.cuda.synchronize()
+
+            t = median_us(call, 20, warmup=3)
+            work = b * (nodes + 1) * 2 * STATE_DIM
+            out.append({"nodes": nodes, "queries": b, "cuda_Gops": round(work / t / 1e3, 3), "cuda_ms": round(t / 1e3, 3)})
+            print(f"batched CUDA nodes={nodes} B={b}: {out[-1]}", flush=True)
+    return out
+
+
 # ---------------------------------------------------------------------------- 3. navigation
 def bench_navigation(trials: int, seed: int = 0) -> dict:
     env = MinefieldConfig(num_envs=1, n_agents=1, task="navigation", grid_size=16, n_mines=10, max_steps=30,
@@ -395,6 +419,7 @@ def main() -> None:
         res["latency"] = bench_latency(a.nodes, a.reps, artlib_on)
     if "batched" in a.only:
         res["peak_kernel"], res["batched"] = bench_batched(a.batch_nodes, a.batches, a.max_elems)
+        res["batched_cuda"] = bench_batched_cuda(a.batch_nodes, a.batches)
     if "navigation" in a.only:
         res["navigation"] = bench_navigation(a.trials)
         print(f"navigation: {res['navigation']}", flush=True)
