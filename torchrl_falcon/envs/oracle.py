@@ -30,7 +30,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from .dynamics import MinefieldConfig, MinefieldDynamics
+from .dynamics import HEADING_DELTAS, MinefieldConfig, MinefieldDynamics
 
 __all__ = [
     "INF",
@@ -43,16 +43,7 @@ __all__ = [
 
 INF = 30_000  # "unreachable"; far above any path length, and INF + 2 still fits int16
 _DTYPE = torch.int16  # distances are small: int16 halves the memory traffic of the sweeps
-_DELTAS = (
-    (-1, 0),
-    (-1, 1),
-    (0, 1),
-    (1, 1),
-    (1, 0),
-    (1, -1),
-    (0, -1),
-    (-1, -1),
-)  # same numbering as dynamics.HEADING_DELTAS (checked by the tests)
+_DELTAS = HEADING_DELTAS  # the dynamics' own heading numbering
 
 
 def _init(mines: torch.Tensor, target: torch.Tensor, *tail: int) -> torch.Tensor:
