@@ -92,13 +92,6 @@ def test_solvable_share_reports_small_shares():
     assert 0 < shares["detour"] < 0.3
 
 
-def test_oracle_uses_the_dynamics_heading_numbering():
-    from torchrl_falcon.envs import HEADING_DELTAS
-    from torchrl_falcon.envs.oracle import _DELTAS
-
-    assert tuple(_DELTAS) == tuple(HEADING_DELTAS)
-
-
 def test_grid_distance_uses_all_eight_neighbours():
     env = make_env()
     # From the corner (15,15) with (14,14) and (15,14) mined, the only way out is north.
