@@ -617,10 +617,7 @@ class FusionART(nn.Module):
         order = self._search_order(t)  # [N, *batch, J+1]
         passes = torch.ones_like(t, dtype=torch.bool)
         for k, ok in enumerate(overlaps):
-            norm_x = enc[k].sum(-1, keepdim=True)
-            # |x| = 0 (an all-zero input without complement coding) matches everything.
-            match = torch.where(norm_x > 0, ok / norm_x.clamp_min(torch.finfo(ok.dtype).tiny), torch.ones_like(ok))
-            match = match.gather(-1, order)
+            match = self._channel_match(enc[k], ok).gather(-1, order)
             if self.match_tracking and k == self.match_tracking_channel:
                 raised = torch.cummax(match + self.match_tracking_eps, dim=-1).values
                 raised = torch.cat([torch.full_like(raised[..., :1], -1.0), raised[..., :-1]], dim=-1)
@@ -634,6 +631,13 @@ class FusionART(nn.Module):
         first = passes.to(torch.int8).argmax(-1)  # first True
         winner = order.gather(-1, first.unsqueeze(-1)).squeeze(-1)
         return winner, first
+
+    @staticmethod
+    def _channel_match(xk: torch.Tensor, ok: torch.Tensor, norm_x: torch.Tensor | None = None) -> torch.Tensor:
+        """Eq. (4) match |x ^ w| / |x| of one channel; |x| = 0 (an all-zero input without
+        complement coding) matches everything."""
+        norm_x = xk.sum(-1, keepdim=True) if norm_x is None else norm_x
+        return torch.where(norm_x > 0, ok / norm_x.clamp_min(torch.finfo(ok.dtype).tiny), torch.ones_like(ok))
 
     def _matches(
         self, enc: Sequence[torch.Tensor], overlaps: Sequence[torch.Tensor], rho: Sequence[float], norms_positive: bool = False
@@ -652,8 +656,7 @@ class FusionART(nn.Module):
                 p = ok / norm_x >= rho[k]
                 passes = p if passes is None else passes & p
                 continue
-            match = torch.where(norm_x > 0, ok / norm_x.clamp_min(torch.finfo(ok.dtype).tiny), torch.ones_like(ok))
-            p = match >= rho[k]
+            p = self._channel_match(enc[k], ok, norm_x) >= rho[k]
             passes = p if passes is None else passes & p
         return passes
 
