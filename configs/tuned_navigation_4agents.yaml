@@ -19,7 +19,7 @@ env:
   num_envs: 1               # one field at a time: the paper's sequential trials
 agents:
   shared: false             # one TD-FALCON per agent (paper)
-  complement_parts: null    # null: falcon.state_complement for the whole state
+  complement_parts: [mine_sonar, target_bearing, target_range]  # CHANGED: agent sonars not complement-coded (docs/results.md)
 falcon:
   alpha: [1.0, 1.0, 1.0]         # CHANGED (paper 0.001): specific nodes can win near their input
   beta: [1.0, 1.0, 1.0]          # learning rate (eq. 5)
