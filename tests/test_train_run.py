@@ -106,6 +106,7 @@ def test_shipped_configs_validate() -> None:
             assert cfg.falcon.rho == (0.85, 0.2, 0.8) and cfg.falcon.alpha == (1.0,) * 3
             assert cfg.env.reward_mode == "delayed" and cfg.falcon.reward_learning == "overwrite"
             assert cfg.falcon.predict_vigilance == "action"
+            assert cfg.agents.complement_parts == ["mine_sonar", "target_bearing", "target_range"]
 
 
 def test_resume_refuses_config_and_missing_dir(tmp_path, capsys) -> None:
