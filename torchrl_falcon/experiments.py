@@ -18,6 +18,7 @@ import torch
 from torchrl_falcon.envs.dynamics import MinefieldConfig, MinefieldDynamics, Outcome
 from torchrl_falcon.td_falcon import TDFalcon
 from torchrl_falcon.train_config import TrainConfig
+from torchrl_falcon.trainer import complement_mask
 
 
 @dataclass
@@ -42,17 +43,6 @@ class SeedRuns:
         return x.reshape(len(values), blocks, self.block).nanmean(-1)
 
 
-def complement_mask(cfg: TrainConfig, parts: dict[str, slice], dim: int) -> list[bool] | None:
-    if cfg.agents.complement_parts is None:
-        return None
-    mask = [False] * dim
-    for name in cfg.agents.complement_parts:
-        if name in parts:
-            for i in range(parts[name].start, parts[name].stop):
-                mask[i] = True
-    return mask
-
-
 def run_seeds(cfg: TrainConfig, seeds: int, *, trials: int | None = None, block: int = 100) -> SeedRuns:
     """Run ``seeds`` independent copies of ``cfg`` (seeds ``cfg.run.seed + 0..seeds-1`` of one stream)."""
     trials = cfg.run.trials if trials is None else trials
@@ -66,7 +56,7 @@ def run_seeds(cfg: TrainConfig, seeds: int, *, trials: int | None = None, block:
     n_nets, batch = (seeds, n_agents) if shared else (seeds * n_agents, 1)
     net = TDFalcon(
         d, 5, cfg.falcon, n_networks=n_nets, seed=cfg.run.seed,
-        state_complement_mask=complement_mask(cfg, env_cfg.observation_parts, d), device=env_cfg.device,
+        state_complement_mask=complement_mask(cfg, env_cfg), device=env_cfg.device,
     )
     sched = cfg.epsilon
     pursuit = env_cfg.task == "pursuit"

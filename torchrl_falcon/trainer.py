@@ -37,7 +37,7 @@ from tensordict import TensorDictBase
 from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_falcon.collector import FalconCollector
 from torchrl_falcon.config import load_config, save_config, to_dict
-from torchrl_falcon.envs import MinefieldEnv, Outcome
+from torchrl_falcon.envs import MinefieldConfig, MinefieldEnv, Outcome
 from torchrl_falcon.objectives import FalconLoss, flatten_transitions
 from torchrl_falcon.policy import FalconPolicy
 from torchrl_falcon.train_config import TrainConfig
@@ -103,8 +103,11 @@ def make_env(cfg: TrainConfig) -> MinefieldEnv:
     return MinefieldEnv(**kwargs)
 
 
-def complement_mask(cfg: TrainConfig, env: MinefieldEnv) -> list[bool] | None:
-    """Per-dimension state complement coding from ``agents.complement_parts`` (None: config)."""
+def complement_mask(cfg: TrainConfig, env: MinefieldEnv | MinefieldConfig) -> list[bool] | None:
+    """Per-dimension state complement coding from ``agents.complement_parts`` (None: config).
+
+    ``env`` is anything with ``obs_dim`` and ``observation_parts``: the env or its config.
+    """
     parts = cfg.agents.complement_parts
     if parts is None:
         return None
