@@ -327,14 +327,7 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
                 return a
         if isinstance(value, float) and any(type(a) is int and a == value for a in args):
             return int(value)
-        allowed = ", ".join(repr(a) for a in args)
-        msg = f"{key}: invalid value {_fmt(value)}; allowed values: {allowed}"
-        if isinstance(value, str):
-            hint = _suggest(value, [a for a in args if isinstance(a, str)])
-            if hint is not None:
-                msg += f" (did you mean {hint!r}?)"
-        errors.append(msg + _help_suffix(meta))
-        return _INVALID
+        return _invalid_choice(value, args, key, errors, meta)
     if _is_dataclass_type(tp):
         if isinstance(value, tp):
             return value
@@ -408,17 +401,21 @@ def _element_meta(meta: Mapping[str, Any], i: int) -> Mapping[str, Any]:
     return meta
 
 
+def _invalid_choice(value: Any, allowed: Sequence[Any], key: str, errors: list[str], meta: Mapping[str, Any]) -> Any:
+    """Record "invalid value; allowed values: ..." (with a spelling suggestion) for a Literal or ``choices``."""
+    msg = f"{key}: invalid value {_fmt(value)}; allowed values: {', '.join(repr(a) for a in allowed)}"
+    if isinstance(value, str):
+        hint = _suggest(value, [a for a in allowed if isinstance(a, str)])
+        if hint is not None:
+            msg += f" (did you mean {hint!r}?)"
+    errors.append(msg + _help_suffix(meta))
+    return _INVALID
+
+
 def _check_scalar(value: Any, key: str, errors: list[str], meta: Mapping[str, Any]) -> Any:
     choices = meta.get("choices")
     if choices is not None and value not in choices:
-        allowed = ", ".join(repr(c) for c in choices)
-        msg = f"{key}: invalid value {_fmt(value)}; allowed values: {allowed}"
-        if isinstance(value, str):
-            hint = _suggest(value, [c for c in choices if isinstance(c, str)])
-            if hint is not None:
-                msg += f" (did you mean {hint!r}?)"
-        errors.append(msg + _help_suffix(meta))
-        return _INVALID
+        return _invalid_choice(value, choices, key, errors, meta)
     rng = meta.get("range")
     if rng is None or isinstance(value, str):
         return value
