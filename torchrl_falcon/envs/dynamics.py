@@ -24,10 +24,12 @@ from dataclasses import dataclass, field, fields
 from enum import IntEnum
 from typing import Any, Literal
 
+import numpy as np
 import torch
 
 __all__ = [
     "ACTION_NAMES",
+    "BACKENDS",
     "HEADING_DELTAS",
     "HEADING_NAMES",
     "MASKED_ACTIONS",
@@ -42,6 +44,7 @@ __all__ = [
     "bearing_index",
     "chebyshev",
     "observation_parts",
+    "resolve_backend",
 ]
 
 HEADING_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
@@ -64,6 +67,10 @@ N_BEARINGS = 8
 TASKS: tuple[str, ...] = ("navigation", "pursuit")
 REWARD_MODES: tuple[str, ...] = ("immediate", "delayed")
 MASKED_ACTIONS: tuple[str, ...] = ("error", "noop")
+BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
+# "auto" picks numba on CPU up to this many fields. Measured with scripts/bench_env.py
+# (docs/performance.md): numba wins at every batch size tried on CPU.
+AUTO_NUMBA_MAX_ENVS: int | None = None
 
 
 class Outcome(IntEnum):
@@ -132,6 +139,10 @@ class MinefieldConfig:
         record_trails: keep each trial's positions for :func:`render`.
         device: torch device of all state tensors.
         seed: seed of the env's ``torch.Generator``; ``None`` draws a random one.
+        backend: who runs the rules: ``"torch"`` (batched torch ops, any device),
+            ``"numba"`` (compiled CPU kernels, same results and random stream; see
+            ``torchrl_falcon/envs/fast_dynamics.py``) or ``"auto"`` (numba on CPU when
+            it imports, else torch; :func:`resolve_backend`).
     """
 
     # The metadata feeds the YAML loader (torchrl_falcon.config): ranges and help text in its
@@ -151,6 +162,9 @@ class MinefieldConfig:
     record_trails: bool = field(default=True, metadata={"help": "keep positions for rendering trails"})
     device: str | torch.device = field(default="cpu", metadata={"help": "torch device of the state tensors"})
     seed: int | None = field(default=None, metadata={"range": (0, None), "help": "env generator seed (null: random)"})
+    backend: Literal["auto", "torch", "numba"] = field(
+        default="auto", metadata={"help": "rules on torch ops or numba CPU kernels (same results); auto: numba on CPU"}
+    )
 
     def __post_init__(self) -> None:
         self.num_envs = _check_int("num_envs", self.num_envs, 1)
@@ -168,18 +182,24 @@ class MinefieldConfig:
         _check_bool("record_trails", self.record_trails)
         if self.seed is not None:
             self.seed = _check_int("seed", self.seed, 0)
+        _check_choice("backend", self.backend, BACKENDS)
         if not isinstance(self.device, (str, torch.device)):
             raise ValueError(
                 f"device={self.device!r} is invalid: allowed values are a torch.device or "
                 "a device string such as 'cpu' or 'cuda:0'"
             )
         try:
-            torch.device(self.device)
+            dev = torch.device(self.device)
         except (RuntimeError, TypeError) as err:
             raise ValueError(
                 f"device={self.device!r} is invalid: allowed values are a torch.device or "
                 "a device string such as 'cpu' or 'cuda:0'"
             ) from err
+        if self.backend == "numba" and dev.type != "cpu":
+            raise ValueError(
+                f"backend='numba' is invalid with device={str(dev)!r}: allowed values are "
+                "'auto' or 'torch' (the numba kernels run on CPU tensors only)"
+            )
 
     @classmethod
     def from_mapping(cls, mapping: Mapping[str, Any]) -> MinefieldConfig:
@@ -206,6 +226,28 @@ class MinefieldConfig:
     def observation_parts(self) -> dict[str, slice]:
         """Named slices of the flat observation, in layout order."""
         return observation_parts(self.use_agent_sonar)
+
+
+def resolve_backend(config: MinefieldConfig) -> str:
+    """The backend a :class:`MinefieldDynamics` of ``config`` uses: ``"torch"`` or ``"numba"``.
+
+    ``"auto"``: numba when it imports, the device is the CPU and ``num_envs`` is at most
+    ``AUTO_NUMBA_MAX_ENVS`` (``None``: no limit); otherwise torch (always on CUDA).
+    ``"numba"`` without an importable numba raises ``ImportError`` naming the fix.
+    """
+    if config.backend == "torch":
+        return "torch"
+    on_cpu = torch.device(config.device).type == "cpu"
+    if config.backend == "numba":
+        from .fast_dynamics import require_numba
+
+        require_numba()
+        return "numba"
+    if not on_cpu or (AUTO_NUMBA_MAX_ENVS is not None and config.num_envs > AUTO_NUMBA_MAX_ENVS):
+        return "torch"
+    from .fast_dynamics import numba_available
+
+    return "numba" if numba_available() else "torch"
 
 
 def observation_parts(agent_sonar: bool) -> dict[str, slice]:
@@ -262,6 +304,11 @@ class MinefieldDynamics:
     Randomness comes from one CPU ``torch.Generator`` (seeded by :meth:`seed`);
     draws are moved to the device afterwards so one seed gives the same fields
     on every device.
+
+    ``backend`` (``"torch"`` or ``"numba"``, resolved from ``config.backend`` by
+    :func:`resolve_backend`) says who runs step, reset, action mask and action
+    checks; both give identical tensors and the same random stream. The numba
+    kernels work on numpy views of these same CPU tensors.
     """
 
     def __init__(self, config: MinefieldConfig) -> None:
@@ -320,6 +367,12 @@ class MinefieldDynamics:
         self._version = 0
         self._mask_key: tuple | None = None
         self._mask = torch.ones(B, n, N_ACTIONS, dtype=torch.bool, device=dev)
+        self.backend = resolve_backend(config)
+        self._fast: Any = None
+        if self.backend == "numba":
+            from .fast_dynamics import NumbaBackend
+
+            self._fast = NumbaBackend(self)
 
     def _build_tables(self) -> None:
         """Lookup tables over (cell, heading) and over target offsets.
@@ -443,9 +496,12 @@ class MinefieldDynamics:
         if self._mask_key is None or any(
             a is not b for a, b in zip(key, self._mask_key, strict=True)
         ):
-            feasible = self.feasible_moves()
-            free = (~feasible.any(-1) | ~self.active).unsqueeze(-1)
-            self._mask, self._mask_key = feasible | free, key
+            if self._fast is not None:
+                self._mask, self._mask_key = self._fast.action_mask(self), key
+            else:
+                feasible = self.feasible_moves()
+                free = (~feasible.any(-1) | ~self.active).unsqueeze(-1)
+                self._mask, self._mask_key = feasible | free, key
         return self._mask.clone()
 
     # ------------------------------------------------------------------ observation
@@ -525,6 +581,9 @@ class MinefieldDynamics:
         ordered sample without replacement); each agent starts facing the target,
         snapped to the nearest of the 8 headings.
         """
+        if self._fast is not None:
+            self._reset_fast(mask)
+            return
         if mask is None:
             idx = self._arange_b
         else:
@@ -568,6 +627,21 @@ class MinefieldDynamics:
         self.obs[idx] = self.compute_obs(pos, heading, target, mine_cells, valid, active)
         self.trail[idx] = pos.unsqueeze(1).expand(-1, self.trail.shape[1], -1, -1)
         self.target_trail[idx] = target.unsqueeze(1).expand(-1, self.trail.shape[1], -1)
+
+    def _reset_fast(self, mask: torch.Tensor | None) -> None:
+        """:meth:`reset` on the numba backend: the same placement draw, one kernel for the rest."""
+        if mask is None:
+            idx = np.arange(self.num_envs, dtype=np.int64)
+        else:
+            idx = np.flatnonzero(mask.to(self.device).reshape(self.num_envs).numpy())
+        self.has_been_reset = True
+        self._version += 1
+        if idx.size == 0:
+            return
+        G, n, M = self.grid_size, self.n_agents, self.n_mines
+        # topk stays in torch: its order among tied scores decides placement.
+        cells = self._rand(idx.size, G * G).topk(n + 1 + M, dim=1).indices
+        self._fast.reset(self, idx, cells)
 
     def set_state(
         self,
@@ -661,6 +735,8 @@ class MinefieldDynamics:
         if action.dtype != torch.int64:
             raise ValueError(f"action dtype must be torch.int64, got {action.dtype}")
         action = action.to(self.device)
+        if self._fast is not None and self._fast.actions_ok(self, action):
+            return action  # the common case in one kernel call; errors are built below
         bad = (action < 0) | (action >= N_ACTIONS)
         if bool(bad.any()):
             b, i = (int(x) for x in bad.nonzero()[0])
@@ -699,6 +775,13 @@ class MinefieldDynamics:
             action = self.check_actions(action)
         else:
             action = action.to(self.device, torch.long)
+        if self._fast is not None and action.shape == (self.num_envs, self.n_agents):
+            # The same single draw per step as _move_prey, so the stream matches.
+            prey_rand = self._rand(self.num_envs, 8) if self.pursuit else None
+            reward, mask = self._fast.step(self, action, prey_rand)
+            # The kernel computed the new state's mask on the way: prime the cache.
+            self._mask, self._mask_key = mask, (self.pos, self.heading, self.active, self._version)
+            return reward
         B, G = self.num_envs, self.grid_size
         was_active = self.active
         pos, heading = self.pos, self.heading

@@ -71,6 +71,7 @@ class MinefieldEnv(EnvBase):
         record_trails: bool = True,
         device: str | torch.device = "cpu",
         seed: int | None = None,
+        backend: str = "auto",
     ) -> None:
         config = MinefieldConfig(
             num_envs=num_envs,
@@ -86,6 +87,7 @@ class MinefieldEnv(EnvBase):
             record_trails=record_trails,
             device=device,
             seed=seed,
+            backend=backend,
         )
         super().__init__(device=config.device, batch_size=torch.Size([config.num_envs]))
         self.config = config

@@ -1,0 +1,541 @@
+"""Numba backend of :class:`~torchrl_falcon.envs.dynamics.MinefieldDynamics` (CPU only).
+
+At small batches the torch path is per-operator overhead: a step is ~150 tiny torch ops
+(~0.5-1 ms at ``num_envs=1``), a reset ~1 ms. Here a step, the observation of reset
+fields, the action mask and the action checks are each one ``@numba.njit`` call over
+numpy views of the dynamics' CPU tensors (``tensor.numpy()`` shares memory), so the torch
+tensors stay the single source of truth: the TorchRL and PettingZoo front ends, the
+renderer and collector snapshots (``vars(dynamics)``) see the same attributes as with the
+torch path.
+
+The rules are a line-by-line transcription of the torch path in ``dynamics.py`` (same
+lookup tables, so every float is a table entry and bit-identical); the random draws stay
+in the dynamics' torch generator (drawn by the caller, passed in), so a seed gives the
+same stream on both backends. ``tests/test_fast_dynamics.py`` runs both side by side.
+
+Importing this module imports numba; :func:`numba_available` tells whether that works.
+"""
+
+from __future__ import annotations
+
+import operator
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+try:  # numba is a dependency, but the torch path must keep working without it
+    import numba
+
+    _IMPORT_ERROR: BaseException | None = None
+except ImportError as err:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+    _IMPORT_ERROR = err
+
+if TYPE_CHECKING:
+    from .dynamics import MinefieldDynamics
+
+__all__ = ["NumbaBackend", "numba_available", "require_numba"]
+
+# Outcome codes (mirrors dynamics.Outcome; plain ints inside the kernels).
+_SUCCESS, _MINE, _COLLISION, _TIMEOUT, _TEAM_CAPTURE = 1, 2, 3, 4, 5
+
+
+def numba_available() -> bool:
+    """Whether numba imports (the numba backend can be used)."""
+    return numba is not None
+
+
+def require_numba() -> None:
+    """Raise ``ImportError`` naming the fix when numba cannot be imported."""
+    if numba is None:
+        raise ImportError(
+            "backend='numba' needs the numba package, which failed to import "
+            f"({_IMPORT_ERROR}); install it with `pip install 'numba>=0.60'` "
+            "(or `pip install -e .`), or use backend='auto' or 'torch'"
+        )
+
+
+def _njit(fn: Any) -> Any:
+    # Without numba the module still imports (numba_available() is False); nothing calls these.
+    return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+
+
+@_njit
+def _observe(
+    out, b, i, pos, heading, target, mine_cells, mine_valid, active, agent_sonar, G,
+    wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
+):
+    """Observation of agent ``i`` of field ``b`` into ``out[:]`` (``compute_obs`` for one agent).
+
+    ``active`` is the mask of agents the agent sonars sense.
+    """
+    no_hit = G + 1
+    wide = 2 * G - 1
+    r = pos[b, i, 0]
+    c = pos[b, i, 1]
+    h = heading[b, i]
+    cell = r * G + c
+    # Mine sonars: nearest listed mine on each ray (the code table says which ray, how
+    # far), capped by the distance to the first off-grid cell.
+    near = np.full(6, no_hit, dtype=np.int64)
+    for m in range(mine_cells.shape[1]):
+        if mine_valid[b, m]:
+            mc = mine_cells[b, m]
+            code = sonar_code_table[(((mc // G) - r + G - 1) * wide + (mc % G) - c + G - 1) * 8 + h]
+            s = code & 7
+            if (code >> 3) < near[s]:
+                near[s] = code >> 3
+    for s in range(5):
+        wall = wall_table[cell * 8 + (h + s - 2) % 8]
+        out[s] = inv_dist[min(wall, near[s])]
+    base = 5
+    if agent_sonar:
+        near[:] = no_hit
+        for j in range(pos.shape[1]):
+            # The agent's own offset (0) lies on no ray, as in the torch path.
+            if active[b, j]:
+                row = ((pos[b, j, 0] - r + G - 1) * wide + pos[b, j, 1] - c + G - 1) * 8 + h
+                code = sonar_code_table[row]
+                s = code & 7
+                if (code >> 3) < near[s]:
+                    near[s] = code >> 3
+        for s in range(5):
+            out[5 + s] = inv_dist[near[s]] if near[s] < no_hit else 0.0
+        base = 10
+    off = (target[b, 0] - r + G - 1) * wide + target[b, 1] - c + G - 1
+    rel = (bearing_table[off] - h) % 8
+    if on_target_table[off]:
+        rel = 0
+    for k in range(8):
+        out[base + k] = 0.0
+    out[base + rel] = 1.0
+    out[base + 8] = range_table[off]
+
+
+@_njit
+def _mask_agent(out, cell, heading, active, feasible_table):
+    """One agent's action mask: feasible moves; all True when none is (corner) or it is done."""
+    row = cell * 8 + heading
+    free = not active
+    if not free:
+        free = True
+        for a in range(5):
+            if feasible_table[row, a]:
+                free = False
+    for a in range(5):
+        out[a] = free or feasible_table[row, a]
+
+
+@_njit
+def _step_kernel(
+    action, pos, heading, target, mines_flat, mine_cells, mine_valid, active, outcome, steps,
+    t, terminated, truncated, obs, prey_rand,
+    new_pos, new_heading, new_target, new_active, new_outcome, new_steps, new_t,
+    new_terminated, new_truncated, new_obs, new_stats_valid, reward, new_mask, trail,
+    target_trail, G, max_steps, pursuit, immediate, agent_sonar, record_trails,
+    move_table, stuck_table, wall_table, sonar_code_table, bearing_table, range_table,
+    on_target_table, inv_dist, feasible_table, occupancy,
+):
+    """One step of every field: ``MinefieldDynamics.step`` after the action checks.
+
+    Reads the old state, writes the ``new_*`` arrays (fresh, so earlier tensors keep
+    their values, as with the torch path), the action mask of the new state into
+    ``new_mask`` (callers ask for it right after every step) and the trails in place.
+    ``occupancy`` is a zeroed uint8 scratch of ``G*G+1`` cells, left zeroed.
+    """
+    B, n = pos.shape[0], pos.shape[1]
+    GG = G * G
+    wide = 2 * G - 1
+    old_flat = np.empty(n, dtype=np.int64)
+    flat = np.empty(n, dtype=np.int64)
+    moves = np.empty(n, dtype=np.bool_)
+    on_mine = np.empty(n, dtype=np.bool_)
+    at_target = np.empty(n, dtype=np.bool_)
+    eligible = np.empty(n, dtype=np.bool_)
+    collide = np.empty(n, dtype=np.bool_)
+    still = np.empty(n, dtype=np.bool_)
+    team = np.empty(n, dtype=np.bool_)
+    timeout = np.empty(n, dtype=np.bool_)
+    dest8 = np.empty(8, dtype=np.int64)
+    for b in range(B):
+        running = False
+        for i in range(n):
+            running |= active[b, i]
+        tb = t[b] + (1 if running else 0)
+        new_t[b] = tb
+        # All active agents turn and move at once.
+        for i in range(n):
+            wa = active[b, i]
+            pf = pos[b, i, 0] * G + pos[b, i, 1]
+            turned = (heading[b, i] + action[b, i] - 2) % 8
+            dest = move_table[pf * 8 + turned]
+            inside = dest != GG
+            stuck = stuck_table[pf * 8 + heading[b, i]]
+            mv = wa and inside
+            # A stuck agent (corner, facing it) turns in place; a masked move in
+            # "noop" mode neither turns nor moves.
+            tn = wa and (inside or stuck)
+            f = dest if mv else pf
+            old_flat[i] = pf
+            flat[i] = f
+            moves[i] = mv
+            new_heading[b, i] = turned if tn else heading[b, i]
+            new_pos[b, i, 0] = f // G
+            new_pos[b, i, 1] = f % G
+            new_steps[b, i] = steps[b, i] + (1 if wa else 0)
+        tf = target[b, 0] * G + target[b, 1]
+        for i in range(n):
+            wa = active[b, i]
+            om = mines_flat[b, flat[i]] and wa
+            at = (flat[i] == tf) and wa and not om
+            el = wa and not om and not at
+            on_mine[i] = om
+            at_target[i] = at
+            eligible[i] = el
+            if el:
+                occupancy[flat[i]] += np.uint8(1)  # uint8, as the torch scatter_add
+        for i in range(n):
+            collide[i] = eligible[i] and occupancy[flat[i]] >= 2
+        for i in range(n):
+            occupancy[flat[i]] = 0
+        # Swapped cells: i moved onto j's old cell while j moved onto i's old cell.
+        for i in range(n):
+            if eligible[i] and moves[i] and not collide[i]:
+                for j in range(n):
+                    if (
+                        j != i
+                        and eligible[j]
+                        and moves[j]
+                        and flat[i] == old_flat[j]
+                        and flat[j] == old_flat[i]
+                    ):
+                        collide[i] = True
+                        break
+        captured = False
+        for i in range(n):
+            o = outcome[b, i]
+            if at_target[i]:
+                o = _SUCCESS
+            if on_mine[i]:
+                o = _MINE
+            if collide[i]:
+                o = _COLLISION
+            new_outcome[b, i] = o
+            still[i] = active[b, i] and not (at_target[i] or on_mine[i] or collide[i])
+            captured |= at_target[i]
+            team[i] = False
+        tr0 = target[b, 0]
+        tr1 = target[b, 1]
+        if pursuit:
+            for i in range(n):
+                if still[i] and captured:
+                    team[i] = True
+                    new_outcome[b, i] = _TEAM_CAPTURE
+                    still[i] = False
+            # Section 4.2: the prey moves one cell in a uniformly random direction of 8
+            # (argmax of the draws over the legal ones, first index on ties, as torch).
+            for i in range(n):
+                if still[i]:
+                    occupancy[flat[i]] += np.uint8(1)
+            any_legal = False
+            best = -1.0
+            choice = 0
+            for d in range(8):
+                dd = move_table[tf * 8 + d]
+                dest8[d] = dd
+                legal = dd != GG and not mines_flat[b, dd] and occupancy[dd] == 0
+                score = prey_rand[b, d] if legal else np.float32(-1.0)
+                any_legal |= legal
+                if d == 0 or score > best:
+                    best = score
+                    choice = d
+            for i in range(n):
+                occupancy[flat[i]] = 0
+            if running and not captured and any_legal:
+                tr0 = dest8[choice] // G
+                tr1 = dest8[choice] % G
+        new_target[b, 0] = tr0
+        new_target[b, 1] = tr1
+        any_still = False
+        for i in range(n):
+            timeout[i] = still[i] and tb >= max_steps
+            if timeout[i]:
+                new_outcome[b, i] = _TIMEOUT
+                still[i] = False
+            new_active[b, i] = still[i]
+            any_still |= still[i]
+            off = (tr0 - new_pos[b, i, 0] + G - 1) * wide + tr1 - new_pos[b, i, 1] + G - 1
+            utility = range_table[off]  # 1 / (1 + rd)
+            rw = utility if (still[i] and immediate) else np.float32(0.0)
+            if timeout[i] or team[i]:
+                rw = utility
+            if at_target[i]:
+                rw = np.float32(1.0)
+            reward[b, i] = rw
+            new_terminated[b, i] = terminated[b, i] or at_target[i] or on_mine[i] or collide[i] or team[i]
+            new_truncated[b, i] = truncated[b, i] or timeout[i]
+        new_stats_valid[b] = running and not any_still
+        for i in range(n):
+            _mask_agent(new_mask[b, i], new_pos[b, i, 0] * G + new_pos[b, i, 1], new_heading[b, i], still[i], feasible_table)
+        # Observations of the agents that were active (done agents keep theirs frozen).
+        for i in range(n):
+            if active[b, i]:
+                _observe(
+                    new_obs[b, i], b, i, new_pos, new_heading, new_target, mine_cells,
+                    mine_valid, new_active, agent_sonar, G, wall_table, sonar_code_table,
+                    bearing_table, range_table, on_target_table, inv_dist,
+                )
+            else:
+                new_obs[b, i, :] = obs[b, i, :]
+        if record_trails:
+            row = min(tb, max_steps)
+            for i in range(n):
+                trail[b, row, i, 0] = new_pos[b, i, 0]
+                trail[b, row, i, 1] = new_pos[b, i, 1]
+            target_trail[b, row, 0] = tr0
+            target_trail[b, row, 1] = tr1
+
+
+@_njit
+def _reset_kernel(
+    idx, cells, mines_flat, mine_cells, mine_valid, target, target_start, pos, heading,
+    active, outcome, steps, start_dist, terminated, truncated, t, stats_valid, last_reward,
+    obs, trail, target_trail, G, n_mines, agent_sonar,
+    wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
+):
+    """Write the new trials of fields ``idx`` in place (``reset`` after the placement draw).
+
+    ``cells[k]`` is the top-k of the field's uniform scores: agents, target, mines.
+    """
+    n = pos.shape[1]
+    wide = 2 * G - 1
+    for k in range(idx.shape[0]):
+        b = idx[k]
+        tc = cells[k, n]
+        tr0 = tc // G
+        tr1 = tc % G
+        mines_flat[b, :] = False
+        mine_cells[b, :] = 0
+        mine_valid[b, :] = False  # columns past n_mines: padding after set_state widened the list
+        for m in range(n_mines):
+            mc = cells[k, n + 1 + m]
+            mines_flat[b, mc] = True
+            mine_cells[b, m] = mc
+            mine_valid[b, m] = True
+        target[b, 0] = tr0
+        target[b, 1] = tr1
+        target_start[b, 0] = tr0
+        target_start[b, 1] = tr1
+        t[b] = 0
+        stats_valid[b] = False
+        for i in range(n):
+            r = cells[k, i] // G
+            c = cells[k, i] % G
+            pos[b, i, 0] = r
+            pos[b, i, 1] = c
+            # Facing the target, snapped to the nearest of the 8 headings.
+            heading[b, i] = bearing_table[(tr0 - r + G - 1) * wide + tr1 - c + G - 1]
+            active[b, i] = True
+            outcome[b, i] = 0
+            steps[b, i] = 0
+            start_dist[b, i] = max(abs(r - tr0), abs(c - tr1))
+            terminated[b, i] = False
+            truncated[b, i] = False
+            last_reward[b, i] = 0.0
+        for i in range(n):
+            _observe(
+                obs[b, i], b, i, pos, heading, target, mine_cells, mine_valid, active,
+                agent_sonar, G, wall_table, sonar_code_table, bearing_table, range_table,
+                on_target_table, inv_dist,
+            )
+        for row in range(trail.shape[1]):
+            for i in range(n):
+                trail[b, row, i, 0] = pos[b, i, 0]
+                trail[b, row, i, 1] = pos[b, i, 1]
+            target_trail[b, row, 0] = tr0
+            target_trail[b, row, 1] = tr1
+
+
+@_njit
+def _mask_kernel(pos, heading, active, feasible_table, G, out):
+    """``action_mask`` of every agent into ``out [B,n,5]``."""
+    for b in range(pos.shape[0]):
+        for i in range(pos.shape[1]):
+            _mask_agent(out[b, i], pos[b, i, 0] * G + pos[b, i, 1], heading[b, i], active[b, i], feasible_table)
+
+
+@_njit
+def _actions_ok(action, pos, heading, active, feasible_table, G, check_mask):
+    """Whether ``check_actions`` would pass: every action in 0..4 and (``check_mask``) allowed."""
+    B, n = action.shape[0], action.shape[1]
+    for b in range(B):
+        for i in range(n):
+            if action[b, i] < 0 or action[b, i] >= 5:
+                return False
+    if check_mask:
+        for b in range(B):
+            for i in range(n):
+                if not active[b, i]:
+                    continue
+                row = (pos[b, i, 0] * G + pos[b, i, 1]) * 8 + heading[b, i]
+                if feasible_table[row, action[b, i]]:
+                    continue
+                stuck = True
+                for a in range(5):
+                    if feasible_table[row, a]:
+                        stuck = False
+                if not stuck:
+                    return False
+    return True
+
+
+# The state tensors the kernels read or write.
+_STATE = (
+    "pos", "heading", "target", "mines", "mine_cells", "mine_valid", "active", "outcome",
+    "steps", "t", "terminated", "truncated", "obs", "trail", "target_trail", "target_start",
+    "start_dist", "stats_valid", "last_reward",
+)
+_STATE_INDEX = {name: k for k, name in enumerate(_STATE)}
+# The first 13 are the step kernel's old-state arguments, in its order.
+_N_STEP_IN = 13
+_POS, _HEADING, _ACTIVE, _TRAIL, _TARGET_TRAIL = 0, 1, 6, 13, 14
+
+
+class NumbaBackend:
+    """Drives one :class:`MinefieldDynamics` with the kernels above (its tensors on CPU).
+
+    Holds numpy views of the constant lookup tables and of the state tensors. The state
+    views are reused while every state attribute is still the very tensor they were made
+    from: the dynamics rebinds its state on every step (this class records the new
+    tensors as it binds them) and collectors restore snapshots with ``setattr`` (then the
+    views are rebuilt). ``tensor.numpy()`` costs ~1 us and a step reads ~15 tensors.
+    """
+
+    def __init__(self, dyn: MinefieldDynamics) -> None:
+        require_numba()
+        if dyn.device.type != "cpu":
+            raise ValueError(
+                f"backend='numba' is invalid for device={str(dyn.device)!r}: the numba "
+                "backend runs on CPU tensors only; allowed: backend='torch' or 'auto'"
+            )
+        self.G = dyn.grid_size
+        self.move_table = dyn._move_table.numpy()
+        self.stuck_table = dyn._stuck_table.numpy()
+        self.feasible_table = dyn._feasible_table.numpy()
+        self.wall_table = dyn._wall_table.numpy()
+        self.sonar_code_table = dyn._sonar_code_table.numpy()
+        self.bearing_table = dyn._bearing_table.numpy()
+        self.range_table = dyn._range_table.numpy()
+        self.on_target_table = dyn._on_target_table.numpy()
+        self.inv_dist = dyn._inv_dist.numpy()
+        self.occupancy = np.zeros(self.G * self.G + 1, dtype=np.uint8)
+        self._no_prey = np.zeros((dyn.num_envs, 8), dtype=np.float32)  # navigation: unused draws
+        self._get_state = operator.attrgetter(*_STATE)
+        self._tensors: list[Any] = [None] * len(_STATE)
+        self._arrays: list[Any] = [None] * len(_STATE)
+
+    def views(self, dyn: MinefieldDynamics) -> list[np.ndarray]:
+        """Numpy views of the state tensors, in ``_STATE`` order (``mines`` as ``[B, G*G]``)."""
+        current = self._get_state(dyn)
+        if not all(map(operator.is_, current, self._tensors)):
+            for k, tensor in enumerate(current):
+                if tensor is not self._tensors[k]:
+                    self._tensors[k] = tensor
+                    self._arrays[k] = tensor.numpy()
+            self._arrays[_STATE_INDEX["mines"]] = self._tensors[_STATE_INDEX["mines"]].numpy().reshape(dyn.num_envs, -1)
+        return self._arrays
+
+    def _bind(self, dyn: MinefieldDynamics, name: str, array: np.ndarray) -> None:
+        """Rebind ``dyn.<name>`` to a new tensor over ``array`` and keep the view."""
+        tensor = torch.from_numpy(array)
+        setattr(dyn, name, tensor)
+        k = _STATE_INDEX[name]
+        self._tensors[k], self._arrays[k] = tensor, array
+
+    # ---------------------------------------------------------------- step
+    def actions_ok(self, dyn: MinefieldDynamics, action: torch.Tensor) -> bool:
+        """Whether every action passes the range (and, in "error" mode, mask) checks."""
+        a = self.views(dyn)
+        return bool(
+            _actions_ok(
+                np.ascontiguousarray(action.numpy()),
+                a[_POS],
+                a[_HEADING],
+                a[_ACTIVE],
+                self.feasible_table,
+                self.G,
+                dyn.config.masked_action == "error",
+            )
+        )
+
+    def step(
+        self, dyn: MinefieldDynamics, action: torch.Tensor, prey_rand: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``MinefieldDynamics.step`` on checked ``[B,n]`` int64 actions.
+
+        Rebinds the dynamics' state; returns fresh rewards ``[B,n]`` and the action mask
+        ``[B,n,5]`` of the new state (for the dynamics' mask cache).
+        """
+        B, n, D = dyn.num_envs, dyn.n_agents, dyn.obs_dim
+        arrays = self.views(dyn)
+        old = arrays[:_N_STEP_IN]
+        i64, b8 = np.int64, np.bool_
+        # Fresh arrays (so tensors handed out earlier keep their values, as with torch).
+        new = {
+            "pos": np.empty((B, n, 2), i64),
+            "heading": np.empty((B, n), i64),
+            "active": np.empty((B, n), b8),
+            "outcome": np.empty((B, n), i64),
+            "steps": np.empty((B, n), i64),
+            "t": np.empty((B,), i64),
+            "terminated": np.empty((B, n), b8),
+            "truncated": np.empty((B, n), b8),
+            "obs": np.empty((B, n, D), np.float32),
+            "stats_valid": np.empty((B,), b8),
+            "last_reward": np.empty((B, n), np.float32),
+        }
+        if dyn.pursuit:
+            new_target, prey_np = np.empty((B, 2), i64), prey_rand.numpy()
+        else:
+            # Navigation never rebinds the target (the torch path keeps the same tensor);
+            # the kernel rewrites its own values into it.
+            new_target, prey_np = old[2], self._no_prey
+        mask = np.empty((B, n, 5), b8)
+        _step_kernel(
+            np.ascontiguousarray(action.numpy()), *old, prey_np,
+            new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
+            new["t"], new["terminated"], new["truncated"], new["obs"], new["stats_valid"],
+            new["last_reward"], mask, arrays[_TRAIL], arrays[_TARGET_TRAIL],
+            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar,
+            dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
+            self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
+            self.inv_dist, self.feasible_table, self.occupancy,
+        )
+        for name, array in new.items():
+            self._bind(dyn, name, array)
+        if dyn.pursuit:
+            self._bind(dyn, "target", new_target)
+        return torch.from_numpy(new["last_reward"].copy()), torch.from_numpy(mask)
+
+    # ---------------------------------------------------------------- reset
+    def reset(self, dyn: MinefieldDynamics, idx: np.ndarray, cells: torch.Tensor) -> None:
+        """Write the trials placed by ``cells`` (``[k, n+1+M]`` cell indices) into fields ``idx``."""
+        a = dict(zip(_STATE, self.views(dyn), strict=True))
+        _reset_kernel(
+            idx, cells.numpy(), a["mines"], a["mine_cells"], a["mine_valid"], a["target"],
+            a["target_start"], a["pos"], a["heading"], a["active"], a["outcome"], a["steps"],
+            a["start_dist"], a["terminated"], a["truncated"], a["t"], a["stats_valid"],
+            a["last_reward"], a["obs"], a["trail"], a["target_trail"], self.G, dyn.n_mines,
+            dyn.agent_sonar, self.wall_table,
+            self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
+            self.inv_dist,
+        )
+
+    # ---------------------------------------------------------------- mask
+    def action_mask(self, dyn: MinefieldDynamics) -> torch.Tensor:
+        """``[B,n,5]`` bool action mask of the current state (a new tensor)."""
+        out = np.empty((dyn.num_envs, dyn.n_agents, 5), dtype=np.bool_)
+        a = self.views(dyn)
+        _mask_kernel(a[_POS], a[_HEADING], a[_ACTIVE], self.feasible_table, self.G, out)
+        return torch.from_numpy(out)
