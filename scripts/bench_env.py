@@ -13,19 +13,36 @@ checks on (the default). The "dynamics" column times the rules alone
 (``MinefieldDynamics.step`` + reset of done fields), without TorchRL's
 TensorDict plumbing.
 
-Usage: ``python scripts/bench_env.py [--threads 1] [--seconds 1.0] [--markdown]``
+Every row runs once per dynamics backend (``--backends torch numba``, see
+``MinefieldConfig.backend``); the PettingZoo loop too, and "x PettingZoo" divides
+by the PettingZoo loop on the *same* backend. A second table gives the median
+cost of one ``MinefieldDynamics.step`` (random allowed actions, checks on) and
+one reset at ``num_envs=1``, timed one call at a time inside a play loop (the
+way a single-stream agent uses the env), and which backend ``"auto"`` picks.
+
+Usage: ``python scripts/bench_env.py [--threads 1] [--seconds 1.0] [--markdown]
+[--backends torch numba] [--num-envs 1 64 1024] [--n-agents 1 8]``
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import subprocess
 import time
 
 import numpy as np
 import torch
 
-from torchrl_falcon.envs import MinefieldEnv, MinefieldParallelEnv, masked_random_action
+from torchrl_falcon.envs import (
+    MinefieldConfig,
+    MinefieldDynamics,
+    MinefieldEnv,
+    MinefieldParallelEnv,
+    masked_random_action,
+)
+from torchrl_falcon.envs.dynamics import resolve_backend
 
 
 def _timed(step_fn, seconds: float, min_steps: int = 5) -> tuple[int, float]:
@@ -40,8 +57,8 @@ def _timed(step_fn, seconds: float, min_steps: int = 5) -> tuple[int, float]:
             return steps, elapsed
 
 
-def bench_torchrl(num_envs: int, n_agents: int, seconds: float) -> float:
-    env = MinefieldEnv(num_envs=num_envs, n_agents=n_agents, seed=0)
+def bench_torchrl(num_envs: int, n_agents: int, seconds: float, backend: str) -> float:
+    env = MinefieldEnv(num_envs=num_envs, n_agents=n_agents, seed=0, backend=backend)
     gen = torch.Generator().manual_seed(0)
     state = {"td": env.reset()}
 
@@ -54,8 +71,8 @@ def bench_torchrl(num_envs: int, n_agents: int, seconds: float) -> float:
     return steps * num_envs * n_agents / elapsed
 
 
-def bench_dynamics(num_envs: int, n_agents: int, seconds: float) -> float:
-    dyn = MinefieldEnv(num_envs=num_envs, n_agents=n_agents, seed=0).dynamics
+def bench_dynamics(num_envs: int, n_agents: int, seconds: float, backend: str) -> float:
+    dyn = MinefieldEnv(num_envs=num_envs, n_agents=n_agents, seed=0, backend=backend).dynamics
     dyn.reset()
     gen = torch.Generator().manual_seed(0)
 
@@ -69,8 +86,8 @@ def bench_dynamics(num_envs: int, n_agents: int, seconds: float) -> float:
     return steps * num_envs * n_agents / elapsed
 
 
-def bench_pettingzoo(n_agents: int, seconds: float) -> float:
-    env = MinefieldParallelEnv(n_agents=n_agents, seed=0)
+def bench_pettingzoo(n_agents: int, seconds: float, backend: str) -> float:
+    env = MinefieldParallelEnv(n_agents=n_agents, seed=0, backend=backend)
     rng = np.random.default_rng(0)
     state = {"obs": env.reset()[0]}
 
@@ -85,6 +102,34 @@ def bench_pettingzoo(n_agents: int, seconds: float) -> float:
     return steps * n_agents / elapsed
 
 
+def step_reset_costs(n_agents: int, task: str, backend: str, steps: int) -> tuple[float, float]:
+    """Median us of one ``step`` and of one (partial) ``reset`` at ``num_envs=1``, in play."""
+    cfg = MinefieldConfig(n_agents=n_agents, task=task, seed=0, backend=backend, record_trails=False)
+    dyn = MinefieldDynamics(cfg)
+    dyn.reset()
+    gen = torch.Generator().manual_seed(0)
+    step_s, reset_s = [], []
+    for _ in range(steps):
+        action = masked_random_action(dyn.action_mask(), gen)
+        t0 = time.perf_counter()
+        dyn.step(action)
+        step_s.append(time.perf_counter() - t0)
+        if bool(dyn.stats_valid[0]):
+            mask = dyn.stats_valid.clone()
+            t0 = time.perf_counter()
+            dyn.reset(mask)
+            reset_s.append(time.perf_counter() - t0)
+    return float(np.median(step_s)) * 1e6, float(np.median(reset_s)) * 1e6
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -93,6 +138,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=1.0, help="timed seconds per row")
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--n-agents", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--backends", nargs="+", default=["torch", "numba"], choices=["torch", "numba"])
+    parser.add_argument("--cost-steps", type=int, default=3000, help="steps of the step/reset cost loop")
     parser.add_argument("--markdown", action="store_true", help="print a markdown table")
     args = parser.parse_args(argv)
     if args.threads > 0:
@@ -100,30 +147,55 @@ def main(argv: list[str] | None = None) -> None:
 
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), "
-        f"{platform.processor() or platform.machine()}, python {platform.python_version()}"
+        f"{platform.processor() or platform.machine()}, python {platform.python_version()}, "
+        f"commit {_commit()}, load average {os.getloadavg()[0]:.2f}"
     )
-    pz = {n: bench_pettingzoo(n, args.seconds) for n in args.n_agents}
+    for backend in args.backends:  # compile (or load the numba cache) before any timing
+        bench_dynamics(1, 1, 0.0, backend)
     rows = []
     for n in args.n_agents:
-        rows.append(("PettingZoo loop", 1, n, pz[n], float("nan"), 1.0))
-        for b in args.num_envs:
-            rate = bench_torchrl(b, n, args.seconds)
-            dyn = bench_dynamics(b, n, args.seconds)
-            rows.append(("MinefieldEnv", b, n, rate, dyn, rate / pz[n]))
+        for backend in args.backends:
+            pz = bench_pettingzoo(n, args.seconds, backend)
+            rows.append(("PettingZoo loop", backend, 1, n, pz, float("nan"), 1.0))
+            for b in args.num_envs:
+                rate = bench_torchrl(b, n, args.seconds, backend)
+                dyn = bench_dynamics(b, n, args.seconds, backend)
+                rows.append(("MinefieldEnv", backend, b, n, rate, dyn, rate / pz))
+    costs = []
+    for n in args.n_agents:
+        for task in ("navigation", "pursuit"):
+            for backend in args.backends:
+                costs.append((n, task, backend, *step_reset_costs(n, task, backend, args.cost_steps)))
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    auto = {
+        (b, n): resolve_backend(MinefieldConfig(num_envs=b, n_agents=n))
+        for b in args.num_envs
+        for n in args.n_agents
+    }
+    print("backend='auto' picks: " + ", ".join(f"{b}x{n}: {v}" for (b, n), v in auto.items()))
 
     if args.markdown:
-        print("| env | num_envs | n_agents | agent-steps/s | dynamics only | x PettingZoo |")
-        print("|---|---:|---:|---:|---:|---:|")
-        for name, b, n, rate, dyn, ratio in rows:
+        print("| env | backend | num_envs | n_agents | agent-steps/s | dynamics only | x PettingZoo |")
+        print("|---|---|---:|---:|---:|---:|---:|")
+        for name, backend, b, n, rate, dyn, ratio in rows:
             dyn_s = "" if np.isnan(dyn) else f"{dyn:,.0f}"
-            print(f"| {name} | {b} | {n} | {rate:,.0f} | {dyn_s} | {ratio:,.1f} |")
+            print(f"| {name} | {backend} | {b} | {n} | {rate:,.0f} | {dyn_s} | {ratio:,.1f} |")
+        print()
+        print("| n_agents | task | backend | step us (median) | reset us (median) |")
+        print("|---:|---|---|---:|---:|")
+        for n, task, backend, step_us, reset_us in costs:
+            print(f"| {n} | {task} | {backend} | {step_us:,.0f} | {reset_us:,.0f} |")
     else:
         print(
-            f"{'env':16s} {'num_envs':>8s} {'n_agents':>8s} {'agent-steps/s':>14s} {'dynamics':>12s} {'xPZ':>8s}"
+            f"{'env':16s} {'backend':8s} {'num_envs':>8s} {'n_agents':>8s} {'agent-steps/s':>14s} "
+            f"{'dynamics':>12s} {'xPZ':>8s}"
         )
-        for name, b, n, rate, dyn, ratio in rows:
+        for name, backend, b, n, rate, dyn, ratio in rows:
             dyn_s = "" if np.isnan(dyn) else f"{dyn:,.0f}"
-            print(f"{name:16s} {b:8d} {n:8d} {rate:14,.0f} {dyn_s:>12s} {ratio:8.1f}")
+            print(f"{name:16s} {backend:8s} {b:8d} {n:8d} {rate:14,.0f} {dyn_s:>12s} {ratio:8.1f}")
+        print(f"{'n_agents':>8s} {'task':12s} {'backend':8s} {'step us':>9s} {'reset us':>9s}")
+        for n, task, backend, step_us, reset_us in costs:
+            print(f"{n:8d} {task:12s} {backend:8s} {step_us:9,.0f} {reset_us:9,.0f}")
 
 
 if __name__ == "__main__":

@@ -61,14 +61,39 @@ def _njit(fn: Any) -> Any:
     return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
 
 
-@_njit
+def _inline(fn: Any) -> Any:
+    # Per-agent helpers: inlined into the kernels' loops. A real call passes ~20 arrays,
+    # each with a reference-count increment and decrement (measured: ~3x the kernel time).
+    return numba.njit(cache=True, nogil=True, inline="always")(fn) if numba is not None else fn
+
+
+@_inline
+def _mine_keys(keys, b, mine_cells, mine_valid, cell_row, cell_col, G):
+    """Sonar-table keys of field ``b``'s listed mines into ``keys``; returns how many.
+
+    Once per field, so the per-agent loop has no integer division (``//`` and ``%`` by a
+    runtime G cost more than the rest of an observation).
+    """
+    wide = 2 * G - 1
+    count = 0
+    for m in range(mine_cells.shape[1]):
+        if mine_valid[b, m]:
+            keys[count] = (cell_row[mine_cells[b, m]] * wide + cell_col[mine_cells[b, m]]) * 8
+            count += 1
+    return count
+
+
+@_inline
 def _observe(
-    out, b, i, pos, heading, target, mine_cells, mine_valid, active, agent_sonar, G,
+    out, near, mine_keys, n_mines, b, i, pos, heading, target, active, agent_sonar, G,
     wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
 ):
     """Observation of agent ``i`` of field ``b`` into ``out[:]`` (``compute_obs`` for one agent).
 
-    ``active`` is the mask of agents the agent sonars sense.
+    ``mine_keys[:n_mines]`` come from :func:`_mine_keys`; ``active`` is the mask of agents
+    the agent sonars sense; ``near`` is int64 scratch of 6 (5 rays + the "on no ray"
+    bucket), passed in to keep allocations out of the agent loop. As in the torch path,
+    an object's row of the sonar code table is ``object key - agent key``.
     """
     no_hit = G + 1
     wide = 2 * G - 1
@@ -76,16 +101,15 @@ def _observe(
     c = pos[b, i, 1]
     h = heading[b, i]
     cell = r * G + c
+    agent_key = (r * wide + c - ((G - 1) * wide + G - 1)) * 8 - h
     # Mine sonars: nearest listed mine on each ray (the code table says which ray, how
     # far), capped by the distance to the first off-grid cell.
-    near = np.full(6, no_hit, dtype=np.int64)
-    for m in range(mine_cells.shape[1]):
-        if mine_valid[b, m]:
-            mc = mine_cells[b, m]
-            code = sonar_code_table[(((mc // G) - r + G - 1) * wide + (mc % G) - c + G - 1) * 8 + h]
-            s = code & 7
-            if (code >> 3) < near[s]:
-                near[s] = code >> 3
+    near[:] = no_hit
+    for m in range(n_mines):
+        code = sonar_code_table[mine_keys[m] - agent_key]
+        s = code & 7
+        if (code >> 3) < near[s]:
+            near[s] = code >> 3
     for s in range(5):
         wall = wall_table[cell * 8 + (h + s - 2) % 8]
         out[s] = inv_dist[min(wall, near[s])]
@@ -95,8 +119,7 @@ def _observe(
         for j in range(pos.shape[1]):
             # The agent's own offset (0) lies on no ray, as in the torch path.
             if active[b, j]:
-                row = ((pos[b, j, 0] - r + G - 1) * wide + pos[b, j, 1] - c + G - 1) * 8 + h
-                code = sonar_code_table[row]
+                code = sonar_code_table[(pos[b, j, 0] * wide + pos[b, j, 1]) * 8 - agent_key]
                 s = code & 7
                 if (code >> 3) < near[s]:
                     near[s] = code >> 3
@@ -113,7 +136,7 @@ def _observe(
     out[base + 8] = range_table[off]
 
 
-@_njit
+@_inline
 def _mask_agent(out, cell, heading, active, feasible_table):
     """One agent's action mask: feasible moves; all True when none is (corner) or it is done."""
     row = cell * 8 + heading
@@ -135,7 +158,7 @@ def _step_kernel(
     new_terminated, new_truncated, new_obs, new_stats_valid, reward, new_mask, trail,
     target_trail, G, max_steps, pursuit, immediate, agent_sonar, record_trails,
     move_table, stuck_table, wall_table, sonar_code_table, bearing_table, range_table,
-    on_target_table, inv_dist, feasible_table, occupancy,
+    on_target_table, inv_dist, feasible_table, cell_row, cell_col, occupancy,
 ):
     """One step of every field: ``MinefieldDynamics.step`` after the action checks.
 
@@ -158,6 +181,8 @@ def _step_kernel(
     team = np.empty(n, dtype=np.bool_)
     timeout = np.empty(n, dtype=np.bool_)
     dest8 = np.empty(8, dtype=np.int64)
+    near = np.empty(6, dtype=np.int64)
+    mine_keys = np.empty(mine_cells.shape[1], dtype=np.int64)
     for b in range(B):
         running = False
         for i in range(n):
@@ -181,8 +206,8 @@ def _step_kernel(
             flat[i] = f
             moves[i] = mv
             new_heading[b, i] = turned if tn else heading[b, i]
-            new_pos[b, i, 0] = f // G
-            new_pos[b, i, 1] = f % G
+            new_pos[b, i, 0] = cell_row[f]
+            new_pos[b, i, 1] = cell_col[f]
             new_steps[b, i] = steps[b, i] + (1 if wa else 0)
         tf = target[b, 0] * G + target[b, 1]
         for i in range(n):
@@ -253,8 +278,8 @@ def _step_kernel(
             for i in range(n):
                 occupancy[flat[i]] = 0
             if running and not captured and any_legal:
-                tr0 = dest8[choice] // G
-                tr1 = dest8[choice] % G
+                tr0 = cell_row[dest8[choice]]
+                tr1 = cell_col[dest8[choice]]
         new_target[b, 0] = tr0
         new_target[b, 1] = tr1
         any_still = False
@@ -279,12 +304,13 @@ def _step_kernel(
         for i in range(n):
             _mask_agent(new_mask[b, i], new_pos[b, i, 0] * G + new_pos[b, i, 1], new_heading[b, i], still[i], feasible_table)
         # Observations of the agents that were active (done agents keep theirs frozen).
+        nm = _mine_keys(mine_keys, b, mine_cells, mine_valid, cell_row, cell_col, G)
         for i in range(n):
             if active[b, i]:
                 _observe(
-                    new_obs[b, i], b, i, new_pos, new_heading, new_target, mine_cells,
-                    mine_valid, new_active, agent_sonar, G, wall_table, sonar_code_table,
-                    bearing_table, range_table, on_target_table, inv_dist,
+                    new_obs[b, i], near, mine_keys, nm, b, i, new_pos, new_heading, new_target,
+                    new_active, agent_sonar, G, wall_table, sonar_code_table, bearing_table,
+                    range_table, on_target_table, inv_dist,
                 )
             else:
                 new_obs[b, i, :] = obs[b, i, :]
@@ -303,6 +329,7 @@ def _reset_kernel(
     active, outcome, steps, start_dist, terminated, truncated, t, stats_valid, last_reward,
     obs, trail, target_trail, G, n_mines, agent_sonar,
     wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
+    cell_row, cell_col,
 ):
     """Write the new trials of fields ``idx`` in place (``reset`` after the placement draw).
 
@@ -310,11 +337,13 @@ def _reset_kernel(
     """
     n = pos.shape[1]
     wide = 2 * G - 1
+    near = np.empty(6, dtype=np.int64)
+    mine_keys = np.empty(mine_cells.shape[1], dtype=np.int64)
     for k in range(idx.shape[0]):
         b = idx[k]
         tc = cells[k, n]
-        tr0 = tc // G
-        tr1 = tc % G
+        tr0 = cell_row[tc]
+        tr1 = cell_col[tc]
         mines_flat[b, :] = False
         mine_cells[b, :] = 0
         mine_valid[b, :] = False  # columns past n_mines: padding after set_state widened the list
@@ -330,8 +359,8 @@ def _reset_kernel(
         t[b] = 0
         stats_valid[b] = False
         for i in range(n):
-            r = cells[k, i] // G
-            c = cells[k, i] % G
+            r = cell_row[cells[k, i]]
+            c = cell_col[cells[k, i]]
             pos[b, i, 0] = r
             pos[b, i, 1] = c
             # Facing the target, snapped to the nearest of the 8 headings.
@@ -343,11 +372,12 @@ def _reset_kernel(
             terminated[b, i] = False
             truncated[b, i] = False
             last_reward[b, i] = 0.0
+        nm = _mine_keys(mine_keys, b, mine_cells, mine_valid, cell_row, cell_col, G)
         for i in range(n):
             _observe(
-                obs[b, i], b, i, pos, heading, target, mine_cells, mine_valid, active,
-                agent_sonar, G, wall_table, sonar_code_table, bearing_table, range_table,
-                on_target_table, inv_dist,
+                obs[b, i], near, mine_keys, nm, b, i, pos, heading, target, active, agent_sonar,
+                G, wall_table, sonar_code_table, bearing_table, range_table, on_target_table,
+                inv_dist,
             )
         for row in range(trail.shape[1]):
             for i in range(n):
@@ -430,6 +460,8 @@ class NumbaBackend:
         self.on_target_table = dyn._on_target_table.numpy()
         self.inv_dist = dyn._inv_dist.numpy()
         self.occupancy = np.zeros(self.G * self.G + 1, dtype=np.uint8)
+        cells = np.arange(self.G * self.G + 1, dtype=np.int64)  # + the off-grid sentinel
+        self.cell_row, self.cell_col = cells // self.G, cells % self.G
         self._no_prey = np.zeros((dyn.num_envs, 8), dtype=np.float32)  # navigation: unused draws
         self._get_state = operator.attrgetter(*_STATE)
         self._tensors: list[Any] = [None] * len(_STATE)
@@ -510,7 +542,7 @@ class NumbaBackend:
             self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar,
             dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
-            self.inv_dist, self.feasible_table, self.occupancy,
+            self.inv_dist, self.feasible_table, self.cell_row, self.cell_col, self.occupancy,
         )
         for name, array in new.items():
             self._bind(dyn, name, array)
@@ -529,7 +561,7 @@ class NumbaBackend:
             a["last_reward"], a["obs"], a["trail"], a["target_trail"], self.G, dyn.n_mines,
             dyn.agent_sonar, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
-            self.inv_dist,
+            self.inv_dist, self.cell_row, self.cell_col,
         )
 
     # ---------------------------------------------------------------- mask
