@@ -79,6 +79,13 @@ class TDFalconConfig:
     initial_capacity: int = field(default=64, metadata={"range": (1, None)})
     max_nodes: int | None = field(default=None, metadata={"range": (1, None)})
     capacity_policy: Literal["error", "freeze"] = "error"
+    backend: Literal["auto", "torch", "numba"] = field(
+        default="auto",
+        metadata={
+            "help": "CPU compute backend: numba = fused kernels, one call per act/update (torchrl_falcon/kernels.py), torch = eager ops; "
+            "auto = numba when importable, on CPU float32/float64, else torch. Same decisions with tie_break=index"
+        },
+    )
 
     def __post_init__(self) -> None:
         self.alpha, self.beta, self.gamma, self.rho = (tuple(float(v) for v in t) for t in (self.alpha, self.beta, self.gamma, self.rho))
@@ -96,6 +103,8 @@ class TDFalconConfig:
         valid = ("q_learning", "sarsa", "bounded_q", "bounded_sarsa")
         if self.td_rule not in valid:
             raise ValueError(f"td_rule must be one of {valid}, got {self.td_rule!r}")
+        if self.backend not in ("auto", "torch", "numba"):
+            raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {self.backend!r}")
 
 
 @dataclass
@@ -179,7 +188,14 @@ class TDFalcon(nn.Module):
         self._action_complemented = any(self.art.complement_masks[self.action_channel])
         # |e_a| of an encoded one-hot action (the plain path's float(actions[0, 0].sum())).
         self._action_norm = float(self._encoded_actions()[0, 0].sum())
+        self._fused: Any = None  # kernels.FusedTDFalcon, built at the first call that uses it
+        self._fused_reason: str | None = None  # why the kernels cannot serve this module (None: they can)
         self._drop_caches()
+        if cfg.backend == "numba":
+            from torchrl_falcon import kernels
+
+            if not kernels.NUMBA_AVAILABLE:
+                raise ImportError(kernels.NUMBA_MISSING.format(err=kernels.NUMBA_IMPORT_ERROR))
 
     # ------------------------------------------------------------------ per-node terms, scan cache
     # Per call, the action and reward channels need no scan: with one-hot actions and no
@@ -193,6 +209,39 @@ class TDFalcon(nn.Module):
     # keyed on FusionART's buffer key (token, identities, version counters).
     def _drop_caches(self) -> None:
         self._scans: list[dict[str, Any]] = []
+        if getattr(self, "_fused", None) is not None:
+            self._fused = None  # rebuilt for the new device/dtype/buffers at the next call
+        self._fused_checked = False
+
+    # ------------------------------------------------------------------ backend selection
+    # The fused numba kernels (torchrl_falcon/kernels.py) serve a call when the backend is
+    # "numba" or "auto", the module's buffers are CPU float32/float64, the configuration is
+    # one they implement (not action_complement; see kernels.unsupported_reason), and the
+    # call is: act with per_action selection and one query per network and a float
+    # epsilon, any update, q_values of any batch. Everything else runs the torch path (CUDA
+    # always: the torch path is device-agnostic). Bad input detected by a kernel is re-run
+    # on the torch path, which raises the precise error.
+    def _kernel(self) -> Any:
+        """The fused backend for this call, or None for the torch path."""
+        fused = self._fused
+        if fused is not None:
+            return fused
+        if self._fused_checked:
+            return None
+        self._fused_checked = True
+        backend = self.config.backend
+        if backend == "torch" or self.art.weight.device.type != "cpu":
+            return None
+        from torchrl_falcon import kernels
+
+        reason = kernels.unsupported_reason(self)
+        self._fused_reason = reason
+        if reason is not None:
+            if backend == "numba" and not kernels.NUMBA_AVAILABLE:
+                raise ImportError(reason)
+            return None
+        self._fused = kernels.FusedTDFalcon(self)
+        return self._fused
 
     def _apply(self, fn: Any, recurse: bool = True) -> TDFalcon:
         self._drop_caches()
@@ -350,10 +399,23 @@ class TDFalcon(nn.Module):
         unc = torch.full((q.shape[0], 1), self.config.initial_q, dtype=q.dtype, device=q.device)
         return torch.cat([q, unc], dim=1)
 
-    @torch.no_grad()
-    @keyed
     def q_values(self, state: torch.Tensor) -> torch.Tensor:
         """Q(s, a) for every action: ``[N, *batch, state_dim] -> [N, *batch, n_actions]``.
+
+        Runs the fused kernel when the backend allows (see the backend notes), else
+        :meth:`_q_values_torch`.
+        """
+        fused = self._fused if self._fused is not None else self._kernel()
+        if fused is not None:
+            q = fused.q_values(state)
+            if q is not None:
+                return q
+        return self._q_values_torch(state)
+
+    @torch.no_grad()
+    @keyed
+    def _q_values_torch(self, state: torch.Tensor) -> torch.Tensor:
+        """Q(s, a) for every action on the torch path (eqs. 1-3).
 
         One scan of the state channel per state (reused from the previous call when the
         same state comes again and nothing else changed the network); the action channel's
@@ -445,8 +507,6 @@ class TDFalcon(nn.Module):
         return self._q_of_winner(torch.cat(winners, dim=1), j)  # [N, B, A]
 
     # ------------------------------------------------------------------ acting (3.1)
-    @torch.no_grad()
-    @keyed
     def act(
         self,
         state: torch.Tensor,
@@ -458,7 +518,26 @@ class TDFalcon(nn.Module):
         ``per_action`` (default): epsilon-greedy over Q(s, .). ``direct_access``: with
         probability 1 - epsilon the action read from one resonance search (see module doc),
         a random feasible action when nothing but the uncommitted node resonates.
+        One query per network runs as one fused kernel call when the backend allows
+        (same epsilon-greedy draws as the torch path); ``direct_access`` always runs on
+        the torch path.
         """
+        fused = self._fused if self._fused is not None else self._kernel()
+        if fused is not None and self.config.action_selection == "per_action":
+            out = fused.act(state, epsilon, action_mask)
+            if out is not None:
+                return out
+        return self._act_torch(state, epsilon, action_mask)
+
+    @torch.no_grad()
+    @keyed
+    def _act_torch(
+        self,
+        state: torch.Tensor,
+        epsilon: float = 0.0,
+        action_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`act` on the torch path."""
         q = self.q_values(state)
         mask = check_action_mask(action_mask, q.shape)
         if self.config.action_selection == "per_action":
@@ -545,8 +624,6 @@ class TDFalcon(nn.Module):
         self._patch_scans(result, key_before)
         return result
 
-    @torch.no_grad()
-    @keyed
     def update(
         self,
         state: torch.Tensor,
@@ -566,7 +643,30 @@ class TDFalcon(nn.Module):
         actions; ``next_action`` ``[N]`` for the SARSA rules; ``active`` ``[N]`` bool.
         ``q_values`` ``[N, n_actions]``: Q(s, .) as computed when acting; pass it when the
         network has not learned since (the paper's cycle), to skip recomputing it.
+        One fused kernel call when the backend allows (see the backend notes).
         """
+        fused = self._fused if self._fused is not None else self._kernel()
+        if fused is not None:
+            out = fused.update(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
+            if out is not None:
+                return out
+        return self._update_torch(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
+
+    @torch.no_grad()
+    @keyed
+    def _update_torch(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_state: torch.Tensor,
+        terminated: torch.Tensor,
+        next_action_mask: torch.Tensor | None = None,
+        next_action: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+        q_values: torch.Tensor | None = None,
+    ) -> TDUpdate:
+        """:meth:`update` on the torch path."""
         n = self.n_networks
         lead = torch.Size([n])
         art = self.art

@@ -1,0 +1,1470 @@
+"""Fused CPU kernels (numba) for TD-FALCON: one compiled call per decision.
+
+The eager torch path of :class:`~torchrl_falcon.td_falcon.TDFalcon` runs about 280 tiny
+torch operators per decision (act + update); at a few us each that, not arithmetic, is
+the cost up to thousands of nodes. The kernels here do the same work in one call per
+``act`` and one per ``update``:
+
+* ``act``: Q(s, a) for every action (choice eq. 1 per action, winner eq. 2 with the
+  module's tie-breaking, readout eq. 3 of the reward template) and epsilon-greedy (3.1);
+* ``update``: Q(s', .), the TD target (eqs. 6-8), then learning (S, one-hot A,
+  (Q_new, 1 - Q_new)): choice (1), search with vigilance and mismatch reset (2, 4, match
+  tracking optional), template learning (5) or a new node, ``max_nodes`` and
+  ``capacity_policy``, ``active`` networks;
+* ``q_values`` on a big batch ``[N, B, D]``: one pass over the nodes per query, the
+  min-sum (eq. 1's overlaps) fused with the choice terms and the running argmax; nothing of
+  shape ``[B, nodes, dims]`` is built.
+
+Exactness. The results are bitwise those of the torch path, not merely close: every float
+operation is the torch path's, in the same dtype and order. Two details make that work:
+
+* torch sums a row (``x.sum(-1)``, e.g. the L1 norm ``|x ^ w|``) with a vectorised cascade
+  (lanes of the CPU vector width, ILP accumulators, a scalar tail), not left to right.
+  :func:`torch_sum_plan` writes that order down as a small program of adds; the kernels
+  execute it, and :func:`calibrate_lanes` checks at first use, against torch itself on
+  random rows, which lane count this torch build uses (no match: the backend is off);
+* Python floats are cast to the tensor dtype before use, as torch does with scalars, and
+  the kernels never mix in a float64 literal (``error_model="numpy"`` keeps 0/0 = nan, as
+  the torch path's unguarded vigilance quotient gives).
+
+So with ``tie_break="index"`` the two backends take the same decisions, node for node; the
+tests check it on long streams. With ``tie_break="random"`` ties are broken uniformly at
+random in both, but from another stream: the kernels' splitmix64 generator is seeded per
+call from two uniforms drawn from the module's torch generator, so all random state stays
+in ``FusionART.generator`` (checkpoints and resume unchanged). The epsilon-greedy draws
+are exactly the torch path's (same calls, shapes and order), so exploration decisions
+coincide too.
+
+Node tables. Besides the module's buffers (``weight``, ``weight_norm``, ``num_nodes``,
+written in place through numpy views), the backend keeps a node-minor copy of the
+templates and per-node terms (``[N, rows, capacity]``: state templates, action and reward
+templates, norms, the action and unpresented-reward choice terms, the Q readout) so every
+loop over nodes is a contiguous, vectorisable pass, and the state scans of the last two
+states (like the torch path's scan cache). They are derived caches, rebuilt when the
+module's buffer key changes (another writer: torch learning, ``insert_nodes``,
+``load_state_dict``, weight sync) and patched by the kernels' own learning, which then
+writes a fresh token into the module so every torch-side cache sees the change.
+"""
+
+from __future__ import annotations
+
+import random
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+try:
+    import numba
+    from numba import types as _nbtypes
+    from numba.core import cgutils as _cgutils
+    from numba.extending import intrinsic as _intrinsic
+
+    NUMBA_AVAILABLE = True
+    NUMBA_IMPORT_ERROR: str | None = None
+except ImportError as _exc:  # the torch path works without numba
+    NUMBA_AVAILABLE = False
+    NUMBA_IMPORT_ERROR = str(_exc)
+
+if TYPE_CHECKING:
+    from torchrl_falcon.td_falcon import TDFalcon
+
+NUMBA_MISSING = (
+    "backend='numba' needs the numba package, which is not importable here ({err}); install it "
+    "(pip install numba, the version pinned in constraints.txt) or use backend='auto'/'torch'"
+)
+
+# Status codes returned by the kernels.
+OK, BAD_INPUT, EXPLORE, NEED_GROW, CAPACITY = 0, 1, 2, 3, 4
+
+# Plan opcodes: r[d] = min(x[a], w[a]); r[d] += min(x[a], w[a]); r[d] += r[a]; r[d] = r[a].
+_SET_MIN, _ADD_MIN, _ADD_REG, _SET_REG = 0, 1, 2, 3
+
+# Integer config slots (``ci``).
+(_K, _G, _A, _W, _WS, _D, _TIE_RANDOM, _MT, _PV, _QMID, _BOUNDED, _SARSA, _MAXN, _FREEZE, _OFF_A, _OFF_R,
+ _N, _RA, _RR, _RN, _RAT, _RRT, _RQ, _NS, _NOPS) = range(25)
+_CI_LEN = 25
+# Float scalar slots (``sc``).
+_ONE, _ZERO, _HALF, _NEGINF, _TINY, _INITQ, _DISC, _TDA, _MTEPS, _ANORM = range(10)
+
+
+def torch_sum_plan(n: int, lanes: int) -> list[tuple[int, int, int]]:
+    """The order in which torch's CPU ``sum(-1)`` adds a contiguous row of ``n`` values.
+
+    ATen's ``cascade_sum`` (SumKernel.cpp): a row of at least ``lanes`` elements (the
+    vector width) is summed as ``lanes`` vector lanes, each over 4 ILP accumulators, then
+    the scalar tail and the lanes are added into one accumulator; a shorter row uses 4
+    scalar ILP accumulators. Registers: 0 the result, 1-4 the ILP accumulators. Adds of a
+    known zero are left out (``0 + x`` is ``x`` exactly). Rows long enough for the
+    multi-level cascade (``n >= 64 * lanes``) are not supported.
+    """
+    ops: list[tuple[int, int, int]] = []
+    zero = [True] * 5
+
+    def add_elem(r: int, e: int) -> None:
+        ops.append((_SET_MIN if zero[r] else _ADD_MIN, r, e))
+        zero[r] = False
+
+    def add_reg(r: int, s: int) -> None:
+        if zero[s]:
+            return
+        ops.append((_SET_REG if zero[r] else _ADD_REG, r, s))
+        zero[r] = False
+
+    if n >= lanes:
+        nvec = n // lanes
+        ilp = nvec // 4
+        if ilp >= 16:
+            raise NotImplementedError(f"rows of {n} >= 64 x {lanes} elements use torch's multi-level cascade")
+        for e in range(nvec * lanes, n):
+            add_elem(0, e)
+        for lane in range(lanes):
+            for r in range(1, 5):
+                zero[r] = True
+            for i in range(ilp):
+                for k in range(4):
+                    add_elem(1 + k, (4 * i + k) * lanes + lane)
+            for i in range(ilp * 4, nvec):
+                add_elem(1, i * lanes + lane)
+            for k in range(1, 4):
+                add_reg(1, 1 + k)
+            add_reg(0, 1)
+    else:
+        ilp = n // 4
+        for i in range(ilp):
+            for k in range(4):
+                add_elem(1 + k, 4 * i + k)
+        for i in range(ilp * 4, n):
+            add_elem(1, i)
+        for k in range(1, 4):
+            add_reg(1, 1 + k)
+        add_reg(0, 1)
+    return ops
+
+
+# Macro ops executed by the kernels: [op, d, m, e0, e1, e2, e3] with m <= 4 elements e_i,
+# mi = min(x[e_i], w[e_i]): SEQ0 d = ((m0 + m1) + ...); SEQ d = ((d + m0) + m1) + ...;
+# GRP d = d + ((m0 + m1) + ...); ADDR d = d + r[e0]; SETR d = r[e0]. One pass over the
+# nodes per macro op instead of one per add: the scan is bound by those passes.
+_SEQ0, _SEQ, _GRP, _ADDR, _SETR = 0, 1, 2, 3, 4
+
+
+def macro_plan(ops: list[tuple[int, int, int]]) -> list[list[int]]:
+    """Fold a :func:`torch_sum_plan` into macro ops (same adds, same order)."""
+    runs: list[list] = []  # [kind, reg, elems] with kind "fresh"/"acc", or ["reg", op, d, s]
+    for op, d, a in ops:
+        if op in (_SET_MIN, _ADD_MIN):
+            if op == _ADD_MIN and runs and runs[-1][0] in ("fresh", "acc") and runs[-1][1] == d and len(runs[-1][2]) < 4:
+                runs[-1][2].append(a)
+            else:
+                runs.append(["fresh" if op == _SET_MIN else "acc", d, [a]])
+        else:
+            runs.append(["reg", op, d, a])
+    out: list[list[int]] = []
+    i = 0
+    while i < len(runs):
+        r = runs[i]
+        nxt = runs[i + 1] if i + 1 < len(runs) else None
+        if (r[0] == "fresh" and r[1] != 0 and nxt is not None and nxt[0] == "reg" and nxt[1] == _ADD_REG
+                and nxt[3] == r[1] and (i + 2 >= len(runs) or runs[i + 2][0] != "acc" or runs[i + 2][1] != r[1])):
+            out.append([_GRP, nxt[2], len(r[2]), *r[2], *([0] * (4 - len(r[2])))])  # d += (lane sum)
+            i += 2
+            continue
+        if r[0] == "reg":
+            out.append([_ADDR if r[1] == _ADD_REG else _SETR, r[2], 0, r[3], 0, 0, 0])
+        else:
+            out.append([_SEQ0 if r[0] == "fresh" else _SEQ, r[1], len(r[2]), *r[2], *([0] * (4 - len(r[2])))])
+        i += 1
+    return out
+
+
+def _plan_numpy(ops: list[tuple[int, int, int]], x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Run a plan on rows ``w [J, n]`` against ``x [n]`` with numpy (calibration only)."""
+    regs = np.zeros((5, w.shape[0]), dtype=w.dtype)
+    for op, d, a in ops:
+        if op == _SET_MIN:
+            regs[d] = np.minimum(x[a], w[:, a])
+        elif op == _ADD_MIN:
+            regs[d] = regs[d] + np.minimum(x[a], w[:, a])
+        elif op == _ADD_REG:
+            regs[d] = regs[d] + regs[a]
+        else:
+            regs[d] = regs[a]
+    return regs[0]
+
+
+_LANES: dict[torch.dtype, int | None] = {}
+
+
+def calibrate_lanes(dtype: torch.dtype, widths: range = range(1, 72)) -> int | None:
+    """Lane count for which :func:`torch_sum_plan` reproduces torch's min-sum bitwise (None: none does).
+
+    Checked once per dtype and process, on random rows of widely spread magnitudes (where a
+    different summation order rounds differently) for every width in ``widths``.
+    """
+    if dtype in _LANES:
+        return _LANES[dtype]
+    rng = np.random.default_rng(12345)
+    found = None
+    for lanes in (8, 16, 4, 32):
+        ok = True
+        for n in widths:
+            if n >= 64 * lanes:
+                continue
+            x = torch.from_numpy((rng.random(n) ** 3 * np.exp(rng.normal(0, 3, n))).clip(0, 1)).to(dtype)
+            w = torch.from_numpy((rng.random((24, n)) ** 3 * np.exp(rng.normal(0, 3, (24, n)))).clip(0, 1)).to(dtype)
+            ref = torch.minimum(x.unsqueeze(0).unsqueeze(0), w.unsqueeze(0)).sum(-1)[0].numpy()
+            plain = w.sum(-1).numpy()
+            plan = torch_sum_plan(n, lanes)
+            wn = w.numpy()
+            if not (np.array_equal(ref, _plan_numpy(plan, x.numpy(), wn)) and np.array_equal(plain, _plan_numpy(plan, np.ones(n, wn.dtype), wn))):
+                ok = False
+                break
+        if ok:
+            found = lanes
+            break
+    _LANES[dtype] = found
+    return found
+
+
+# ============================================================================ kernels
+if NUMBA_AVAILABLE:
+    _jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+    @_intrinsic
+    def _voidptr(typingctx: Any, addr: Any) -> Any:
+        """An integer address (``tensor.data_ptr()``) as a void pointer, for ``numba.carray``.
+
+        Taking ``tensor.numpy()`` of each small input costs about 1.5 us per tensor; the
+        address costs 0.15 us. The caller checks dtype, device, contiguity and size.
+        """
+        sig = _nbtypes.voidptr(addr)
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            return builder.inttoptr(args[0], _cgutils.voidptr_t)
+
+        return sig, codegen
+
+    @_jit
+    def _rand(rs):  # splitmix64 -> uniform in [0, 1)
+        z = rs[0] + np.uint64(0x9E3779B97F4A7C15)
+        rs[0] = z
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+        return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+    @_jit
+    def _seed(rs, u0, u1):
+        rs[0] = np.uint64(int(u0 * 16777216.0)) * np.uint64(16777216) + np.uint64(int(u1 * 16777216.0)) + np.uint64(1)
+
+    @_jit
+    def _plan_row(ops, p0, p1, x, xo, y, yo, r):
+        """torch-order sum of min(x[xo + e], y[yo + e]) (``y is x``: the plain sum); macro ops."""
+        for p in range(p0, p1):
+            op = ops[p, 0]
+            d = ops[p, 1]
+            m = ops[p, 2]
+            if op >= 3:
+                if op == 3:
+                    r[d] = r[d] + r[ops[p, 3]]
+                else:
+                    r[d] = r[ops[p, 3]]
+                continue
+            e = ops[p, 3]
+            v = min(x[xo + e], y[yo + e])
+            if op == 1:
+                v = r[d] + v
+            for t in range(1, m):
+                e = ops[p, 3 + t]
+                v = v + min(x[xo + e], y[yo + e])
+            if op == 2:
+                v = r[d] + v
+            r[d] = v
+        return r[0]
+
+    @_jit
+    def _pass(op, m, rd, xe, xo, tabn, trow, e0, e1, e2, e3, j0, c):
+        """One macro op over nodes j0..j0+c (slices, not offset indices: numba vectorises only then)."""
+        x0 = xe[xo + e0]
+        w0 = tabn[trow + e0, j0 : j0 + c]
+        if m == 1:
+            if op == 0:
+                for i in range(c):
+                    rd[i] = min(x0, w0[i])
+            else:
+                for i in range(c):
+                    rd[i] = rd[i] + min(x0, w0[i])
+            return
+        x1 = xe[xo + e1]
+        w1 = tabn[trow + e1, j0 : j0 + c]
+        if m == 2:
+            if op == 0:
+                for i in range(c):
+                    rd[i] = min(x0, w0[i]) + min(x1, w1[i])
+            elif op == 1:
+                for i in range(c):
+                    rd[i] = (rd[i] + min(x0, w0[i])) + min(x1, w1[i])
+            else:
+                for i in range(c):
+                    rd[i] = rd[i] + (min(x0, w0[i]) + min(x1, w1[i]))
+            return
+        x2 = xe[xo + e2]
+        w2 = tabn[trow + e2, j0 : j0 + c]
+        if m == 3:
+            if op == 0:
+                for i in range(c):
+                    rd[i] = (min(x0, w0[i]) + min(x1, w1[i])) + min(x2, w2[i])
+            elif op == 1:
+                for i in range(c):
+                    rd[i] = ((rd[i] + min(x0, w0[i])) + min(x1, w1[i])) + min(x2, w2[i])
+            else:
+                for i in range(c):
+                    rd[i] = rd[i] + ((min(x0, w0[i]) + min(x1, w1[i])) + min(x2, w2[i]))
+            return
+        x3 = xe[xo + e3]
+        w3 = tabn[trow + e3, j0 : j0 + c]
+        if op == 0:
+            for i in range(c):
+                rd[i] = ((min(x0, w0[i]) + min(x1, w1[i])) + min(x2, w2[i])) + min(x3, w3[i])
+        elif op == 1:
+            for i in range(c):
+                rd[i] = (((rd[i] + min(x0, w0[i])) + min(x1, w1[i])) + min(x2, w2[i])) + min(x3, w3[i])
+        else:
+            for i in range(c):
+                rd[i] = rd[i] + (((min(x0, w0[i]) + min(x1, w1[i])) + min(x2, w2[i])) + min(x3, w3[i]))
+
+    @_jit
+    def _plan_nodes(ops, p0, p1, xe, xo, tabn, trow, cnt, out, regs):
+        """out[j] = torch-order sum_e min(xe[xo + e], tabn[trow + e, j]) for j < cnt, vectorised over j."""
+        ch = regs.shape[1]
+        for j0 in range(0, cnt, ch):
+            c = min(ch, cnt - j0)
+            for p in range(p0, p1):
+                op = ops[p, 0]
+                rd = regs[ops[p, 1], :c]
+                if op >= 3:
+                    rs_ = regs[ops[p, 3], :c]
+                    if op == 3:
+                        for i in range(c):
+                            rd[i] = rd[i] + rs_[i]
+                    else:
+                        for i in range(c):
+                            rd[i] = rs_[i]
+                    continue
+                _pass(op, ops[p, 2], rd, xe, xo, tabn, trow, ops[p, 3], ops[p, 4], ops[p, 5], ops[p, 6], j0, c)
+            r0 = regs[0, :c]
+            o = out[j0 : j0 + c]
+            for i in range(c):
+                o[i] = r0[i]
+
+    @_jit
+    def _set_node(n, j, w, wn, tab, ci, chan, sc):
+        """Node table column j of network n from the buffers (templates, norms, choice terms, Q)."""
+        ws = ci[_WS]
+        na = ci[_A]
+        g = ci[_G]
+        oa = ci[_OFF_A]
+        orr = ci[_OFF_R]
+        for e in range(ws):
+            tab[n, e, j] = w[n, j, e]
+        for a in range(na):
+            tab[n, ci[_RA] + a, j] = w[n, j, oa + a]
+        w0 = w[n, j, orr]
+        w1 = w[n, j, orr + 1]
+        tab[n, ci[_RR], j] = w0
+        tab[n, ci[_RR] + 1, j] = w1
+        for k in range(ci[_K]):
+            tab[n, ci[_RN] + k, j] = wn[n, j, k]
+        ga = chan[1, g]
+        aa = chan[0, g]
+        for a in range(na):
+            # eq. (1) action term gamma_a |e_a ^ w_ja| / (alpha_a + |w_ja|); |e_a ^ w_j| = w_ja exactly
+            tab[n, ci[_RAT] + a, j] = (ga * w[n, j, oa + a]) / (aa + wn[n, j, g])
+        gr = chan[1, g + 1]
+        # unpresented reward channel (all ones, the paper's N): |1 ^ w_r| = w_r0 + w_r1
+        tab[n, ci[_RRT], j] = (gr * (w0 + w1)) / (chan[0, g + 1] + wn[n, j, g + 1])
+        if ci[_QMID] == 1:
+            tab[n, ci[_RQ], j] = sc[_HALF] * ((w0 + sc[_ONE]) - w1)
+        else:
+            tab[n, ci[_RQ], j] = w0
+
+    @_jit
+    def build_tables(w, wn, cnt, tab, ci, chan, sc):
+        for n in range(cnt.shape[0]):
+            for j in range(cnt[n]):
+                _set_node(n, j, w, wn, tab, ci, chan, sc)
+
+    @_jit
+    def _encode(x, n, xe, ci, src, comp, one):
+        for e in range(ci[_WS]):
+            v = x[n, src[e]]
+            xe[e] = one - v if comp[e] == 1 else v
+
+    @_jit
+    def _scan_slot(n, s, cnt, tab, ci, ops, po, off, sxe, snorm, so, regs, regs1):
+        """State overlaps |x_g ^ w_jg| of slot s (eq. 1) and the input norms |x_g| (eq. 4)."""
+        xe = sxe[n, s]
+        tabn = tab[n]
+        for g in range(ci[_G]):
+            snorm[n, s, g] = _plan_row(ops, po[g], po[g + 1], xe, off[g], xe, off[g], regs1)
+            _plan_nodes(ops, po[g], po[g + 1], xe, off[g], tabn, off[g], cnt[n], so[n, s, g], regs)
+
+    @_jit
+    def _slot_for(x, avoid, cnt, tab, ci, ops, po, off, src, comp, sc, sx, sxe, snorm, so, meta, regs, regs1):
+        """The scan slot holding state x [N, D] (scanning it into the least recent slot if none)."""
+        nslots = ci[_NS]
+        nn = ci[_N]
+        d = ci[_D]
+        meta[2 * nslots] += 1
+        for s in range(nslots):
+            if meta[s] == 1:
+                same = True
+                for n in range(nn):
+                    for i in range(d):
+                        if sx[n, s, i] != x[n, i]:
+                            same = False
+                            break
+                    if not same:
+                        break
+                if same:
+                    meta[nslots + s] = meta[2 * nslots]
+                    return s
+        # victim: an empty slot, else the least recently used one (never ``avoid``)
+        best = -1
+        for s in range(nslots):
+            if s == avoid:
+                continue
+            if best < 0 or (meta[best] == 1 and (meta[s] == 0 or meta[nslots + s] < meta[nslots + best])):
+                best = s
+        s = best
+        for n in range(nn):
+            for i in range(d):
+                sx[n, s, i] = x[n, i]
+            _encode(x, n, sxe[n, s], ci, src, comp, sc[_ONE])
+            _scan_slot(n, s, cnt, tab, ci, ops, po, off, sxe, snorm, so, regs, regs1)
+        meta[s] = 1
+        meta[nslots + s] = meta[2 * nslots]
+        return s
+
+    @_jit
+    def _state_term(n, s, cnt_n, ci, chan, tab, so, snorm, st):
+        """sum_g gamma_g |x_g ^ w_jg| / (alpha_g + |w_jg|) per node into st; returns (present, uncommitted term)."""
+        has = False
+        su = chan[0, 0] - chan[0, 0]
+        tabn = tab[n]
+        for g in range(ci[_G]):
+            gm = chan[1, g]
+            if gm == 0:
+                continue
+            o = so[n, s, g]
+            nr = tabn[ci[_RN] + g]
+            al = chan[0, g]
+            tu = (gm * snorm[n, s, g]) / (al + chan[3, g])
+            if not has:
+                for j in range(cnt_n):
+                    st[j] = (gm * o[j]) / (al + nr[j])
+                su = tu
+                has = True
+            else:
+                for j in range(cnt_n):
+                    st[j] = st[j] + (gm * o[j]) / (al + nr[j])
+                su = su + tu
+        return has, su
+
+    @_jit
+    def _combine(cnt_n, has_s, st, ga, at, gr, rt, out):
+        """eq. (1) summed in channel order (state groups, action, reward), skipping gamma = 0."""
+        if has_s and ga != 0 and gr != 0:
+            for j in range(cnt_n):
+                out[j] = (st[j] + at[j]) + rt[j]
+        elif has_s and ga != 0:
+            for j in range(cnt_n):
+                out[j] = st[j] + at[j]
+        elif has_s and gr != 0:
+            for j in range(cnt_n):
+                out[j] = st[j] + rt[j]
+        elif has_s:
+            for j in range(cnt_n):
+                out[j] = st[j]
+        elif ga != 0 and gr != 0:
+            for j in range(cnt_n):
+                out[j] = at[j] + rt[j]
+        elif ga != 0:
+            for j in range(cnt_n):
+                out[j] = at[j]
+        else:
+            for j in range(cnt_n):
+                out[j] = rt[j]
+
+    @_jit
+    def _combine1(has_s, s_, ga, a_, gr, r_):
+        if has_s and ga != 0 and gr != 0:
+            return (s_ + a_) + r_
+        if has_s and ga != 0:
+            return s_ + a_
+        if has_s and gr != 0:
+            return s_ + r_
+        if has_s:
+            return s_
+        if ga != 0 and gr != 0:
+            return a_ + r_
+        if ga != 0:
+            return a_
+        return r_
+
+    @_jit
+    def _argmax_ties(tt, tti, cnt, tu, tie_random, rs, bmx):
+        """Winner of eq. (2): index in 0..cnt of the largest of tt[0..cnt) and tu (the uncommitted node, index cnt).
+
+        Ties: the lowest index, or uniformly at random. The choice values are >= 0 or -inf, so
+        their bit patterns (``tti``, an integer view of ``tt``) order like the floats; integer
+        max reductions vectorise (float ones would need fast-math), so a first pass takes the
+        maximum per block of 256 nodes, and only the first block holding it is searched.
+        """
+        if cnt == 0:
+            return 0
+        bs = 256
+        nb = (cnt + bs - 1) // bs
+        for b in range(nb):
+            blk = tti[b * bs : min(cnt, b * bs + bs)]
+            m = blk[0]
+            for i in range(1, blk.shape[0]):
+                m = max(m, blk[i])
+            bmx[b] = m
+        best = bmx[0]
+        for b in range(1, nb):
+            best = max(best, bmx[b])
+        first = -1
+        for b in range(nb):
+            if bmx[b] == best:
+                blk = tti[b * bs : min(cnt, b * bs + bs)]
+                for i in range(blk.shape[0]):
+                    if blk[i] == best:
+                        first = b * bs + i
+                        break
+                break
+        bestf = tt[first]
+        if tu > bestf:
+            return cnt
+        if not tie_random:
+            return first
+        c = 1 if tu == bestf else 0
+        for b in range(nb):
+            if bmx[b] == best:
+                blk = tti[b * bs : min(cnt, b * bs + bs)]
+                for i in range(blk.shape[0]):
+                    c += 1 if blk[i] == best else 0
+        if c == 1:
+            return first
+        k = int(_rand(rs) * c)
+        for j in range(first, cnt):
+            if tti[j] == best:
+                if k == 0:
+                    return j
+                k -= 1
+        return cnt
+
+    @_jit
+    def _q_net(n, s, cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, rs, qout):
+        """Q(s, a) for every action of network n (eqs. 1-3), state scanned in slot s."""
+        cnt_n = cnt[n]
+        g = ci[_G]
+        tabn = tab[n]
+        st = tmp[0]
+        tt = tmp[1]
+        has_s, su = _state_term(n, s, cnt_n, ci, chan, tab, so, snorm, st)
+        ga = chan[1, g]
+        gr = chan[1, g + 1]
+        atu = (ga * sc[_ONE]) / (chan[0, g] + chan[3, g])
+        rtu = (gr * chan[3, g + 1]) / (chan[0, g + 1] + chan[3, g + 1])
+        tu = _combine1(has_s, su, ga, atu, gr, rtu)
+        pv = ci[_PV]
+        neginf = sc[_NEGINF]
+        if pv == 2:
+            # predict vigilance on the state groups: o / |x| < rho fails (nan does not)
+            for j in range(cnt_n):
+                pb[j] = 1
+            for gg in range(g):
+                o = so[n, s, gg]
+                nx = snorm[n, s, gg]
+                rho = chan[2, gg]
+                for j in range(cnt_n):
+                    if o[j] / nx < rho:
+                        pb[j] = 0
+        rt = tabn[ci[_RRT]]
+        tie_random = ci[_TIE_RANDOM] == 1
+        rho_a = chan[2, g]
+        anorm = sc[_ANORM]
+        for a in range(ci[_A]):
+            _combine(cnt_n, has_s, st, ga, tabn[ci[_RAT] + a], gr, rt, tt)
+            if pv >= 1:
+                aw = tabn[ci[_RA] + a]
+                for j in range(cnt_n):
+                    if aw[j] / anorm < rho_a:
+                        tt[j] = neginf
+                if pv == 2:
+                    for j in range(cnt_n):
+                        if pb[j] == 0:
+                            tt[j] = neginf
+            win = _argmax_ties(tt, tmpi[1], cnt_n, tu, tie_random, rs, bmx)
+            qout[n, a] = sc[_INITQ] if win == cnt_n else tabn[ci[_RQ], win]
+
+    @_jit
+    def _check_unit(x, nn, d):
+        for n in range(nn):
+            for i in range(d):
+                v = x[n, i]
+                if not (v >= 0 and v <= 1):
+                    return False
+        return True
+
+    @_jit
+    def k_decide(x_addr, mask_addr, q_addr, a_addr, mode, u, eps, flags,
+                 w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp,
+                 sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, regs, regs1, rs):
+        """One act (mode 1: Q + epsilon-greedy) or Q only (mode 0) for one query per network."""
+        nn = ci[_N]
+        na = ci[_A]
+        x = numba.carray(_voidptr(x_addr), (nn, ci[_D]), w.dtype)
+        q = numba.carray(_voidptr(q_addr), (nn, na), w.dtype)
+        if not _check_unit(x, nn, ci[_D]):
+            return BAD_INPUT
+        if mode == 1 and mask_addr != 0:
+            mask0 = numba.carray(_voidptr(mask_addr), (nn, na), np.uint8)
+            for n in range(nn):
+                anyok = False
+                for a in range(na):
+                    if mask0[n, a] != 0:
+                        anyok = True
+                if not anyok:
+                    return BAD_INPUT
+        if ci[_TIE_RANDOM] == 1:
+            k = u.shape[0]
+            _seed(rs, u[k - 2], u[k - 1])
+        s = _slot_for(x, -1, cnt, tab, ci, ops, po, off, src, comp, sc, sx, sxe, snorm, so, meta, regs, regs1)
+        for n in range(nn):
+            _q_net(n, s, cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, rs, q)
+        if mode == 0:
+            return OK
+        act = numba.carray(_voidptr(a_addr), (nn,), np.int64)
+        mask = numba.carray(_voidptr(mask_addr), (nn, na), np.uint8)  # read only when mask_addr != 0
+        explore = False
+        for n in range(nn):
+            # greedy: the keys u[n*A + a] of the feasible maxima, first largest key (exploration._argmax_keys)
+            top = sc[_NEGINF]
+            for a in range(na):
+                if (mask_addr == 0 or mask[n, a] != 0) and q[n, a] > top:
+                    top = q[n, a]
+            bestk = -2.0
+            idx = 0
+            for a in range(na):
+                ok = mask_addr == 0 or mask[n, a] != 0
+                kk = u[n * na + a] if (ok and q[n, a] == top) else -1.0
+                if kk > bestk:
+                    bestk = kk
+                    idx = a
+            act[n] = idx
+            flags[n] = 1 if u[nn * na + n] < eps[0] else 0
+            if flags[n] == 1:
+                explore = True
+        return EXPLORE if explore else OK
+
+    @_jit
+    def k_explore(r, mask_addr, a_addr, flags, nn, na):
+        """Random feasible action for the exploring networks from draws r [N * A] (exploration.random_action)."""
+        act = numba.carray(_voidptr(a_addr), (nn,), np.int64)
+        for n in range(nn):
+            if flags[n] == 0:
+                continue
+            bestk = -2.0
+            idx = 0
+            for a in range(na):
+                ok = mask_addr == 0 or numba.carray(_voidptr(mask_addr), (nn, na), np.uint8)[n, a] != 0
+                kk = r[n * na + a] if ok else -1.0
+                if kk > bestk:
+                    bestk = kk
+                    idx = a
+            act[n] = idx
+
+    @_jit
+    def _search(n, s, a, qn, cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, ibuf, rs):
+        """Resonance search (eqs. 1, 2, 4) for (S in slot s, one-hot a, (qn, 1 - qn)): (winner, resets).
+
+        Without match tracking: the best resonating node under (T descending, tie key),
+        resets = nodes ranked ahead of it (FusionART._first_resonating). With match
+        tracking: nodes in order of T, the state vigilance raised to m + eps after each
+        reset (FusionART._sorted_search).
+        """
+        cnt_n = cnt[n]
+        g = ci[_G]
+        tabn = tab[n]
+        one = sc[_ONE]
+        neginf = sc[_NEGINF]
+        st = tmp[0]
+        tt = tmp[1]
+        orr = tmp[2]
+        rt = tmp[3]
+        has_s, su = _state_term(n, s, cnt_n, ci, chan, tab, so, snorm, st)
+        r0 = qn
+        r1 = one - qn
+        rnorm = r0 + r1
+        w0 = tabn[ci[_RR]]
+        w1 = tabn[ci[_RR] + 1]
+        for j in range(cnt_n):
+            orr[j] = min(r0, w0[j]) + min(r1, w1[j])
+        ga = chan[1, g]
+        gr = chan[1, g + 1]
+        ar = chan[0, g + 1]
+        nr = tabn[ci[_RN] + g + 1]
+        if gr != 0:
+            for j in range(cnt_n):
+                rt[j] = (gr * orr[j]) / (ar + nr[j])
+        _combine(cnt_n, has_s, st, ga, tabn[ci[_RAT] + a], gr, rt, tt)
+        atu = (ga * one) / (chan[0, g] + chan[3, g])
+        rtu = (gr * rnorm) / (ar + chan[3, g + 1])
+        tu = _combine1(has_s, su, ga, atu, gr, rtu)
+        aw = tabn[ci[_RA] + a]
+        anorm = sc[_ANORM]
+        tie_random = ci[_TIE_RANDOM] == 1
+        if ci[_MT] == 0:
+            # vigilance (eq. 4), the update path's unguarded quotient: 0/0 = nan fails
+            for j in range(cnt_n):
+                pb[j] = 1
+            for gg in range(g):
+                rho = chan[2, gg]
+                if rho <= 0:
+                    continue
+                o = so[n, s, gg]
+                nx = snorm[n, s, gg]
+                for j in range(cnt_n):
+                    if not (o[j] / nx >= rho):
+                        pb[j] = 0
+            rho = chan[2, g]
+            if rho > 0:
+                for j in range(cnt_n):
+                    if not (aw[j] / anorm >= rho):
+                        pb[j] = 0
+            rho = chan[2, g + 1]
+            if rho > 0:
+                for j in range(cnt_n):
+                    if not (orr[j] / rnorm >= rho):
+                        pb[j] = 0
+            ct = tmp[4]
+            for j in range(cnt_n):
+                ct[j] = tt[j] if pb[j] == 1 else neginf  # candidates: resonating nodes
+            win = _argmax_ties(ct, tmpi[4], cnt_n, tu, False, rs, bmx)
+            best = tu if win == cnt_n else tt[win]
+            above = 0
+            ties = 0
+            for j in range(cnt_n):
+                above += 1 if tt[j] > best else 0
+                ties += 1 if tt[j] == best else 0
+            if tu == best:
+                ties += 1
+            if not tie_random:
+                before = 0
+                for j in range(win):
+                    before += 1 if tt[j] == best else 0
+                return win, above + before
+            if ties == 1:
+                return win, above
+            # random order among the nodes tied at the best T: a key per tied node, the
+            # lowest-key resonating one wins, tied nodes with a lower key were reset first
+            keys = tmp[4]
+            kw = 2.0
+            win = -1
+            for j in range(cnt_n + 1):
+                if (tt[j] if j < cnt_n else tu) == best:
+                    kj = _rand(rs)
+                    keys[j] = kj
+                    cand = j == cnt_n or pb[j] == 1
+                    if cand and kj < kw:
+                        kw = kj
+                        win = j
+            before = 0
+            for j in range(cnt_n + 1):
+                if (tt[j] if j < cnt_n else tu) == best and keys[j] < kw:
+                    before += 1
+            return win, above + before
+        # ---- match tracking (channel 0: the first state group)
+        mtm = tmp[4]
+        o0 = so[n, s, 0]
+        nx0 = snorm[n, s, 0]
+        tiny = sc[_TINY]
+        for j in range(cnt_n):
+            mtm[j] = o0[j] / max(nx0, tiny) if nx0 > 0 else one
+            pb[j] = 1
+        for gg in range(1, g):
+            rho = chan[2, gg]
+            if rho <= 0:
+                continue
+            o = so[n, s, gg]
+            nx = snorm[n, s, gg]
+            for j in range(cnt_n):
+                m = o[j] / max(nx, tiny) if nx > 0 else one
+                if not (m >= rho):
+                    pb[j] = 0
+        rho = chan[2, g]
+        if rho > 0:
+            for j in range(cnt_n):
+                if not (aw[j] / anorm >= rho):
+                    pb[j] = 0
+        rho = chan[2, g + 1]
+        if rho > 0:
+            for j in range(cnt_n):
+                m = orr[j] / max(rnorm, tiny) if rnorm > 0 else one
+                if not (m >= rho):
+                    pb[j] = 0
+        tried = ibuf
+        for j in range(cnt_n + 1):
+            tried[j] = 0
+        raised = -one
+        rho0 = chan[2, 0]
+        eps = sc[_MTEPS]
+        pos = 0
+        while True:
+            # next node in the search order: largest T not yet tried (ties: index or random)
+            best = neginf
+            pick = -1
+            nt = 0
+            for j in range(cnt_n + 1):
+                if tried[j] == 1:
+                    continue
+                v = tt[j] if j < cnt_n else tu
+                if pick < 0 or v > best:
+                    best = v
+                    pick = j
+                    nt = 1
+                elif v == best and tie_random:
+                    nt += 1
+                    if _rand(rs) * nt < 1.0:
+                        pick = j
+            if pick == cnt_n:
+                return pick, pos
+            vig = raised if raised > rho0 else rho0
+            if mtm[pick] >= vig and pb[pick] == 1:
+                return pick, pos
+            r2 = mtm[pick] + eps
+            if r2 > raised:
+                raised = r2
+            tried[pick] = 1
+            pos += 1
+
+    @_jit
+    def k_update(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, na_addr, act_addr, qv_addr, u,
+                 fo, io, info,
+                 w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp, beta, omb, fuzzy,
+                 sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, ibuf, regs, regs1, rs, qbuf, xf):
+        """One TD-FALCON update per network (Table 1 steps 5-6; eqs. 6-8, then 1, 2, 4, 5)."""
+        nn = ci[_N]
+        na = ci[_A]
+        d = ci[_D]
+        one = sc[_ONE]
+        zero = sc[_ZERO]
+        x = numba.carray(_voidptr(x_addr), (nn, d), w.dtype)
+        x2 = numba.carray(_voidptr(x2_addr), (nn, d), w.dtype)
+        action = numba.carray(_voidptr(a_addr), (nn,), np.int64)
+        reward = numba.carray(_voidptr(r_addr), (nn,), w.dtype)
+        term = numba.carray(_voidptr(t_addr), (nn,), np.uint8)
+        # ---- input checks (a failure goes back to the torch path, which raises the precise error)
+        if not (_check_unit(x, nn, d) and _check_unit(x2, nn, d)):
+            return BAD_INPUT
+        for n in range(nn):
+            if not (reward[n] >= 0 and reward[n] <= 1):
+                return BAD_INPUT
+            if action[n] < 0 or action[n] >= na:
+                return BAD_INPUT
+        sarsa = ci[_SARSA] == 1
+        if sarsa:
+            if na_addr == 0:
+                return BAD_INPUT
+            nxa = numba.carray(_voidptr(na_addr), (nn,), np.int64)
+            for n in range(nn):
+                if nxa[n] < 0 or nxa[n] >= na:
+                    return BAD_INPUT
+        elif m_addr != 0:
+            mask = numba.carray(_voidptr(m_addr), (nn, na), np.uint8)
+            for n in range(nn):
+                anyok = term[n] != 0
+                for a in range(na):
+                    if mask[n, a] != 0:
+                        anyok = True
+                if not anyok:
+                    return BAD_INPUT
+        if ci[_TIE_RANDOM] == 1:
+            _seed(rs, u[0], u[1])
+        # ---- Q(s, .) (given or from the scan), Q(s', .)
+        s = _slot_for(x, -1, cnt, tab, ci, ops, po, off, src, comp, sc, sx, sxe, snorm, so, meta, regs, regs1)
+        if qv_addr != 0:
+            qv = numba.carray(_voidptr(qv_addr), (nn, na), w.dtype)
+        else:
+            qv = qbuf[0]
+            for n in range(nn):
+                _q_net(n, s, cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, rs, qv)
+        s2 = _slot_for(x2, s, cnt, tab, ci, ops, po, off, src, comp, sc, sx, sxe, snorm, so, meta, regs, regs1)
+        qn_ = qbuf[1]
+        for n in range(nn):
+            _q_net(n, s2, cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, rs, qn_)
+        # ---- TD target, eqs. (6)-(8)
+        for n in range(nn):
+            q = qv[n, action[n]]
+            if sarsa:
+                nv = qn_[n, numba.carray(_voidptr(na_addr), (nn,), np.int64)[n]]
+            else:
+                nv = sc[_NEGINF]
+                for a in range(na):
+                    ok = m_addr == 0 or term[n] != 0 or numba.carray(_voidptr(m_addr), (nn, na), np.uint8)[n, a] != 0
+                    if ok and qn_[n, a] > nv:
+                        nv = qn_[n, a]
+            boot = zero if term[n] != 0 else sc[_DISC] * nv
+            tde = (reward[n] + boot) - q
+            delta = sc[_TDA] * tde
+            if ci[_BOUNDED] == 1:
+                delta = delta * (one - q)
+            qnew = q + delta
+            io[4, n] = 1 if (qnew < 0 or qnew > 1) else 0
+            if qnew < 0:
+                qnew = zero
+            elif qnew > 1:
+                qnew = one
+            fo[0, n] = q
+            fo[1, n] = qnew
+            fo[2, n] = tde
+        # ---- search per network, then capacity checks, then writes (nothing written on an error)
+        maxn = ci[_MAXN]
+        needed = 0
+        nblocked = 0
+        cap = w.shape[1]
+        for n in range(nn):
+            on = act_addr == 0 or numba.carray(_voidptr(act_addr), (nn,), np.uint8)[n] != 0
+            io[0, n] = -1
+            io[1, n] = 0
+            io[2, n] = 0
+            io[3, n] = 0
+            if not on:
+                continue
+            win, resets = _search(n, s, action[n], fo[1, n], cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, ibuf, rs)
+            created = win == cnt[n]
+            if created and maxn >= 0 and cnt[n] >= maxn:
+                if ci[_FREEZE] == 1:
+                    continue
+                info[1 + nblocked] = n
+                nblocked += 1
+                continue
+            if created and cnt[n] + 1 > cap and cnt[n] + 1 > needed:
+                needed = cnt[n] + 1
+            io[0, n] = win
+            io[1, n] = resets
+            io[2, n] = 1 if created else 0
+            io[3, n] = 1
+        if nblocked > 0:
+            info[0] = nblocked
+            return CAPACITY
+        if needed > 0:
+            info[0] = needed
+            return NEED_GROW
+        ws = ci[_WS]
+        oa = ci[_OFF_A]
+        orr = ci[_OFF_R]
+        nslots = ci[_NS]
+        for n in range(nn):
+            if io[3, n] == 0:
+                fo[2, n] = zero  # td_error of a network that learned nothing is 0 (torch path)
+                io[4, n] = 0
+                continue
+            # presented input: encoded state, one-hot action, (Q_new, 1 - Q_new)
+            for e in range(ws):
+                xf[e] = sxe[n, s, e]
+            for a in range(na):
+                xf[oa + a] = one if a == action[n] else zero
+            xf[orr] = fo[1, n]
+            xf[orr + 1] = one - fo[1, n]
+            row = io[0, n]
+            wr = w[n, row]
+            if io[2, n] == 1:
+                for e in range(ci[_W]):
+                    wr[e] = xf[e]  # a new node takes 1 ^ x = x
+            else:
+                for e in range(ci[_W]):
+                    old = wr[e]
+                    tg = min(xf[e], old) if fuzzy[e] == 1 else xf[e]
+                    wr[e] = omb[e] * old + beta[e] * tg  # eq. (5) or "average"
+            for k in range(ci[_K]):
+                wn[n, row, k] = _plan_row(ops, po[k], po[k + 1], wr, off[k], wr, off[k], regs1)
+            if io[2, n] == 1:
+                cnt[n] += 1
+            _set_node(n, row, w, wn, tab, ci, chan, sc)
+            # the cached scans: recompute the learned row's overlaps
+            for ss in range(nslots):
+                if meta[ss] == 1:
+                    for g in range(ci[_G]):
+                        so[n, ss, g, row] = _plan_row(ops, po[g], po[g + 1], sxe[n, ss], off[g], wr, off[g], regs1)
+        return OK
+
+    @_jit
+    def k_qbatch(x, out, w, cnt, tab, ci, chan, sc, ops, po, off, src, comp, xe, xn, o, tmp, tmpi, bmx, pb, regs, regs1, rs, u):
+        """Q(s, a) for a batch ``x [N, B, D]`` (eqs. 1-3): per query one pass over the nodes."""
+        nn = x.shape[0]
+        nb = x.shape[1]
+        g = ci[_G]
+        na = ci[_A]
+        if ci[_TIE_RANDOM] == 1:
+            _seed(rs, u[0], u[1])
+        for n in range(nn):
+            if not _check_unit(x[n], nb, ci[_D]):
+                return BAD_INPUT
+        one = sc[_ONE]
+        neginf = sc[_NEGINF]
+        tie_random = ci[_TIE_RANDOM] == 1
+        pv = ci[_PV]
+        ga = chan[1, g]
+        gr = chan[1, g + 1]
+        atu = (ga * one) / (chan[0, g] + chan[3, g])
+        rtu = (gr * chan[3, g + 1]) / (chan[0, g + 1] + chan[3, g + 1])
+        st = tmp[0]
+        tt = tmp[1]
+        rho_a = chan[2, g]
+        anorm = sc[_ANORM]
+        for n in range(nn):
+            cnt_n = cnt[n]
+            tabn = tab[n]
+            rt = tabn[ci[_RRT]]
+            for b in range(nb):
+                _encode(x[n], b, xe, ci, src, comp, one)
+                has_s = False
+                su = one - one
+                for gg in range(g):
+                    xn[gg] = _plan_row(ops, po[gg], po[gg + 1], xe, off[gg], xe, off[gg], regs1)
+                    _plan_nodes(ops, po[gg], po[gg + 1], xe, off[gg], tabn, off[gg], cnt_n, o[gg], regs)
+                    gm = chan[1, gg]
+                    if gm == 0:
+                        continue
+                    al = chan[0, gg]
+                    nr = tabn[ci[_RN] + gg]
+                    og = o[gg]
+                    tu_ = (gm * xn[gg]) / (al + chan[3, gg])
+                    if not has_s:
+                        for j in range(cnt_n):
+                            st[j] = (gm * og[j]) / (al + nr[j])
+                        su = tu_
+                        has_s = True
+                    else:
+                        for j in range(cnt_n):
+                            st[j] = st[j] + (gm * og[j]) / (al + nr[j])
+                        su = su + tu_
+                tu = _combine1(has_s, su, ga, atu, gr, rtu)
+                if pv == 2:
+                    for j in range(cnt_n):
+                        pb[j] = 1
+                    for gg in range(g):
+                        og = o[gg]
+                        for j in range(cnt_n):
+                            if og[j] / xn[gg] < chan[2, gg]:
+                                pb[j] = 0
+                for a in range(na):
+                    _combine(cnt_n, has_s, st, ga, tabn[ci[_RAT] + a], gr, rt, tt)
+                    if pv >= 1:
+                        aw = tabn[ci[_RA] + a]
+                        for j in range(cnt_n):
+                            if aw[j] / anorm < rho_a or (pv == 2 and pb[j] == 0):
+                                tt[j] = neginf
+                    win = _argmax_ties(tt, tmpi[1], cnt_n, tu, tie_random, rs, bmx)
+                    out[n, b, a] = sc[_INITQ] if win == cnt_n else tabn[ci[_RQ], win]
+        return OK
+
+
+# ============================================================================ the backend object
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+_CHUNK = 512  # nodes per vectorised chunk of a scan (the [5, 512] register block stays in L1)
+
+
+def unsupported_reason(falcon: TDFalcon) -> str | None:
+    """Why the fused kernels cannot serve this module (None: they can), from its configuration.
+
+    Per-call conditions (CPU tensors, batch shape) are checked at each call.
+    """
+    art = falcon.art
+    if not NUMBA_AVAILABLE:
+        return NUMBA_MISSING.format(err=NUMBA_IMPORT_ERROR)
+    if art.weight.dtype not in _NP_DTYPES:
+        return f"dtype {art.weight.dtype} (the kernels take float32 and float64)"
+    if falcon._action_complemented:
+        # The kernels read |e_a ^ w_j| as w_ja, exact only for a plain one-hot action.
+        return "action_complement=True"
+    if any(art.complement_masks[falcon.reward_channel]) or art.widths[falcon.reward_channel] != 2:
+        return "a complement-coded reward channel"
+    lanes = calibrate_lanes(art.weight.dtype)
+    if lanes is None:
+        return "no summation order reproducing torch's sum bitwise was found for this torch build"
+    if max(art.widths) >= 64 * lanes:
+        return f"a channel wider than {64 * lanes - 1} (torch's multi-level cascade sum is not reproduced)"
+    return None
+
+
+class FusedTDFalcon:
+    """The numba backend of one :class:`~torchrl_falcon.td_falcon.TDFalcon` (see the module doc).
+
+    ``act``/``update``/``q_values`` return ``None`` where the call is not one the kernels
+    take (the caller then runs the torch path, which also raises the precise error for bad
+    input the kernels detect).
+    """
+
+    def __init__(self, falcon: TDFalcon) -> None:
+        art, cfg = falcon.art, falcon.config
+        self.falcon = falcon
+        # Plain references (nn.Module attribute lookups cost ~0.4 us each, at 45 us a decision).
+        self.art = art
+        self.gen = art.generator
+        self.bufs = art._buffers
+        self.tdt = art.weight.dtype
+        dt = _NP_DTYPES[self.tdt]
+        self.dt = dt
+        lanes = calibrate_lanes(self.tdt)
+        k = art.num_channels
+        g = len(falcon.state_groups)
+        na = falcon.n_actions
+        self.N, self.A, self.D = art.n_networks, na, falcon.state_dim
+        off = [s.start for s in art.slices] + [art.total_width]
+        ws = off[g]
+        src, comp = [], []
+        raw = 0
+        for gi, dg in enumerate(falcon.state_groups):
+            mask = art.complement_masks[gi]
+            src += [raw + i for i in range(dg)] + [raw + i for i, m in enumerate(mask) if m]
+            comp += [0] * dg + [1] * sum(mask)
+            raw += dg
+        ops: list[list[int]] = []
+        po = [0]
+        for kk in range(k):
+            plan = torch_sum_plan(art.widths[kk], lanes)
+            if kk == k - 1:
+                # The kernels add the 2-wide reward channel as x0 + x1: check that is torch's order.
+                assert plan == [(_SET_MIN, 1, 0), (_ADD_MIN, 1, 1), (_SET_REG, 0, 1)]
+            ops += macro_plan(plan)
+            po.append(len(ops))
+        self.ops = np.asarray(ops, dtype=np.int64).reshape(-1, 7)
+        self.po = np.asarray(po, dtype=np.int64)
+        self.off = np.asarray(off, dtype=np.int64)
+        self.src = np.asarray(src, dtype=np.int64)
+        self.comp = np.asarray(comp, dtype=np.int64)
+        # Python floats become tensor-dtype values first, as torch casts scalars.
+        self.chan = np.array([art.alpha, art.gamma, art.rho, [float(w) for w in art.widths]], dtype=dt)
+        sc = np.zeros(10, dtype=dt)
+        sc[_ONE], sc[_ZERO], sc[_HALF], sc[_NEGINF] = 1.0, 0.0, 0.5, -np.inf
+        sc[_TINY] = torch.finfo(self.tdt).tiny
+        sc[_INITQ], sc[_DISC], sc[_TDA], sc[_MTEPS] = cfg.initial_q, cfg.discount, cfg.td_alpha, art.match_tracking_eps
+        sc[_ANORM] = falcon._action_norm
+        self.sc = sc
+        self.beta = art._beta_vec.cpu().numpy().astype(dt)
+        self.omb = (1.0 - art._beta_vec.cpu()).numpy().astype(dt)  # torch's (1 - beta), same rounding
+        self.fuzzy = art._fuzzy_vec.cpu().numpy().astype(np.int64)
+        ci = np.zeros(_CI_LEN, dtype=np.int64)
+        ci[_K], ci[_G], ci[_A], ci[_W], ci[_WS], ci[_D] = k, g, na, art.total_width, ws, falcon.state_dim
+        ci[_TIE_RANDOM] = art.tie_break == "random"
+        ci[_MT] = art.match_tracking
+        ci[_PV] = {"none": 0, "action": 1, "state_action": 2}[cfg.predict_vigilance]
+        ci[_QMID] = cfg.q_readout == "midpoint"
+        ci[_BOUNDED] = cfg.td_rule.startswith("bounded")
+        ci[_SARSA] = cfg.td_rule.endswith("sarsa")
+        ci[_MAXN] = -1 if art.max_nodes is None else art.max_nodes
+        ci[_FREEZE] = art.capacity_policy == "freeze"
+        ci[_OFF_A], ci[_OFF_R] = off[g], off[g + 1]
+        ci[_N] = self.N
+        ci[_RA] = ws
+        ci[_RR] = ws + na
+        ci[_RN] = ws + na + 2
+        ci[_RAT] = ws + na + 2 + k
+        ci[_RRT] = ws + na + 2 + k + na
+        ci[_RQ] = ws + na + 2 + k + na + 1
+        ci[_NS] = 2
+        ci[_NOPS] = len(ops)
+        self.ci = ci
+        self.rows = int(ci[_RQ]) + 1
+        self.rs = np.zeros(1, dtype=np.uint64)
+        self.eps = np.zeros(1, dtype=np.float32)
+        self.flags = np.zeros(self.N, dtype=np.int64)
+        self.info = np.zeros(self.N + 1, dtype=np.int64)
+        self.regs = np.zeros((5, _CHUNK), dtype=dt)
+        self.regs1 = np.zeros(5, dtype=dt)
+        self.xf = np.zeros(art.total_width, dtype=dt)
+        self.qbuf = np.zeros((2, self.N, na), dtype=dt)
+        self._draws: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
+        self._bufs: tuple | None = None
+        self._cap = -1
+        self.invalidate()
+
+    # ------------------------------------------------------------------ views and caches
+    def invalidate(self) -> None:
+        """Forget the views, node tables and scans (rebuilt at the next call)."""
+        self._vkey: tuple | None = None
+
+    def _sync(self) -> None:
+        """Re-take views and rebuild the node tables when another writer changed the buffers.
+
+        The key: the buffer tensors (identity), their version counters, and the token's
+        value (FusionART replaces it on every change it makes; whole-module weight copies
+        carry it along).
+        """
+        b = self.bufs
+        w, wn, c, tok = b["weight"], b["weight_norm"], b["num_nodes"], b["_token"]
+        vk = self._vkey
+        if (vk is not None and vk[0] is w and vk[1] is wn and vk[2] is c and vk[3] is tok and vk[4] == w._version
+                and vk[5] == wn._version and vk[6] == c._version and vk[7] == tok._version and self._tok_np[()] == vk[8]):
+            return
+        self.w, self.wn, self.cnt = w.detach().numpy(), wn.detach().numpy(), c.detach().numpy()
+        self._tok_np = tok.detach().numpy()
+        n, cap = w.shape[0], w.shape[1]
+        if cap != self._cap:
+            dt, g = self.dt, int(self.ci[_G])
+            self.tab = np.zeros((n, self.rows, cap), dtype=dt)
+            self.sx = np.zeros((n, 2, self.D), dtype=dt)
+            self.sxe = np.zeros((n, 2, int(self.ci[_WS])), dtype=dt)
+            self.snorm = np.zeros((n, 2, g), dtype=dt)
+            self.so = np.zeros((n, 2, g, cap), dtype=dt)
+            self.tmp = np.zeros((5, cap + 1), dtype=dt)
+            self.tmpi = self.tmp.view(np.int32 if dt is np.float32 else np.int64)  # bit patterns for the argmax
+            self.bmx = np.zeros(cap // 256 + 2, dtype=self.tmpi.dtype)
+            self.pb = np.zeros(cap + 1, dtype=np.uint8)
+            self.ibuf = np.zeros(cap + 1, dtype=np.int64)
+            self.bo_ = np.zeros((g, cap), dtype=dt)  # batched scan overlaps
+            self._cap = cap
+        self.meta = np.zeros(5, dtype=np.int64)  # slot valid flags, stamps, clock: scans are stale
+        build_tables(self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc)
+        self._vkey = (w, wn, c, tok, w._version, wn._version, c._version, tok._version, self._tok_np[()])
+
+    def _wrote(self) -> None:
+        """After the kernel learned: a fresh token so every torch-side cache keyed on it is stale.
+
+        Written through the numpy view (no torch op, the version counter stays): FusionART's
+        key holds the token's value, so its caches (counts mirror, den table, TDFalcon's
+        scans) all miss and rebuild at the next torch-path call.
+        """
+        val = random.getrandbits(56) | 1
+        self._tok_np[()] = val
+        vk = self._vkey
+        self._vkey = (vk[0], vk[1], vk[2], vk[3], vk[4], vk[5], vk[6], vk[7], val)
+        art = self.art
+        if art._key_now is not None:  # inside a keyed torch call: its key must follow
+            art._key_now = art._buffers_key()
+
+    def _draw(self, k: int) -> np.ndarray:
+        """``k`` uniforms from the module's generator in one ``torch.rand`` call (numpy view)."""
+        buf = self._draws.get(k)
+        if buf is None:
+            t = torch.empty(k, dtype=torch.float32)
+            buf = self._draws[k] = (t, t.numpy())
+        torch.rand(k, generator=self.gen, out=buf[0])
+        return buf[1]
+
+    def _query(self, x: Any) -> bool:
+        """``x`` is a state tensor the kernels take: ``[N, *batch, D]``, no autograd."""
+        return type(x) is torch.Tensor and x.dim() >= 2 and x.shape[0] == self.N and x.shape[-1] == self.D and not x.requires_grad
+
+    def _state(self, x: torch.Tensor) -> torch.Tensor | None:
+        if x.dtype is not self.tdt:
+            if not x.is_floating_point():
+                return None
+            x = x.to(self.tdt)
+        if not x.is_contiguous():
+            x = x.contiguous()
+        return x
+
+    # ------------------------------------------------------------------ calls
+    def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
+        if type(epsilon) is not float and type(epsilon) is not int:
+            return None  # a tensor epsilon (per network) goes to the torch path
+        if not 0.0 <= epsilon <= 1.0 or not self._query(state) or state.numel() != self.N * self.D:
+            return None
+        x = state if state.dtype is self.tdt and state.is_contiguous() else self._state(state)
+        if x is None:
+            return None
+        lead = state.shape[:-1]
+        qshape = (*lead, self.A)
+        maddr = 0
+        if action_mask is not None:
+            if action_mask.shape != qshape:
+                return None
+            if action_mask.dtype is not torch.bool:
+                action_mask = action_mask.bool()
+            if not action_mask.is_contiguous():
+                action_mask = action_mask.contiguous()
+            maddr = action_mask.data_ptr()
+        self._sync()
+        n, a = self.N, self.A
+        random_ties = self.ci[_TIE_RANDOM] == 1
+        # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
+        u = self._draw(n * a + n + (2 if random_ties else 0))
+        self.eps[0] = epsilon
+        q = torch.empty(qshape, dtype=self.tdt)
+        action = torch.empty(lead, dtype=torch.long)
+        st = k_decide(x.data_ptr(), maddr, q.data_ptr(), action.data_ptr(), 1, u, self.eps, self.flags,
+                      self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc, self.ops, self.po, self.off,
+                      self.src, self.comp, self.sx, self.sxe, self.snorm, self.so, self.meta, self.tmp, self.tmpi,
+                      self.bmx, self.pb, self.regs, self.regs1, self.rs)
+        if st == BAD_INPUT:
+            return None
+        if st == EXPLORE:
+            r = self._draw(n * a)  # random_action's draw
+            k_explore(r, maddr, action.data_ptr(), self.flags, n, a)
+        return action, q
+
+    def q_values(self, state: torch.Tensor) -> torch.Tensor | None:
+        """``TDFalcon.q_values`` for ``[N, *batch, D]`` states; None: use the torch path."""
+        if not self._query(state):
+            return None
+        x = self._state(state)
+        if x is None:
+            return None
+        self._sync()
+        n, a, d = self.N, self.A, self.D
+        lead = state.shape[:-1]
+        random_ties = self.ci[_TIE_RANDOM] == 1
+        u = self._draw(2) if random_ties else self.sc
+        out = torch.empty((*lead, a), dtype=self.tdt)
+        if x.numel() == n * d:
+            st = k_decide(x.data_ptr(), 0, out.data_ptr(), 0, 0, u, self.eps, self.flags,
+                          self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc, self.ops, self.po, self.off,
+                          self.src, self.comp, self.sx, self.sxe, self.snorm, self.so, self.meta, self.tmp, self.tmpi,
+                          self.bmx, self.pb, self.regs, self.regs1, self.rs)
+        else:
+            xb = x.reshape(n, -1, d).numpy()
+            xe = np.zeros(int(self.ci[_WS]), dtype=self.dt)
+            xn = np.zeros(int(self.ci[_G]), dtype=self.dt)
+            st = k_qbatch(xb, out.reshape(n, -1, a).numpy(), self.w, self.cnt, self.tab, self.ci, self.chan, self.sc,
+                          self.ops, self.po, self.off, self.src, self.comp, xe, xn, self.bo_, self.tmp, self.tmpi, self.bmx, self.pb,
+                          self.regs, self.regs1, self.rs, u)
+        return None if st == BAD_INPUT else out
+
+    def update(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_state: torch.Tensor,
+        terminated: torch.Tensor,
+        next_action_mask: torch.Tensor | None,
+        next_action: torch.Tensor | None,
+        active: torch.Tensor | None,
+        q_values: torch.Tensor | None,
+    ) -> Any:
+        """``TDFalcon.update``; returns a TDUpdate (tensors made on first access) or None (torch path)."""
+        n, a, d, tdt = self.N, self.A, self.D, self.tdt
+        if not (self._query(state) and self._query(next_state) and type(reward) is torch.Tensor and type(terminated) is torch.Tensor):
+            return None
+        x = state if state.dtype is tdt and state.is_contiguous() else self._state(state)
+        x2 = next_state if next_state.dtype is tdt and next_state.is_contiguous() else self._state(next_state)
+        if x is None or x2 is None or x.numel() != n * d or x2.numel() != n * d:
+            return None
+        if not isinstance(action, torch.Tensor) or action.shape != (n,):
+            return None
+        if action.dtype is not torch.long:
+            if action.dtype.is_floating_point or action.dtype is torch.bool:
+                return None
+            action = action.long()
+        if reward.numel() != n or terminated.numel() != n:
+            return None
+        if reward.dtype is not tdt:
+            reward = reward.to(tdt)
+        if terminated.dtype is not torch.bool:
+            terminated = terminated.bool()
+        maddr = naddr = aaddr = qaddr = 0
+        if self.ci[_SARSA] == 1:
+            if not isinstance(next_action, torch.Tensor) or next_action.shape != (n,) or next_action.dtype.is_floating_point \
+                    or next_action.dtype is torch.bool:
+                return None
+            next_action = next_action.long().contiguous()
+            naddr = next_action.data_ptr()
+        elif next_action_mask is not None:
+            if next_action_mask.numel() != n * a:
+                return None
+            if next_action_mask.dtype is not torch.bool:
+                next_action_mask = next_action_mask.bool()
+            if not next_action_mask.is_contiguous():
+                next_action_mask = next_action_mask.contiguous()
+            maddr = next_action_mask.data_ptr()
+        if active is not None:
+            if active.numel() != n:
+                return None
+            active = active.to(torch.bool).contiguous()
+            aaddr = active.data_ptr()
+        if q_values is not None:
+            if q_values.numel() != n * a:
+                return None
+            if q_values.dtype is not tdt:
+                q_values = q_values.to(tdt)
+            if not q_values.is_contiguous():
+                q_values = q_values.contiguous()
+            qaddr = q_values.data_ptr()
+        if not reward.is_contiguous():
+            reward = reward.contiguous()
+        if not terminated.is_contiguous():
+            terminated = terminated.contiguous()
+        self._sync()
+        u = self._draw(2) if self.ci[_TIE_RANDOM] == 1 else self.sc
+        fo = np.empty((3, n), dtype=self.dt)
+        io = np.empty((5, n), dtype=np.int64)
+        while True:
+            st = k_update(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
+                          aaddr, qaddr, u, fo, io, self.info,
+                          self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc, self.ops, self.po, self.off,
+                          self.src, self.comp, self.beta, self.omb, self.fuzzy, self.sx, self.sxe, self.snorm, self.so,
+                          self.meta, self.tmp, self.tmpi, self.bmx, self.pb, self.ibuf, self.regs, self.regs1, self.rs, self.qbuf, self.xf)
+            if st != NEED_GROW:
+                break
+            # A network commits a node past the buffer: grow it (doubling, FusionART's rule) and rerun;
+            # nothing was written, and the rerun's random draws are the same (same seed).
+            self.art._ensure_capacity(int(self.info[0]))
+            self._sync()
+        if st == BAD_INPUT:
+            return None
+        if st == CAPACITY:
+            from torchrl_falcon.fusion_art import CapacityError
+
+            nets = self.info[1 : 1 + int(self.info[0])].tolist()
+            raise CapacityError(
+                f"network(s) {nets} must commit a new node but hold max_nodes={self.art.max_nodes}; raise max_nodes, "
+                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+            )
+        self._wrote()
+        cls = _LAZY_CLASS or _lazy_class()
+        return cls(fo, io)
+
+
+_LAZY_CLASS: Any = None
+
+
+def _lazy_class() -> type:
+    """A :class:`~torchrl_falcon.td_falcon.TDUpdate` subclass whose tensors are made on first access.
+
+    Eight small tensors cost about 10 us to build, a quarter of a decision's budget, and the
+    usual caller (the sense-act-learn loop) never reads them. Any field access (or repr,
+    ==, dataclasses.asdict) materialises all of them; they are the kernel's result arrays
+    (``fo``: q, target, td_error; ``io``: winner, resets, created, learned, clipped).
+    """
+    global _LAZY_CLASS
+    from torchrl_falcon.fusion_art import LearnResult
+    from torchrl_falcon.td_falcon import TDUpdate
+
+    class LazyTDUpdate(TDUpdate):
+        __doc__ = TDUpdate.__doc__
+
+        def __init__(self, fo: np.ndarray, io: np.ndarray) -> None:
+            object.__setattr__(self, "_raw", (fo, io))
+
+        def __getattr__(self, name: str) -> Any:
+            # Only called when normal lookup fails: the dataclass fields before materialising.
+            raw = self.__dict__.get("_raw")
+            if raw is None or name.startswith("__"):
+                raise AttributeError(name)
+            fo, io = raw
+            self.q, self.target, self.td_error = (torch.from_numpy(fo[i]) for i in range(3))
+            flags = torch.from_numpy(io[2:]).bool()
+            self.clipped = flags[2]
+            self.learn = LearnResult(winner=torch.from_numpy(io[0]), created=flags[0], learned=flags[1], resets=torch.from_numpy(io[1]))
+            del self.__dict__["_raw"]
+            return getattr(self, name)
+
+    _LAZY_CLASS = LazyTDUpdate
+    return LazyTDUpdate
