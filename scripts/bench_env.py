@@ -15,7 +15,9 @@ TensorDict plumbing.
 
 Every row runs once per dynamics backend (``--backends torch numba``, see
 ``MinefieldConfig.backend``); the PettingZoo loop too, and "x PettingZoo" divides
-by the PettingZoo loop on the *same* backend. A second table gives the median
+by the PettingZoo loop on the *same* backend, "x PZ (torch)" by the PettingZoo loop
+on the torch backend (the baseline of issue 3's ">= 100x at 1024 x 8" target, set
+before the numba backend existed). A second table gives the median
 cost of one ``MinefieldDynamics.step`` (random allowed actions, checks on) and
 one reset at ``num_envs=1``, timed one call at a time inside a play loop (the
 way a single-stream agent uses the env), and which backend ``"auto"`` picks.
@@ -119,7 +121,8 @@ def step_reset_costs(n_agents: int, task: str, backend: str, steps: int) -> tupl
             t0 = time.perf_counter()
             dyn.reset(mask)
             reset_s.append(time.perf_counter() - t0)
-    return float(np.median(step_s)) * 1e6, float(np.median(reset_s)) * 1e6
+    reset_us = float(np.median(reset_s)) * 1e6 if reset_s else float("nan")  # no trial ended
+    return float(np.median(step_s)) * 1e6, reset_us
 
 
 def _commit() -> str:
@@ -154,13 +157,16 @@ def main(argv: list[str] | None = None) -> None:
         bench_dynamics(1, 1, 0.0, backend)
     rows = []
     for n in args.n_agents:
+        pz_torch = float("nan")
         for backend in args.backends:
             pz = bench_pettingzoo(n, args.seconds, backend)
-            rows.append(("PettingZoo loop", backend, 1, n, pz, float("nan"), 1.0))
+            if backend == "torch":
+                pz_torch = pz
+            rows.append(("PettingZoo loop", backend, 1, n, pz, float("nan"), 1.0, pz / pz_torch))
             for b in args.num_envs:
                 rate = bench_torchrl(b, n, args.seconds, backend)
                 dyn = bench_dynamics(b, n, args.seconds, backend)
-                rows.append(("MinefieldEnv", backend, b, n, rate, dyn, rate / pz))
+                rows.append(("MinefieldEnv", backend, b, n, rate, dyn, rate / pz, rate / pz_torch))
     costs = []
     for n in args.n_agents:
         for task in ("navigation", "pursuit"):
@@ -175,11 +181,15 @@ def main(argv: list[str] | None = None) -> None:
     print("backend='auto' picks: " + ", ".join(f"{b}x{n}: {v}" for (b, n), v in auto.items()))
 
     if args.markdown:
-        print("| env | backend | num_envs | n_agents | agent-steps/s | dynamics only | x PettingZoo |")
-        print("|---|---|---:|---:|---:|---:|---:|")
-        for name, backend, b, n, rate, dyn, ratio in rows:
+        print(
+            "| env | backend | num_envs | n_agents | agent-steps/s | dynamics only "
+            "| x PettingZoo | x PZ (torch) |"
+        )
+        print("|---|---|---:|---:|---:|---:|---:|---:|")
+        for name, backend, b, n, rate, dyn, ratio, ratio_t in rows:
             dyn_s = "" if np.isnan(dyn) else f"{dyn:,.0f}"
-            print(f"| {name} | {backend} | {b} | {n} | {rate:,.0f} | {dyn_s} | {ratio:,.1f} |")
+            rt_s = "" if np.isnan(ratio_t) else f"{ratio_t:,.1f}"
+            print(f"| {name} | {backend} | {b} | {n} | {rate:,.0f} | {dyn_s} | {ratio:,.1f} | {rt_s} |")
         print()
         print("| n_agents | task | backend | step us (median) | reset us (median) |")
         print("|---:|---|---|---:|---:|")
@@ -188,11 +198,14 @@ def main(argv: list[str] | None = None) -> None:
     else:
         print(
             f"{'env':16s} {'backend':8s} {'num_envs':>8s} {'n_agents':>8s} {'agent-steps/s':>14s} "
-            f"{'dynamics':>12s} {'xPZ':>8s}"
+            f"{'dynamics':>12s} {'xPZ':>8s} {'xPZtorch':>8s}"
         )
-        for name, backend, b, n, rate, dyn, ratio in rows:
+        for name, backend, b, n, rate, dyn, ratio, ratio_t in rows:
             dyn_s = "" if np.isnan(dyn) else f"{dyn:,.0f}"
-            print(f"{name:16s} {backend:8s} {b:8d} {n:8d} {rate:14,.0f} {dyn_s:>12s} {ratio:8.1f}")
+            print(
+                f"{name:16s} {backend:8s} {b:8d} {n:8d} {rate:14,.0f} {dyn_s:>12s} {ratio:8.1f} "
+                f"{ratio_t:8.1f}"
+            )
         print(f"{'n_agents':>8s} {'task':12s} {'backend':8s} {'step us':>9s} {'reset us':>9s}")
         for n, task, backend, step_us, reset_us in costs:
             print(f"{n:8d} {task:12s} {backend:8s} {step_us:9,.0f} {reset_us:9,.0f}")

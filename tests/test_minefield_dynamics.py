@@ -8,7 +8,15 @@ import pytest
 import torch
 
 from torchrl_falcon.envs import HEADING_DELTAS, HEADING_NAMES, MinefieldEnv, Outcome
+from torchrl_falcon.envs import dynamics as dynamics_module
 from torchrl_falcon.envs.testing import act, current, heading, make_env, place
+
+
+@pytest.fixture(autouse=True, params=["torch", "numba"])
+def backend(request, monkeypatch):
+    """Every rule test runs on both dynamics backends (the default "auto" is numba on CPU)."""
+    monkeypatch.setattr(dynamics_module, "resolve_backend", lambda config: request.param)
+    return request.param
 
 
 def parts(td, name):
@@ -415,3 +423,7 @@ def test_random_reset_after_a_hand_built_field_with_extra_mines():
     assert d.mine_valid.sum(-1).tolist() == [3, 3]
     assert (d.mines.flatten(1).sum(-1) == 3).all()
     torch.testing.assert_close(td["agents", "observation"], d.observe())
+
+
+def test_rule_tests_run_on_the_requested_backend(backend):
+    assert make_env().dynamics.backend == backend

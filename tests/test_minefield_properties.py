@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from torchrl_falcon.envs import MinefieldEnv, Outcome, masked_random_action
+from torchrl_falcon.envs import dynamics as dynamics_module
+
+
+@pytest.fixture(autouse=True, params=["torch", "numba"])
+def backend(request, monkeypatch):
+    """Every rule test runs on both dynamics backends (the default "auto" is numba on CPU)."""
+    monkeypatch.setattr(dynamics_module, "resolve_backend", lambda config: request.param)
+    return request.param
 
 
 @settings(max_examples=25, deadline=None)
