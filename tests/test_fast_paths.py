@@ -211,7 +211,7 @@ STATE_DIM, N_ACTIONS = 5, 4
 
 
 def make_pair(cfg_kw, n_networks, dtype, seed):
-    cfg = TDFalconConfig(**cfg_kw)
+    cfg = TDFalconConfig(backend="torch", **cfg_kw)  # pins the torch path's exact random stream
     fast = TDFalcon(STATE_DIM, N_ACTIONS, cfg, n_networks=n_networks, seed=seed, dtype=dtype)
     plain = PlainTDFalcon(STATE_DIM, N_ACTIONS, cfg, n_networks=n_networks, seed=seed, dtype=dtype)
     return fast, plain

@@ -1115,7 +1115,6 @@ class FusedTDFalcon:
         self.falcon = falcon
         # Plain references (nn.Module attribute lookups cost ~0.4 us each, at 45 us a decision).
         self.art = art
-        self.gen = art.generator
         self.bufs = art._buffers
         self.tdt = art.weight.dtype
         dt = _NP_DTYPES[self.tdt]
@@ -1254,7 +1253,7 @@ class FusedTDFalcon:
         if buf is None:
             t = torch.empty(k, dtype=torch.float32)
             buf = self._draws[k] = (t, t.numpy())
-        torch.rand(k, generator=self.gen, out=buf[0])
+        torch.rand(k, generator=self.art.generator, out=buf[0])
         return buf[1]
 
     def _query(self, x: Any) -> bool:

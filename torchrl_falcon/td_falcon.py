@@ -243,6 +243,12 @@ class TDFalcon(nn.Module):
         self._fused = kernels.FusedTDFalcon(self)
         return self._fused
 
+    def __getstate__(self) -> dict[str, Any]:
+        # Copies and pickles rebuild the kernel backend (it holds views of these buffers).
+        state = self.__dict__.copy()
+        state["_fused"], state["_fused_checked"] = None, False
+        return state
+
     def _apply(self, fn: Any, recurse: bool = True) -> TDFalcon:
         self._drop_caches()
         return super()._apply(fn, recurse)

@@ -1,0 +1,346 @@
+"""The fused numba backend (torchrl_falcon/kernels.py) against the torch path.
+
+With ``tie_break="index"`` the backends must take the same decisions: same actions, Q
+values, winners, resets, node counts and templates over long streams, for every option
+the kernels implement. Random tie-breaking draws from another stream (documented), so
+there the tests check that ties really are broken both ways and that resume is exact.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_falcon import TDFalcon, TDFalconConfig
+from torchrl_falcon import kernels as K
+from torchrl_falcon.config import ConfigError, from_dict
+from torchrl_falcon.fusion_art import CapacityError
+from torchrl_falcon.td_falcon import TDUpdate
+from torchrl_falcon.train_config import TrainConfig
+
+pytestmark = pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+
+D, A = 14, 5
+
+
+def minefield_states(n: int, gen: torch.Generator) -> torch.Tensor:
+    """Minefield-like observations: discrete sonars, one-hot bearing, discrete range (many exact ties)."""
+    sonar = torch.tensor([0.0, 0.2, 0.25, 1 / 3, 0.5, 1.0])[torch.randint(0, 6, (n, 5), generator=gen)]
+    bearing = torch.eye(8)[torch.randint(0, 8, (n,), generator=gen)]
+    rng = torch.randint(0, 8, (n, 1), generator=gen).float() / 7
+    return torch.cat([sonar, bearing, rng], -1)
+
+
+def random_states(n: int, gen: torch.Generator) -> torch.Tensor:
+    return torch.rand(n, D, generator=gen)
+
+
+def pair(n_networks: int = 1, dtype: torch.dtype = torch.float32, mask=None, **cfg) -> tuple[TDFalcon, TDFalcon]:
+    cfg.setdefault("tie_break", "index")
+    nets = tuple(
+        TDFalcon(D, A, TDFalconConfig(backend=b, **cfg), n_networks=n_networks, seed=3, dtype=dtype, state_complement_mask=mask)
+        for b in ("numba", "torch")
+    )
+    assert nets[0]._kernel() is not None and nets[1]._kernel() is None
+    return nets
+
+
+def assert_same_update(u: TDUpdate, v: TDUpdate) -> None:
+    for f in ("q", "target", "td_error"):
+        torch.testing.assert_close(getattr(u, f), getattr(v, f), rtol=1e-6, atol=1e-6)
+    assert torch.equal(u.clipped, v.clipped)
+    for f in ("winner", "created", "learned", "resets"):
+        assert torch.equal(getattr(u.learn, f), getattr(v.learn, f)), (f, u.learn, v.learn)
+
+
+def assert_same_nodes(a: TDFalcon, b: TDFalcon) -> None:
+    assert torch.equal(a.num_nodes, b.num_nodes)
+    j = int(a.num_nodes.max())
+    torch.testing.assert_close(a.art.weight[:, :j], b.art.weight[:, :j], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(a.art.weight_norm[:, :j], b.art.weight_norm[:, :j], rtol=1e-6, atol=1e-6)
+
+
+def run_pair(a: TDFalcon, b: TDFalcon, steps: int, kind: str = "minefield", eps: float = 0.2, seed: int = 0,
+             active_p: float = 1.0, pool: int = 40) -> None:
+    """Drive both nets with identical inputs; every output must agree."""
+    gen = torch.Generator().manual_seed(seed)
+    n = a.n_networks
+    make = minefield_states if kind == "minefield" else random_states
+    states = make(pool, gen).to(a.art.weight.dtype)
+    idx = torch.randint(0, pool, (n,), generator=gen)
+    sarsa = a.config.td_rule.endswith("sarsa")
+    for t in range(steps):
+        s = states[idx]
+        mask = torch.rand(n, A, generator=gen) < 0.7
+        mask[torch.arange(n), torch.randint(0, A, (n,), generator=gen)] = True
+        act_a, q_a = a.act(s.unsqueeze(1), eps, mask.unsqueeze(1))
+        act_b, q_b = b.act(s.unsqueeze(1), eps, mask.unsqueeze(1))
+        assert torch.equal(act_a, act_b), t
+        torch.testing.assert_close(q_a, q_b, rtol=1e-6, atol=1e-6)
+        idx = torch.randint(0, pool, (n,), generator=gen)
+        s2 = states[idx]
+        reward = torch.tensor([0.0, 0.5, 1.0])[torch.randint(0, 3, (n,), generator=gen)].to(s.dtype)
+        term = torch.rand(n, generator=gen) < 0.1
+        nmask = torch.rand(n, A, generator=gen) < 0.6
+        nmask[torch.arange(n), torch.randint(0, A, (n,), generator=gen)] = True
+        nact = torch.randint(0, A, (n,), generator=gen)
+        active = None if active_p >= 1 else torch.rand(n, generator=gen) < active_p
+        qv = (q_a.reshape(n, A), q_b.reshape(n, A)) if t % 2 == 0 else (None, None)
+        kw = {"next_action": nact} if sarsa else {"next_action_mask": nmask}
+        u = a.update(s, act_a.reshape(n), reward, s2, term, active=active, q_values=qv[0], **kw)
+        v = b.update(s, act_b.reshape(n), reward, s2, term, active=active, q_values=qv[1], **kw)
+        assert_same_update(u, v)
+        assert torch.equal(a.num_nodes, b.num_nodes), t
+    assert_same_nodes(a, b)
+
+
+# ---------------------------------------------------------------------------- summation order
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_plan_reproduces_torch_sums_bitwise(dtype: torch.dtype) -> None:
+    lanes = K.calibrate_lanes(dtype)
+    assert lanes is not None
+    rng = np.random.default_rng(0)
+    for n in range(1, 70):
+        ops = np.asarray(K.macro_plan(K.torch_sum_plan(n, lanes)), dtype=np.int64).reshape(-1, 7)
+        x = torch.from_numpy(rng.random(n) ** 3 * np.exp(rng.normal(0, 2, n))).clamp(0, 1).to(dtype)
+        w = torch.from_numpy(rng.random((700, n)) ** 3).to(dtype)
+        ref = torch.minimum(x[None, None], w[None]).sum(-1)[0].numpy()
+        out = np.zeros(700, dtype=ref.dtype)
+        K._plan_nodes(ops, 0, len(ops), x.numpy(), 0, np.ascontiguousarray(w.numpy().T), 0, 700, out, np.zeros((5, 512), ref.dtype))
+        assert np.array_equal(out, ref), n
+        regs = np.zeros(5, ref.dtype)
+        rows = [K._plan_row(ops, 0, len(ops), x.numpy(), 0, w.numpy()[j], 0, regs) for j in range(20)]
+        assert np.array_equal(np.array(rows, dtype=ref.dtype), ref[:20]), n
+        assert K._plan_row(ops, 0, len(ops), x.numpy(), 0, x.numpy(), 0, regs) == x.sum().item()
+
+
+# ---------------------------------------------------------------------------- backend equivalence
+CONFIGS = {
+    "paper": {},
+    "q_learning": {"td_rule": "q_learning"},
+    "sarsa": {"td_rule": "sarsa"},
+    "bounded_sarsa": {"td_rule": "bounded_sarsa"},
+    "midpoint_overwrite_beta": {"q_readout": "midpoint", "reward_learning": "overwrite", "beta": (0.5, 1.0, 0.3)},
+    "predict_action": {"predict_vigilance": "action", "rho": (0.7, 0.5, 0.3)},
+    "predict_state_action_groups": {"predict_vigilance": "state_action", "state_groups": [5, 8, 1], "state_rho": [0.8, 0.3, 0.5]},
+    "match_tracking": {"match_tracking": True, "rho": (0.6, 0.2, 0.5)},
+    "freeze": {"max_nodes": 12, "capacity_policy": "freeze", "initial_capacity": 4, "rho": (0.8, 0.2, 0.5)},
+    "growth_gamma_reward": {"initial_capacity": 1, "gamma": (0.4, 0.4, 0.2), "alpha": (0.1, 0.01, 0.5)},
+}
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_backends_agree_minefield(name: str) -> None:
+    a, b = pair(**CONFIGS[name])
+    run_pair(a, b, 150, "minefield")
+
+
+@pytest.mark.parametrize("name", ["paper", "match_tracking", "predict_state_action_groups", "sarsa"])
+def test_backends_agree_random_data(name: str) -> None:
+    a, b = pair(**CONFIGS[name])
+    run_pair(a, b, 120, "random", eps=0.0)
+
+
+@pytest.mark.parametrize("name", ["paper", "match_tracking", "freeze", "q_learning"])
+def test_backends_agree_several_networks(name: str) -> None:
+    # unequal counts per network (inactive networks learn nothing), growth, freeze
+    a, b = pair(n_networks=3, **CONFIGS[name])
+    run_pair(a, b, 100, "minefield", active_p=0.7)
+
+
+def test_backends_agree_epsilon_one_float64_and_partial_complement() -> None:
+    a, b = pair(dtype=torch.float64, mask=[True] * 5 + [False] * 8 + [True], rho=(0.7, 0.2, 0.5))
+    run_pair(a, b, 150, "minefield", eps=1.0)
+    run_pair(a, b, 100, "random", eps=0.5, seed=1)
+
+
+def test_batched_q_values_agree() -> None:
+    a, b = pair(n_networks=2, rho=(0.8, 0.2, 0.5))
+    run_pair(a, b, 120, "minefield")
+    gen = torch.Generator().manual_seed(5)
+    x = minefield_states(2 * 300, gen).reshape(2, 300, D)
+    torch.testing.assert_close(a.q_values(x), b.q_values(x), rtol=0, atol=0)
+    x = x.reshape(2, 30, 10, D)
+    assert a.q_values(x).shape == (2, 30, 10, A)
+    torch.testing.assert_close(a.q_values(x), b.q_values(x), rtol=0, atol=0)
+
+
+# ---------------------------------------------------------------------------- caches: mixing backends
+def test_interleaving_kernel_and_torch_calls_stays_consistent() -> None:
+    a, b = pair(rho=(0.7, 0.2, 0.5))
+    run_pair(a, b, 60, "minefield")
+    gen = torch.Generator().manual_seed(9)
+    # torch-path learning on the kernel's module (FusionART.learn, then TDFalcon's torch update)
+    s = minefield_states(3, gen)
+    for net in (a, b):
+        net.art.learn([s[:1], torch.eye(A)[[2]], torch.tensor([[0.7, 0.3]])])
+        net._update_torch(s[:1], torch.tensor([1]), torch.tensor([1.0]), s[1:2], torch.tensor([False]))
+    assert_same_nodes(a, b)
+    run_pair(a, b, 40, "minefield", seed=1)
+    # rule insertion grows the buffer (the kernel's views and tables must follow)
+    rows = [minefield_states(100, gen).unsqueeze(0), torch.eye(A)[torch.randint(0, A, (100,), generator=gen)].unsqueeze(0),
+            torch.tensor([[0.4, 0.6]]).expand(1, 100, 2)]
+    for net in (a, b):
+        net.art.insert_nodes(rows)
+    run_pair(a, b, 40, "minefield", seed=2)
+    # an in-place edit without the token: caught by the version counters
+    for net in (a, b):
+        net.art.weight[0, 0, :5] = 0.1
+        net.art.weight_norm[0, 0, 0] = net.art.weight[0, 0, : net.art.widths[0]].sum()
+    run_pair(a, b, 30, "minefield", seed=3)
+    # a checkpoint of the torch-backend net loaded into the kernel net (and a fresh one)
+    c = TDFalcon(D, A, TDFalconConfig(backend="numba", tie_break="index", rho=(0.7, 0.2, 0.5)), seed=11)
+    c.act(s[:1].unsqueeze(1))  # builds its kernel state before the load
+    for net in (a, c):
+        net.load_state_dict(b.state_dict())
+    assert_same_nodes(a, b)
+    d = copy.deepcopy(b)
+    run_pair(c, d, 40, "minefield", seed=4)
+    run_pair(a, b, 40, "minefield", seed=4)
+    # the torch path after the kernel learned sees the kernel's nodes
+    x = minefield_states(50, gen).unsqueeze(0)
+    torch.testing.assert_close(a._q_values_torch(x), b.q_values(x), rtol=0, atol=0)
+    torch.testing.assert_close(a._q_values_torch(x[:, :1]), b._q_values_torch(x[:, :1]), rtol=0, atol=0)
+
+
+def test_update_inside_keyed_torch_call() -> None:
+    # update_sequence (keyed) calls update, which runs the kernel: the outer key must follow
+    a, b = pair()
+    gen = torch.Generator().manual_seed(2)
+    s, s2 = minefield_states(8, gen).reshape(1, 8, D), minefield_states(8, gen).reshape(1, 8, D)
+    act = torch.randint(0, A, (1, 8), generator=gen)
+    r, t = torch.rand(1, 8, generator=gen), torch.zeros(1, 8, dtype=torch.bool)
+    u, v = a.update_sequence(s, act, r, s2, t), b.update_sequence(s, act, r, s2, t)
+    assert_same_update(u, v)
+    assert_same_nodes(a, b)
+
+
+# ---------------------------------------------------------------------------- random ties, resume
+def test_random_ties_are_broken_both_ways() -> None:
+    net = TDFalcon(D, A, TDFalconConfig(backend="numba"), seed=0)
+    s = torch.full((1, 1, D), 0.5)
+    # two identical templates for action 0 with Q 0.2 and 0.8: tied choice values
+    net.art.insert_nodes([s.expand(1, 2, D), torch.eye(A)[[0, 0]].unsqueeze(0), torch.tensor([[[0.2, 0.8], [0.8, 0.2]]])])
+    seen = {round(float(net.q_values(s)[0, 0, 0]), 4) for _ in range(60)}
+    assert seen == {0.2, 0.8}
+    batch = net.q_values(s.expand(1, 400, D))[0, :, 0]
+    assert 100 < int((batch < 0.5).sum()) < 300
+    # learning: either tied node resonates
+    winners = set()
+    for k in range(40):
+        c = copy.deepcopy(net)
+        c.art.generator.manual_seed(k)
+        u = c.update(s[0], torch.tensor([0]), torch.tensor([0.5]), s[0], torch.tensor([True]))
+        winners.add(int(u.learn.winner[0]))
+    assert winners == {0, 1}
+
+
+def test_resume_from_state_dict_is_exact_with_random_ties() -> None:
+    cfg = TDFalconConfig(backend="numba")
+    a = TDFalcon(D, A, cfg, seed=1)
+    b = TDFalcon(D, A, cfg, seed=99)
+    gen = torch.Generator().manual_seed(0)
+    states = minefield_states(30, gen)
+
+    def step(net: TDFalcon, i: int) -> tuple:
+        s, s2 = states[i % 30].reshape(1, D), states[(7 * i + 3) % 30].reshape(1, D)
+        act, q = net.act(s.unsqueeze(1), 0.3)
+        u = net.update(s, act.reshape(1), torch.tensor([float(i % 3) / 2]), s2, torch.tensor([i % 11 == 0]), q_values=q.reshape(1, A))
+        return int(act), int(u.learn.winner[0]), int(net.num_nodes[0])
+
+    for i in range(80):
+        step(a, i)
+    b.load_state_dict(a.state_dict())
+    assert [step(a, i) for i in range(80, 200)] == [step(b, i) for i in range(80, 200)]
+
+
+# ---------------------------------------------------------------------------- errors, fallbacks, config
+def test_bad_input_raises_the_torch_paths_errors() -> None:
+    a, b = pair()
+    good = torch.full((1, D), 0.5)
+    bad = good.clone()
+    bad[0, 3] = float("nan")
+    for net in (a, b):
+        with pytest.raises(ValueError, match="non-finite"):
+            net.act(bad.unsqueeze(1))
+        with pytest.raises(ValueError, match="non-finite"):
+            net.update(good, torch.tensor([0]), torch.tensor([0.5]), bad, torch.tensor([False]))
+        with pytest.raises(ValueError, match="reward"):
+            net.update(good, torch.tensor([0]), torch.tensor([1.5]), good, torch.tensor([False]))
+        with pytest.raises(ValueError, match="out of range"):
+            net.update(good, torch.tensor([7]), torch.tensor([0.5]), good, torch.tensor([False]))
+        with pytest.raises(ValueError, match="every action infeasible"):
+            net.act(good.unsqueeze(1), 0.1, torch.zeros(1, 1, A, dtype=torch.bool))
+        with pytest.raises(ValueError, match="epsilon"):
+            net.act(good.unsqueeze(1), 1.5)
+    assert_same_nodes(a, b)
+
+
+def test_capacity_error_from_the_kernel() -> None:
+    a, b = pair(max_nodes=2, rho=(0.99, 0.2, 0.5))
+    gen = torch.Generator().manual_seed(0)
+    states = random_states(5, gen)
+    msgs = []
+    for net in (a, b):
+        with pytest.raises(CapacityError) as info:
+            for i in range(4):
+                net.update(states[i : i + 1], torch.tensor([0]), torch.tensor([0.5]), states[i + 1 : i + 2], torch.tensor([False]))
+        msgs.append(str(info.value))
+        assert int(net.num_nodes[0]) == 2
+    assert msgs[0] == msgs[1]
+    assert_same_nodes(a, b)
+
+
+def test_numba_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(K, "NUMBA_AVAILABLE", False)
+    monkeypatch.setattr(K, "NUMBA_IMPORT_ERROR", "No module named 'numba'")
+    with pytest.raises(ImportError, match=r"backend='numba' needs the numba package.*pip install numba"):
+        TDFalcon(D, A, TDFalconConfig(backend="numba"))
+    net = TDFalcon(D, A, TDFalconConfig(backend="auto"))
+    assert net._kernel() is None  # auto: the torch path
+    net.act(torch.rand(1, 1, D))
+
+
+def test_fallbacks_to_the_torch_path() -> None:
+    # action_complement: the kernels read |e_a ^ w| as w_a, exact only for a plain one-hot
+    net = TDFalcon(D, A, TDFalconConfig(backend="numba", action_complement=True))
+    assert net._kernel() is None and "action_complement" in net._fused_reason
+    net.update(torch.rand(1, D), torch.tensor([1]), torch.tensor([0.5]), torch.rand(1, D), torch.tensor([False]))
+    assert TDFalcon(D, A, TDFalconConfig(backend="torch"))._kernel() is None
+    # direct_access acts on the torch path (its update runs the kernel): same decisions
+    a, b = pair(action_selection="direct_access")
+    run_pair(a, b, 60, "minefield")
+    # a tensor epsilon (per network) and batched act go to the torch path, same draws
+    a, b = pair(n_networks=2)
+    run_pair(a, b, 30, "minefield")
+    x = torch.rand(2, 4, D, generator=torch.Generator().manual_seed(0))
+    eps = torch.tensor([[0.0], [1.0]])
+    for (act_a, q_a), (act_b, q_b) in [(a.act(x, eps), b.act(x, eps)), (a.act(x[:, :1], eps[:, :1]), b.act(x[:, :1], eps[:, :1]))]:
+        assert torch.equal(act_a, act_b)
+        torch.testing.assert_close(q_a, q_b, rtol=0, atol=0)
+
+
+def test_lazy_update_behaves_like_tdupdate() -> None:
+    a, b = pair()
+    s = torch.full((1, D), 0.3)
+    u = a.update(s, torch.tensor([2]), torch.tensor([0.5]), s, torch.tensor([False]))
+    v = b.update(s, torch.tensor([2]), torch.tensor([0.5]), s, torch.tensor([False]))
+    assert isinstance(u, TDUpdate)
+    assert set(dataclasses.asdict(u)) == set(dataclasses.asdict(v))
+    assert_same_update(u, v)
+    assert u.learn.created.dtype == torch.bool and u.learn.winner.dtype == torch.long and u.q.shape == (1,)
+    assert "TDUpdate" in repr(u)
+
+
+def test_backend_config_key() -> None:
+    assert from_dict(TrainConfig, {"falcon": {"backend": "torch"}}).falcon.backend == "torch"
+    with pytest.raises(ConfigError) as info:
+        from_dict(TrainConfig, {"falcon": {"backend": "numbaa"}})
+    (msg,) = info.value.errors
+    assert msg.startswith("falcon.backend: invalid value 'numbaa'; allowed values: 'auto', 'torch', 'numba' (did you mean 'numba'?)")
+    with pytest.raises(ValueError, match="backend must be"):
+        TDFalconConfig(backend="jax")  # type: ignore[arg-type]
