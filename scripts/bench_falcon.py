@@ -4,11 +4,17 @@ Prints, in one run, medians over repeated calls on one thread (``torch.set_num_t
 
 1. ``latency``: per-decision latency, single stream (Q for 5 actions + epsilon-greedy + TD
    target + learn, i.e. ``TDFalcon.act`` + ``TDFalcon.update(q_values=...)``) at 100,
-   1,000 and 10,000 nodes, next to a naive eager-torch TD-FALCON written below (the
-   broadcast version: ``[actions, nodes, dims]`` min per Q, norms re-summed, a sort per
-   search), as a ratio; and artlib's TD-FALCON if ``artlib`` is importable (optional).
+   1,000 and 10,000 nodes, for both backends (``numba``: the fused kernels of
+   ``torchrl_falcon/kernels.py``, the ``auto`` default on CPU; ``torch``: the eager path),
+   next to a naive eager-torch TD-FALCON written below (the broadcast version:
+   ``[actions, nodes, dims]`` min per Q, norms re-summed, a sort per search), as a ratio;
+   and artlib's TD-FALCON if ``artlib`` is importable (optional). Medians of wall time
+   and of the thread's CPU time (the latter is less disturbed by other jobs on a shared
+   machine). The numba kernels are warmed up first; their one-off compile time (a fresh
+   cache directory, in a subprocess) and cache-load time are printed separately.
+   ``profile``: where the numba decision's time goes (kernel calls vs Python around them).
 2. ``batched``: ``TDFalcon.q_values`` on ``[1, B, state_dim]`` states, B in {64, 1024,
-   8192}, at 1,000 and 10,000 nodes, as state-queries x nodes x state-dims per second,
+   8192}, at 1,000 and 10,000 nodes, for both backends, as state-queries x nodes x state-dims per second,
    next to this machine's measured peak for a fused min-sum over the same bytes (a small
    C++ loop compiled with ``torch.utils.cpp_extension`` when a compiler is there, else
    ``torch.cdist(p=1)``, the closest fused kernel in torch), as a fraction of that peak.
@@ -25,6 +31,7 @@ an existing node and the node count stays at ``J`` while timing.
 
     python scripts/bench_falcon.py                 # everything
     python scripts/bench_falcon.py --only latency batched --json out.json
+    python scripts/bench_falcon.py --only latency --backends torch   # the eager path alone
 """
 
 from __future__ import annotations
@@ -63,6 +70,20 @@ def median_us(fn, reps: int, warmup: int = 5) -> float:
     return statistics.median(times) / 1e3
 
 
+def medians_us(fn, reps: int, warmup: int = 5) -> tuple[float, float]:
+    """(wall, thread CPU) medians in us."""
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        fn()
+        c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+        wall.append(t1 - t0)
+        cpu.append(c1 - c0)
+    return statistics.median(wall) / 1e3, statistics.median(cpu) / 1e3
+
+
 def node_pool(nodes: int, seed: int = 0) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """``nodes / 5`` random states x 5 actions: (states [P, D], insert_nodes inputs [1, J, .])."""
     g = torch.Generator().manual_seed(seed)
@@ -74,8 +95,8 @@ def node_pool(nodes: int, seed: int = 0) -> tuple[torch.Tensor, list[torch.Tenso
     return states, [s.unsqueeze(0), a.unsqueeze(0), torch.cat([q, 1 - q], -1).unsqueeze(0)]
 
 
-def build_falcon(nodes: int, seed: int = 0) -> tuple[TDFalcon, torch.Tensor]:
-    cfg = TDFalconConfig(initial_capacity=max(64, nodes + 64))
+def build_falcon(nodes: int, seed: int = 0, backend: str = "auto") -> tuple[TDFalcon, torch.Tensor]:
+    cfg = TDFalconConfig(initial_capacity=max(64, nodes + 64), backend=backend)
     net = TDFalcon(STATE_DIM, N_ACTIONS, cfg, seed=seed)
     states, rows = node_pool(nodes, seed)
     if nodes:
@@ -135,42 +156,122 @@ class NaiveTDFalcon:
 
 
 # ---------------------------------------------------------------------------- 1. latency
-def bench_latency(node_counts: list[int], reps: int, artlib_on: bool) -> list[dict]:
+def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1):
+    """One decision (act + update with the act's Q) on a stream of the pool's states."""
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.ones(1, 1, N_ACTIONS, dtype=torch.bool)
+    next_mask = torch.ones(1, N_ACTIONS, dtype=torch.bool)
+    term = torch.tensor([False])
+    cur = [states[0].reshape(1, 1, -1)]
+
+    def decision() -> None:
+        s = cur[0]
+        action, q = net.act(s, 0.1, mask)
+        nxt = states[int(torch.randint(0, len(states), (1,), generator=g))].reshape(1, 1, -1)
+        net.update(s.reshape(1, -1), action.reshape(1), torch.tensor([0.5]), nxt.reshape(1, -1), term,
+                   next_action_mask=next_mask, q_values=q.reshape(1, -1))
+        cur[0] = nxt
+
+    return decision
+
+
+_COMPILE_CHILD = r"""
+import sys, time, torch
+sys.path.insert(0, sys.argv[1])
+t0 = time.perf_counter()
+from torchrl_falcon import TDFalcon, TDFalconConfig
+net = TDFalcon(14, 5, TDFalconConfig(backend="numba"), seed=0)
+s = torch.rand(1, 1, 14)
+a, q = net.act(s, 0.1)
+net.update(s[0], a[0], torch.tensor([0.5]), s[0], torch.tensor([False]), q_values=q[0])
+net.q_values(torch.rand(1, 8, 14))
+print(time.perf_counter() - t0)
+"""
+
+
+def numba_compile_s() -> dict:
+    """One-off numba cost: compiling into an empty cache (subprocess) and loading the cache."""
+    import tempfile
+
+    out = {}
+    for label, cache in (("compile_s", tempfile.mkdtemp(prefix="numba_cache_")), ("cache_load_s", None)):
+        env = dict(os.environ)
+        if cache:
+            env["NUMBA_CACHE_DIR"] = cache
+        proc = subprocess.run([sys.executable, "-c", _COMPILE_CHILD, str(ROOT)], capture_output=True, text=True, env=env)
+        try:
+            out[label] = round(float(proc.stdout.strip().splitlines()[-1]), 2)
+        except (ValueError, IndexError):
+            out[label] = None
+            print(f"  numba {label}: failed ({proc.stderr[-300:]})", flush=True)
+        if cache:
+            shutil.rmtree(cache, ignore_errors=True)
+    print(f"numba one-off: compile into an empty cache {out['compile_s']} s, load from the cache {out['cache_load_s']} s "
+          "(first act + update + batched q_values, imports included; the timed regions below are warm)", flush=True)
+    return out
+
+
+def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: list[str]) -> list[dict]:
     out = []
     for nodes in node_counts:
-        net, states = build_falcon(nodes)
-        g = torch.Generator().manual_seed(1)
-        mask = torch.ones(1, 1, N_ACTIONS, dtype=torch.bool)
-        next_mask = torch.ones(1, N_ACTIONS, dtype=torch.bool)
-        term = torch.tensor([False])
-        cur = [states[0].reshape(1, 1, -1)]
-
-        def decision(net: TDFalcon = net, states: torch.Tensor = states, g: torch.Generator = g, cur: list = cur,
-                     mask: torch.Tensor = mask, next_mask: torch.Tensor = next_mask, term: torch.Tensor = term) -> None:
-            s = cur[0]
-            action, q = net.act(s, 0.1, mask)
-            nxt = states[int(torch.randint(0, len(states), (1,), generator=g))].reshape(1, 1, -1)
-            net.update(s.reshape(1, -1), action.reshape(1), torch.tensor([0.5]), nxt.reshape(1, -1), term,
-                       next_action_mask=next_mask, q_values=q.reshape(1, -1))
-            cur[0] = nxt
-
-        ours = median_us(decision, reps)
-        grown = int(net.num_nodes[0]) - nodes
+        row: dict = {"nodes": nodes}
+        for backend in backends:
+            net, states = build_falcon(nodes, backend=backend)
+            decision = decision_fn(net, states)
+            wall, cpu = medians_us(decision, reps)
+            row[f"{backend}_us"], row[f"{backend}_cpu_us"] = round(wall, 1), round(cpu, 1)
+            row[f"{backend}_nodes_grown"] = int(net.num_nodes[0]) - nodes
+        net, states = build_falcon(nodes, backend="torch")
         w = torch.cat([x[0] for x in net.art.encode_all(node_pool(nodes)[1])], -1) if nodes else torch.ones(0, 35)
         naive = NaiveTDFalcon(w)
+        g = torch.Generator().manual_seed(1)
 
         def naive_decision(naive: NaiveTDFalcon = naive, states: torch.Tensor = states, g: torch.Generator = g) -> None:
             i, k = (int(v) for v in torch.randint(0, len(states), (2,), generator=g))
             naive.decide(states[i], states[k])
 
         ref = median_us(naive_decision, max(20, reps // 4))
-        row = {"nodes": nodes, "ours_us": round(ours, 1), "naive_us": round(ref, 1), "speedup": round(ref / ours, 1), "nodes_grown": grown}
+        ours = row[f"{backends[0]}_us"]  # the first backend listed (numba by default): "ours" in the plot
+        row.update({"ours_us": ours, "naive_us": round(ref, 1), "speedup": round(ref / ours, 1)})
         if artlib_on:
             row["artlib_us"] = bench_artlib(nodes, states)
         out.append(row)
+        parts = ", ".join(f"{b} {row[f'{b}_us']} us (cpu {row[f'{b}_cpu_us']})" for b in backends)
         extra = f", artlib {row['artlib_us']} us" if artlib_on else ""
-        print(f"latency nodes={nodes}: ours {ours:.1f} us, naive {ref:.1f} us, x{ref / ours:.1f}{extra}", flush=True)
+        print(f"latency nodes={nodes}: {parts}, naive {ref:.1f} us, naive/{backends[0]} x{ref / ours:.1f}{extra}", flush=True)
     return out
+
+
+def bench_profile(nodes: int, reps: int) -> dict:
+    """Where a numba decision's time goes: the two kernel calls alone vs the whole act/update (CPU medians)."""
+    from torchrl_falcon import kernels
+
+    net, states = build_falcon(nodes, backend="numba")
+    decision_fn(net, states)()  # builds the backend and its caches
+    f = net._kernel()
+    s = states[0].reshape(1, 1, -1)
+    s2 = states[1].reshape(1, -1)
+    act, q = net.act(s, 0.1)
+    qq, aa = torch.empty(1, 1, N_ACTIONS), torch.empty(1, 1, dtype=torch.long)
+    u = f._draw(N_ACTIONS + 3)
+
+    def k_act() -> None:
+        kernels.k_decide(s.data_ptr(), 0, qq.data_ptr(), aa.data_ptr(), 1, u, f.eps, f.flags, f.w, f.wn, f.cnt, f.tab, f.ci,
+                         f.chan, f.sc, f.ops, f.po, f.off, f.src, f.comp, f.sx, f.sxe, f.snorm, f.so, f.meta, f.tmp, f.tmpi,
+                         f.bmx, f.pb, f.regs, f.regs1, f.rs)
+
+    r, t, a1, q1, ss = torch.tensor([0.5]), torch.tensor([False]), act.reshape(1), q.reshape(1, -1), s.reshape(1, -1)
+    res = {"nodes": nodes}
+    res["act_us"] = medians_us(lambda: net.act(s, 0.1), reps)[1]
+    res["k_act_us"] = medians_us(k_act, reps)[1]
+    res["update_us"] = medians_us(lambda: net.update(ss, a1, r, s2, t, q_values=q1), reps)[1]
+    res["draw_us"] = medians_us(lambda: f._draw(8), reps)[1]
+    res["sync_us"] = medians_us(f._sync, reps)[1]
+    res["empty_us"] = medians_us(lambda: torch.empty((1, 1, N_ACTIONS)), reps)[1]
+    res["timer_us"] = medians_us(lambda: None, reps)[1]  # the timer's own cost, in every figure above
+    res = {k: round(v, 2) if isinstance(v, float) else v for k, v in res.items()}
+    print(f"profile (thread CPU medians, us) nodes={nodes}: {res}", flush=True)
+    return res
 
 
 def bench_artlib(nodes: int, states: torch.Tensor) -> float | None:
@@ -229,11 +330,12 @@ def fused_peak_kernel():
     return "torch.cdist(p=1)", lambda x, w: torch.cdist(x.unsqueeze(0), w.unsqueeze(0), p=1)[0]
 
 
-def bench_batched(node_counts: list[int], batches: list[int], max_elems: float) -> tuple[str, list[dict]]:
+def bench_batched(node_counts: list[int], batches: list[int], max_elems: float, backends: list[str]) -> tuple[str, list[dict]]:
     name, kernel = fused_peak_kernel()
     out = []
     for nodes in node_counts:
-        net, states = build_falcon(nodes)
+        nets = {b: build_falcon(nodes, backend=b) for b in backends}
+        net, states = nets[backends[0]]
         w = net.art.weight[0, : nodes + 1, net.art.slices[0]].contiguous()  # the scanned bytes
         dims = w.shape[1]
         for b in batches:
@@ -244,15 +346,20 @@ def bench_batched(node_counts: list[int], batches: list[int], max_elems: float) 
             x = states[torch.randint(0, len(states), (b,), generator=g)]
             x = (x + 0.01 * torch.rand(x.shape, generator=g)).clamp(0, 1).reshape(1, b, STATE_DIM)
             reps = max(3, min(50, int(2e8 / (b * nodes * dims))))
-            t_ours = median_us(lambda net=net, x=x: net.q_values(x), reps, warmup=1)
             xe = torch.cat([x[0], 1 - x[0]], -1).contiguous()
             t_peak = median_us(lambda xe=xe, w=w: kernel(xe, w), reps, warmup=1)
             work = b * (nodes + 1) * dims
-            row = {"nodes": nodes, "queries": b, "ours_Gops": round(work / t_ours / 1e3, 3), "peak_Gops": round(work / t_peak / 1e3, 3),
-                   "fraction_of_peak": round(t_peak / t_ours, 3), "ours_ms": round(t_ours / 1e3, 2)}
+            row = {"nodes": nodes, "queries": b, "peak_Gops": round(work / t_peak / 1e3, 3)}
+            for backend in backends:
+                t_b = median_us(lambda net=nets[backend][0], x=x: net.q_values(x), reps, warmup=1)
+                row[f"{backend}_Gops"] = round(work / t_b / 1e3, 3)
+                row[f"{backend}_fraction_of_peak"] = round(t_peak / t_b, 3)
+                row[f"{backend}_ms"] = round(t_b / 1e3, 2)
+            first = backends[0]
+            row.update({"ours_Gops": row[f"{first}_Gops"], "fraction_of_peak": row[f"{first}_fraction_of_peak"], "ours_ms": row[f"{first}_ms"]})
             out.append(row)
-            print(f"batched nodes={nodes} B={b}: ours {row['ours_Gops']} G(q*n*d)/s, peak {row['peak_Gops']}, "
-                  f"fraction {row['fraction_of_peak']:.2f}", flush=True)
+            parts = ", ".join(f"{bk} {row[f'{bk}_Gops']} G(q*n*d)/s (fraction {row[f'{bk}_fraction_of_peak']:.2f})" for bk in backends)
+            print(f"batched nodes={nodes} B={b}: {parts}, peak {row['peak_Gops']}", flush=True)
     return name, out
 
 
@@ -281,12 +388,12 @@ def bench_batched_cuda(node_counts: list[int], batches: list[int]) -> list[dict]
 
 
 # ---------------------------------------------------------------------------- 3. navigation
-def bench_navigation(trials: int, seed: int = 0) -> dict:
+def bench_navigation(trials: int, seed: int = 0, backend: str = "auto") -> dict:
     env = MinefieldConfig(num_envs=1, n_agents=1, task="navigation", grid_size=16, n_mines=10, max_steps=30,
                           reward_mode="immediate", seed=seed, record_trails=False)
     dyn = MinefieldDynamics(env)
     dyn.reset()
-    net = TDFalcon(env.obs_dim, 5, TDFalconConfig(), seed=seed)  # the paper's parameters
+    net = TDFalcon(env.obs_dim, 5, TDFalconConfig(backend=backend), seed=seed)  # the paper's parameters
     d = env.obs_dim
     trials_done, decisions, successes = 0, 0, 0
     t0 = time.perf_counter()
@@ -305,7 +412,7 @@ def bench_navigation(trials: int, seed: int = 0) -> dict:
             trials_done += 1
             dyn.reset(dyn.stats_valid.clone())
     wall = time.perf_counter() - t0
-    return {"trials": trials, "wall_s": round(wall, 2), "decisions": decisions, "decisions_per_s": round(decisions / wall),
+    return {"backend": backend, "trials": trials, "wall_s": round(wall, 2), "decisions": decisions, "decisions_per_s": round(decisions / wall),
             "final_nodes": int(net.num_nodes[0]), "success_rate_all_trials": round(successes / trials, 3)}
 
 
@@ -329,6 +436,9 @@ def memory_child(nodes: int) -> None:
     cache = net.art._den.numel() * net.art._den.element_size() if net.art._den is not None else 0
     for sc in net._scans:  # the cached state scans: 2 x (J + 1) overlaps
         cache += sum(o.numel() * o.element_size() for o in sc["o_s"])
+    fused = net._fused  # the numba backend's node tables, scan slots and scratch
+    if fused is not None:
+        cache += sum(getattr(fused, k).nbytes for k in ("tab", "so", "sx", "sxe", "snorm", "tmp", "pb", "ibuf", "bmx", "bo_"))
     cap = net.art.capacity
     print(json.dumps({"nodes": nodes, "capacity": cap, "buffer_bytes_per_row": round(bufs / cap, 1), "cache_bytes_per_row": round(cache / cap, 1),
                       "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}))
@@ -361,7 +471,11 @@ def plot(after: str, before: str | None, out: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, res in runs:
         rows = res["latency"]
-        ax.plot([r["nodes"] for r in rows], [r["ours_us"] for r in rows], "o-", label=f"{label} ({res['commit']})")
+        backends = [b for b in ("numba", "torch") if f"{b}_us" in rows[0]] or [None]
+        for b in backends:
+            key = "ours_us" if b is None else f"{b}_us"
+            name = label if b is None else f"{label}, {b} backend"
+            ax.plot([r["nodes"] for r in rows], [r[key] for r in rows], "o-", label=f"{name} ({res['commit']})")
     rows = runs[0][1]["latency"]
     ax.plot([r["nodes"] for r in rows], [r["naive_us"] for r in rows], "s--", label="naive eager broadcast (same run)")
     ax.plot([1000, 10000], [45, 200], "k*", markersize=12, label="targets (45 us @ 1k, 200 us @ 10k)")
@@ -379,7 +493,9 @@ def plot(after: str, before: str | None, out: str) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", nargs="*", default=["latency", "batched", "navigation", "memory"])
+    p.add_argument("--only", nargs="*", default=["latency", "profile", "batched", "navigation", "memory"])
+    p.add_argument("--backends", nargs="+", default=["numba", "torch"], choices=["numba", "torch", "auto"],
+                   help="TDFalcon backends to time (the first is 'ours' in the plot, navigation and memory)")
     p.add_argument("--nodes", nargs="*", type=int, default=[100, 1000, 10000])
     p.add_argument("--reps", type=int, default=300)
     p.add_argument("--batch-nodes", nargs="*", type=int, default=[1000, 10000])
@@ -415,13 +531,17 @@ def main() -> None:
                             f"python {platform.python_version()}, threads {a.threads}",
                  "commit": commit + ("+dirty" if dirty else ""), "load_before": os.getloadavg()}
     print(json.dumps({k: res[k] for k in ("machine", "commit", "load_before")}), flush=True)
+    if "numba" in a.backends and ("latency" in a.only or "batched" in a.only):
+        res["numba_one_off"] = numba_compile_s()
     if "latency" in a.only:
-        res["latency"] = bench_latency(a.nodes, a.reps, artlib_on)
+        res["latency"] = bench_latency(a.nodes, a.reps, artlib_on, a.backends)
+    if "profile" in a.only and "numba" in a.backends:
+        res["profile"] = [bench_profile(n, a.reps) for n in a.nodes]
     if "batched" in a.only:
-        res["peak_kernel"], res["batched"] = bench_batched(a.batch_nodes, a.batches, a.max_elems)
+        res["peak_kernel"], res["batched"] = bench_batched(a.batch_nodes, a.batches, a.max_elems, a.backends)
         res["batched_cuda"] = bench_batched_cuda(a.batch_nodes, a.batches)
     if "navigation" in a.only:
-        res["navigation"] = bench_navigation(a.trials)
+        res["navigation"] = bench_navigation(a.trials, backend=a.backends[0])
         print(f"navigation: {res['navigation']}", flush=True)
         if a.trainer:
             res["trainer"] = bench_trainer()
