@@ -156,21 +156,28 @@ class NaiveTDFalcon:
 
 
 # ---------------------------------------------------------------------------- 1. latency
-def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1):
-    """One decision (act + update with the act's Q) on a stream of the pool's states."""
+def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int = 4096):
+    """One decision (act + update with the act's Q) on a pre-drawn stream of the pool's states.
+
+    The stream, the reward and the masks are made beforehand and states are ``[1, D]``
+    (so act returns ``[1]``/``[1, 5]``, the shapes update takes): nothing but the two calls
+    is timed. (Until the numba backend the harness drew and reshaped per decision, ~10 us,
+    which was noise next to 1 ms but is a quarter of the 45 us target.)
+    """
     g = torch.Generator().manual_seed(seed)
-    mask = torch.ones(1, 1, N_ACTIONS, dtype=torch.bool)
+    stream = [states[i].reshape(1, -1).clone() for i in torch.randint(0, len(states), (length,), generator=g).tolist()]
+    mask = torch.ones(1, N_ACTIONS, dtype=torch.bool)
     next_mask = torch.ones(1, N_ACTIONS, dtype=torch.bool)
     term = torch.tensor([False])
-    cur = [states[0].reshape(1, 1, -1)]
+    reward = torch.tensor([0.5])
+    pos = [0]
 
     def decision() -> None:
-        s = cur[0]
+        i = pos[0]
+        s, nxt = stream[i], stream[i + 1]
         action, q = net.act(s, 0.1, mask)
-        nxt = states[int(torch.randint(0, len(states), (1,), generator=g))].reshape(1, 1, -1)
-        net.update(s.reshape(1, -1), action.reshape(1), torch.tensor([0.5]), nxt.reshape(1, -1), term,
-                   next_action_mask=next_mask, q_values=q.reshape(1, -1))
-        cur[0] = nxt
+        net.update(s, action, reward, nxt, term, next_action_mask=next_mask, q_values=q)
+        pos[0] = i + 1 if i + 2 < length else 0
 
     return decision
 
@@ -218,7 +225,7 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
         for backend in backends:
             net, states = build_falcon(nodes, backend=backend)
             decision = decision_fn(net, states)
-            wall, cpu = medians_us(decision, reps)
+            wall, cpu = medians_us(decision, reps, warmup=200)  # past first-call and cache effects
             row[f"{backend}_us"], row[f"{backend}_cpu_us"] = round(wall, 1), round(cpu, 1)
             row[f"{backend}_nodes_grown"] = int(net.num_nodes[0]) - nodes
         net, states = build_falcon(nodes, backend="torch")
