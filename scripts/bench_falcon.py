@@ -448,7 +448,19 @@ def memory_child(nodes: int) -> None:
         cache += sum(getattr(fused, k).nbytes for k in ("tab", "so", "sx", "sxe", "snorm", "tmp", "pb", "ibuf", "bmx", "bo_"))
     cap = net.art.capacity
     print(json.dumps({"nodes": nodes, "capacity": cap, "buffer_bytes_per_row": round(bufs / cap, 1), "cache_bytes_per_row": round(cache / cap, 1),
-                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}))
+                      "peak_rss_mb": round(peak_rss_kb() / 1024, 1)}))
+
+
+def peak_rss_kb() -> float:
+    """This process's peak RSS. Linux's ru_maxrss also counts the parent's peak before the fork
+    (a child of a big benchmark process would report the parent's), /proc's VmHWM does not."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1])
+    except OSError:
+        pass
+    return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def bench_memory(node_counts: list[int]) -> list[dict]:
@@ -512,6 +524,7 @@ def main() -> None:
     p.add_argument("--trainer", action="store_true", help="also time scripts/train.py on configs/navigation_1agents.yaml")
     p.add_argument("--memory-nodes", nargs="*", type=int, default=[10000, 100000])
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-compile-time", action="store_true", help="skip the numba compile-time subprocesses (35 s)")
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--plot", nargs="+", metavar=("AFTER_JSON", "BEFORE_JSON"), default=None,
@@ -538,7 +551,7 @@ def main() -> None:
                             f"python {platform.python_version()}, threads {a.threads}",
                  "commit": commit + ("+dirty" if dirty else ""), "load_before": os.getloadavg()}
     print(json.dumps({k: res[k] for k in ("machine", "commit", "load_before")}), flush=True)
-    if "numba" in a.backends and ("latency" in a.only or "batched" in a.only):
+    if "numba" in a.backends and ("latency" in a.only or "batched" in a.only) and not a.no_compile_time:
         res["numba_one_off"] = numba_compile_s()
     if "latency" in a.only:
         res["latency"] = bench_latency(a.nodes, a.reps, artlib_on, a.backends)
