@@ -1208,9 +1208,13 @@ class FusedTDFalcon:
         b = self.bufs
         w, wn, c, tok = b["weight"], b["weight_norm"], b["num_nodes"], b["_token"]
         vk = self._vkey
-        if (vk is not None and vk[0] is w and vk[1] is wn and vk[2] is c and vk[3] is tok and vk[4] == w._version
-                and vk[5] == wn._version and vk[6] == c._version and vk[7] == tok._version and self._tok_np[()] == vk[8]):
-            return
+        try:
+            if (vk is not None and vk[0] is w and vk[1] is wn and vk[2] is c and vk[3] is tok and vk[4] == w._version
+                    and vk[5] == wn._version and vk[6] == c._version and vk[7] == tok._version and self._tok_np[()] == vk[8]):
+                return
+            versions = (w._version, wn._version, c._version, tok._version)
+        except RuntimeError:  # inference tensors have no version counter: rebuild at every call
+            versions = (None, None, None, None)
         self.w, self.wn, self.cnt = w.detach().numpy(), wn.detach().numpy(), c.detach().numpy()
         self._tok_np = tok.detach().numpy()
         n, cap = w.shape[0], w.shape[1]
@@ -1230,7 +1234,7 @@ class FusedTDFalcon:
             self._cap = cap
         self.meta = np.zeros(5, dtype=np.int64)  # slot valid flags, stamps, clock: scans are stale
         build_tables(self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc)
-        self._vkey = (w, wn, c, tok, w._version, wn._version, c._version, tok._version, self._tok_np[()])
+        self._vkey = None if versions[0] is None else (w, wn, c, tok, *versions, self._tok_np[()])
 
     def _wrote(self) -> None:
         """After the kernel learned: a fresh token so every torch-side cache keyed on it is stale.
@@ -1242,7 +1246,8 @@ class FusedTDFalcon:
         val = random.getrandbits(56) | 1
         self._tok_np[()] = val
         vk = self._vkey
-        self._vkey = (vk[0], vk[1], vk[2], vk[3], vk[4], vk[5], vk[6], vk[7], val)
+        if vk is not None:
+            self._vkey = (vk[0], vk[1], vk[2], vk[3], vk[4], vk[5], vk[6], vk[7], val)
         art = self.art
         if art._key_now is not None:  # inside a keyed torch call: its key must follow
             art._key_now = art._buffers_key()
@@ -1272,7 +1277,7 @@ class FusedTDFalcon:
     # ------------------------------------------------------------------ calls
     def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
-        if type(epsilon) is not float and type(epsilon) is not int:
+        if not isinstance(epsilon, (float, int)) or isinstance(epsilon, bool):
             return None  # a tensor epsilon (per network) goes to the torch path
         if not 0.0 <= epsilon <= 1.0 or not self._query(state) or state.numel() != self.N * self.D:
             return None
