@@ -48,6 +48,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -268,10 +269,20 @@ def bench_profile(nodes: int, reps: int) -> dict:
                          f.bmx, f.pb, f.regs, f.regs1, f.rs)
 
     r, t, a1, q1, ss = torch.tensor([0.5]), torch.tensor([False]), act.reshape(1), q.reshape(1, -1), s.reshape(1, -1)
+    fo, io = np.empty((3, 1), dtype=np.float32), np.empty((5, 1), dtype=np.int64)
+    u2 = f._draw(2)
+
+    def k_update() -> None:
+        kernels.k_update(ss.data_ptr(), s2.data_ptr(), a1.data_ptr(), r.data_ptr(), t.data_ptr(), 0, 0, 0, q1.data_ptr(), u2, fo, io,
+                         f.info, f.w, f.wn, f.cnt, f.tab, f.ci, f.chan, f.sc, f.ops, f.po, f.off, f.src, f.comp, f.beta, f.omb,
+                         f.fuzzy, f.sx, f.sxe, f.snorm, f.so, f.meta, f.tmp, f.tmpi, f.bmx, f.pb, f.ibuf, f.regs, f.regs1, f.rs,
+                         f.qbuf, f.xf)
+
     res = {"nodes": nodes}
     res["act_us"] = medians_us(lambda: net.act(s, 0.1), reps)[1]
     res["k_act_us"] = medians_us(k_act, reps)[1]
     res["update_us"] = medians_us(lambda: net.update(ss, a1, r, s2, t, q_values=q1), reps)[1]
+    res["k_update_us"] = medians_us(k_update, reps)[1]  # (the same transition again: both scans cached)
     res["draw_us"] = medians_us(lambda: f._draw(8), reps)[1]
     res["sync_us"] = medians_us(f._sync, reps)[1]
     res["empty_us"] = medians_us(lambda: torch.empty((1, 1, N_ACTIONS)), reps)[1]
