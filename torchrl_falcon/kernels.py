@@ -1107,7 +1107,14 @@ class FusedTDFalcon:
 
     ``act``/``update``/``q_values`` return ``None`` where the call is not one the kernels
     take (the caller then runs the torch path, which also raises the precise error for bad
-    input the kernels detect).
+    input the kernels detect; the epsilon-greedy draws of such a failed act are spent).
+
+    The configuration (FusionART's alpha/beta/gamma/rho, tie-breaking, match tracking,
+    max_nodes, the TDFalconConfig rules) is read once, when the backend is built: at the
+    first call, and again after ``load_state_dict``, ``.to()``/``_apply`` or a copy (all of
+    which drop it). Changing those attributes in place afterwards needs
+    ``falcon._drop_caches()``. Not thread-safe (scratch buffers are shared), like the
+    torch path's generator.
     """
 
     def __init__(self, falcon: TDFalcon) -> None:
