@@ -130,6 +130,9 @@ CONFIGS = {
     "match_tracking": {"match_tracking": True, "rho": (0.6, 0.2, 0.5)},
     "freeze": {"max_nodes": 12, "capacity_policy": "freeze", "initial_capacity": 4, "rho": (0.8, 0.2, 0.5)},
     "growth_gamma_reward": {"initial_capacity": 1, "gamma": (0.4, 0.4, 0.2), "alpha": (0.1, 0.01, 0.5)},
+    # the shipped tuned setting (docs/results.md): terminal failures learned as the reward itself
+    "tuned_failure_target": {"alpha": (1.0, 1.0, 1.0), "rho": (0.9, 0.2, 0.8), "reward_learning": "overwrite",
+                             "predict_vigilance": "action", "failure_target": "reward"},
 }
 
 
@@ -145,7 +148,7 @@ def test_backends_agree_random_data(name: str) -> None:
     run_pair(a, b, 120, "random", eps=0.0)
 
 
-@pytest.mark.parametrize("name", ["paper", "match_tracking", "freeze", "q_learning"])
+@pytest.mark.parametrize("name", ["paper", "match_tracking", "freeze", "q_learning", "tuned_failure_target"])
 def test_backends_agree_several_networks(name: str) -> None:
     # unequal counts per network (inactive networks learn nothing), growth, freeze
     a, b = pair(n_networks=3, **CONFIGS[name])

@@ -40,6 +40,49 @@ def test_td_target_terminal_ignores_next_and_clip_is_reported():
     assert q_new.item() == 1.0 and clipped.item()
 
 
+def test_failure_target_reward_learns_terminal_failures_at_once():
+    q, nxt = torch.tensor([0.6, 0.6, 0.6, 0.6]), torch.tensor([0.8, 0.8, 0.8, 0.8])
+    # a mine (terminal 0), a timeout-like non-terminal 0, a success (terminal 1), a terminal 0.7
+    r = torch.tensor([0.0, 0.0, 1.0, 0.7])
+    term = torch.tensor([True, False, True, True])
+    paper, _, _ = agent().td_target(q, r, nxt, term)
+    # eq. (8): .6 + .5 * (r + .95 * .8 [non-terminal only] - .6) * .4
+    assert paper.tolist() == pytest.approx([0.48, 0.6 + 0.5 * (0.76 - 0.6) * 0.4, 0.68, 0.62])
+    fail, err, clipped = agent(failure_target="reward").td_target(q, r, nxt, term)
+    # terminal and r below the eq. (8) target: Q_new = r; everything else unchanged (a success
+    # is never written as Q = 1, the fixed point of eq. 8)
+    assert fail.tolist() == pytest.approx([0.0, paper[1].item(), 0.68, 0.62])
+    assert err.tolist() == pytest.approx([-0.6, 0.16, 0.4, 0.1]) and not clipped.any()
+    a = agent(failure_target="reward", reward_learning="overwrite", rho=(0.5, 0.2, 0.8), alpha=(1.0, 1.0, 1.0), tie_break="index")
+    near = torch.tensor([[0.1, 0.25, 1.0]])
+    one, yes = torch.tensor([1]), torch.tensor([True])
+    a.update(S, one, torch.tensor([1.0]), S2, yes)  # a node at S with Q .5
+    a.update(near, one, torch.tensor([1.0]), S2, yes)  # the same node grows to a box over S and near, Q .625
+    assert int(a.num_nodes) == 1 and a.q_values(S.unsqueeze(0))[0, 0, 1].item() == pytest.approx(0.625)
+    u = a.update(S, one, torch.tensor([0.0]), S2, yes)
+    # reward match of (0, 1) with the box's (.625, .375) is .375 < rho_r .8: the failure gets a node
+    # of its own at S, which wins the choice there (|w| = 3 against the box's 2.9) and reads 0
+    assert u.target.item() == 0.0 and u.learn.created.item() and int(a.num_nodes) == 2
+    assert a.q_values(S.unsqueeze(0))[0, 0, 1].item() == 0.0
+    assert a.q_values(near.unsqueeze(0))[0, 0, 1].item() == pytest.approx(0.625)
+    with pytest.raises(ValueError, match="failure_target must be 'td' or 'reward'"):
+        TDFalconConfig(failure_target="mine")
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_all_zero_uncoded_state_group_matches_instead_of_growing(backend):
+    # an uncoded group that reads all zero (agent sonars seeing no agent) has |x| = 0: it matches
+    # every node (FusionART._channel_match); it used to be 0/0 = nan in update, failing every
+    # node, so each presentation made a new node
+    a = TDFalcon(3, 4, TDFalconConfig(state_groups=[2, 1], backend=backend), state_complement_mask=[True, True, False], seed=0)
+    s = torch.tensor([[0.3, 0.6, 0.0]])
+    for _ in range(3):
+        u = a.update(s, torch.tensor([1]), torch.tensor([1.0]), S2, torch.tensor([True]))
+    assert int(a.num_nodes) == 1 and not u.learn.created.item()
+    art = a.art
+    assert int(art.learn([s[:, :2], s[:, 2:], torch.eye(4)[[1]], torch.tensor([[0.9, 0.1]])]).winner) == 0
+
+
 def test_uncommitted_q_is_initial_q():
     assert agent().q_values(S.unsqueeze(0)).tolist() == [[[0.0] * 4]]
     assert agent(initial_q=0.3).q_values(S.unsqueeze(0))[0, 0].tolist() == pytest.approx([0.3] * 4)

@@ -82,8 +82,8 @@ _SET_MIN, _ADD_MIN, _ADD_REG, _SET_REG = 0, 1, 2, 3
 
 # Integer config slots (``ci``).
 (_K, _G, _A, _W, _WS, _D, _TIE_RANDOM, _MT, _PV, _QMID, _BOUNDED, _SARSA, _MAXN, _FREEZE, _OFF_A, _OFF_R,
- _N, _RA, _RR, _RN, _RAT, _RRT, _RQ, _NS, _NOPS) = range(25)
-_CI_LEN = 25
+ _N, _RA, _RR, _RN, _RAT, _RRT, _RQ, _NS, _NOPS, _FAILR) = range(26)
+_CI_LEN = 26
 # Float scalar slots (``sc``).
 _ONE, _ZERO, _HALF, _NEGINF, _TINY, _INITQ, _DISC, _TDA, _MTEPS, _ANORM = range(10)
 
@@ -728,15 +728,16 @@ if NUMBA_AVAILABLE:
         anorm = sc[_ANORM]
         tie_random = ci[_TIE_RANDOM] == 1
         if ci[_MT] == 0:
-            # vigilance (eq. 4), the update path's unguarded quotient: 0/0 = nan fails
+            # vigilance (eq. 4); an all-zero uncoded state group (|x| = 0) matches every node,
+            # as FusionART._channel_match has it
             for j in range(cnt_n):
                 pb[j] = 1
             for gg in range(g):
                 rho = chan[2, gg]
-                if rho <= 0:
+                nx = snorm[n, s, gg]
+                if rho <= 0 or not nx > 0:
                     continue
                 o = so[n, s, gg]
-                nx = snorm[n, s, gg]
                 for j in range(cnt_n):
                     if not (o[j] / nx >= rho):
                         pb[j] = 0
@@ -928,6 +929,8 @@ if NUMBA_AVAILABLE:
                 qnew = zero
             elif qnew > 1:
                 qnew = one
+            if ci[_FAILR] == 1 and term[n] != 0 and reward[n] < qnew:
+                qnew = reward[n]  # failure_target="reward" (TDFalcon.td_target)
             fo[0, n] = q
             fo[1, n] = qnew
             fo[2, n] = tde
@@ -1173,6 +1176,7 @@ class FusedTDFalcon:
         ci[_QMID] = cfg.q_readout == "midpoint"
         ci[_BOUNDED] = cfg.td_rule.startswith("bounded")
         ci[_SARSA] = cfg.td_rule.endswith("sarsa")
+        ci[_FAILR] = cfg.failure_target == "reward"
         ci[_MAXN] = -1 if art.max_nodes is None else art.max_nodes
         ci[_FREEZE] = art.capacity_policy == "freeze"
         ci[_OFF_A], ci[_OFF_R] = off[g], off[g + 1]

@@ -65,6 +65,13 @@ class TDFalconConfig:
         default="none",
         metadata={"help": "when predicting Q, nodes failing these channels' vigilance do not compete (beyond the paper)"},
     )
+    failure_target: Literal["td", "reward"] = field(
+        default="td",
+        metadata={
+            "help": "a terminal transition whose reward is below its TD target (a mine, a collision): "
+            "learn the eqs. 6-8 target (paper), or the reward itself, Q_new = r (beyond the paper, docs/results.md section 4)"
+        },
+    )
     match_tracking: bool = field(default=False, metadata={"help": "raise state vigilance on reset (off in the paper)"})
     match_tracking_eps: float = field(default=0.001, metadata={"range": (0.0, 1.0)})
     state_groups: list[int] | None = field(
@@ -103,6 +110,8 @@ class TDFalconConfig:
         valid = ("q_learning", "sarsa", "bounded_q", "bounded_sarsa")
         if self.td_rule not in valid:
             raise ValueError(f"td_rule must be one of {valid}, got {self.td_rule!r}")
+        if self.failure_target not in ("td", "reward"):
+            raise ValueError(f"failure_target must be 'td' or 'reward', got {self.failure_target!r}")
         if self.backend not in ("auto", "torch", "numba"):
             raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {self.backend!r}")
 
@@ -186,6 +195,10 @@ class TDFalcon(nn.Module):
         # done in chunks of queries.
         self.choice_chunk_elems = 1 << 20
         self._action_complemented = any(self.art.complement_masks[self.action_channel])
+        # |x| > 0 for every presented input iff each state group has a complement-coded dim
+        # (a coded pair sums to 1; one-hot action and (Q, 1 - Q) sum to 1); an uncoded group can
+        # be all zero (e.g. agent sonars seeing no agent), and then it matches every node.
+        self._state_norms_positive = all(any(m) for m in self.art.complement_masks[:n_groups])
         # |e_a| of an encoded one-hot action (the plain path's float(actions[0, 0].sum())).
         self._action_norm = float(self._encoded_actions()[0, 0].sum())
         self._fused: Any = None  # kernels.FusedTDFalcon, built at the first call that uses it
@@ -595,7 +608,15 @@ class TDFalcon(nn.Module):
             delta = delta * (1.0 - q)  # eq. (8)
         q_new = q + delta
         clipped = (q_new < 0) | (q_new > 1)
-        return q_new.clamp(0.0, 1.0), td_error, clipped
+        q_new = q_new.clamp(0.0, 1.0)
+        if cfg.failure_target == "reward":
+            # Under eq. (8) a terminal 0 moves Q by at most td_alpha * Q (1 - Q) <= 0.125, so
+            # the reward match 1 - (Q - Q_new) passes rho_r = 0.8 and the failure merges into
+            # the general node that answered; presenting r itself resets that node and gives
+            # the failure its own node. Only failures: presenting r = 1 at a success would
+            # write Q = 1, a fixed point of eq. (8) (docs/results.md, section 4).
+            q_new = torch.where(terminated.bool() & (reward < q_new), reward, q_new)
+        return q_new, td_error, clipped
 
     def _check_action(self, action: torch.Tensor, shape: torch.Size, name: str = "action") -> torch.Tensor:
         if action.shape != shape:
@@ -749,7 +770,7 @@ class TDFalcon(nn.Module):
         key_before = art._key()
         result = art._learn_encoded(
             [*(e.reshape(n, -1) for e in enc), enc_a, enc_r], active, [*(o.reshape(n, -1) for o in o_s), o_a, o_r],
-            norms_positive=True,
+            norms_positive=self._state_norms_positive,
         )
         self._patch_scans(result, key_before)
         return result
