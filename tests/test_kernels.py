@@ -347,3 +347,25 @@ def test_backend_config_key() -> None:
     assert msg.startswith("falcon.backend: invalid value 'numbaa'; allowed values: 'auto', 'torch', 'numba' (did you mean 'numba'?)")
     with pytest.raises(ValueError, match="backend must be"):
         TDFalconConfig(backend="jax")  # type: ignore[arg-type]
+
+
+def test_backends_agree_shared_network_sequences() -> None:
+    # A shared network: [N, B] queries per call and update_sequence, whose per-step inputs are
+    # strided views (action[:, s], ...): the kernels read raw memory, so a view must be made
+    # contiguous first (a strided action once silently learned the wrong actions).
+    a, b = pair(n_networks=2, **CONFIGS["tuned_failure_target"])
+    gen = torch.Generator().manual_seed(0)
+    pool = minefield_states(40, gen)
+    for _ in range(60):
+        s = pool[torch.randint(0, 40, (2, 4), generator=gen)]
+        torch.testing.assert_close(a.q_values(s), b.q_values(s), rtol=1e-6, atol=1e-6)
+        act = torch.randint(0, A, (2, 4), generator=gen)
+        s2 = pool[torch.randint(0, 40, (2, 4), generator=gen)]
+        r = torch.tensor([0.0, 0.5, 1.0])[torch.randint(0, 3, (2, 4), generator=gen)]
+        term = torch.rand(2, 4, generator=gen) < 0.2
+        mask = torch.rand(2, 4, A, generator=gen) < 0.7
+        mask[..., 0] = True
+        u = a.update_sequence(s, act, r, s2, term, next_action_mask=mask)
+        v = b.update_sequence(s, act, r, s2, term, next_action_mask=mask)
+        assert_same_update(u, v)
+    assert_same_nodes(a, b)

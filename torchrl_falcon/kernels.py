@@ -1378,6 +1378,8 @@ class FusedTDFalcon:
             if action.dtype.is_floating_point or action.dtype is torch.bool:
                 return None
             action = action.long()
+        if not action.is_contiguous():  # e.g. action[:, s] in update_sequence: the kernel reads raw memory
+            action = action.contiguous()
         if reward.numel() != n or terminated.numel() != n:
             return None
         if reward.dtype is not tdt:
