@@ -34,6 +34,7 @@ falcon:
   q_readout: lower
   reward_learning: fuzzy_and
   predict_vigilance: none
+  failure_target: td             # eqs. 6-8 for every transition (paper)
   match_tracking: false
   match_tracking_eps: 0.001
   action_selection: per_action

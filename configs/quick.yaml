@@ -1,7 +1,7 @@
 # Quick demo (the README's default run): 1 agent, minefield navigation, 400 trials, about a
 # minute on 2 CPU cores. It uses the tuned setting of docs/results.md (the paper's
 # parameters, read literally, barely learn: see there), so success per 100-trial block rises
-# visibly, to ~80-90% in the last block. Every key: docs/training.md; change any with --set.
+# visibly, to ~90% or more in the last block. Every key: docs/training.md; change any with --set.
 algo: falcon
 run:
   name: quick
@@ -15,9 +15,10 @@ env:
   reward_mode: delayed
 falcon:
   alpha: [1.0, 1.0, 1.0]
-  rho: [0.85, 0.2, 0.8]
+  rho: [0.9, 0.2, 0.8]
   reward_learning: overwrite
   predict_vigilance: action
+  failure_target: reward
 epsilon: {}       # the paper's decayed epsilon-greedy: 0.6, -0.002 per trial
 logger:
   block_trials: 100

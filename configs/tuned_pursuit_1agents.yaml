@@ -24,7 +24,7 @@ falcon:
   alpha: [1.0, 1.0, 1.0]         # CHANGED (paper 0.001): specific nodes can win near their input
   beta: [1.0, 1.0, 1.0]          # learning rate (eq. 5)
   gamma: [0.5, 0.5, 0.0]         # contribution (eq. 1)
-  rho: [0.85, 0.2, 0.8]          # CHANGED (paper 0.5, 0.2, 0.5): finer states, exceptions get own nodes
+  rho: [0.9, 0.2, 0.8]           # CHANGED (paper 0.5, 0.2, 0.5): finer states, exceptions get own nodes
   state_complement: true
   action_complement: false
   td_rule: bounded_q             # Bounded Q-learning (eq. 8)
@@ -34,6 +34,7 @@ falcon:
   q_readout: lower
   reward_learning: overwrite     # CHANGED: the node holds its latest TD target
   predict_vigilance: action      # CHANGED: other actions' nodes do not answer Q(s, a)
+  failure_target: reward         # CHANGED: a terminal failure (mine, collision) is learned as Q = 0 at once (docs/results.md, section 4)
   match_tracking: false
   match_tracking_eps: 0.001
   action_selection: per_action

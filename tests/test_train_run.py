@@ -102,11 +102,13 @@ def test_shipped_configs_validate() -> None:
         if name in paper:  # the paper's parameters, read literally (section 4.1)
             assert cfg.falcon.rho == (0.5, 0.2, 0.5) and cfg.falcon.alpha == (0.001,) * 3
             assert cfg.env.reward_mode == "immediate" and cfg.falcon.reward_learning == "fuzzy_and"
-        else:  # the documented changes of docs/results.md, section 2
-            assert cfg.falcon.rho == (0.85, 0.2, 0.8) and cfg.falcon.alpha == (1.0,) * 3
+            assert cfg.falcon.failure_target == "td" and not cfg.agents.shared
+        else:  # the documented changes of docs/results.md, sections 2-4
+            assert cfg.falcon.rho == (0.9, 0.2, 0.8) and cfg.falcon.alpha == (1.0,) * 3
             assert cfg.env.reward_mode == "delayed" and cfg.falcon.reward_learning == "overwrite"
-            assert cfg.falcon.predict_vigilance == "action"
+            assert cfg.falcon.predict_vigilance == "action" and cfg.falcon.failure_target == "reward"
             assert cfg.agents.complement_parts == ["mine_sonar", "target_bearing", "target_range"]
+            assert cfg.agents.shared == (cfg.env.n_agents > 1)
 
 
 def test_resume_refuses_config_and_missing_dir(tmp_path, capsys) -> None:
