@@ -19,6 +19,7 @@ falcon:
   reward_learning: overwrite
   predict_vigilance: action
   failure_target: reward
+  discount: 0.99
 epsilon: {}       # the paper's decayed epsilon-greedy: 0.6, -0.002 per trial
 logger:
   block_trials: 100

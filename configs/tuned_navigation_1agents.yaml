@@ -29,7 +29,7 @@ falcon:
   action_complement: false
   td_rule: bounded_q             # Bounded Q-learning (eq. 8)
   td_alpha: 0.5
-  discount: 0.95
+  discount: 0.99                 # CHANGED (paper 0.95): normalized step 1.07-1.10 instead of 1.16-1.25 (docs/results.md, section 4)
   initial_q: 0.0
   q_readout: lower
   reward_learning: overwrite     # CHANGED: the node holds its latest TD target
