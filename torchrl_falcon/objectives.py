@@ -35,6 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 from torchrl.trainers import OptimizationStepper
 
+from torchrl_falcon.fusion_art import LearnResult
 from torchrl_falcon.policy import FalconPolicy
 from torchrl_falcon.td_falcon import TDUpdate
 
@@ -49,6 +50,8 @@ def _next(key: NestedKey) -> tuple[str, ...]:
 
 def flatten_transitions(batch: TensorDictBase) -> TensorDictBase:
     """A ``[M]`` view of a batch in learning order: time-major (dim named ``"time"``), then env."""
+    if batch.ndim == 1:
+        return batch  # already [M] (one dim: env or time, either is the learning order)
     if batch.ndim == 0:
         return batch.unsqueeze(0)
     names = list(batch.names)
@@ -81,7 +84,29 @@ class FalconLoss(LossModule):
         super().__init__()
         self.policy = policy
         self.bootstrap_on_truncation = bool(bootstrap_on_truncation)
-        self.last_update: TDUpdate | None = None
+        # (update, single): single = the update is [N] (one transition per network), unsqueezed on access.
+        self._last: tuple[TDUpdate | None, bool] = (None, False)
+
+    @property
+    def last_update(self) -> TDUpdate | None:
+        """What the last :meth:`forward` learned: ``[N, S]`` tensors, None if nothing was learned."""
+        out, single = self._last
+        if out is not None and single:
+            learn = out.learn
+            out = TDUpdate(
+                q=out.q.unsqueeze(1),
+                target=out.target.unsqueeze(1),
+                td_error=out.td_error.unsqueeze(1),
+                clipped=out.clipped.unsqueeze(1),
+                learn=LearnResult(
+                    winner=learn.winner.unsqueeze(1),
+                    created=learn.created.unsqueeze(1),
+                    learned=learn.learned.unsqueeze(1),
+                    resets=learn.resets.unsqueeze(1),
+                ),
+            )
+            self._last = (out, False)
+        return out
 
     def _forward_value_estimator_keys(self, **kwargs: object) -> None:  # no value estimator
         return None
@@ -111,19 +136,17 @@ class FalconLoss(LossModule):
         obs = flat.get(keys.observation)
         m, n = obs.shape[0], obs.shape[1]
         dtype = self.falcon.art.weight.dtype
-        state = self._net(obs.to(dtype))
-        next_state = self._net(flat.get(_next(keys.observation)).to(dtype))
-        action = self._net1(flat.get(keys.action))
-        reward = self._net1(flat.get(_next(keys.reward))).to(dtype)
-        terminal = self._net1(flat.get(_next(keys.terminated)).bool())
+        next_obs = flat.get(_next(keys.observation))
+        action = flat.get(keys.action)
+        reward = flat.get(_next(keys.reward)).to(dtype)
+        terminal = flat.get(_next(keys.terminated)).bool()
         truncated = flat.get(_next(keys.truncated), None)
         if truncated is not None and not self.bootstrap_on_truncation:
-            terminal = terminal | self._net1(truncated.bool())
+            terminal = terminal | truncated.bool()
         active = flat.get(keys.mask, None)
         active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else active.bool()
-        active = self._net1(active)
         next_mask = flat.get(_next(keys.action_mask), None)
-        next_mask = None if next_mask is None else self._net(next_mask.bool())
+        next_mask = None if next_mask is None else next_mask.bool()
         next_action = None
         if self.needs_next_action:
             next_action = flat.get(_next(keys.action), None)
@@ -132,7 +155,17 @@ class FalconLoss(LossModule):
                     f"td_rule={self.falcon.config.td_rule!r} needs the next action at {_next(keys.action)}; "
                     "collect with FalconCollector(..., next_action=True)"
                 )
-            next_action = self._net1(next_action)
+        if m == 1 and (n == 1 or not self.policy.shared):
+            return self._update_one(n, obs.to(dtype), next_obs.to(dtype), action, reward, terminal, active, next_mask, next_action)
+
+        state = self._net(obs.to(dtype))
+        next_state = self._net(next_obs.to(dtype))
+        action = self._net1(action)
+        reward = self._net1(reward)
+        terminal = self._net1(terminal)
+        active = self._net1(active)
+        next_mask = None if next_mask is None else self._net(next_mask)
+        next_action = None if next_action is None else self._net1(next_action)
 
         # Skip sequence positions where no network learns (dead agents, finished fields).
         keep = active.any(0)
@@ -146,42 +179,65 @@ class FalconLoss(LossModule):
                 pick(x) for x in (state, next_state, action, reward, terminal, active, next_mask, next_action)
             )
         if state.shape[1] == 0:
-            self.last_update = None
+            self._last = (None, False)
             return self._metrics(None)
         out = self.falcon.update_sequence(
             state, action.long(), reward, next_state, terminal, next_mask, next_action, active
         )
-        self.last_update = out
+        self._last = (out, False)
         return self._metrics(out)
 
+    def _update_one(self, n: int, obs, next_obs, action, reward, terminal, active, next_mask, next_action) -> TensorDictBase:
+        """One transition per network (one env step, independent networks or one agent).
+
+        The network layout ``[N, 1, ...]`` is the agent layout ``[1, n, ...]`` with the unit
+        dim dropped, so the tensors go to :meth:`TDFalcon.update` as ``[N, ...]`` views: what
+        :meth:`TDFalcon.update_sequence` would do for a sequence of one, without the stacking.
+        """
+        active = active.reshape(n)
+        if not bool(active.any()):
+            self._last = (None, False)
+            return self._metrics(None)
+        out = self.falcon.update(
+            obs.reshape(n, -1), action.reshape(n).long(), reward.reshape(n), next_obs.reshape(n, -1), terminal.reshape(n),
+            None if next_mask is None else next_mask.reshape(n, -1),
+            None if next_action is None else next_action.reshape(n), active,
+        )
+        self._last = (out, True)
+        return self._metrics(out)
+
+    _MEAN_KEYS = ("td_error", "td_error_abs", "q", "target", "resets")
+
     def _metrics(self, out: TDUpdate | None) -> TensorDictBase:
-        dev = self.falcon.art.device
-        nodes = self.falcon.num_nodes.to(torch.float32)
+        art = self.falcon.art
+        dev = art.device
+        nodes = _f32(self.falcon.num_nodes)
         if out is None:
             zero = torch.zeros((), device=dev)
             vals = dict(td_error=zero, td_error_abs=zero, q=zero, target=zero, nodes_created=zero,
                         q_clipped=zero, resets=zero, num_updates=zero)
         else:
-            learned = out.learn.learned
-            count = learned.sum().to(torch.float32)
-            denom = count.clamp_min(1.0)
-
-            def mean(x: torch.Tensor) -> torch.Tensor:
-                return torch.where(learned, x.to(torch.float32), 0.0).sum() / denom
-
-            vals = dict(
-                td_error=mean(out.td_error),
-                td_error_abs=mean(out.td_error.abs()),
-                q=mean(out.q),
-                target=mean(out.target),
-                nodes_created=out.learn.created.sum().to(torch.float32),
-                q_clipped=out.clipped.sum().to(torch.float32),
-                resets=mean(out.learn.resets),
+            learn = out.learn
+            learned = learn.learned.reshape(-1)
+            count = learned.sum(dtype=torch.float32)
+            # Means over the transitions that learned, all five in one masked reduction.
+            td_error = _f32(out.td_error)
+            per = torch.stack([td_error, td_error.abs(), _f32(out.q), _f32(out.target), _f32(learn.resets)])
+            per = per.reshape(len(self._MEAN_KEYS), -1)
+            means = (torch.where(learned, per, 0.0).sum(-1) / count.clamp_min(1.0)).unbind()
+            vals = dict(zip(self._MEAN_KEYS, means, strict=True))
+            vals.update(
+                nodes_created=learn.created.sum(dtype=torch.float32),
+                q_clipped=out.clipped.sum(dtype=torch.float32),
                 num_updates=count,
             )
         vals["num_nodes"] = nodes
         vals["num_nodes_mean"] = nodes.mean()
         return TensorDict(vals, batch_size=[], device=dev)
+
+
+def _f32(x: torch.Tensor) -> torch.Tensor:
+    return x if x.dtype is torch.float32 else x.to(torch.float32)
 
 
 class FalconStepper(OptimizationStepper):

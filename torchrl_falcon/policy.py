@@ -126,12 +126,14 @@ class FalconPolicy(TensorDictModuleBase):
         feat = x.shape[-1:]
         if self.shared:
             return x.reshape(1, -1, *feat)
+        if x.dim() == 2 or x.shape[:-2].numel() == 1:  # one field: [1, n, d] -> [n, 1, d], no transpose needed
+            return x.reshape(n, 1, *feat)
         return x.reshape(-1, n, *feat).transpose(0, 1)
 
     def from_networks(self, y: torch.Tensor, batch: torch.Size) -> torch.Tensor:
         """Inverse of :meth:`to_networks` for outputs ``[N, M, *tail]`` -> ``[*batch, n, *tail]``."""
         tail = y.shape[2:]
-        if self.shared:
+        if self.shared or y.shape[1] == 1:  # shared, or one field per network: a plain reshape
             return y.reshape(*batch, self.n_agents, *tail)
         return y.transpose(0, 1).reshape(*batch, self.n_agents, *tail)
 
@@ -145,7 +147,11 @@ class FalconPolicy(TensorDictModuleBase):
         net_mask = None if mask is None else self.to_networks(mask.bool())
         action, q = self.falcon.act(state, self.epsilon, net_mask)
         # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
-        tensordict.set(self.action_key, self.from_networks(action.unsqueeze(-1), batch).squeeze(-1))
+        if self.shared or action.shape[1] == 1:
+            action = action.reshape(*batch, self.n_agents)  # what from_networks does for these layouts
+        else:
+            action = self.from_networks(action.unsqueeze(-1), batch).squeeze(-1)
+        tensordict.set(self.action_key, action)
         tensordict.set(self.action_value_key, self.from_networks(q, batch))
         return tensordict
 

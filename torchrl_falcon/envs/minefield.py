@@ -93,6 +93,7 @@ class MinefieldEnv(EnvBase):
         self.config = config
         self.dynamics = MinefieldDynamics(config)
         self.n_agents = config.n_agents
+        self._agents_batch = torch.Size([config.num_envs, config.n_agents])
         self._make_specs()
 
     @classmethod
@@ -182,9 +183,14 @@ class MinefieldEnv(EnvBase):
             self.dynamics.seed(seed)
 
     def _output(self, reward: torch.Tensor | None) -> TensorDictBase:
-        """A fresh TensorDict of the current state (no tensor is shared with the dynamics)."""
+        """A fresh TensorDict of the current state (no tensor is shared with the dynamics).
+
+        Every key of the specs is present with its spec's shape and dtype (the step output
+        needs no completion, see :meth:`_step_proc_data`), so the TensorDicts are built
+        without re-validating their entries.
+        """
         d = self.dynamics
-        B = self.batch_size
+        B, dev = self.batch_size, self.device
         obs = d.obs.clone()
         agents: dict[str, torch.Tensor] = {"observation": obs}
         for name, sl in self.observation_parts.items():
@@ -200,25 +206,25 @@ class MinefieldEnv(EnvBase):
         if reward is None:
             reward = torch.zeros_like(d.last_reward)
         agents["reward"] = reward.unsqueeze(-1)
-        field_truncated = d.field_truncated.unsqueeze(-1)
-        field_terminated = d.field_terminated.unsqueeze(-1)
+        # d.field_truncated / d.field_terminated / d.field_done, with each reduction done once.
+        field_done = ~d.active.any(-1, keepdim=True)
+        timed_out = d.truncated.any(-1, keepdim=True)
+        field_truncated = field_done & timed_out
+        field_terminated = field_done & ~timed_out
+        stats = {
+            "valid": d.stats_valid.unsqueeze(-1).clone(),
+            "outcome": d.outcome.clone(),
+            "steps": d.steps.clone(),
+            "start_dist": d.start_dist.clone(),
+        }
         out = {
-            "agents": TensorDict(agents, batch_size=(*B, self.n_agents), device=self.device),
-            "done": field_truncated | field_terminated,
+            "agents": TensorDict._new_unsafe(agents, batch_size=self._agents_batch, device=dev),
+            "done": field_done,  # = field_truncated | field_terminated
             "terminated": field_terminated,
             "truncated": field_truncated,
-            "stats": TensorDict(
-                {
-                    "valid": d.stats_valid.unsqueeze(-1).clone(),
-                    "outcome": d.outcome.clone(),
-                    "steps": d.steps.clone(),
-                    "start_dist": d.start_dist.clone(),
-                },
-                batch_size=B,
-                device=self.device,
-            ),
+            "stats": TensorDict._new_unsafe(stats, batch_size=B, device=dev),
         }
-        return TensorDict(out, batch_size=B, device=self.device)
+        return TensorDict._new_unsafe(out, batch_size=B, device=dev)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         mask = None
@@ -243,6 +249,16 @@ class MinefieldEnv(EnvBase):
         action = tensordict.get(("agents", "action"))
         reward = self.dynamics.step(action)
         return self._output(reward)
+
+    def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        """:meth:`_step` output is complete: every reward and done key of the specs, shaped.
+
+        ``EnvBase`` would reshape the rewards and fill missing done keys (a walk over the
+        done spec per step); only its optional type checks are kept.
+        """
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict)
+        return next_tensordict
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Random *allowed* actions (the default sampler ignores the action mask)."""
