@@ -28,3 +28,19 @@ def test_one_agent_navigation_reaches_85_percent_by_trial_500(tmp_path):
     assert len(success) == 5
     assert success[-1] >= 0.85, f"success per 100-trial block: {success}"
     assert success[-1] > success[0] + 0.4  # it learned, it did not start there
+
+
+@pytest.mark.slow
+def test_two_agents_sharing_one_network_reach_85_percent_by_trial_500(tmp_path):
+    # The team path through the trainer: one shared network learning each agent's transition
+    # in turn, agent sonars in the state, collisions possible. docs/results.md: 92.4% over
+    # trials 401-500 on 5 seeds (seeds 0 and 1 here: 89 and 94.5%).
+    cfg = load_train_config(
+        ROOT / "configs" / "tuned_navigation_2agents.yaml",
+        ["run.trials=500", "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0"],
+    )
+    assert cfg.agents.shared and cfg.env.n_agents == 2
+    result = FalconTrainer(cfg, tmp_path / "run", quiet=True, handle_sigint=False).train()
+    success = [row["success"] for row in result.rows]
+    assert success[-1] >= 0.85, f"success per 100-trial block: {success}"
+    assert success[-1] > success[0] + 0.4
