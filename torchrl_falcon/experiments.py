@@ -11,6 +11,7 @@ numerically, the same as ``train.py --set run.seed=k``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 
 import torch
@@ -43,8 +44,33 @@ class SeedRuns:
         return x.reshape(len(values), blocks, self.block).nanmean(-1)
 
 
-def run_seeds(cfg: TrainConfig, seeds: int, *, trials: int | None = None, block: int = 100) -> SeedRuns:
-    """Run ``seeds`` independent copies of ``cfg`` (seeds ``cfg.run.seed + 0..seeds-1`` of one stream)."""
+@dataclass
+class StepInfo:
+    """One env step of :func:`run_seeds`, for an ``on_step`` hook (called after the env step,
+    before learning). Per-agent tensors are flat ``[seeds * n_agents]`` (agent i of seed b at
+    ``b * n_agents + i``)."""
+
+    dynamics: MinefieldDynamics  # the state after the step
+    obs: torch.Tensor  # [seeds * n, D] the observations acted on
+    action: torch.Tensor  # [seeds * n]
+    active: torch.Tensor  # [seeds * n] active before the step
+    pos_before: torch.Tensor  # [seeds, n, 2]
+    done_trials: list[int]  # trials each seed had completed before the step
+
+
+def run_seeds(
+    cfg: TrainConfig,
+    seeds: int,
+    *,
+    trials: int | None = None,
+    block: int = 100,
+    on_step: Callable[[StepInfo], None] | None = None,
+) -> SeedRuns:
+    """Run ``seeds`` independent copies of ``cfg`` (seeds ``cfg.run.seed + 0..seeds-1`` of one stream).
+
+    ``on_step``: called once per env step with a :class:`StepInfo` (diagnostics,
+    ``scripts/diagnose_failures.py``); it must not change the dynamics.
+    """
     trials = cfg.run.trials if trials is None else trials
     torch.manual_seed(cfg.run.seed)
     env_cfg = replace(cfg.env, num_envs=seeds, seed=cfg.run.seed, record_trails=False)
@@ -73,7 +99,10 @@ def run_seeds(cfg: TrainConfig, seeds: int, *, trials: int | None = None, block:
         eps = torch.tensor([sched.value(t) for t in done_trials], device=obs.device)
         eps = eps.reshape(seeds, 1).expand(seeds, n_agents).reshape(n_nets, batch)
         action, q = net.act(obs, eps, mask)
+        pos_before = dyn.pos.clone() if on_step is not None else None
         reward = dyn.step(action.reshape(seeds, n_agents))
+        if on_step is not None:
+            on_step(StepInfo(dyn, obs.reshape(-1, d), action.reshape(-1), active.reshape(-1), pos_before, list(done_trials)))
         decisions += int(active.sum())
         terminated = dyn.terminated.reshape(n_nets, batch)
         if not cfg.td.bootstrap_on_truncation:
