@@ -369,3 +369,18 @@ def test_backends_agree_shared_network_sequences() -> None:
         v = b.update_sequence(s, act, r, s2, term, next_action_mask=mask)
         assert_same_update(u, v)
     assert_same_nodes(a, b)
+
+
+def test_tensors_on_another_device_go_to_the_torch_path() -> None:
+    # The kernels read raw host memory; a tensor on the meta device (no storage: any read of
+    # its pointer would be garbage) must be turned away before a kernel runs.
+    a, _ = pair()
+    s = torch.rand(1, D)
+    meta = torch.empty(1, A, dtype=torch.bool, device="meta")
+    fused = a._kernel()
+    assert fused.act(s.to("meta").unsqueeze(1), 0.1, None) is None
+    assert fused.act(s.unsqueeze(1), 0.1, meta.unsqueeze(1)) is None
+    one, r, t = torch.tensor([1]), torch.tensor([0.5]), torch.tensor([False])
+    assert fused.update(s, one, r.to("meta"), s, t, None, None, None, None) is None
+    assert fused.update(s, one, r, s, t, meta, None, None, None) is None
+    assert fused.update(s, one, r, s, t, None, None, None, torch.zeros(1, A)) is not None  # all on CPU: served

@@ -1274,7 +1274,8 @@ class FusedTDFalcon:
 
     def _query(self, x: Any) -> bool:
         """``x`` is a state tensor the kernels take: ``[N, *batch, D]``, no autograd."""
-        return type(x) is torch.Tensor and x.dim() >= 2 and x.shape[0] == self.N and x.shape[-1] == self.D and not x.requires_grad
+        return (type(x) is torch.Tensor and x.dim() >= 2 and x.shape[0] == self.N and x.shape[-1] == self.D
+                and not x.requires_grad and x.is_cpu)  # the kernels read raw host memory
 
     def _state(self, x: torch.Tensor) -> torch.Tensor | None:
         if x.dtype is not self.tdt:
@@ -1299,7 +1300,7 @@ class FusedTDFalcon:
         qshape = (*lead, self.A)
         maddr = 0
         if action_mask is not None:
-            if action_mask.shape != qshape:
+            if action_mask.shape != qshape or not action_mask.is_cpu:
                 return None
             if action_mask.dtype is not torch.bool:
                 action_mask = action_mask.bool()
@@ -1373,6 +1374,11 @@ class FusedTDFalcon:
         if x is None or x2 is None or x.numel() != n * d or x2.numel() != n * d:
             return None
         if not isinstance(action, torch.Tensor) or action.shape != (n,):
+            return None
+        # raw host pointers below: a tensor on another device goes to the torch path (and its error)
+        if not (action.is_cpu and reward.is_cpu and terminated.is_cpu):
+            return None
+        if any(t is not None and not (isinstance(t, torch.Tensor) and t.is_cpu) for t in (next_action_mask, next_action, active, q_values)):
             return None
         if action.dtype is not torch.long:
             if action.dtype.is_floating_point or action.dtype is torch.bool:
