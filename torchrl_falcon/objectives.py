@@ -135,20 +135,22 @@ class FalconLoss(LossModule):
         flat = flatten_transitions(tensordict)
         obs = flat.get(keys.observation)
         m, n = obs.shape[0], obs.shape[1]
-        dtype = self.falcon.art.weight.dtype
-        next_obs = flat.get(_next(keys.observation))
+        falcon = self.policy.falcon
+        dtype = falcon.art.weight.dtype
+        obs = _cast(obs, dtype)
+        next_obs = _cast(flat.get(_next(keys.observation)), dtype)
         action = flat.get(keys.action)
-        reward = flat.get(_next(keys.reward)).to(dtype)
-        terminal = flat.get(_next(keys.terminated)).bool()
+        reward = _cast(flat.get(_next(keys.reward)), dtype)
+        terminal = _cast(flat.get(_next(keys.terminated)), torch.bool)
         truncated = flat.get(_next(keys.truncated), None)
         if truncated is not None and not self.bootstrap_on_truncation:
             terminal = terminal | truncated.bool()
         active = flat.get(keys.mask, None)
-        active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else active.bool()
+        active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else _cast(active, torch.bool)
         next_mask = flat.get(_next(keys.action_mask), None)
-        next_mask = None if next_mask is None else next_mask.bool()
+        next_mask = None if next_mask is None else _cast(next_mask, torch.bool)
         next_action = None
-        if self.needs_next_action:
+        if falcon.config.td_rule.endswith("sarsa"):  # self.needs_next_action
             next_action = flat.get(_next(keys.action), None)
             if next_action is None:
                 raise KeyError(
@@ -156,10 +158,10 @@ class FalconLoss(LossModule):
                     "collect with FalconCollector(..., next_action=True)"
                 )
         if m == 1 and (n == 1 or not self.policy.shared):
-            return self._update_one(n, obs.to(dtype), next_obs.to(dtype), action, reward, terminal, active, next_mask, next_action)
+            return self._update_one(n, obs, next_obs, action, reward, terminal, active, next_mask, next_action)
 
-        state = self._net(obs.to(dtype))
-        next_state = self._net(next_obs.to(dtype))
+        state = self._net(obs)
+        next_state = self._net(next_obs)
         action = self._net1(action)
         reward = self._net1(reward)
         terminal = self._net1(terminal)
@@ -198,8 +200,8 @@ class FalconLoss(LossModule):
         if not bool(active.any()):
             self._last = (None, False)
             return self._metrics(None)
-        out = self.falcon.update(
-            obs.reshape(n, -1), action.reshape(n).long(), reward.reshape(n), next_obs.reshape(n, -1), terminal.reshape(n),
+        out = self.policy.falcon.update(
+            obs.reshape(n, -1), _cast(action.reshape(n), torch.long), reward.reshape(n), next_obs.reshape(n, -1), terminal.reshape(n),
             None if next_mask is None else next_mask.reshape(n, -1),
             None if next_action is None else next_action.reshape(n), active,
         )
@@ -209,9 +211,9 @@ class FalconLoss(LossModule):
     _MEAN_KEYS = ("td_error", "td_error_abs", "q", "target", "resets")
 
     def _metrics(self, out: TDUpdate | None) -> TensorDictBase:
-        art = self.falcon.art
-        dev = art.device
-        nodes = _f32(self.falcon.num_nodes)
+        falcon = self.policy.falcon
+        dev = falcon.art.device
+        nodes = _f32(falcon.num_nodes)
         if out is None:
             zero = torch.zeros((), device=dev)
             vals = dict(td_error=zero, td_error_abs=zero, q=zero, target=zero, nodes_created=zero,
@@ -236,8 +238,13 @@ class FalconLoss(LossModule):
         return TensorDict(vals, batch_size=[], device=dev)
 
 
+def _cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``x.to(dtype)`` without the call when it is a no-op (a few us per call, per step)."""
+    return x if x.dtype is dtype else x.to(dtype)
+
+
 def _f32(x: torch.Tensor) -> torch.Tensor:
-    return x if x.dtype is torch.float32 else x.to(torch.float32)
+    return _cast(x, torch.float32)
 
 
 class FalconStepper(OptimizationStepper):

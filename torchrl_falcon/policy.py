@@ -140,12 +140,14 @@ class FalconPolicy(TensorDictModuleBase):
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        falcon = self.falcon
         obs = tensordict.get(self.observation_key)
         batch = obs.shape[:-2]
         mask = None if self.action_mask_key is None else tensordict.get(self.action_mask_key, None)
-        state = self.to_networks(obs.to(self.falcon.art.weight.dtype))
-        net_mask = None if mask is None else self.to_networks(mask.bool())
-        action, q = self.falcon.act(state, self.epsilon, net_mask)
+        dtype = falcon.art.weight.dtype
+        state = self.to_networks(obs if obs.dtype is dtype else obs.to(dtype))
+        net_mask = None if mask is None else self.to_networks(mask if mask.dtype is torch.bool else mask.bool())
+        action, q = falcon.act(state, self.epsilon, net_mask)
         # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
         if self.shared or action.shape[1] == 1:
             action = action.reshape(*batch, self.n_agents)  # what from_networks does for these layouts

@@ -94,6 +94,8 @@ class MinefieldEnv(EnvBase):
         self.dynamics = MinefieldDynamics(config)
         self.n_agents = config.n_agents
         self._agents_batch = torch.Size([config.num_envs, config.n_agents])
+        # (name, start, width) of each observation part, for the per-step views.
+        self._obs_parts = tuple((name, sl.start, sl.stop - sl.start) for name, sl in config.observation_parts.items())
         self._make_specs()
 
     @classmethod
@@ -193,9 +195,9 @@ class MinefieldEnv(EnvBase):
         B, dev = self.batch_size, self.device
         obs = d.obs.clone()
         agents: dict[str, torch.Tensor] = {"observation": obs}
-        for name, sl in self.observation_parts.items():
-            # Views of the fresh `obs` copy: no later step writes into it.
-            agents[name] = obs[..., sl]
+        for name, start, width in self._obs_parts:
+            # Views of the fresh `obs` copy (obs[..., start:start + width]): no later step writes into it.
+            agents[name] = obs.narrow(-1, start, width)
         agents["action_mask"] = d.action_mask()
         agents["mask"] = d.active.clone()
         terminated = d.terminated.unsqueeze(-1)
@@ -259,6 +261,18 @@ class MinefieldEnv(EnvBase):
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict)
         return next_tensordict
+
+    def any_done(self, tensordict: TensorDictBase) -> bool:
+        """``EnvBase.any_done`` with a fast "no" (the usual step: no field ended).
+
+        TorchRL's rule: the root done flags prevail over the agents' ones, so no root flag set
+        means nothing to reset (and no ``"_reset"`` key is left behind); otherwise the
+        generic walk over the done spec writes the ``"_reset"`` entries.
+        """
+        flags = [tensordict._get_str(k, None) for k in ("done", "terminated", "truncated")]
+        if all(f is not None for f in flags) and not bool((flags[0] | flags[1] | flags[2]).any()):
+            return False
+        return super().any_done(tensordict)
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Random *allowed* actions (the default sampler ignores the action mask)."""
