@@ -235,7 +235,8 @@ class FalconLoss(LossModule):
             )
         vals["num_nodes"] = nodes
         vals["num_nodes_mean"] = nodes.mean()
-        return TensorDict(vals, batch_size=[], device=dev)
+        # Every value is a tensor on `dev`, made here: no validation needed.
+        return TensorDict._new_unsafe(vals, batch_size=torch.Size([]), device=dev)
 
 
 def _cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
