@@ -1,7 +1,8 @@
 # Quick demo (the README's default run): 1 agent, minefield navigation, 500 trials, a few
 # seconds on 2 CPU cores (plus a one-off ~30 s numba compile on a fresh clone). It uses the
 # tuned setting of docs/results.md (the paper's parameters, read literally, barely learn: see
-# there), so success per 100-trial block rises visibly, to ~90% in the last block. Every key: docs/training.md; change any with --set.
+# there), so success per 100-trial block rises visibly, to ~90% in the last block.
+# Every key: docs/training.md; change any with --set.
 algo: falcon
 run:
   name: quick
