@@ -448,6 +448,16 @@ if NUMBA_AVAILABLE:
         return s
 
     @_jit
+    def _group_term(first, cnt_n, gm, o, al, nr, st):
+        """st = (first) or st += gamma_g |x_g ^ w_jg| / (alpha_g + |w_jg|) over the committed nodes (eq. 1, one state group)."""
+        if first:
+            for j in range(cnt_n):
+                st[j] = (gm * o[j]) / (al + nr[j])
+        else:
+            for j in range(cnt_n):
+                st[j] = st[j] + (gm * o[j]) / (al + nr[j])
+
+    @_jit
     def _state_term(n, s, cnt_n, ci, chan, tab, so, snorm, st):
         """sum_g gamma_g |x_g ^ w_jg| / (alpha_g + |w_jg|) per node into st; returns (present, uncommitted term)."""
         has = False
@@ -461,15 +471,9 @@ if NUMBA_AVAILABLE:
             nr = tabn[ci[_RN] + g]
             al = chan[0, g]
             tu = (gm * snorm[n, s, g]) / (al + chan[3, g])
-            if not has:
-                for j in range(cnt_n):
-                    st[j] = (gm * o[j]) / (al + nr[j])
-                su = tu
-                has = True
-            else:
-                for j in range(cnt_n):
-                    st[j] = st[j] + (gm * o[j]) / (al + nr[j])
-                su = su + tu
+            _group_term(not has, cnt_n, gm, o, al, nr, st)
+            su = tu if not has else su + tu
+            has = True
         return has, su
 
     @_jit
@@ -1047,15 +1051,9 @@ if NUMBA_AVAILABLE:
                     nr = tabn[ci[_RN] + gg]
                     og = o[gg]
                     tu_ = (gm * xn[gg]) / (al + chan[3, gg])
-                    if not has_s:
-                        for j in range(cnt_n):
-                            st[j] = (gm * og[j]) / (al + nr[j])
-                        su = tu_
-                        has_s = True
-                    else:
-                        for j in range(cnt_n):
-                            st[j] = st[j] + (gm * og[j]) / (al + nr[j])
-                        su = su + tu_
+                    _group_term(not has_s, cnt_n, gm, og, al, nr, st)
+                    su = tu_ if not has_s else su + tu_
+                    has_s = True
                 tu = _combine1(has_s, su, ga, atu, gr, rtu)
                 if pv == 2:
                     for j in range(cnt_n):
