@@ -448,6 +448,37 @@ if NUMBA_AVAILABLE:
         return s
 
     @_jit
+    def _vigilance(n, s, g0, cnt_n, g, chan, so, snorm, aw, anorm, orr, rnorm, tiny, pb):
+        """Clear pb[j] for nodes failing vigilance (eq. 4) on state groups g0.., the action and the reward channel.
+
+        A state group with |x| = 0 (all-zero, uncoded) matches every node. ``tiny`` (of the
+        weights' dtype) > 0: divide by max(|x|, tiny), a reward |x| = 0 matching too (the sorted
+        search's guarded quotient, FusionART._channel_match); 0: divide by |x| (the update
+        path's, FusionART._matches with positive norms).
+        """
+        for gg in range(g0, g):
+            rho = chan[2, gg]
+            nx = snorm[n, s, gg]
+            if rho <= 0 or not nx > 0:
+                continue
+            o = so[n, s, gg]
+            den = max(nx, tiny)
+            for j in range(cnt_n):
+                if not (o[j] / den >= rho):
+                    pb[j] = 0
+        rho = chan[2, g]
+        if rho > 0:
+            for j in range(cnt_n):
+                if not (aw[j] / anorm >= rho):
+                    pb[j] = 0
+        rho = chan[2, g + 1]
+        if rho > 0 and (rnorm > 0 or tiny == 0):
+            rden = max(rnorm, tiny)
+            for j in range(cnt_n):
+                if not (orr[j] / rden >= rho):
+                    pb[j] = 0
+
+    @_jit
     def _group_term(first, cnt_n, gm, o, al, nr, st):
         """st = (first) or st += gamma_g |x_g ^ w_jg| / (alpha_g + |w_jg|) over the committed nodes (eq. 1, one state group)."""
         if first:
@@ -732,29 +763,10 @@ if NUMBA_AVAILABLE:
         anorm = sc[_ANORM]
         tie_random = ci[_TIE_RANDOM] == 1
         if ci[_MT] == 0:
-            # vigilance (eq. 4); an all-zero uncoded state group (|x| = 0) matches every node,
-            # as FusionART._channel_match has it
+            # vigilance (eq. 4), the update path's unguarded quotient (FusionART._matches)
             for j in range(cnt_n):
                 pb[j] = 1
-            for gg in range(g):
-                rho = chan[2, gg]
-                nx = snorm[n, s, gg]
-                if rho <= 0 or not nx > 0:
-                    continue
-                o = so[n, s, gg]
-                for j in range(cnt_n):
-                    if not (o[j] / nx >= rho):
-                        pb[j] = 0
-            rho = chan[2, g]
-            if rho > 0:
-                for j in range(cnt_n):
-                    if not (aw[j] / anorm >= rho):
-                        pb[j] = 0
-            rho = chan[2, g + 1]
-            if rho > 0:
-                for j in range(cnt_n):
-                    if not (orr[j] / rnorm >= rho):
-                        pb[j] = 0
+            _vigilance(n, s, 0, cnt_n, g, chan, so, snorm, aw, anorm, orr, rnorm, sc[_ZERO], pb)
             ct = tmp[4]
             for j in range(cnt_n):
                 ct[j] = tt[j] if pb[j] == 1 else neginf  # candidates: resonating nodes
@@ -800,27 +812,8 @@ if NUMBA_AVAILABLE:
         for j in range(cnt_n):
             mtm[j] = o0[j] / max(nx0, tiny) if nx0 > 0 else one
             pb[j] = 1
-        for gg in range(1, g):
-            rho = chan[2, gg]
-            if rho <= 0:
-                continue
-            o = so[n, s, gg]
-            nx = snorm[n, s, gg]
-            for j in range(cnt_n):
-                m = o[j] / max(nx, tiny) if nx > 0 else one
-                if not (m >= rho):
-                    pb[j] = 0
-        rho = chan[2, g]
-        if rho > 0:
-            for j in range(cnt_n):
-                if not (aw[j] / anorm >= rho):
-                    pb[j] = 0
-        rho = chan[2, g + 1]
-        if rho > 0:
-            for j in range(cnt_n):
-                m = orr[j] / max(rnorm, tiny) if rnorm > 0 else one
-                if not (m >= rho):
-                    pb[j] = 0
+        # the other channels: the sorted search's guarded quotient (FusionART._channel_match)
+        _vigilance(n, s, 1, cnt_n, g, chan, so, snorm, aw, anorm, orr, rnorm, tiny, pb)
         tried = ibuf
         for j in range(cnt_n + 1):
             tried[j] = 0
