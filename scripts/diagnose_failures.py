@@ -48,13 +48,13 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg.algo != "falcon":
         p.error("needs algo: falcon")
     n = cfg.env.n_agents
+    parts = cfg.env.observation_parts  # the layout does not depend on num_envs
+    mine_sl, agent_sl = parts["mine_sonar"], parts.get("agent_sonar")
     c: collections.Counter = collections.Counter()
     ranges: collections.Counter = collections.Counter()
 
     def on_step(st: StepInfo) -> None:
         dyn = st.dynamics
-        parts = dyn.config.observation_parts
-        mine_sl, agent_sl = parts["mine_sonar"], parts.get("agent_sonar")
         out, pos1 = dyn.outcome.reshape(-1), dyn.pos
         for k in (st.active & ~dyn.active.reshape(-1)).nonzero().flatten().tolist():
             b, i = divmod(k, n)
