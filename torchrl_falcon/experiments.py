@@ -95,7 +95,7 @@ def run_seeds(
     while min(done_trials) < trials:
         obs = dyn.obs.reshape(n_nets, batch, d)
         mask = dyn.action_mask().reshape(n_nets, batch, 5)
-        active = dyn.active.reshape(n_nets, batch).clone()
+        active = dyn.acting().reshape(n_nets, batch)  # who moves now (sequential: one agent per field)
         eps = torch.tensor([sched.value(t) for t in done_trials], device=obs.device)
         eps = eps.reshape(seeds, 1).expand(seeds, n_agents).reshape(n_nets, batch)
         action, q = net.act(obs, eps, mask)

@@ -33,6 +33,7 @@ __all__ = [
     "HEADING_DELTAS",
     "HEADING_NAMES",
     "MASKED_ACTIONS",
+    "MOVE_ORDERS",
     "N_ACTIONS",
     "N_BEARINGS",
     "N_SONARS",
@@ -68,6 +69,7 @@ TASKS: tuple[str, ...] = ("navigation", "pursuit")
 REWARD_MODES: tuple[str, ...] = ("immediate", "delayed")
 MASKED_ACTIONS: tuple[str, ...] = ("error", "noop")
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
+MOVE_ORDERS: tuple[str, ...] = ("simultaneous", "sequential")
 # "auto" picks numba on CPU up to this many fields. Measured with scripts/bench_env.py
 # (docs/performance.md): numba wins at every batch size tried on CPU.
 AUTO_NUMBA_MAX_ENVS: int | None = None
@@ -143,6 +145,16 @@ class MinefieldConfig:
             ``"numba"`` (compiled CPU kernels, same results and random stream; see
             ``torchrl_falcon/envs/fast_dynamics.py``) or ``"auto"`` (numba on CPU when
             it imports, else torch; :func:`resolve_backend`).
+        agent_sonar_range: how many cells the agent sonars reach; an agent farther along
+            the ray reads 0 (``None``: the whole ray, the paper). 1 makes them proximity
+            sensors (an agent in the adjacent cell reads 1/2). Not in the paper.
+        move_order: ``"simultaneous"``: every active agent moves on every step, all at
+            once, from the observations of the step's start (a ``ParallelEnv``).
+            ``"sequential"``: the agents take turns, one move per step, in index order
+            (the paper's simulator runs each AV's sense-act-learn cycle in turn); the
+            agent that moves next is ``turn``, ``acting()`` marks it, and the others'
+            actions are ignored. A round (one move of every active agent) is one of the
+            ``max_steps`` cycles; see ``docs/minefield.md``.
     """
 
     # The metadata feeds the YAML loader (torchrl_falcon.config): ranges and help text in its
@@ -165,6 +177,14 @@ class MinefieldConfig:
     backend: Literal["auto", "torch", "numba"] = field(
         default="auto", metadata={"help": "rules on torch ops or numba CPU kernels (same results); auto: numba on CPU"}
     )
+    agent_sonar_range: int | None = field(
+        default=None,
+        metadata={"range": (1, None), "help": "cells the agent sonars reach (null: the whole ray, paper); farther agents read 0"},
+    )
+    move_order: Literal["simultaneous", "sequential"] = field(
+        default="simultaneous",
+        metadata={"help": "simultaneous: all agents move each step; sequential: one agent per step, in turn (the paper's simulator)"},
+    )
 
     def __post_init__(self) -> None:
         self.num_envs = _check_int("num_envs", self.num_envs, 1)
@@ -183,6 +203,9 @@ class MinefieldConfig:
         if self.seed is not None:
             self.seed = _check_int("seed", self.seed, 0)
         _check_choice("backend", self.backend, BACKENDS)
+        _check_choice("move_order", self.move_order, MOVE_ORDERS)
+        if self.agent_sonar_range is not None:
+            self.agent_sonar_range = _check_int("agent_sonar_range", self.agent_sonar_range, 1)
         if not isinstance(self.device, (str, torch.device)):
             raise ValueError(
                 f"device={self.device!r} is invalid: allowed values are a torch.device or "
@@ -321,7 +344,11 @@ class MinefieldDynamics:
         self.max_steps = config.max_steps
         self.pursuit = config.task == "pursuit"
         self.immediate = config.reward_mode == "immediate"
+        self.sequential = config.move_order == "sequential"
         self.agent_sonar = config.use_agent_sonar
+        # Farthest agent the agent sonars report (0: no agent sonars; G: the whole ray).
+        reach = config.agent_sonar_range if config.agent_sonar_range is not None else config.grid_size
+        self.agent_sonar_reach = min(reach, config.grid_size) if self.agent_sonar else 0
         self.obs_dim = config.obs_dim
         self.parts = config.observation_parts
 
@@ -355,6 +382,10 @@ class MinefieldDynamics:
         self.terminated = torch.zeros(B, n, dtype=torch.bool, device=dev)
         self.truncated = torch.zeros(B, n, dtype=torch.bool, device=dev)
         self.t = torch.zeros(B, dtype=torch.long, device=dev)
+        # move_order="sequential": the agent whose move is next (an active one while the
+        # field runs); always 0 in simultaneous mode.
+        self.turn = torch.zeros(B, dtype=torch.long, device=dev)
+        self._arange_n = torch.arange(n, device=dev)
         self.obs = torch.zeros(B, n, self.obs_dim, dtype=torch.float32, device=dev)
         self.stats_valid = torch.zeros(B, dtype=torch.bool, device=dev)
         self.last_reward = torch.zeros(B, n, dtype=torch.float32, device=dev)
@@ -558,7 +589,7 @@ class MinefieldDynamics:
         if self.agent_sonar:
             # An agent's own offset is 0, which lies on no ray: no need to exclude it.
             near = self._nearest_on_rays(pos, heading, self._flat(pos), active)
-            parts.append(torch.where(near < self._NO_HIT, _lookup(self._inv_dist, near), 0.0))
+            parts.append(torch.where(near <= self.agent_sonar_reach, _lookup(self._inv_dist, near), 0.0))
         off = self._offset_index(pos, target)
         rel = (_lookup(self._bearing_table, off) - heading) % 8
         rel = torch.where(_lookup(self._on_target_table, off), 0, rel)
@@ -622,6 +653,7 @@ class MinefieldDynamics:
         self.terminated[idx] = False
         self.truncated[idx] = False
         self.t[idx] = 0
+        self.turn[idx] = 0
         self.stats_valid[idx] = False
         self.last_reward[idx] = 0.0
         self.obs[idx] = self.compute_obs(pos, heading, target, mine_cells, valid, active)
@@ -642,6 +674,7 @@ class MinefieldDynamics:
         # topk stays in torch: its order among tied scores decides placement.
         cells = self._rand(idx.size, G * G).topk(n + 1 + M, dim=1).indices
         self._fast.reset(self, idx, cells)
+        self.turn[torch.from_numpy(idx)] = 0
 
     def set_state(
         self,
@@ -691,6 +724,7 @@ class MinefieldDynamics:
         self.terminated[field] = False
         self.truncated[field] = False
         self.t[field] = 0
+        self.turn[field] = 0
         self.stats_valid[field] = False
         self.last_reward[field] = 0.0
         cells_list = mines.view(-1).nonzero().squeeze(-1)
@@ -759,6 +793,17 @@ class MinefieldDynamics:
                 )
         return action
 
+    def acting(self) -> torch.Tensor:
+        """``[B,n]`` bool: the agents whose action the next :meth:`step` applies.
+
+        Simultaneous mode: every active agent. Sequential mode: the active agent whose
+        turn it is (``turn``), one per running field. Only these agents' transitions
+        are experience: the env writes this as ``("agents", "mask")``.
+        """
+        if not self.sequential:
+            return self.active.clone()
+        return self.active & (self._arange_n == self.turn.unsqueeze(-1))
+
     def step(self, action: torch.Tensor) -> torch.Tensor:
         """Advance every field by one step; return the rewards ``[B,n]`` (a fresh tensor).
 
@@ -771,6 +816,8 @@ class MinefieldDynamics:
         ``1/(1+rd)`` (immediate mode) or 0 (delayed). Done agents are absorbing:
         frozen, reward 0.
         """
+        if self.sequential:
+            return self._step_sequential(action)
         if self.config.check_actions:
             action = self.check_actions(action)
         else:
@@ -859,12 +906,109 @@ class MinefieldDynamics:
             self.target_trail[self._arange_b, row] = target
         return reward.clone()
 
+    def _step_sequential(self, action: torch.Tensor) -> torch.Tensor:
+        """One move of the agent whose turn it is, in every running field (``move_order="sequential"``).
+
+        The paper's simulator runs each AV's sense-act-learn cycle in turn, so every
+        agent senses the others where they are when it moves. Rules of a move: the
+        mover turns and moves as in :meth:`step`; mine beats target beats collision;
+        a collision is a move onto a cell where another active agent stands, and both
+        fail (reward 0). Pursuit: a capture ends the trial for every predator. The
+        mover times out after its ``max_steps``-th move. When every active agent has
+        moved once (the round ends), the prey moves (pursuit) and the turn goes back to
+        the first active agent. Only the mover's reward is its transition's; the other
+        agents get 0 (TEAM_CAPTURE: the utility, as in simultaneous mode).
+        """
+        B, n, G = self.num_envs, self.n_agents, self.grid_size
+        mover = self.acting()
+        if not isinstance(action, torch.Tensor) or action.shape != (B, n) or action.dtype != torch.int64:
+            action = self.check_actions(action)  # raises the shape / dtype error
+        action = action.to(self.device)
+        if self.config.check_actions:
+            # Only the movers' actions are applied, so only theirs are checked.
+            filler = self.action_mask().to(torch.uint8).argmax(-1)
+            action = self.check_actions(torch.where(mover, action, filler))
+        was_active = self.active
+        pos, heading = self.pos, self.heading
+        pos_flat = self._flat(pos)
+        turned = (heading + action - 2) % 8
+        dest = _lookup(self._move_table, pos_flat * 8 + turned)
+        inside = dest != G * G
+        stuck = _lookup(self._stuck_table, pos_flat * 8 + heading)
+        moves = mover & inside
+        turns = mover & (inside | stuck)
+        flat = torch.where(moves, dest, pos_flat)
+        new_pos = self._unflat(flat)
+        new_heading = torch.where(turns, turned, heading)
+        running = was_active.any(-1)
+        steps = self.steps + mover.long()
+
+        on_mine = self.mines_flat.gather(1, flat) & mover
+        at_target = (flat == self._flat(self.target).unsqueeze(-1)) & mover & ~on_mine
+        # The mover's cell after its move (one mover per running field; -1 if none moved).
+        entered = torch.where(moves & ~on_mine & ~at_target, flat, -1).amax(-1, keepdim=True)
+        hit = was_active & ~mover & (pos_flat == entered)
+        collide = hit | (mover & hit.any(-1, keepdim=True))
+
+        outcome = self.outcome
+        outcome = torch.where(at_target, Outcome.SUCCESS, outcome)
+        outcome = torch.where(on_mine, Outcome.MINE, outcome)
+        outcome = torch.where(collide, Outcome.COLLISION, outcome)
+        still = was_active & ~(at_target | on_mine | collide)
+
+        # The next turn: the first still-active agent after the mover; none left = round over.
+        after = still & (self._arange_n > self.turn.unsqueeze(-1))
+        has_after = after.any(-1)
+        next_turn = torch.where(has_after, after.to(torch.uint8).argmax(-1), still.to(torch.uint8).argmax(-1))
+        round_end = running & ~has_after
+
+        target = self.target
+        team = torch.zeros_like(still)
+        captured = at_target.any(-1)
+        prey_rand = self._rand(B, 8) if self.pursuit else None
+        if self.pursuit:
+            team = still & captured.unsqueeze(-1)
+            outcome = torch.where(team, Outcome.TEAM_CAPTURE, outcome)
+            still = still & ~team
+
+        timeout = still & mover & (steps >= self.max_steps)
+        outcome = torch.where(timeout, Outcome.TIMEOUT, outcome)
+        still = still & ~timeout
+        if self.pursuit:
+            target = self._move_prey(target, new_pos, still, round_end & ~captured, prey_rand)
+
+        utility = _lookup(self._range_table, self._offset_index(new_pos, target))  # 1 / (1 + rd)
+        zero = torch.zeros_like(utility)
+        reward = torch.where(still & mover, utility, zero) if self.immediate else zero
+        reward = torch.where(timeout | team, utility, reward)
+        reward = torch.where(at_target, torch.ones_like(utility), reward)
+
+        new_obs = self.compute_obs(
+            new_pos, new_heading, target, self.mine_cells, self.mine_valid, still
+        )
+        t = steps.amax(-1)  # rounds begun
+        self.pos, self.heading, self.target = new_pos, new_heading, target
+        self.active, self.outcome, self.steps, self.t = still, outcome, steps, t
+        self.turn = torch.where(still.any(-1), next_turn, torch.zeros_like(next_turn))
+        self.terminated = self.terminated | at_target | on_mine | collide | team
+        self.truncated = self.truncated | timeout
+        self.obs = torch.where(was_active.unsqueeze(-1), new_obs, self.obs)
+        self.stats_valid = running & ~still.any(-1)
+        self.last_reward = reward
+        if self.config.record_trails:
+            # Row k: positions in the k-th round (rewritten by each move of the round).
+            row = t.clamp(max=self.max_steps)
+            self.trail[self._arange_b, row] = new_pos
+            self.target_trail[self._arange_b, row] = target
+        return reward.clone()
+
     def _move_prey(
         self,
         target: torch.Tensor,
         agent_pos: torch.Tensor,
         agent_active: torch.Tensor,
         moving: torch.Tensor,
+        rand: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Section 4.2: the prey moves one cell in a uniformly random direction of 8.
 
@@ -885,7 +1029,7 @@ class MinefieldDynamics:
         occupancy.scatter_add_(1, self._flat(agent_pos), agent_active.to(torch.uint8))
         legal = ~blocked & (occupancy.gather(1, dest) == 0)
         scores = torch.where(
-            legal, self._rand(B, 8), torch.full_like(legal, -1.0, dtype=torch.float32)
+            legal, self._rand(B, 8) if rand is None else rand, torch.full_like(legal, -1.0, dtype=torch.float32)
         )
         choice = scores.argmax(-1)
         go = moving & legal.any(-1)

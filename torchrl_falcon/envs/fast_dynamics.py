@@ -91,7 +91,8 @@ def _observe(
     """Observation of agent ``i`` of field ``b`` into ``out[:]`` (``compute_obs`` for one agent).
 
     ``mine_keys[:n_mines]`` come from :func:`_mine_keys`; ``active`` is the mask of agents
-    the agent sonars sense; ``near`` is int64 scratch of 6 (5 rays + the "on no ray"
+    the agent sonars sense; ``agent_sonar`` is their reach in cells (0: no agent sonars;
+    an agent farther along the ray reads 0); ``near`` is int64 scratch of 6 (5 rays + the "on no ray"
     bucket), passed in to keep allocations out of the agent loop. As in the torch path,
     an object's row of the sonar code table is ``object key - agent key``.
     """
@@ -124,7 +125,7 @@ def _observe(
                 if (code >> 3) < near[s]:
                     near[s] = code >> 3
         for s in range(5):
-            out[5 + s] = inv_dist[near[s]] if near[s] < no_hit else 0.0
+            out[5 + s] = inv_dist[near[s]] if near[s] <= agent_sonar else 0.0
         base = 10
     off = (target[b, 0] - r + G - 1) * wide + target[b, 1] - c + G - 1
     rel = (bearing_table[off] - h) % 8
@@ -539,7 +540,7 @@ class NumbaBackend:
             new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
             new["t"], new["terminated"], new["truncated"], new["obs"], new["stats_valid"],
             new["last_reward"], mask, arrays[_TRAIL], arrays[_TARGET_TRAIL],
-            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar,
+            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar_reach,
             dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
             self.inv_dist, self.feasible_table, self.cell_row, self.cell_col, self.occupancy,
@@ -559,7 +560,7 @@ class NumbaBackend:
             a["target_start"], a["pos"], a["heading"], a["active"], a["outcome"], a["steps"],
             a["start_dist"], a["terminated"], a["truncated"], a["t"], a["stats_valid"],
             a["last_reward"], a["obs"], a["trail"], a["target_trail"], self.G, dyn.n_mines,
-            dyn.agent_sonar, self.wall_table,
+            dyn.agent_sonar_reach, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
             self.inv_dist, self.cell_row, self.cell_col,
         )

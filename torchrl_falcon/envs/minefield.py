@@ -44,7 +44,9 @@ class MinefieldEnv(EnvBase):
     - ``("agents", "observation")`` ``[B,n,D]`` float32 in [0, 1], plus its named
       parts ``("agents", name)`` for ``name`` in :attr:`observation_parts`
     - ``("agents", "action_mask")`` ``[B,n,5]`` bool, ``("agents", "mask")``
-      ``[B,n]`` bool (agent still active)
+      ``[B,n]`` bool: the agents whose action the next step applies (the active
+      agents; with ``move_order="sequential"`` only the one whose turn it is). Only
+      these agents' transitions are experience (FalconLoss, DQNLoss's loss mask).
     - ``("agents", "action")`` ``[B,n]`` int64 in 0..4 (input)
     - ``("agents", "reward")`` ``[B,n,1]``; ``("agents", "done"|"terminated"|"truncated")``
       ``[B,n,1]``; root ``"done"|"terminated"|"truncated"`` ``[B,1]``
@@ -72,6 +74,8 @@ class MinefieldEnv(EnvBase):
         device: str | torch.device = "cpu",
         seed: int | None = None,
         backend: str = "auto",
+        agent_sonar_range: int | None = None,
+        move_order: str = "simultaneous",
     ) -> None:
         config = MinefieldConfig(
             num_envs=num_envs,
@@ -88,6 +92,8 @@ class MinefieldEnv(EnvBase):
             device=device,
             seed=seed,
             backend=backend,
+            agent_sonar_range=agent_sonar_range,
+            move_order=move_order,
         )
         super().__init__(device=config.device, batch_size=torch.Size([config.num_envs]))
         self.config = config
@@ -199,7 +205,7 @@ class MinefieldEnv(EnvBase):
             # Views of the fresh `obs` copy (obs[..., start:start + width]): no later step writes into it.
             agents[name] = obs.narrow(-1, start, width)
         agents["action_mask"] = d.action_mask()
-        agents["mask"] = d.active.clone()
+        agents["mask"] = d.acting()  # sequential mode: only the agent whose turn it is
         terminated = d.terminated.unsqueeze(-1)
         truncated = d.truncated.unsqueeze(-1)
         agents["terminated"] = terminated.clone()

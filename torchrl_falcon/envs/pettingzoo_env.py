@@ -52,7 +52,11 @@ class MinefieldParallelEnv(ParallelEnv):
     layout of :attr:`observation_parts`); actions are ``Discrete(5)``. Agents
     that finish leave :attr:`agents`; actions given for them are ignored. The
     env does not reset itself: call :meth:`reset` once :attr:`agents` is empty.
-    ``infos[agent]`` holds ``outcome``, ``steps`` and ``start_dist`` (ints).
+    ``infos[agent]`` holds ``outcome``, ``steps`` and ``start_dist`` (ints) and ``acting``
+    (bool): whether the next ``step`` applies this agent's action. It is True for every live
+    agent except with ``move_order="sequential"``, where the agents take turns: each step
+    moves the one agent whose turn it is, every live agent still passes an action, and the
+    others' actions are ignored.
 
     Keyword arguments are :class:`MinefieldConfig` fields except ``num_envs``
     (always 1), plus ``render_mode`` in ``{None, "rgb_array", "ansi"}``.
@@ -132,9 +136,9 @@ class MinefieldParallelEnv(ParallelEnv):
 
     def _infos(self, agents: list[str]) -> dict[str, dict[str, int]]:
         d = self.dynamics
-        outcome, steps, sd = (x[0].tolist() for x in (d.outcome, d.steps, d.start_dist))
+        outcome, steps, sd, acting = (x[0].tolist() for x in (d.outcome, d.steps, d.start_dist, d.acting()))
         return {
-            a: {"outcome": outcome[i], "steps": steps[i], "start_dist": sd[i]}
+            a: {"outcome": outcome[i], "steps": steps[i], "start_dist": sd[i], "acting": acting[i]}
             for a in agents
             for i in (self._index[a],)
         }
