@@ -15,6 +15,8 @@ env:
   max_steps: 30
   reward_mode: delayed      # as configs/tuned_navigation_*.yaml (FALCON): 0 except 1 at the target
   agent_sonar: null         # on iff n_agents > 1 (paper)
+  agent_sonar_range: 1      # as configs/tuned_navigation_*agents.yaml: the very same env
+  move_order: sequential    # as configs/tuned_navigation_*agents.yaml: the agents take turns
   num_envs: 1               # one field at a time, as FALCON
 agents:
   shared: true              # one MLP for all agents (parameter sharing)

@@ -16,15 +16,17 @@ env:
   max_steps: 30
   reward_mode: delayed      # CHANGED: 0 except 1 at the target (bounded Q saturates under the utility reward)
   agent_sonar: null         # on iff n_agents > 1 (paper)
+  agent_sonar_range: 1      # CHANGED (paper: the whole ray): agent sonars see the adjacent cells only (docs/results.md, section 5)
+  move_order: sequential    # the agents take turns, as the paper's simulator runs each AV's sense-act-learn cycle in turn (docs/minefield.md)
   num_envs: 1               # one field at a time: the paper's sequential trials
 agents:
   shared: true              # CHANGED (paper: one TD-FALCON per agent): one network learns from all agents (docs/results.md, section 4)
-  complement_parts: [mine_sonar, target_bearing, target_range]  # CHANGED: agent sonars not complement-coded (docs/results.md)
+  complement_parts: null    # every part complement-coded (falcon.state_complement), the agent sonars too
 falcon:
   alpha: [1.0, 1.0, 1.0]         # CHANGED (paper 0.001): specific nodes can win near their input
   beta: [1.0, 1.0, 1.0]          # learning rate (eq. 5)
   gamma: [0.5, 0.5, 0.0]         # contribution (eq. 1)
-  rho: [0.9, 0.2, 0.8]           # CHANGED (paper 0.5, 0.2, 0.5): finer states, exceptions get own nodes
+  rho: [0.925, 0.2, 0.8]         # CHANGED (paper 0.5, 0.2, 0.5): finer states, exceptions get own nodes (0.925: the coded agent sonars widen the state)
   state_complement: true
   action_complement: false
   td_rule: bounded_q             # Bounded Q-learning (eq. 8)

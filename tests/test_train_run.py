@@ -104,11 +104,17 @@ def test_shipped_configs_validate() -> None:
             assert cfg.env.reward_mode == "immediate" and cfg.falcon.reward_learning == "fuzzy_and"
             assert cfg.falcon.failure_target == "td" and not cfg.agents.shared
         else:  # the documented changes of docs/results.md, sections 2-4
-            assert cfg.falcon.rho == (0.9, 0.2, 0.8) and cfg.falcon.alpha == (1.0,) * 3
+            team = cfg.env.n_agents > 1
+            rho_s = 0.925 if team else 0.9 if task == "navigation" else 0.85
+            assert cfg.falcon.rho == (rho_s, 0.2, 0.8) and cfg.falcon.alpha == (1.0,) * 3
             assert cfg.env.reward_mode == "delayed" and cfg.falcon.reward_learning == "overwrite"
             assert cfg.falcon.predict_vigilance == "action" and cfg.falcon.failure_target == "reward"
-            assert cfg.agents.complement_parts == ["mine_sonar", "target_bearing", "target_range"]
-            assert cfg.agents.shared == (cfg.env.n_agents > 1)
+            assert cfg.agents.shared == team
+            if team:  # section 5: turns, proximity agent sonars, every part complement-coded
+                assert cfg.env.move_order == "sequential" and cfg.env.agent_sonar_range == 1
+                assert cfg.agents.complement_parts is None and cfg.falcon.state_complement
+            else:
+                assert cfg.agents.complement_parts == ["mine_sonar", "target_bearing", "target_range"]
 
 
 def test_resume_refuses_config_and_missing_dir(tmp_path, capsys) -> None:
