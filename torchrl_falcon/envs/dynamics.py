@@ -970,12 +970,13 @@ class MinefieldDynamics:
             team = still & captured.unsqueeze(-1)
             outcome = torch.where(team, Outcome.TEAM_CAPTURE, outcome)
             still = still & ~team
+            # As in step: the prey moves before the timeouts, so a mover that times out on
+            # this move still blocks its cell (the prey never lands on it).
+            target = self._move_prey(target, new_pos, still, round_end & ~captured, prey_rand)
 
         timeout = still & mover & (steps >= self.max_steps)
         outcome = torch.where(timeout, Outcome.TIMEOUT, outcome)
         still = still & ~timeout
-        if self.pursuit:
-            target = self._move_prey(target, new_pos, still, round_end & ~captured, prey_rand)
 
         utility = _lookup(self._range_table, self._offset_index(new_pos, target))  # 1 / (1 + rd)
         zero = torch.zeros_like(utility)
