@@ -22,8 +22,13 @@ cost of one ``MinefieldDynamics.step`` (random allowed actions, checks on) and
 one reset at ``num_envs=1``, timed one call at a time inside a play loop (the
 way a single-stream agent uses the env), and which backend ``"auto"`` picks.
 
+``--move-order sequential`` times the agents taking turns (``MinefieldConfig.move_order``:
+one agent moves per step, so an agent-step there is one slot of one field per step too,
+though only one agent per field moves in it).
+
 Usage: ``python scripts/bench_env.py [--threads 1] [--seconds 1.0] [--markdown]
-[--backends torch numba] [--num-envs 1 64 1024] [--n-agents 1 8]``
+[--backends torch numba] [--num-envs 1 64 1024] [--n-agents 1 8]
+[--move-order simultaneous]``
 """
 
 from __future__ import annotations
@@ -59,8 +64,12 @@ def _timed(step_fn, seconds: float, min_steps: int = 5) -> tuple[int, float]:
             return steps, elapsed
 
 
-def bench_torchrl(num_envs: int, n_agents: int, seconds: float, backend: str) -> float:
-    env = MinefieldEnv(num_envs=num_envs, n_agents=n_agents, seed=0, backend=backend)
+def bench_torchrl(
+    num_envs: int, n_agents: int, seconds: float, backend: str, move_order: str = "simultaneous"
+) -> float:
+    env = MinefieldEnv(
+        num_envs=num_envs, n_agents=n_agents, seed=0, backend=backend, move_order=move_order
+    )
     gen = torch.Generator().manual_seed(0)
     state = {"td": env.reset()}
 
@@ -73,8 +82,12 @@ def bench_torchrl(num_envs: int, n_agents: int, seconds: float, backend: str) ->
     return steps * num_envs * n_agents / elapsed
 
 
-def bench_dynamics(num_envs: int, n_agents: int, seconds: float, backend: str) -> float:
-    dyn = MinefieldEnv(num_envs=num_envs, n_agents=n_agents, seed=0, backend=backend).dynamics
+def bench_dynamics(
+    num_envs: int, n_agents: int, seconds: float, backend: str, move_order: str = "simultaneous"
+) -> float:
+    dyn = MinefieldEnv(
+        num_envs=num_envs, n_agents=n_agents, seed=0, backend=backend, move_order=move_order
+    ).dynamics
     dyn.reset()
     gen = torch.Generator().manual_seed(0)
 
@@ -88,8 +101,10 @@ def bench_dynamics(num_envs: int, n_agents: int, seconds: float, backend: str) -
     return steps * num_envs * n_agents / elapsed
 
 
-def bench_pettingzoo(n_agents: int, seconds: float, backend: str) -> float:
-    env = MinefieldParallelEnv(n_agents=n_agents, seed=0, backend=backend)
+def bench_pettingzoo(
+    n_agents: int, seconds: float, backend: str, move_order: str = "simultaneous"
+) -> float:
+    env = MinefieldParallelEnv(n_agents=n_agents, seed=0, backend=backend, move_order=move_order)
     rng = np.random.default_rng(0)
     state = {"obs": env.reset()[0]}
 
@@ -104,9 +119,14 @@ def bench_pettingzoo(n_agents: int, seconds: float, backend: str) -> float:
     return steps * n_agents / elapsed
 
 
-def step_reset_costs(n_agents: int, task: str, backend: str, steps: int) -> tuple[float, float]:
+def step_reset_costs(
+    n_agents: int, task: str, backend: str, steps: int, move_order: str = "simultaneous"
+) -> tuple[float, float]:
     """Median us of one ``step`` and of one (partial) ``reset`` at ``num_envs=1``, in play."""
-    cfg = MinefieldConfig(n_agents=n_agents, task=task, seed=0, backend=backend, record_trails=False)
+    cfg = MinefieldConfig(
+        n_agents=n_agents, task=task, seed=0, backend=backend, record_trails=False,
+        move_order=move_order,
+    )
     dyn = MinefieldDynamics(cfg)
     dyn.reset()
     gen = torch.Generator().manual_seed(0)
@@ -143,6 +163,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-agents", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--backends", nargs="+", default=["torch", "numba"], choices=["torch", "numba"])
     parser.add_argument("--cost-steps", type=int, default=3000, help="steps of the step/reset cost loop")
+    parser.add_argument(
+        "--move-order", default="simultaneous", choices=["simultaneous", "sequential"],
+        help="MinefieldConfig.move_order of every env timed",
+    )
     parser.add_argument("--markdown", action="store_true", help="print a markdown table")
     args = parser.parse_args(argv)
     if args.threads > 0:
@@ -151,27 +175,28 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), "
         f"{platform.processor() or platform.machine()}, python {platform.python_version()}, "
-        f"commit {_commit()}, load average {os.getloadavg()[0]:.2f}"
+        f"commit {_commit()}, load average {os.getloadavg()[0]:.2f}, move_order {args.move_order}"
     )
+    order = args.move_order
     for backend in args.backends:  # compile (or load the numba cache) before any timing
-        bench_dynamics(1, 1, 0.0, backend)
+        bench_dynamics(1, 1, 0.0, backend, order)
     rows = []
     for n in args.n_agents:
         pz_torch = float("nan")
         for backend in args.backends:
-            pz = bench_pettingzoo(n, args.seconds, backend)
+            pz = bench_pettingzoo(n, args.seconds, backend, order)
             if backend == "torch":
                 pz_torch = pz
             rows.append(("PettingZoo loop", backend, 1, n, pz, float("nan"), 1.0, pz / pz_torch))
             for b in args.num_envs:
-                rate = bench_torchrl(b, n, args.seconds, backend)
-                dyn = bench_dynamics(b, n, args.seconds, backend)
+                rate = bench_torchrl(b, n, args.seconds, backend, order)
+                dyn = bench_dynamics(b, n, args.seconds, backend, order)
                 rows.append(("MinefieldEnv", backend, b, n, rate, dyn, rate / pz, rate / pz_torch))
     costs = []
     for n in args.n_agents:
         for task in ("navigation", "pursuit"):
             for backend in args.backends:
-                costs.append((n, task, backend, *step_reset_costs(n, task, backend, args.cost_steps)))
+                costs.append((n, task, backend, *step_reset_costs(n, task, backend, args.cost_steps, order)))
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     auto = {
         (b, n): resolve_backend(MinefieldConfig(num_envs=b, n_agents=n))

@@ -928,6 +928,13 @@ class MinefieldDynamics:
             # Only the movers' actions are applied, so only theirs are checked.
             filler = self.action_mask().to(torch.uint8).argmax(-1)
             action = self.check_actions(torch.where(mover, action, filler))
+        if self._fast is not None:
+            # The same single draw per step as the torch rules below, so the stream matches.
+            prey_rand = self._rand(B, 8) if self.pursuit else None
+            reward, mask = self._fast.step_sequential(self, action, prey_rand)
+            # The kernel computed the new state's mask on the way: prime the cache.
+            self._mask, self._mask_key = mask, (self.pos, self.heading, self.active, self._version)
+            return reward
         was_active = self.active
         pos, heading = self.pos, self.heading
         pos_flat = self._flat(pos)

@@ -1,7 +1,7 @@
 """Numba backend of :class:`~torchrl_falcon.envs.dynamics.MinefieldDynamics` (CPU only).
 
 At small batches the torch path is per-operator overhead: a step is ~150 tiny torch ops
-(~0.5-1 ms at ``num_envs=1``), a reset ~1 ms. Here a step, the observation of reset
+(~0.5-1 ms at ``num_envs=1``), a reset ~1 ms. Here a step (either ``move_order``), the observation of reset
 fields, the action mask and the action checks are each one ``@numba.njit`` call over
 numpy views of the dynamics' CPU tensors (``tensor.numpy()`` shares memory), so the torch
 tensors stay the single source of truth: the TorchRL and PettingZoo front ends, the
@@ -325,6 +325,191 @@ def _step_kernel(
 
 
 @_njit
+def _step_sequential_kernel(
+    action, pos, heading, target, mines_flat, mine_cells, mine_valid, active, outcome, steps,
+    t, terminated, truncated, obs, turn, prey_rand,
+    new_pos, new_heading, new_target, new_active, new_outcome, new_steps, new_t,
+    new_terminated, new_truncated, new_obs, new_stats_valid, reward, new_turn, new_mask, trail,
+    target_trail, G, max_steps, pursuit, immediate, agent_sonar, record_trails,
+    move_table, stuck_table, wall_table, sonar_code_table, bearing_table, range_table,
+    on_target_table, inv_dist, feasible_table, cell_row, cell_col, occupancy,
+):
+    """One move of the agent whose turn it is, in every field: ``_step_sequential`` after
+    the action checks (``move_order="sequential"``).
+
+    Same conventions as :func:`_step_kernel`: reads the old state (``turn`` included),
+    writes the ``new_*`` arrays, the new state's action mask and the trails in place;
+    ``occupancy`` is a zeroed uint8 scratch of ``G*G+1`` cells, left zeroed.
+    """
+    B, n = pos.shape[0], pos.shape[1]
+    GG = G * G
+    wide = 2 * G - 1
+    old_flat = np.empty(n, dtype=np.int64)
+    mover = np.empty(n, dtype=np.bool_)
+    on_mine = np.empty(n, dtype=np.bool_)
+    at_target = np.empty(n, dtype=np.bool_)
+    collide = np.empty(n, dtype=np.bool_)
+    still = np.empty(n, dtype=np.bool_)
+    team = np.empty(n, dtype=np.bool_)
+    timeout = np.empty(n, dtype=np.bool_)
+    dest8 = np.empty(8, dtype=np.int64)
+    near = np.empty(6, dtype=np.int64)
+    mine_keys = np.empty(mine_cells.shape[1], dtype=np.int64)
+    for b in range(B):
+        tu = turn[b]
+        running = False
+        for i in range(n):
+            running |= active[b, i]
+        tf = target[b, 0] * G + target[b, 1]
+        # The mover (active, i == turn) turns and moves as in _step_kernel; the others stay.
+        # `entered`: the mover's cell after its move unless it hit a mine or the target
+        # (the max over movers, as the torch amax; -1 if none moved).
+        entered = -1
+        for i in range(n):
+            pf = pos[b, i, 0] * G + pos[b, i, 1]
+            mv = active[b, i] and i == tu
+            f = pf
+            h = heading[b, i]
+            inside = False
+            if mv:
+                turned = (h + action[b, i] - 2) % 8
+                dest = move_table[pf * 8 + turned]
+                inside = dest != GG
+                if inside:
+                    f = dest
+                # A stuck agent (corner, facing it) turns in place; a masked move in
+                # "noop" mode neither turns nor moves.
+                if inside or stuck_table[pf * 8 + h]:
+                    h = turned
+            old_flat[i] = pf
+            mover[i] = mv
+            new_heading[b, i] = h
+            new_pos[b, i, 0] = cell_row[f]
+            new_pos[b, i, 1] = cell_col[f]
+            new_steps[b, i] = steps[b, i] + (1 if mv else 0)
+            om = mv and mines_flat[b, f]
+            at = mv and f == tf and not om
+            on_mine[i] = om
+            at_target[i] = at
+            if mv and inside and not om and not at and f > entered:
+                entered = f
+        # A collision: the mover entered a cell where another active agent stands; both fail.
+        any_hit = False
+        for i in range(n):
+            collide[i] = active[b, i] and not mover[i] and old_flat[i] == entered
+            any_hit |= collide[i]
+        captured = False
+        for i in range(n):
+            if mover[i] and any_hit:
+                collide[i] = True
+            o = outcome[b, i]
+            if at_target[i]:
+                o = _SUCCESS
+            if on_mine[i]:
+                o = _MINE
+            if collide[i]:
+                o = _COLLISION
+            new_outcome[b, i] = o
+            still[i] = active[b, i] and not (at_target[i] or on_mine[i] or collide[i])
+            captured |= at_target[i]
+            team[i] = False
+        # The next turn: the first still-active agent after the mover, else the first
+        # still-active one (the round ends); 0 if none (as torch's argmax of all zeros).
+        next_turn = -1
+        first_still = -1
+        for i in range(n):
+            if still[i]:
+                if first_still < 0:
+                    first_still = i
+                if next_turn < 0 and i > tu:
+                    next_turn = i
+        has_after = next_turn >= 0
+        if not has_after:
+            next_turn = first_still if first_still >= 0 else 0
+        round_end = running and not has_after
+        if pursuit:
+            for i in range(n):
+                if still[i] and captured:
+                    team[i] = True
+                    new_outcome[b, i] = _TEAM_CAPTURE
+                    still[i] = False
+        tr0 = target[b, 0]
+        tr1 = target[b, 1]
+        if pursuit:
+            # At the round's end the prey moves (section 4.2), as in _step_kernel; before
+            # the timeouts, so a mover that times out on this move still blocks its cell.
+            for i in range(n):
+                if still[i]:
+                    occupancy[new_pos[b, i, 0] * G + new_pos[b, i, 1]] += np.uint8(1)
+            any_legal = False
+            best = -1.0
+            choice = 0
+            for d in range(8):
+                dd = move_table[tf * 8 + d]
+                dest8[d] = dd
+                legal = dd != GG and not mines_flat[b, dd] and occupancy[dd] == 0
+                score = prey_rand[b, d] if legal else np.float32(-1.0)
+                any_legal |= legal
+                if d == 0 or score > best:
+                    best = score
+                    choice = d
+            for i in range(n):
+                occupancy[new_pos[b, i, 0] * G + new_pos[b, i, 1]] = 0
+            if round_end and not captured and any_legal:
+                tr0 = cell_row[dest8[choice]]
+                tr1 = cell_col[dest8[choice]]
+        new_target[b, 0] = tr0
+        new_target[b, 1] = tr1
+        # The mover times out after its max_steps-th move.
+        for i in range(n):
+            timeout[i] = still[i] and mover[i] and new_steps[b, i] >= max_steps
+            if timeout[i]:
+                new_outcome[b, i] = _TIMEOUT
+                still[i] = False
+        any_still = False
+        tb = 0
+        for i in range(n):
+            new_active[b, i] = still[i]
+            any_still |= still[i]
+            if i == 0 or new_steps[b, i] > tb:
+                tb = new_steps[b, i]
+            off = (tr0 - new_pos[b, i, 0] + G - 1) * wide + tr1 - new_pos[b, i, 1] + G - 1
+            utility = range_table[off]  # 1 / (1 + rd)
+            rw = utility if (still[i] and mover[i] and immediate) else np.float32(0.0)
+            if timeout[i] or team[i]:
+                rw = utility
+            if at_target[i]:
+                rw = np.float32(1.0)
+            reward[b, i] = rw
+            new_terminated[b, i] = terminated[b, i] or at_target[i] or on_mine[i] or collide[i] or team[i]
+            new_truncated[b, i] = truncated[b, i] or timeout[i]
+        new_t[b] = tb  # rounds begun: the most moves of any agent
+        new_turn[b] = next_turn if any_still else 0
+        new_stats_valid[b] = running and not any_still
+        for i in range(n):
+            _mask_agent(new_mask[b, i], new_pos[b, i, 0] * G + new_pos[b, i, 1], new_heading[b, i], still[i], feasible_table)
+        # Observations of every agent that was active (the others keep theirs frozen).
+        nm = _mine_keys(mine_keys, b, mine_cells, mine_valid, cell_row, cell_col, G)
+        for i in range(n):
+            if active[b, i]:
+                _observe(
+                    new_obs[b, i], near, mine_keys, nm, b, i, new_pos, new_heading, new_target,
+                    new_active, agent_sonar, G, wall_table, sonar_code_table, bearing_table,
+                    range_table, on_target_table, inv_dist,
+                )
+            else:
+                new_obs[b, i, :] = obs[b, i, :]
+        if record_trails:
+            # Row k: positions in the k-th round (rewritten by each move of the round).
+            row = min(tb, max_steps)
+            for i in range(n):
+                trail[b, row, i, 0] = new_pos[b, i, 0]
+                trail[b, row, i, 1] = new_pos[b, i, 1]
+            target_trail[b, row, 0] = tr0
+            target_trail[b, row, 1] = tr1
+
+
+@_njit
 def _reset_kernel(
     idx, cells, mines_flat, mine_cells, mine_valid, target, target_start, pos, heading,
     active, outcome, steps, start_dist, terminated, truncated, t, stats_valid, last_reward,
@@ -425,12 +610,13 @@ def _actions_ok(action, pos, heading, active, feasible_table, G, check_mask):
 _STATE = (
     "pos", "heading", "target", "mines", "mine_cells", "mine_valid", "active", "outcome",
     "steps", "t", "terminated", "truncated", "obs", "trail", "target_trail", "target_start",
-    "start_dist", "stats_valid", "last_reward",
+    "start_dist", "stats_valid", "last_reward", "turn",
 )
 _STATE_INDEX = {name: k for k, name in enumerate(_STATE)}
 # The first 13 are the step kernel's old-state arguments, in its order.
 _N_STEP_IN = 13
 _POS, _HEADING, _ACTIVE, _TRAIL, _TARGET_TRAIL = 0, 1, 6, 13, 14
+_TURN = _STATE_INDEX["turn"]
 
 
 class NumbaBackend:
@@ -540,6 +726,53 @@ class NumbaBackend:
             new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
             new["t"], new["terminated"], new["truncated"], new["obs"], new["stats_valid"],
             new["last_reward"], mask, arrays[_TRAIL], arrays[_TARGET_TRAIL],
+            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar_reach,
+            dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
+            self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
+            self.inv_dist, self.feasible_table, self.cell_row, self.cell_col, self.occupancy,
+        )
+        for name, array in new.items():
+            self._bind(dyn, name, array)
+        if dyn.pursuit:
+            self._bind(dyn, "target", new_target)
+        return torch.from_numpy(new["last_reward"].copy()), torch.from_numpy(mask)
+
+    def step_sequential(
+        self, dyn: MinefieldDynamics, action: torch.Tensor, prey_rand: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``MinefieldDynamics._step_sequential`` (``move_order="sequential"``) on checked actions.
+
+        As :meth:`step`: rebinds the dynamics' state (``turn`` too); returns fresh rewards
+        ``[B,n]`` and the action mask ``[B,n,5]`` of the new state.
+        """
+        B, n, D = dyn.num_envs, dyn.n_agents, dyn.obs_dim
+        arrays = self.views(dyn)
+        old = arrays[:_N_STEP_IN]
+        i64, b8 = np.int64, np.bool_
+        new = {
+            "pos": np.empty((B, n, 2), i64),
+            "heading": np.empty((B, n), i64),
+            "active": np.empty((B, n), b8),
+            "outcome": np.empty((B, n), i64),
+            "steps": np.empty((B, n), i64),
+            "t": np.empty((B,), i64),
+            "terminated": np.empty((B, n), b8),
+            "truncated": np.empty((B, n), b8),
+            "obs": np.empty((B, n, D), np.float32),
+            "stats_valid": np.empty((B,), b8),
+            "last_reward": np.empty((B, n), np.float32),
+            "turn": np.empty((B,), i64),
+        }
+        if dyn.pursuit:
+            new_target, prey_np = np.empty((B, 2), i64), prey_rand.numpy()
+        else:
+            new_target, prey_np = old[2], self._no_prey  # navigation keeps the target tensor
+        mask = np.empty((B, n, 5), b8)
+        _step_sequential_kernel(
+            np.ascontiguousarray(action.numpy()), *old, arrays[_TURN], prey_np,
+            new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
+            new["t"], new["terminated"], new["truncated"], new["obs"], new["stats_valid"],
+            new["last_reward"], new["turn"], mask, arrays[_TRAIL], arrays[_TARGET_TRAIL],
             self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar_reach,
             dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
