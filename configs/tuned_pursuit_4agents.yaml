@@ -26,12 +26,12 @@ falcon:
   alpha: [1.0, 1.0, 1.0]         # CHANGED (paper 0.001): specific nodes can win near their input
   beta: [1.0, 1.0, 1.0]          # learning rate (eq. 5)
   gamma: [0.5, 0.5, 0.0]         # contribution (eq. 1)
-  rho: [0.925, 0.2, 0.8]         # CHANGED (paper 0.5, 0.2, 0.5): finer states, exceptions get own nodes (0.925: the coded agent sonars widen the state)
+  rho: [0.89, 0.2, 0.8]          # CHANGED (paper 0.5, 0.2, 0.5): exceptions get own nodes; with discount 0.99 coarser than navigation's 0.925 (docs/results.md, section 5)
   state_complement: true
   action_complement: false
   td_rule: bounded_q             # Bounded Q-learning (eq. 8)
   td_alpha: 0.5
-  discount: 0.95
+  discount: 0.99                 # CHANGED (paper 0.95): the long chases of pursuit (docs/results.md, section 5)
   initial_q: 0.0
   q_readout: lower
   reward_learning: overwrite     # CHANGED: the node holds its latest TD target
