@@ -1,9 +1,8 @@
 """``move_order="sequential"`` (agents take turns, one move per step) and ``agent_sonar_range``.
 
 Hand-built fields with hand-computed expectations; every test runs on both dynamics
-backends (until the numba kernel for the sequential step lands, numba routes sequential
-steps to the torch rules, but still runs reset, masks, action checks and, in
-simultaneous mode, the step itself).
+backends (torch ops and the numba kernels; tests/test_fast_dynamics.py checks that the two
+agree bit for bit over long random streams).
 """
 
 from __future__ import annotations
