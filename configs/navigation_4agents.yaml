@@ -16,6 +16,7 @@ env:
   max_steps: 30
   reward_mode: immediate    # utility 1/(1+rd) each step (paper)
   agent_sonar: null         # on iff n_agents > 1 (paper)
+  move_order: sequential    # the agents take turns: the paper's simulator runs each AV's sense-act-learn cycle in turn (docs/minefield.md)
   num_envs: 1               # one field at a time: the paper's sequential trials
 agents:
   shared: false             # one TD-FALCON per agent (paper)

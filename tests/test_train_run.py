@@ -103,6 +103,8 @@ def test_shipped_configs_validate() -> None:
             assert cfg.falcon.rho == (0.5, 0.2, 0.5) and cfg.falcon.alpha == (0.001,) * 3
             assert cfg.env.reward_mode == "immediate" and cfg.falcon.reward_learning == "fuzzy_and"
             assert cfg.falcon.failure_target == "td" and not cfg.agents.shared
+            assert cfg.env.move_order == ("sequential" if cfg.env.n_agents > 1 else "simultaneous")
+            assert cfg.env.agent_sonar_range is None
         else:  # the documented changes of docs/results.md, sections 2-4
             team = cfg.env.n_agents > 1
             rho_s = {("navigation", True): 0.925, ("navigation", False): 0.9, ("pursuit", True): 0.89, ("pursuit", False): 0.85}[task, team]
