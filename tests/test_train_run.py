@@ -108,7 +108,7 @@ def test_shipped_configs_validate() -> None:
         else:  # the documented changes of docs/results.md, sections 2-4
             team = cfg.env.n_agents > 1
             rho_s = {("navigation", True): 0.925, ("navigation", False): 0.9, ("pursuit", True): 0.89, ("pursuit", False): 0.85}[task, team]
-            assert cfg.falcon.discount == (0.99 if task == "pursuit" or not team and agents == "1agents.yaml" else 0.95)
+            assert cfg.falcon.discount == (0.99 if task == "pursuit" or not team else 0.95)
             assert cfg.falcon.rho == (rho_s, 0.2, 0.8) and cfg.falcon.alpha == (1.0,) * 3
             assert cfg.env.reward_mode == "delayed" and cfg.falcon.reward_learning == "overwrite"
             assert cfg.falcon.predict_vigilance == "action" and cfg.falcon.failure_target == "reward"
