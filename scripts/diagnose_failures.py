@@ -11,7 +11,9 @@ networks, as ``scripts/research.py``), and for every agent that ends its trial i
   on none (then no reactive policy on these sensors could have seen it coming), and the
   range to the target.
 
-Prints one JSON object. Example (docs/results.md, section 4)::
+With ``env.move_order: sequential`` only the movers are analysed (the agent a mover runs
+into did not choose a move; it is not counted); every such collision is then a move onto an
+adjacent agent's cell. Prints one JSON object. Example (docs/results.md, section 4)::
 
     python scripts/diagnose_failures.py --config configs/tuned_navigation_4agents.yaml --seeds 4 --trials 500
 """
