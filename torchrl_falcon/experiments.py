@@ -85,6 +85,8 @@ def run_seeds(
         state_complement_mask=complement_mask(cfg, env_cfg), device=env_cfg.device,
     )
     sched = cfg.epsilon
+    turn_only = dyn.sequential and shared and n_agents > 1
+    seed_idx = torch.arange(seeds, device=dyn.device)
     pursuit = env_cfg.task == "pursuit"
     done_trials = [0] * seeds
     success: list[list[float]] = [[] for _ in range(seeds)]
@@ -98,7 +100,16 @@ def run_seeds(
         active = dyn.acting().reshape(n_nets, batch)  # who moves now (sequential: one agent per field)
         eps = torch.tensor([sched.value(t) for t in done_trials], device=obs.device)
         eps = eps.reshape(seeds, 1).expand(seeds, n_agents).reshape(n_nets, batch)
-        action, q = net.act(obs, eps, mask)
+        if turn_only:
+            # Sequential moves with a shared network: only the mover's action is applied, so
+            # only its query is answered (one query per network: the fused kernel path).
+            turn = dyn.turn
+            mover_action, _ = net.act(obs[seed_idx, turn].unsqueeze(1), eps[:, :1], mask[seed_idx, turn].unsqueeze(1))
+            action = torch.full((seeds, n_agents), 2, dtype=torch.long, device=obs.device)
+            action[seed_idx, turn] = mover_action[:, 0]
+            q = None
+        else:
+            action, q = net.act(obs, eps, mask)
         pos_before = dyn.pos.clone() if on_step is not None else None
         reward = dyn.step(action.reshape(seeds, n_agents))
         if on_step is not None:
@@ -109,7 +120,11 @@ def run_seeds(
             terminated = terminated | dyn.truncated.reshape(n_nets, batch)
         next_mask = dyn.action_mask().reshape(n_nets, batch, 5)
         next_obs = dyn.obs.reshape(n_nets, batch, d)
-        if batch == 1:
+        if turn_only:  # the mover's transition is the only one (the others are inactive)
+            m = (seed_idx, turn)
+            net.update(obs[m], action[m], reward.reshape(n_nets, batch)[m], next_obs[m], terminated[m],
+                       next_action_mask=next_mask[m], active=active[m])
+        elif batch == 1:
             net.update(obs[:, 0], action[:, 0], reward.reshape(n_nets), next_obs[:, 0], terminated[:, 0],
                        next_action_mask=next_mask[:, 0], active=active[:, 0], q_values=q[:, 0])
         else:  # a shared network learns its agents' transitions one after another
