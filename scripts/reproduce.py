@@ -106,9 +106,9 @@ def report(results: dict[str, tuple], figures: list[str], command: str, rel: str
         f"Commit `{commit()}`; command: `{command}`.",
         "Success per 100-trial block, mean over seeds [min, max]. Targets (issue 4): navigation",
         "trials 401-500 >= 90%; 1 agent normalized step over trials 1901-2000 <= 1.1; pursuit",
-        "trials 301-400 >= 95%; every seed >= 80% in trials 901-1000.",
+        "trials 301-400 >= 95%; every seed >= 80% in trials 901-1000 (runs of 500 trials: in their last block).",
         "",
-        "| config | seeds | trials | nav 401-500 / pursuit 301-400 | target | trials 901-1000, lowest seed | normalized step, last block | nodes | wall s |",
+        "| config | seeds | trials | nav 401-500 / pursuit 301-400 | target | lowest seed, trials 901-1000 (shorter runs: last block) | normalized step, last block | nodes | wall s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, (cfg, runs) in results.items():
@@ -119,11 +119,16 @@ def report(results: dict[str, tuple], figures: list[str], command: str, rel: str
         target = 95 if pursuit else 90
         verdict = "n/a" if math.isnan(m) else ("met" if m >= target else "**missed**")
         _, lo10, _ = block_value(succ, 9)
+        if math.isnan(lo10) and succ.shape[1] > 0:  # a run shorter than 1000 trials: its last block
+            _, lo_last, _ = block_value(succ, succ.shape[1] - 1)
+            lowest = f"{lo_last:.0f} (trials {runs.trials - runs.block + 1}-{runs.trials})"
+        else:
+            lowest = "n/a" if math.isnan(lo10) else f"{lo10:.0f}"
         last_step = float(nstep[:, -1].nanmean())
         step_note = f"{last_step:.2f}" + (" (target <= 1.1 at 2000 trials)" if cfg.env.n_agents == 1 and not pursuit else "")
         lines.append(
             f"| `{label}` | {succ.shape[0]} | {runs.trials} | {m:.1f} [{lo:.0f}, {hi:.0f}] | >= {target}: {verdict} | "
-            f"{'n/a' if math.isnan(lo10) else f'{lo10:.0f}'} | {step_note} | {sum(runs.nodes) / len(runs.nodes):.0f} | {runs.wall_s:.0f} |"
+            f"{lowest} | {step_note} | {sum(runs.nodes) / len(runs.nodes):.0f} | {runs.wall_s:.0f} |"
         )
     lines += ["", "Per block (mean over seeds):", ""]
     for label, (_, runs) in results.items():
