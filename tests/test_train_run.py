@@ -167,19 +167,28 @@ def _uninterrupted(tmp_path: Path, extra=()) -> tuple[list, FalconTrainer]:
     return read_rows(tmp_path / "full" / "metrics.csv"), trainer
 
 
-@pytest.mark.parametrize("stop_step", [37])  # mid-trial, mid-block, after the first checkpoint
-def test_resume_gives_the_same_run(tmp_path, stop_step) -> None:
-    full_rows, full = _uninterrupted(tmp_path)
+@pytest.mark.parametrize(
+    "stop_step, extra",
+    [
+        (37, ()),  # mid-trial, mid-block, after the first checkpoint
+        # turns (the env's `turn` is checkpointed with the rest of its state), one shared network
+        (61, ("env.move_order=sequential", "agents.shared=true")),
+    ],
+)
+def test_resume_gives_the_same_run(tmp_path, stop_step, extra) -> None:
+    full_rows, full = _uninterrupted(tmp_path, extra)
 
     def stop(tr: FalconTrainer) -> None:
         if tr.env_steps == stop_step:
             tr.request_stop("test stop")
 
     run_dir = tmp_path / "part"
-    part = FalconTrainer(tiny_cfg(), run_dir, quiet=True, callbacks=[stop], stream=sys.stdout)
+    part = FalconTrainer(tiny_cfg(*extra), run_dir, quiet=True, callbacks=[stop], stream=sys.stdout)
     assert part.train().status == "interrupted"
     assert 0 < part.trials < 30
-    resumed = FalconTrainer(tiny_cfg(), run_dir, resume=True, quiet=True, stream=sys.stdout)
+    if extra:  # stopped mid-round: agent 1 moves next in both fields
+        assert part.env.dynamics.turn.tolist() == [1, 1]
+    resumed = FalconTrainer(tiny_cfg(*extra), run_dir, resume=True, quiet=True, stream=sys.stdout)
     assert resumed.env_steps == stop_step
     assert resumed.train().status == "completed"
     assert strip_timing(read_rows(run_dir / "metrics.csv")) == strip_timing(full_rows)
