@@ -34,7 +34,7 @@ def test_one_agent_navigation_reaches_85_percent_by_trial_500(tmp_path):
 def test_two_agents_sharing_one_network_reach_85_percent_by_trial_500(tmp_path):
     # The team path through the trainer: one shared network learning each agent's transition
     # in turn, agent sonars in the state, collisions possible. docs/results.md: 92.9% over
-    # trials 401-500 on 5 seeds (seed 0 through this path: 92.5%).
+    # trials 401-500 on 5 seeds (seed 0 through this path: 91.0%; 92.5% before the policy queried only the mover).
     cfg = load_train_config(
         ROOT / "configs" / "tuned_navigation_2agents.yaml",
         ["run.trials=500", "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0"],
@@ -50,7 +50,7 @@ def test_two_agents_sharing_one_network_reach_85_percent_by_trial_500(tmp_path):
 def test_four_agents_taking_turns_reach_88_percent_with_few_collisions(tmp_path):
     # docs/results.md section 5: the agents take turns (env.move_order: sequential) and the
     # agent sonars are proximity sensors, so a collision is announced like a mine hit.
-    # 5 seeds: 93.7% over trials 401-500 (seed 0 through this path: 94.5%, collisions 3%);
+    # 5 seeds: 93.7% over trials 401-500 (seed 0 through this path: 94.5%, collisions 1.5%; collisions 3% before the policy queried only the mover);
     # with simultaneous moves the same setting stays at ~86% with ~9% collisions.
     cfg = load_train_config(
         ROOT / "configs" / "tuned_navigation_4agents.yaml",

@@ -172,7 +172,7 @@ def _uninterrupted(tmp_path: Path, extra=()) -> tuple[list, FalconTrainer]:
     [
         (37, ()),  # mid-trial, mid-block, after the first checkpoint
         # turns (the env's `turn` is checkpointed with the rest of its state), one shared network
-        (61, ("env.move_order=sequential", "agents.shared=true")),
+        (62, ("env.move_order=sequential", "agents.shared=true")),
     ],
 )
 def test_resume_gives_the_same_run(tmp_path, stop_step, extra) -> None:

@@ -169,9 +169,27 @@ class FalconLoss(LossModule):
         next_mask = None if next_mask is None else self._net(next_mask)
         next_action = None if next_action is None else self._net1(next_action)
 
-        # Skip sequence positions where no network learns (dead agents, finished fields).
+        # Skip sequence positions where no network learns (dead agents, finished fields,
+        # agents waiting for their turn under sequential moves).
         keep = active.any(0)
-        if not bool(keep.all()):
+        n_keep = int(keep.sum())
+        if n_keep == 0:
+            self._last = (None, False)
+            return self._metrics(None)
+        if n_keep == 1:
+            # One transition (sequential moves, shared network: the mover's): the call
+            # update_sequence would make on it, on views, without stacking [N] into [N, 1].
+            s = int(keep.nonzero()) if keep.numel() > 1 else 0
+
+            def at(x: torch.Tensor | None) -> torch.Tensor | None:
+                return None if x is None else x[:, s]
+
+            out = self.falcon.update(
+                at(state), at(action).long(), at(reward), at(next_state), at(terminal), at(next_mask), at(next_action), at(active),
+            )
+            self._last = (out, True)
+            return self._metrics(out)
+        if n_keep < keep.numel():
             idx = keep.nonzero().squeeze(-1)
 
             def pick(x: torch.Tensor | None) -> torch.Tensor | None:
@@ -180,9 +198,6 @@ class FalconLoss(LossModule):
             state, next_state, action, reward, terminal, active, next_mask, next_action = (
                 pick(x) for x in (state, next_state, action, reward, terminal, active, next_mask, next_action)
             )
-        if state.shape[1] == 0:
-            self._last = (None, False)
-            return self._metrics(None)
         out = self.falcon.update_sequence(
             state, action.long(), reward, next_state, terminal, next_mask, next_action, active
         )

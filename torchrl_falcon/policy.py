@@ -11,6 +11,17 @@ list of networks):
   env batch becomes the network's batch: ``[*B, n, d] -> [n, prod(B), d]``;
 - ``shared=True``: one network for every agent: ``[*B, n, d] -> [1, prod(B) * n, d]``.
 
+``acting_key`` (shared network only; default None: off) names a ``[*B, n]`` bool entry,
+e.g. ``("agents", "mask")`` under ``move_order="sequential"``, marking the agents whose
+action the env applies. Then only those agents are queried (one mover per field and one
+field: a single query, the fused one-query kernel path) and the others get placeholders:
+``action`` = their first allowed action (0 without an action mask), ``action_value`` = 0.
+The acting agents' actions and Q values are what the full computation gives for the same
+random draws, but fewer draws are made (epsilon-greedy and tie-break keys of the acting
+agents only), so the random stream differs from the full computation's. The trainer turns
+it on for sequential moves with a shared network and a Q-learning rule (SARSA bootstraps
+from the next action chosen for every agent, so it keeps the full computation).
+
 ``epsilon`` is a registered buffer (a 0-d float tensor), so it travels with the weights
 when a multi-process collector syncs them (see ``docs/training.md``).
 """
@@ -41,6 +52,8 @@ class FalconPolicy(TensorDictModuleBase):
         shared: one network for all agents.
         epsilon: exploration rate in [0, 1] (settable later: ``policy.epsilon = 0.1``).
         observation_key, action_mask_key, action_key, action_value_key: TensorDict keys.
+        acting_key: query only the agents this ``[*B, n]`` bool entry marks (see the
+            module doc); needs ``shared=True``. None: every agent is queried.
     """
 
     def __init__(
@@ -54,8 +67,11 @@ class FalconPolicy(TensorDictModuleBase):
         action_mask_key: NestedKey | None = ("agents", "action_mask"),
         action_key: NestedKey = ("agents", "action"),
         action_value_key: NestedKey = ("agents", "action_value"),
+        acting_key: NestedKey | None = None,
     ) -> None:
         super().__init__()
+        if acting_key is not None and not shared:
+            raise ValueError("FalconPolicy: acting_key (query only the acting agents) needs shared=True")
         expected = 1 if shared else n_agents
         if falcon.n_networks != expected:
             mode = "shared=True needs 1 network" if shared else f"independent agents need n_networks = n_agents = {n_agents}"
@@ -67,7 +83,10 @@ class FalconPolicy(TensorDictModuleBase):
         self.action_mask_key = action_mask_key
         self.action_key = action_key
         self.action_value_key = action_value_key
+        self.acting_key = acting_key
         self.in_keys = [observation_key] + ([action_mask_key] if action_mask_key is not None else [])
+        if acting_key is not None:
+            self.in_keys.append(acting_key)
         self.out_keys = [action_key, action_value_key]
         self.register_buffer("_epsilon", torch.tensor(0.0, dtype=torch.float32, device=falcon.art.device))
         self.epsilon = epsilon
@@ -147,6 +166,12 @@ class FalconPolicy(TensorDictModuleBase):
         dtype = falcon.art.weight.dtype
         state = self.to_networks(obs if obs.dtype is dtype else obs.to(dtype))
         net_mask = None if mask is None else self.to_networks(mask if mask.dtype is torch.bool else mask.bool())
+        acting = None if self.acting_key is None else tensordict.get(self.acting_key, None)
+        if acting is not None:
+            action, q = self._act_acting(state, net_mask, acting)
+            tensordict.set(self.action_key, action.reshape(*batch, self.n_agents))
+            tensordict.set(self.action_value_key, q.reshape(*batch, self.n_agents, q.shape[-1]))
+            return tensordict
         action, q = falcon.act(state, self.epsilon, net_mask)
         # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
         if self.shared or action.shape[1] == 1:
@@ -156,6 +181,31 @@ class FalconPolicy(TensorDictModuleBase):
         tensordict.set(self.action_key, action)
         tensordict.set(self.action_value_key, self.from_networks(q, batch))
         return tensordict
+
+    def _act_acting(
+        self, state: torch.Tensor, net_mask: torch.Tensor | None, acting: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shared network, ``state`` ``[1, M, d]``: query the acting agents only (see the module doc).
+
+        Returns ``action`` ``[M]`` and ``q`` ``[M, A]`` with the placeholders for the others.
+        """
+        falcon = self.falcon
+        m = state.shape[1]
+        flat = acting.reshape(m)
+        if flat.dtype is not torch.bool:
+            flat = flat.bool()
+        idx = flat.nonzero().squeeze(-1)
+        if net_mask is None:
+            action = torch.zeros(m, dtype=torch.long, device=state.device)
+        else:  # the first allowed action: a legal placeholder (argmax gives the first maximum)
+            action = net_mask[0].to(torch.uint8).argmax(-1)
+        q = torch.zeros(m, falcon.n_actions, dtype=falcon.art.weight.dtype, device=state.device)
+        if idx.numel() > 0:
+            sub_mask = None if net_mask is None else net_mask[:, idx]
+            sub_action, sub_q = falcon.act(state[:, idx], self.epsilon, sub_mask)
+            action[idx] = sub_action[0]
+            q[idx] = sub_q[0].to(q.dtype)
+        return action, q
 
     # ------------------------------------------------------------------ persistence
     def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:

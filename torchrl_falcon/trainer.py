@@ -119,7 +119,14 @@ def complement_mask(cfg: TrainConfig, env: MinefieldEnv | MinefieldConfig) -> li
 
 
 def make_policy(cfg: TrainConfig, env: MinefieldEnv) -> FalconPolicy:
-    """One TD-FALCON network per agent (or one shared), epsilon at its trial-0 value."""
+    """One TD-FALCON network per agent (or one shared), epsilon at its trial-0 value.
+
+    Sequential moves with a shared network and a Q-learning rule: the policy queries only
+    the mover (``acting_key=("agents", "mask")``, see :class:`FalconPolicy`); the others'
+    actions are ignored by the env and their transitions are not learned.
+    """
+    sequential = bool(getattr(getattr(env, "dynamics", None), "sequential", False))
+    turn_only = sequential and cfg.agents.shared and env.n_agents > 1 and not cfg.falcon.td_rule.endswith("sarsa")
     return FalconPolicy.build(
         env.obs_dim,
         int(env.full_action_spec["agents", "action"].space.n),
@@ -130,6 +137,7 @@ def make_policy(cfg: TrainConfig, env: MinefieldEnv) -> FalconPolicy:
         state_complement_mask=complement_mask(cfg, env),
         seed=cfg.run.seed + 1,
         device=cfg.run.device,
+        acting_key=("agents", "mask") if turn_only else None,
     )
 
 
