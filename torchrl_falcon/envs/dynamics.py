@@ -831,20 +831,7 @@ class MinefieldDynamics:
             return reward
         B, G = self.num_envs, self.grid_size
         was_active = self.active
-        pos, heading = self.pos, self.heading
-
-        pos_flat = self._flat(pos)
-        turned = (heading + action - 2) % 8
-        dest = _lookup(self._move_table, pos_flat * 8 + turned)
-        inside = dest != G * G  # not the off-grid sentinel
-        stuck = _lookup(self._stuck_table, pos_flat * 8 + heading)
-        moves = was_active & inside
-        # A stuck agent (corner, facing it) turns in place; a masked move in
-        # "noop" mode neither turns nor moves.
-        turns = was_active & (inside | stuck)
-        flat = torch.where(moves, dest, pos_flat)
-        new_pos = self._unflat(flat)
-        new_heading = torch.where(turns, turned, heading)
+        pos_flat, flat, moves, new_pos, new_heading = self._turn_and_move(action, was_active)
 
         running = was_active.any(-1)
         t = self.t + running.long()
@@ -863,11 +850,7 @@ class MinefieldDynamics:
         swapped = (swap & mover.unsqueeze(2) & mover.unsqueeze(1)).any(-1)
         collide = same_cell | swapped
 
-        outcome = self.outcome
-        outcome = torch.where(at_target, Outcome.SUCCESS, outcome)
-        outcome = torch.where(on_mine, Outcome.MINE, outcome)
-        outcome = torch.where(collide, Outcome.COLLISION, outcome)
-        still = was_active & ~(at_target | on_mine | collide)
+        outcome, still = self._ended(was_active, at_target, on_mine, collide)
 
         target = self.target
         team = torch.zeros_like(still)
@@ -881,26 +864,79 @@ class MinefieldDynamics:
         timeout = still & (t >= self.max_steps).unsqueeze(-1)
         outcome = torch.where(timeout, Outcome.TIMEOUT, outcome)
         still = still & ~timeout
+        return self._commit(
+            was_active, still, still, new_pos, new_heading, target, outcome, steps, t,
+            at_target, at_target | on_mine | collide | team, timeout, team,
+        )
 
+    def _turn_and_move(
+        self, action: torch.Tensor, movers: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Turn and move the ``movers`` (``[B,n]`` bool) by ``action``; the others stay.
+
+        Returns ``(old flat cell, new flat cell, moved, new pos, new heading)``. A stuck agent
+        (corner, facing it) turns in place; a masked move in "noop" mode neither turns nor
+        moves.
+        """
+        pos_flat = self._flat(self.pos)
+        turned = (self.heading + action - 2) % 8
+        dest = _lookup(self._move_table, pos_flat * 8 + turned)
+        inside = dest != self.grid_size**2  # not the off-grid sentinel
+        stuck = _lookup(self._stuck_table, pos_flat * 8 + self.heading)
+        moves = movers & inside
+        turns = movers & (inside | stuck)
+        flat = torch.where(moves, dest, pos_flat)
+        return pos_flat, flat, moves, self._unflat(flat), torch.where(turns, turned, self.heading)
+
+    def _ended(
+        self, was_active: torch.Tensor, at_target: torch.Tensor, on_mine: torch.Tensor, collide: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(outcome, still active)`` after a move: mine beats target beats collision."""
+        outcome = torch.where(at_target, Outcome.SUCCESS, self.outcome)
+        outcome = torch.where(on_mine, Outcome.MINE, outcome)
+        outcome = torch.where(collide, Outcome.COLLISION, outcome)
+        return outcome, was_active & ~(at_target | on_mine | collide)
+
+    def _commit(
+        self,
+        was_active: torch.Tensor,
+        still: torch.Tensor,
+        earns: torch.Tensor,
+        new_pos: torch.Tensor,
+        new_heading: torch.Tensor,
+        target: torch.Tensor,
+        outcome: torch.Tensor,
+        steps: torch.Tensor,
+        t: torch.Tensor,
+        at_target: torch.Tensor,
+        terminal: torch.Tensor,
+        timeout: torch.Tensor,
+        team: torch.Tensor,
+    ) -> torch.Tensor:
+        """Rewards, observations and the new state of a step (both move orders); returns the rewards.
+
+        ``earns``: the still-active agents paid the utility in immediate mode; ``terminal``:
+        the agents that ended with ``terminated`` this step.
+        """
         utility = _lookup(self._range_table, self._offset_index(new_pos, target))  # 1 / (1 + rd)
         zero = torch.zeros_like(utility)
-        reward = torch.where(still, utility, zero) if self.immediate else zero
+        reward = torch.where(earns, utility, zero) if self.immediate else zero
         reward = torch.where(timeout | team, utility, reward)
         reward = torch.where(at_target, torch.ones_like(utility), reward)
-
         new_obs = self.compute_obs(
             new_pos, new_heading, target, self.mine_cells, self.mine_valid, still
         )
-
         # Rebind (never mutate) so tensors handed out earlier keep their values.
         self.pos, self.heading, self.target = new_pos, new_heading, target
         self.active, self.outcome, self.steps, self.t = still, outcome, steps, t
-        self.terminated = self.terminated | at_target | on_mine | collide | team
+        self.terminated = self.terminated | terminal
         self.truncated = self.truncated | timeout
         self.obs = torch.where(was_active.unsqueeze(-1), new_obs, self.obs)
-        self.stats_valid = running & ~still.any(-1)
+        self.stats_valid = was_active.any(-1) & ~still.any(-1)
         self.last_reward = reward
         if self.config.record_trails:
+            # Row k: the positions after the k-th step (sequential: the k-th round, rewritten
+            # by each move of the round).
             row = t.clamp(max=self.max_steps)
             self.trail[self._arange_b, row] = new_pos
             self.target_trail[self._arange_b, row] = target
@@ -919,7 +955,7 @@ class MinefieldDynamics:
         the first active agent. Only the mover's reward is its transition's; the other
         agents get 0 (TEAM_CAPTURE: the utility, as in simultaneous mode).
         """
-        B, n, G = self.num_envs, self.n_agents, self.grid_size
+        B, n = self.num_envs, self.n_agents
         mover = self.acting()
         if not isinstance(action, torch.Tensor) or action.shape != (B, n) or action.dtype != torch.int64:
             action = self.check_actions(action)  # raises the shape / dtype error
@@ -936,17 +972,7 @@ class MinefieldDynamics:
             self._mask, self._mask_key = mask, (self.pos, self.heading, self.active, self._version)
             return reward
         was_active = self.active
-        pos, heading = self.pos, self.heading
-        pos_flat = self._flat(pos)
-        turned = (heading + action - 2) % 8
-        dest = _lookup(self._move_table, pos_flat * 8 + turned)
-        inside = dest != G * G
-        stuck = _lookup(self._stuck_table, pos_flat * 8 + heading)
-        moves = mover & inside
-        turns = mover & (inside | stuck)
-        flat = torch.where(moves, dest, pos_flat)
-        new_pos = self._unflat(flat)
-        new_heading = torch.where(turns, turned, heading)
+        pos_flat, flat, moves, new_pos, new_heading = self._turn_and_move(action, mover)
         running = was_active.any(-1)
         steps = self.steps + mover.long()
 
@@ -957,11 +983,7 @@ class MinefieldDynamics:
         hit = was_active & ~mover & (pos_flat == entered)
         collide = hit | (mover & hit.any(-1, keepdim=True))
 
-        outcome = self.outcome
-        outcome = torch.where(at_target, Outcome.SUCCESS, outcome)
-        outcome = torch.where(on_mine, Outcome.MINE, outcome)
-        outcome = torch.where(collide, Outcome.COLLISION, outcome)
-        still = was_active & ~(at_target | on_mine | collide)
+        outcome, still = self._ended(was_active, at_target, on_mine, collide)
 
         # The next turn: the first still-active agent after the mover; none left = round over.
         after = still & (self._arange_n > self.turn.unsqueeze(-1))
@@ -984,31 +1006,12 @@ class MinefieldDynamics:
         timeout = still & mover & (steps >= self.max_steps)
         outcome = torch.where(timeout, Outcome.TIMEOUT, outcome)
         still = still & ~timeout
-
-        utility = _lookup(self._range_table, self._offset_index(new_pos, target))  # 1 / (1 + rd)
-        zero = torch.zeros_like(utility)
-        reward = torch.where(still & mover, utility, zero) if self.immediate else zero
-        reward = torch.where(timeout | team, utility, reward)
-        reward = torch.where(at_target, torch.ones_like(utility), reward)
-
-        new_obs = self.compute_obs(
-            new_pos, new_heading, target, self.mine_cells, self.mine_valid, still
-        )
-        t = steps.amax(-1)  # rounds begun
-        self.pos, self.heading, self.target = new_pos, new_heading, target
-        self.active, self.outcome, self.steps, self.t = still, outcome, steps, t
         self.turn = torch.where(still.any(-1), next_turn, torch.zeros_like(next_turn))
-        self.terminated = self.terminated | at_target | on_mine | collide | team
-        self.truncated = self.truncated | timeout
-        self.obs = torch.where(was_active.unsqueeze(-1), new_obs, self.obs)
-        self.stats_valid = running & ~still.any(-1)
-        self.last_reward = reward
-        if self.config.record_trails:
-            # Row k: positions in the k-th round (rewritten by each move of the round).
-            row = t.clamp(max=self.max_steps)
-            self.trail[self._arange_b, row] = new_pos
-            self.target_trail[self._arange_b, row] = target
-        return reward.clone()
+        return self._commit(
+            was_active, still, still & mover, new_pos, new_heading, target, outcome, steps,
+            steps.amax(-1),  # t: rounds begun
+            at_target, at_target | on_mine | collide | team, timeout, team,
+        )
 
     def _move_prey(
         self,
