@@ -151,6 +151,37 @@ def _mask_agent(out, cell, heading, active, feasible_table):
         out[a] = free or feasible_table[row, a]
 
 
+@_inline
+def _finish_field(
+    b, still, active, obs, new_obs, new_mask, new_pos, new_heading, new_target, new_active,
+    near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, feasible_table,
+    wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
+    record_trails, trail, target_trail, row,
+):
+    """The end of a step in field ``b`` (both move orders): the new action masks, the
+    observations of the agents that were active (done agents keep theirs frozen) and the
+    trail row ``row``."""
+    n = new_pos.shape[1]
+    for i in range(n):
+        _mask_agent(new_mask[b, i], new_pos[b, i, 0] * G + new_pos[b, i, 1], new_heading[b, i], still[i], feasible_table)
+    nm = _mine_keys(mine_keys, b, mine_cells, mine_valid, cell_row, cell_col, G)
+    for i in range(n):
+        if active[b, i]:
+            _observe(
+                new_obs[b, i], near, mine_keys, nm, b, i, new_pos, new_heading, new_target,
+                new_active, agent_sonar, G, wall_table, sonar_code_table, bearing_table,
+                range_table, on_target_table, inv_dist,
+            )
+        else:
+            new_obs[b, i, :] = obs[b, i, :]
+    if record_trails:
+        for i in range(n):
+            trail[b, row, i, 0] = new_pos[b, i, 0]
+            trail[b, row, i, 1] = new_pos[b, i, 1]
+        target_trail[b, row, 0] = new_target[b, 0]
+        target_trail[b, row, 1] = new_target[b, 1]
+
+
 @_njit
 def _step_kernel(
     action, pos, heading, target, mines_flat, mine_cells, mine_valid, active, outcome, steps,
@@ -302,26 +333,12 @@ def _step_kernel(
             new_terminated[b, i] = terminated[b, i] or at_target[i] or on_mine[i] or collide[i] or team[i]
             new_truncated[b, i] = truncated[b, i] or timeout[i]
         new_stats_valid[b] = running and not any_still
-        for i in range(n):
-            _mask_agent(new_mask[b, i], new_pos[b, i, 0] * G + new_pos[b, i, 1], new_heading[b, i], still[i], feasible_table)
-        # Observations of the agents that were active (done agents keep theirs frozen).
-        nm = _mine_keys(mine_keys, b, mine_cells, mine_valid, cell_row, cell_col, G)
-        for i in range(n):
-            if active[b, i]:
-                _observe(
-                    new_obs[b, i], near, mine_keys, nm, b, i, new_pos, new_heading, new_target,
-                    new_active, agent_sonar, G, wall_table, sonar_code_table, bearing_table,
-                    range_table, on_target_table, inv_dist,
-                )
-            else:
-                new_obs[b, i, :] = obs[b, i, :]
-        if record_trails:
-            row = min(tb, max_steps)
-            for i in range(n):
-                trail[b, row, i, 0] = new_pos[b, i, 0]
-                trail[b, row, i, 1] = new_pos[b, i, 1]
-            target_trail[b, row, 0] = tr0
-            target_trail[b, row, 1] = tr1
+        _finish_field(
+            b, still, active, obs, new_obs, new_mask, new_pos, new_heading, new_target, new_active,
+            near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, feasible_table,
+            wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
+            record_trails, trail, target_trail, min(tb, max_steps),
+        )
 
 
 @_njit
@@ -486,27 +503,13 @@ def _step_sequential_kernel(
         new_t[b] = tb  # rounds begun: the most moves of any agent
         new_turn[b] = next_turn if any_still else 0
         new_stats_valid[b] = running and not any_still
-        for i in range(n):
-            _mask_agent(new_mask[b, i], new_pos[b, i, 0] * G + new_pos[b, i, 1], new_heading[b, i], still[i], feasible_table)
-        # Observations of every agent that was active (the others keep theirs frozen).
-        nm = _mine_keys(mine_keys, b, mine_cells, mine_valid, cell_row, cell_col, G)
-        for i in range(n):
-            if active[b, i]:
-                _observe(
-                    new_obs[b, i], near, mine_keys, nm, b, i, new_pos, new_heading, new_target,
-                    new_active, agent_sonar, G, wall_table, sonar_code_table, bearing_table,
-                    range_table, on_target_table, inv_dist,
-                )
-            else:
-                new_obs[b, i, :] = obs[b, i, :]
-        if record_trails:
-            # Row k: positions in the k-th round (rewritten by each move of the round).
-            row = min(tb, max_steps)
-            for i in range(n):
-                trail[b, row, i, 0] = new_pos[b, i, 0]
-                trail[b, row, i, 1] = new_pos[b, i, 1]
-            target_trail[b, row, 0] = tr0
-            target_trail[b, row, 1] = tr1
+        # Trail row k: positions in the k-th round (rewritten by each move of the round).
+        _finish_field(
+            b, still, active, obs, new_obs, new_mask, new_pos, new_heading, new_target, new_active,
+            near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, feasible_table,
+            wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
+            record_trails, trail, target_trail, min(tb, max_steps),
+        )
 
 
 @_njit
