@@ -2,6 +2,7 @@
 
 - :class:`MinefieldEnv`: batched TorchRL ``EnvBase`` (``batch_size=[num_envs]``).
 - :class:`MinefieldParallelEnv`: one field as a PettingZoo ``ParallelEnv``.
+- :class:`MinefieldAECEnv`: one field as a turn-based PettingZoo ``AECEnv`` (sequential moves).
 - :class:`MinefieldConfig`: every parameter with the paper's defaults.
 - :class:`MinefieldDynamics`: the one implementation of the rules both use.
 - :mod:`~torchrl_falcon.envs.oracle`: a BFS shortest-path sanity policy.
@@ -20,6 +21,7 @@ from .dynamics import (
     observation_parts,
 )
 from .minefield import MinefieldEnv, masked_random_action
+from .pettingzoo_aec_env import MinefieldAECEnv
 from .pettingzoo_env import MinefieldParallelEnv
 from .render import render_rgb, render_text
 
@@ -28,6 +30,7 @@ __all__ = [
     "HEADING_DELTAS",
     "HEADING_NAMES",
     "N_ACTIONS",
+    "MinefieldAECEnv",
     "MinefieldConfig",
     "MinefieldDynamics",
     "MinefieldEnv",

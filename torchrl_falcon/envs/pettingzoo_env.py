@@ -44,6 +44,73 @@ def _as_action(value: Any, index: int, name: str) -> int:
     return int(value)
 
 
+# Shared with MinefieldAECEnv (pettingzoo_aec_env.py): one field, dict observations, renders.
+def _one_field_config(
+    cls_name: str, render_mode: str | None, metadata: Mapping[str, Any], kwargs: dict[str, Any]
+) -> MinefieldConfig:
+    """The :class:`MinefieldConfig` of a one-field env; ``ValueError`` for ``num_envs != 1``
+    or an unknown ``render_mode``."""
+    if "num_envs" in kwargs and kwargs["num_envs"] != 1:
+        raise ValueError(
+            f"num_envs={kwargs['num_envs']!r} is invalid: allowed values are [1] "
+            f"({cls_name} is one field; use MinefieldEnv for batches)"
+        )
+    kwargs["num_envs"] = 1
+    if render_mode not in (None, *metadata["render_modes"]):
+        raise ValueError(
+            f"render_mode={render_mode!r} is invalid: allowed values are "
+            f"{[None, *metadata['render_modes']]}"
+        )
+    return MinefieldConfig(**kwargs)
+
+
+def observation_space(config: MinefieldConfig) -> spaces.Dict:
+    """``{"observation": Box(0, 1, [D], float32), "action_mask": Box(0, 1, [5], int8)}``."""
+    return spaces.Dict(
+        {
+            "observation": spaces.Box(0.0, 1.0, shape=(config.obs_dim,), dtype=np.float32),
+            "action_mask": spaces.Box(0, 1, shape=(N_ACTIONS,), dtype=np.int8),
+        }
+    )
+
+
+def agent_observations(
+    dynamics: MinefieldDynamics, index: Mapping[str, int], agents: list[str]
+) -> dict[str, dict[str, np.ndarray]]:
+    """Field 0's observation dicts (fresh arrays) of ``agents`` (``index``: name -> agent index)."""
+    obs = dynamics.obs[0].cpu().numpy()
+    mask = dynamics.action_mask()[0].cpu().numpy().astype(np.int8)
+    return {
+        a: {
+            "observation": obs[index[a]].copy(),
+            "action_mask": mask[index[a]].copy(),
+        }
+        for a in agents
+    }
+
+
+def agent_infos(
+    dynamics: MinefieldDynamics, index: Mapping[str, int], agents: list[str]
+) -> dict[str, dict[str, int]]:
+    """Field 0's ``outcome``, ``steps``, ``start_dist`` and ``acting`` of ``agents``."""
+    d = dynamics
+    outcome, steps, sd, acting = (x[0].tolist() for x in (d.outcome, d.steps, d.start_dist, d.acting()))
+    return {
+        a: {"outcome": outcome[i], "steps": steps[i], "start_dist": sd[i], "acting": acting[i]}
+        for a in agents
+        for i in (index[a],)
+    }
+
+
+def render_field(dynamics: MinefieldDynamics, render_mode: str | None) -> np.ndarray | str | None:
+    """Field 0 as an RGB frame (``"rgb_array"``), a text view (``"ansi"``) or ``None``."""
+    if render_mode == "rgb_array":
+        return render_rgb(dynamics, 0)
+    if render_mode == "ansi":
+        return render_text(dynamics, 0)
+    return None
+
+
 class MinefieldParallelEnv(ParallelEnv):
     """One field of the minefield with PettingZoo's parallel API.
 
@@ -69,30 +136,14 @@ class MinefieldParallelEnv(ParallelEnv):
     }
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        if "num_envs" in kwargs and kwargs["num_envs"] != 1:
-            raise ValueError(
-                f"num_envs={kwargs['num_envs']!r} is invalid: allowed values are [1] "
-                "(MinefieldParallelEnv is one field; use MinefieldEnv for batches)"
-            )
-        kwargs["num_envs"] = 1
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(
-                f"render_mode={render_mode!r} is invalid: allowed values are "
-                f"{[None, *self.metadata['render_modes']]}"
-            )
-        self.config = MinefieldConfig(**kwargs)
+        self.config = _one_field_config(type(self).__name__, render_mode, self.metadata, kwargs)
         self.render_mode = render_mode
         self.dynamics = MinefieldDynamics(self.config)
         self.possible_agents: list[str] = [f"agent_{i}" for i in range(self.config.n_agents)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         # Built once: parallel_api_test requires the very same space object per agent.
-        obs_space = spaces.Dict(
-            {
-                "observation": spaces.Box(0.0, 1.0, shape=(self.config.obs_dim,), dtype=np.float32),
-                "action_mask": spaces.Box(0, 1, shape=(N_ACTIONS,), dtype=np.int8),
-            }
-        )
+        obs_space = observation_space(self.config)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
 
@@ -124,24 +175,10 @@ class MinefieldParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ helpers
     def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:
-        obs = self.dynamics.obs[0].cpu().numpy()
-        mask = self.dynamics.action_mask()[0].cpu().numpy().astype(np.int8)
-        return {
-            a: {
-                "observation": obs[self._index[a]].copy(),
-                "action_mask": mask[self._index[a]].copy(),
-            }
-            for a in agents
-        }
+        return agent_observations(self.dynamics, self._index, agents)
 
     def _infos(self, agents: list[str]) -> dict[str, dict[str, int]]:
-        d = self.dynamics
-        outcome, steps, sd, acting = (x[0].tolist() for x in (d.outcome, d.steps, d.start_dist, d.acting()))
-        return {
-            a: {"outcome": outcome[i], "steps": steps[i], "start_dist": sd[i], "acting": acting[i]}
-            for a in agents
-            for i in (self._index[a],)
-        }
+        return agent_infos(self.dynamics, self._index, agents)
 
     # ------------------------------------------------------------------ API
     def reset(
@@ -184,11 +221,7 @@ class MinefieldParallelEnv(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def render(self) -> np.ndarray | str | None:
-        if self.render_mode == "rgb_array":
-            return render_rgb(self.dynamics, 0)
-        if self.render_mode == "ansi":
-            return render_text(self.dynamics, 0)
-        return None
+        return render_field(self.dynamics, self.render_mode)
 
     def close(self) -> None:
         pass
