@@ -178,6 +178,8 @@ def test_bad_inputs_raise_value_errors():
         MinefieldAECEnv(move_order="simultaneous")
     with pytest.raises(ValueError, match=r"move_order='simultaneous' is invalid"):
         MinefieldAECEnv.from_config({"n_agents": 2}, move_order="simultaneous")
+    with pytest.raises(ValueError, match=r"move_order='simultaneous' is invalid.*use MinefieldParallelEnv"):
+        MinefieldAECEnv.from_config({"n_agents": 2, "move_order": "simultaneous"})  # a YAML section asking for it
     with pytest.raises(ValueError, match=r"num_envs=4 is invalid.*MinefieldAECEnv is one field"):
         MinefieldAECEnv(num_envs=4)
     with pytest.raises(ValueError, match=r"render_mode"):

@@ -94,13 +94,16 @@ class MinefieldAECEnv(AECEnv):
     ) -> MinefieldAECEnv:
         """Build from a :class:`MinefieldConfig` or mapping.
 
-        ``num_envs`` is forced to 1 and the config's ``move_order`` to ``"sequential"``
-        (a ``move_order`` passed in ``overrides`` must be ``"sequential"``).
+        ``num_envs`` is forced to 1. A mapping without ``move_order`` gets ``"sequential"``;
+        one that names another order, or such an override, is a ``ValueError``. A
+        :class:`MinefieldConfig` gets ``move_order="sequential"`` (its field cannot tell
+        the default ``"simultaneous"`` from an explicit one).
         """
-        if not isinstance(config, MinefieldConfig):
-            config = MinefieldConfig.from_mapping(config)
-        kwargs = dataclasses.asdict(config)
-        kwargs["move_order"] = "sequential"
+        if isinstance(config, MinefieldConfig):
+            kwargs = dataclasses.asdict(config)
+            kwargs["move_order"] = "sequential"
+        else:
+            kwargs = dataclasses.asdict(MinefieldConfig.from_mapping({"move_order": "sequential", **config}))
         kwargs.update(overrides)
         kwargs["num_envs"] = 1
         return cls(render_mode=render_mode, **kwargs)
