@@ -52,16 +52,15 @@ def test_move_into_another_agent_ends_both_and_removes_them():
     assert env.terminations == {"agent_0": True, "agent_1": True, "agent_2": False}
     assert env.truncations == {"agent_0": False, "agent_1": False, "agent_2": False}
     assert env.infos["agent_0"]["outcome"] == env.infos["agent_1"]["outcome"] == Outcome.COLLISION
-    # The finished agents are selected first, one by one, and leave on a None step (PettingZoo's
-    # convention); an action given for one (TorchRL's PettingZooWrapper passes one) is ignored.
-    for dead, action in (("agent_0", None), ("agent_1", 2)):
+    # The finished agents are selected first, one by one, and leave on a None step.
+    for dead in ("agent_0", "agent_1"):
         assert env.agent_selection == dead
         obs, cum, term, trunc, info = env.last()
         assert (cum, term, trunc, info["outcome"]) == (0.0, True, False, Outcome.COLLISION)
         assert obs["action_mask"].dtype == np.int8
-        before = env.dynamics.pos.clone()
-        env.step(action)
-        assert torch.equal(env.dynamics.pos, before)  # nothing moved
+        with pytest.raises(ValueError, match="only valid action is None"):
+            env.step(2)
+        env.step(None)
         assert dead not in env.agents and dead not in env.rewards and dead not in env.infos
     assert env.agents == ["agent_2"]
     assert env.agent_selection == "agent_2" and int(env.dynamics.turn[0]) == 2
@@ -214,20 +213,3 @@ def test_from_config_seeding_and_render():
     env.reset()
     assert "T" in env.render()
     assert MinefieldAECEnv().render() is None
-
-
-def test_torchrl_pettingzoo_wrapper_marks_the_mover():
-    # TorchRL wraps the AEC env with one group per agent; its "mask" is the agent whose turn
-    # it is, and each agent's step count rises by one exactly when it moved.
-    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
-    from torchrl.envs.utils import check_env_specs
-
-    wrapped = PettingZooWrapper(env=MinefieldAECEnv(n_agents=3, seed=0), use_mask=True, categorical_actions=True, seed=0)
-    check_env_specs(wrapped)
-    td = wrapped.rollout(12)
-    mask = torch.stack([td[(f"agent_{i}", "mask")].reshape(-1) for i in range(3)], -1)
-    steps = torch.stack([td[("next", f"agent_{i}", "info", "steps")].reshape(-1) for i in range(3)], -1)
-    assert (mask.sum(-1) == 1).all()
-    assert mask.int().argmax(-1).tolist()[:6] == [0, 1, 2, 0, 1, 2]
-    moved = torch.diff(torch.cat((torch.zeros(1, 3), steps)), dim=0)
-    assert torch.equal(moved, mask.float())

@@ -142,10 +142,7 @@ class MinefieldAECEnv(AECEnv):
             raise ValueError("step() called with no live agents: call reset() first")
         agent = self.agent_selection
         if self.terminations[agent] or self.truncations[agent]:
-            # PettingZoo steps a done agent with None; TorchRL's PettingZooWrapper passes its
-            # group's action instead. Either way the action is ignored, as the dynamics ignore
-            # done agents' actions: remove the agent, select the next one.
-            self._was_dead_step(None)
+            self._was_dead_step(action)  # None only; removes the agent, selects the next one
             return
         i = self._index[agent]
         if action is None:
