@@ -16,23 +16,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from gymnasium import spaces
 from pettingzoo import AECEnv
 
-from .dynamics import N_ACTIONS, MinefieldConfig, MinefieldDynamics
-from .pettingzoo_env import (
-    _as_action,
-    _one_field_config,
-    agent_infos,
-    agent_observations,
-    observation_space,
-    render_field,
-)
+from .dynamics import MinefieldConfig
+from .pettingzoo_env import OneFieldEnv, _as_action, agent_infos, agent_observations
 
 __all__ = ["MinefieldAECEnv"]
 
 
-class MinefieldAECEnv(AECEnv):
+class MinefieldAECEnv(OneFieldEnv, AECEnv):
     """One field of the minefield with PettingZoo's turn-based (AEC) API.
 
     Agents are ``"agent_0" .. "agent_{n-1}"``; :attr:`agent_selection` is the agent whose
@@ -67,16 +59,7 @@ class MinefieldAECEnv(AECEnv):
                 "(MinefieldAECEnv is turn-based; use MinefieldParallelEnv for simultaneous moves)"
             )
         kwargs["move_order"] = "sequential"
-        self.config = _one_field_config(type(self).__name__, render_mode, self.metadata, kwargs)
-        self.render_mode = render_mode
-        self.dynamics = MinefieldDynamics(self.config)
-        self.possible_agents: list[str] = [f"agent_{i}" for i in range(self.config.n_agents)]
-        self.agents: list[str] = []
-        self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        # Built once: the API test requires the very same space object per agent.
-        obs_space = observation_space(self.config)
-        self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        self.action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
+        self._init_field(render_mode, kwargs)
         self.rewards: dict[str, float] = {}
         self._cumulative_rewards: dict[str, float] = {}
         self.terminations: dict[str, bool] = {}
@@ -107,17 +90,6 @@ class MinefieldAECEnv(AECEnv):
         kwargs.update(overrides)
         kwargs["num_envs"] = 1
         return cls(render_mode=render_mode, **kwargs)
-
-    @property
-    def observation_parts(self) -> dict[str, slice]:
-        """Named slices of the flat ``"observation"`` vector."""
-        return self.config.observation_parts
-
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self.observation_spaces[agent]
-
-    def action_space(self, agent: str) -> spaces.Space:
-        return self.action_spaces[agent]
 
     # ------------------------------------------------------------------ API
     def observe(self, agent: str) -> dict[str, np.ndarray]:
@@ -169,8 +141,3 @@ class MinefieldAECEnv(AECEnv):
         self.agent_selection = self.possible_agents[int(d.turn[0])]
         self._deads_step_first()
 
-    def render(self) -> np.ndarray | str | None:
-        return render_field(self.dynamics, self.render_mode)
-
-    def close(self) -> None:
-        pass

@@ -111,7 +111,44 @@ def render_field(dynamics: MinefieldDynamics, render_mode: str | None) -> np.nda
     return None
 
 
-class MinefieldParallelEnv(ParallelEnv):
+class OneFieldEnv:
+    """What both PettingZoo front ends share: one field of :class:`MinefieldDynamics`, the
+    agent names, the spaces and rendering. Subclasses call :meth:`_init_field` first and
+    define ``metadata``."""
+
+    metadata: ClassVar[dict[str, Any]]
+
+    def _init_field(self, render_mode: str | None, kwargs: dict[str, Any]) -> None:
+        self.config = _one_field_config(type(self).__name__, render_mode, self.metadata, kwargs)
+        self.render_mode = render_mode
+        self.dynamics = MinefieldDynamics(self.config)
+        self.possible_agents: list[str] = [f"agent_{i}" for i in range(self.config.n_agents)]
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        # Built once: PettingZoo's API tests require the very same space object per agent.
+        obs_space = observation_space(self.config)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
+
+    @property
+    def observation_parts(self) -> dict[str, slice]:
+        """Named slices of the flat ``"observation"`` vector."""
+        return self.config.observation_parts
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self.action_spaces[agent]
+
+    def render(self) -> np.ndarray | str | None:
+        return render_field(self.dynamics, self.render_mode)
+
+    def close(self) -> None:
+        pass
+
+
+class MinefieldParallelEnv(OneFieldEnv, ParallelEnv):
     """One field of the minefield with PettingZoo's parallel API.
 
     Agents are ``"agent_0" .. "agent_{n-1}"``. Each observation is a dict
@@ -136,16 +173,7 @@ class MinefieldParallelEnv(ParallelEnv):
     }
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        self.config = _one_field_config(type(self).__name__, render_mode, self.metadata, kwargs)
-        self.render_mode = render_mode
-        self.dynamics = MinefieldDynamics(self.config)
-        self.possible_agents: list[str] = [f"agent_{i}" for i in range(self.config.n_agents)]
-        self.agents: list[str] = []
-        self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        # Built once: parallel_api_test requires the very same space object per agent.
-        obs_space = observation_space(self.config)
-        self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        self.action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
+        self._init_field(render_mode, kwargs)
 
     @classmethod
     def from_config(
@@ -161,17 +189,6 @@ class MinefieldParallelEnv(ParallelEnv):
         kwargs.update(overrides)
         kwargs["num_envs"] = 1
         return cls(render_mode=render_mode, **kwargs)
-
-    @property
-    def observation_parts(self) -> dict[str, slice]:
-        """Named slices of the flat ``"observation"`` vector."""
-        return self.config.observation_parts
-
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self.observation_spaces[agent]
-
-    def action_space(self, agent: str) -> spaces.Space:
-        return self.action_spaces[agent]
 
     # ------------------------------------------------------------------ helpers
     def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:
@@ -220,8 +237,3 @@ class MinefieldParallelEnv(ParallelEnv):
         self.agents = [a for a in live if not (terminations[a] or truncations[a])]
         return obs, rewards, terminations, truncations, infos
 
-    def render(self) -> np.ndarray | str | None:
-        return render_field(self.dynamics, self.render_mode)
-
-    def close(self) -> None:
-        pass
