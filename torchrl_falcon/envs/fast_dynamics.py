@@ -152,6 +152,36 @@ def _mask_agent(out, cell, heading, active, feasible_table):
 
 
 @_inline
+def _prey_move(b, tf, cells, still, occupancy, dest8, move_table, mines_flat, prey_rand, GG):
+    """Section 4.2: where the prey of field ``b`` (on flat cell ``tf``) moves, or -1.
+
+    One cell in a uniformly random direction of 8: the argmax of the draws
+    ``prey_rand[b]`` over the legal moves (on the grid, not onto a mine or a still-active
+    agent; ``cells[i]`` is agent i's cell), first index on ties, as torch. -1 when no move
+    is legal. ``occupancy`` is zeroed scratch, left zeroed; ``dest8`` scratch of 8.
+    """
+    n = cells.shape[0]
+    for i in range(n):
+        if still[i]:
+            occupancy[cells[i]] += np.uint8(1)
+    any_legal = False
+    best = -1.0
+    choice = 0
+    for d in range(8):
+        dd = move_table[tf * 8 + d]
+        dest8[d] = dd
+        legal = dd != GG and not mines_flat[b, dd] and occupancy[dd] == 0
+        score = prey_rand[b, d] if legal else np.float32(-1.0)
+        any_legal |= legal
+        if d == 0 or score > best:
+            best = score
+            choice = d
+    for i in range(n):
+        occupancy[cells[i]] = 0
+    return dest8[choice] if any_legal else -1
+
+
+@_inline
 def _finish_field(
     b, still, active, obs, new_obs, new_mask, new_pos, new_heading, new_target, new_active,
     near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, feasible_table,
@@ -290,28 +320,10 @@ def _step_kernel(
                     team[i] = True
                     new_outcome[b, i] = _TEAM_CAPTURE
                     still[i] = False
-            # Section 4.2: the prey moves one cell in a uniformly random direction of 8
-            # (argmax of the draws over the legal ones, first index on ties, as torch).
-            for i in range(n):
-                if still[i]:
-                    occupancy[flat[i]] += np.uint8(1)
-            any_legal = False
-            best = -1.0
-            choice = 0
-            for d in range(8):
-                dd = move_table[tf * 8 + d]
-                dest8[d] = dd
-                legal = dd != GG and not mines_flat[b, dd] and occupancy[dd] == 0
-                score = prey_rand[b, d] if legal else np.float32(-1.0)
-                any_legal |= legal
-                if d == 0 or score > best:
-                    best = score
-                    choice = d
-            for i in range(n):
-                occupancy[flat[i]] = 0
-            if running and not captured and any_legal:
-                tr0 = cell_row[dest8[choice]]
-                tr1 = cell_col[dest8[choice]]
+            dest = _prey_move(b, tf, flat, still, occupancy, dest8, move_table, mines_flat, prey_rand, GG)
+            if running and not captured and dest >= 0:
+                tr0 = cell_row[dest]
+                tr1 = cell_col[dest]
         new_target[b, 0] = tr0
         new_target[b, 1] = tr1
         any_still = False
@@ -362,6 +374,7 @@ def _step_sequential_kernel(
     GG = G * G
     wide = 2 * G - 1
     old_flat = np.empty(n, dtype=np.int64)
+    new_flat = np.empty(n, dtype=np.int64)
     mover = np.empty(n, dtype=np.bool_)
     on_mine = np.empty(n, dtype=np.bool_)
     at_target = np.empty(n, dtype=np.bool_)
@@ -401,6 +414,7 @@ def _step_sequential_kernel(
             old_flat[i] = pf
             mover[i] = mv
             new_heading[b, i] = h
+            new_flat[i] = f
             new_pos[b, i, 0] = cell_row[f]
             new_pos[b, i, 1] = cell_col[f]
             new_steps[b, i] = steps[b, i] + (1 if mv else 0)
@@ -455,26 +469,10 @@ def _step_sequential_kernel(
         if pursuit:
             # At the round's end the prey moves (section 4.2), as in _step_kernel; before
             # the timeouts, so a mover that times out on this move still blocks its cell.
-            for i in range(n):
-                if still[i]:
-                    occupancy[new_pos[b, i, 0] * G + new_pos[b, i, 1]] += np.uint8(1)
-            any_legal = False
-            best = -1.0
-            choice = 0
-            for d in range(8):
-                dd = move_table[tf * 8 + d]
-                dest8[d] = dd
-                legal = dd != GG and not mines_flat[b, dd] and occupancy[dd] == 0
-                score = prey_rand[b, d] if legal else np.float32(-1.0)
-                any_legal |= legal
-                if d == 0 or score > best:
-                    best = score
-                    choice = d
-            for i in range(n):
-                occupancy[new_pos[b, i, 0] * G + new_pos[b, i, 1]] = 0
-            if round_end and not captured and any_legal:
-                tr0 = cell_row[dest8[choice]]
-                tr1 = cell_col[dest8[choice]]
+            dest = _prey_move(b, tf, new_flat, still, occupancy, dest8, move_table, mines_flat, prey_rand, GG)
+            if round_end and not captured and dest >= 0:
+                tr0 = cell_row[dest]
+                tr1 = cell_col[dest]
         new_target[b, 0] = tr0
         new_target[b, 1] = tr1
         # The mover times out after its max_steps-th move.
@@ -691,19 +689,16 @@ class NumbaBackend:
             )
         )
 
-    def step(
-        self, dyn: MinefieldDynamics, action: torch.Tensor, prey_rand: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``MinefieldDynamics.step`` on checked ``[B,n]`` int64 actions.
+    def _outputs(
+        self, dyn: MinefieldDynamics, old: list[np.ndarray], prey_rand: torch.Tensor | None, turn: bool
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """The arrays a step kernel writes: ``(new state, new target, prey draws, new mask)``.
 
-        Rebinds the dynamics' state; returns fresh rewards ``[B,n]`` and the action mask
-        ``[B,n,5]`` of the new state (for the dynamics' mask cache).
+        Fresh arrays, so tensors handed out earlier keep their values, as with torch
+        (``turn``: the sequential kernel's ``turn`` too).
         """
         B, n, D = dyn.num_envs, dyn.n_agents, dyn.obs_dim
-        arrays = self.views(dyn)
-        old = arrays[:_N_STEP_IN]
         i64, b8 = np.int64, np.bool_
-        # Fresh arrays (so tensors handed out earlier keep their values, as with torch).
         new = {
             "pos": np.empty((B, n, 2), i64),
             "heading": np.empty((B, n), i64),
@@ -717,13 +712,37 @@ class NumbaBackend:
             "stats_valid": np.empty((B,), b8),
             "last_reward": np.empty((B, n), np.float32),
         }
+        if turn:
+            new["turn"] = np.empty((B,), i64)
         if dyn.pursuit:
             new_target, prey_np = np.empty((B, 2), i64), prey_rand.numpy()
         else:
             # Navigation never rebinds the target (the torch path keeps the same tensor);
             # the kernel rewrites its own values into it.
             new_target, prey_np = old[2], self._no_prey
-        mask = np.empty((B, n, 5), b8)
+        return new, new_target, prey_np, np.empty((B, n, 5), b8)
+
+    def _rebind(
+        self, dyn: MinefieldDynamics, new: dict[str, np.ndarray], new_target: np.ndarray, mask: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bind a step kernel's outputs to the dynamics; return (fresh rewards, new mask)."""
+        for name, array in new.items():
+            self._bind(dyn, name, array)
+        if dyn.pursuit:
+            self._bind(dyn, "target", new_target)
+        return torch.from_numpy(new["last_reward"].copy()), torch.from_numpy(mask)
+
+    def step(
+        self, dyn: MinefieldDynamics, action: torch.Tensor, prey_rand: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``MinefieldDynamics.step`` on checked ``[B,n]`` int64 actions.
+
+        Rebinds the dynamics' state; returns fresh rewards ``[B,n]`` and the action mask
+        ``[B,n,5]`` of the new state (for the dynamics' mask cache).
+        """
+        arrays = self.views(dyn)
+        old = arrays[:_N_STEP_IN]
+        new, new_target, prey_np, mask = self._outputs(dyn, old, prey_rand, turn=False)
         _step_kernel(
             np.ascontiguousarray(action.numpy()), *old, prey_np,
             new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
@@ -734,11 +753,7 @@ class NumbaBackend:
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
             self.inv_dist, self.feasible_table, self.cell_row, self.cell_col, self.occupancy,
         )
-        for name, array in new.items():
-            self._bind(dyn, name, array)
-        if dyn.pursuit:
-            self._bind(dyn, "target", new_target)
-        return torch.from_numpy(new["last_reward"].copy()), torch.from_numpy(mask)
+        return self._rebind(dyn, new, new_target, mask)
 
     def step_sequential(
         self, dyn: MinefieldDynamics, action: torch.Tensor, prey_rand: torch.Tensor | None
@@ -748,29 +763,9 @@ class NumbaBackend:
         As :meth:`step`: rebinds the dynamics' state (``turn`` too); returns fresh rewards
         ``[B,n]`` and the action mask ``[B,n,5]`` of the new state.
         """
-        B, n, D = dyn.num_envs, dyn.n_agents, dyn.obs_dim
         arrays = self.views(dyn)
         old = arrays[:_N_STEP_IN]
-        i64, b8 = np.int64, np.bool_
-        new = {
-            "pos": np.empty((B, n, 2), i64),
-            "heading": np.empty((B, n), i64),
-            "active": np.empty((B, n), b8),
-            "outcome": np.empty((B, n), i64),
-            "steps": np.empty((B, n), i64),
-            "t": np.empty((B,), i64),
-            "terminated": np.empty((B, n), b8),
-            "truncated": np.empty((B, n), b8),
-            "obs": np.empty((B, n, D), np.float32),
-            "stats_valid": np.empty((B,), b8),
-            "last_reward": np.empty((B, n), np.float32),
-            "turn": np.empty((B,), i64),
-        }
-        if dyn.pursuit:
-            new_target, prey_np = np.empty((B, 2), i64), prey_rand.numpy()
-        else:
-            new_target, prey_np = old[2], self._no_prey  # navigation keeps the target tensor
-        mask = np.empty((B, n, 5), b8)
+        new, new_target, prey_np, mask = self._outputs(dyn, old, prey_rand, turn=True)
         _step_sequential_kernel(
             np.ascontiguousarray(action.numpy()), *old, arrays[_TURN], prey_np,
             new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
@@ -781,11 +776,7 @@ class NumbaBackend:
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
             self.inv_dist, self.feasible_table, self.cell_row, self.cell_col, self.occupancy,
         )
-        for name, array in new.items():
-            self._bind(dyn, name, array)
-        if dyn.pursuit:
-            self._bind(dyn, "target", new_target)
-        return torch.from_numpy(new["last_reward"].copy()), torch.from_numpy(mask)
+        return self._rebind(dyn, new, new_target, mask)
 
     # ---------------------------------------------------------------- reset
     def reset(self, dyn: MinefieldDynamics, idx: np.ndarray, cells: torch.Tensor) -> None:
