@@ -17,10 +17,15 @@ columns (``nodes`` is nan: a DQN has no nodes), TensorBoard tags (``train/*``,
 ``policy/epsilon``, ``perf/*``; ``dqn/*`` instead of ``falcon/*``), checkpoints (+ the
 optimizer, target network, replay buffer and update counters) and progress bar.
 See ``docs/baselines.md``.
+
+On a flat gym env (``env.kind: gym``) the Q network is a plain ``torchrl.modules.MLP``
+(``observation`` -> ``action_value``) with the same ``QValueModule`` / ``EGreedyModule`` /
+``DQNLoss`` pieces on the root keys (no masks).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from typing import Any
@@ -29,7 +34,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import EGreedyModule, MultiAgentMLP, QValueModule
+from torchrl.modules import MLP, EGreedyModule, MultiAgentMLP, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 
 from torchrl_falcon.checkpoint import CheckpointError
@@ -38,7 +43,15 @@ from torchrl_falcon.objectives import flatten_transitions
 from torchrl_falcon.train_config import DQNConfig, TrainConfig
 from torchrl_falcon.trainer import FalconTrainer, make_collector
 
-__all__ = ["REPLAY_KEYS", "DQNTrainer", "make_dqn_loss", "make_dqn_policy", "make_replay_buffer", "num_parameters"]
+__all__ = [
+    "FLAT_REPLAY_KEYS",
+    "REPLAY_KEYS",
+    "DQNTrainer",
+    "make_dqn_loss",
+    "make_dqn_policy",
+    "make_replay_buffer",
+    "num_parameters",
+]
 
 OBS = ("agents", "observation")
 ACTION_MASK = ("agents", "action_mask")
@@ -61,7 +74,42 @@ REPLAY_KEYS = (
     ("next", "agents", "terminated"),
 )
 
+#: The replay keys of a flat (gym) env.
+FLAT_REPLAY_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+)
+
 _ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
+
+
+def make_flat_dqn_policy(cfg: TrainConfig, env: Any) -> tuple[TensorDictSequential, TensorDictSequential, EGreedyModule]:
+    """``(qnet, policy, egreedy)`` for a flat env: MLP -> QValueModule (-> EGreedyModule)."""
+    d: DQNConfig = cfg.dqn
+    spec = env.full_action_spec["action"]
+    n_actions = int(spec.space.n)
+    obs_dim = int(env.observation_spec["observation"].shape[-1])
+    mlp = MLP(
+        in_features=obs_dim,
+        out_features=n_actions,
+        num_cells=list(d.hidden),
+        activation_class=_ACTIVATIONS[d.activation],
+        device=cfg.run.device,
+    )
+    net = TensorDictModule(mlp, in_keys=["observation"], out_keys=["action_value"])
+    qnet = TensorDictSequential(net, QValueModule(action_space="categorical"))
+    egreedy = EGreedyModule(
+        spec.clone(),
+        eps_init=float(d.eps_init),
+        eps_end=float(d.eps_end),
+        annealing_num_steps=int(d.eps_anneal),
+        device=cfg.run.device,
+    )
+    return qnet, TensorDictSequential(qnet, egreedy), egreedy
 
 
 def make_dqn_policy(cfg: TrainConfig, env: MinefieldEnv) -> tuple[TensorDictSequential, TensorDictSequential, EGreedyModule]:
@@ -106,9 +154,13 @@ def make_dqn_policy(cfg: TrainConfig, env: MinefieldEnv) -> tuple[TensorDictSequ
 
 
 def make_dqn_loss(cfg: TrainConfig, qnet: TensorDictSequential) -> tuple[DQNLoss, SoftUpdate | HardUpdate]:
-    """``(DQNLoss, target updater)`` with multi-agent keys and dead agents masked out."""
+    """``(DQNLoss, target updater)`` with multi-agent keys and dead agents masked out (gym: root keys)."""
     d = cfg.dqn
     loss = DQNLoss(qnet, delay_value=True, double_dqn=d.double_dqn, loss_function=d.loss, action_space="categorical")
+    if cfg.env.kind == "gym":
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=d.gamma)
+        updater = SoftUpdate(loss, tau=d.tau) if d.target_update == "soft" else HardUpdate(loss, value_network_update_interval=d.hard_update_every)
+        return loss, updater
     loss.set_keys(
         action_value=ACTION_VALUE,
         action=ACTION,
@@ -161,7 +213,9 @@ class DQNTrainer(FalconTrainer):
     # ------------------------------------------------------------------ learner hooks
     def _build_learner(self) -> None:
         cfg = self.cfg
-        self.qnet, self.policy, self.egreedy = make_dqn_policy(cfg, self.env)
+        gym = cfg.env.kind == "gym"
+        self._replay_keys = FLAT_REPLAY_KEYS if gym else REPLAY_KEYS
+        self.qnet, self.policy, self.egreedy = (make_flat_dqn_policy if gym else make_dqn_policy)(cfg, self.env)
         self.loss, self.target_updater = make_dqn_loss(cfg, self.qnet)
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.dqn.lr)
         self.buffer = make_replay_buffer(cfg)
@@ -173,11 +227,14 @@ class DQNTrainer(FalconTrainer):
 
     def _learn(self, batch: TensorDictBase) -> dict[str, float]:
         flat = flatten_transitions(batch)
-        self.buffer.extend(flat.select(*REPLAY_KEYS).to(self.buffer.storage.device))
+        self.buffer.extend(flat.select(*self._replay_keys).to(self.buffer.storage.device))
         self.frames += flat.numel()
         # Greedy Q at s of the active agents, as the collector's policy computed it (free).
-        q, mask = flat.get(CHOSEN_VALUE, None), flat.get(MASK)
-        q_mean = float(q.squeeze(-1)[mask].mean()) if q is not None and bool(mask.any()) else math.nan
+        if self._replay_keys is FLAT_REPLAY_KEYS:
+            q_mean = float(flat.get("chosen_action_value").mean())
+        else:
+            q, mask = flat.get(CHOSEN_VALUE, None), flat.get(MASK)
+            q_mean = float(q.squeeze(-1)[mask].mean()) if q is not None and bool(mask.any()) else math.nan
         out = {"updates": 0, "loss": 0.0, "grad_norm": 0.0, "q": q_mean}
         if len(self.buffer) < self.cfg.dqn.learning_starts:
             return out
@@ -218,6 +275,13 @@ class DQNTrainer(FalconTrainer):
         for k in ("loss", "grad_norm"):  # sums over updates
             acc[k] = acc.get(k, 0.0) + float(metrics[k])
             acc[f"{k}_n"] = acc.get(f"{k}_n", 0.0) + n
+
+    @contextlib.contextmanager
+    def _greedy_policy(self):
+        yield _NoGrad(self.qnet)  # the greedy (masked) Q network: no exploration, no RNG
+
+    def _eval_generators(self) -> list[torch.Generator]:
+        return []
 
     def _set_exploration(self) -> None:
         progress = self.trials if self.cfg.dqn.eps_unit == "trials" else self.frames
@@ -272,7 +336,7 @@ class DQNTrainer(FalconTrainer):
         """
         n = len(self.buffer)
         data = self.buffer.storage.get(torch.arange(n)) if n else None
-        flat = {} if data is None else {"/".join(k): v.clone() for k in REPLAY_KEYS if (v := data.get(k)) is not None}
+        flat = {} if data is None else {_join(k): v.clone() for k in self._replay_keys if (v := data.get(k)) is not None}
         w = self.buffer._writer
         return {"len": n, "data": flat, "cursor": int(w._cursor), "write_count": int(getattr(w, "_write_count", n))}
 
@@ -283,9 +347,10 @@ class DQNTrainer(FalconTrainer):
         td = TensorDict({}, batch_size=[n], device=self.buffer.storage.device)
         for k, v in state["data"].items():
             td.set(tuple(k.split("/")), v)
-        agents = self.env.n_agents
-        td.get("agents").batch_size = torch.Size([n, agents])
-        td.get(("next", "agents")).batch_size = torch.Size([n, agents])
+        if self._replay_keys is REPLAY_KEYS:
+            agents = self.env.n_agents
+            td.get("agents").batch_size = torch.Size([n, agents])
+            td.get(("next", "agents")).batch_size = torch.Size([n, agents])
         self.buffer.extend(td)
         w = self.buffer._writer
         w._cursor = int(state["cursor"])
@@ -315,3 +380,7 @@ class DQNTrainer(FalconTrainer):
                 raise CheckpointError(f"checkpoint {path}: the replay buffer does not fit this config ({exc})") from exc
         else:
             self._say("note: the checkpoint holds no replay buffer (dqn.checkpoint_buffer: false); it refills from empty")
+
+
+def _join(key: str | tuple[str, ...]) -> str:
+    return key if isinstance(key, str) else "/".join(key)

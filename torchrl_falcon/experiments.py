@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 
@@ -74,7 +74,7 @@ def run_seeds(
     trials = cfg.run.trials if trials is None else trials
     torch.manual_seed(cfg.run.seed)
     env_cfg = replace(cfg.env, num_envs=seeds, seed=cfg.run.seed, record_trails=False)
-    env_cfg = MinefieldConfig(**asdict(env_cfg))
+    env_cfg = MinefieldConfig(**{f.name: getattr(env_cfg, f.name) for f in fields(MinefieldConfig)})  # cfg.env may be an EnvConfig
     dyn = MinefieldDynamics(env_cfg)
     dyn.reset()
     n_agents, d = env_cfg.n_agents, env_cfg.obs_dim

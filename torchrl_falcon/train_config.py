@@ -8,8 +8,9 @@ parameter there is a config key here without any change to this file.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from torchrl_falcon.envs import MinefieldConfig
 from torchrl_falcon.exploration import EpsilonConfig
@@ -21,6 +22,8 @@ __all__ = [
     "CheckpointConfig",
     "CollectorConfig",
     "DQNConfig",
+    "EnvConfig",
+    "EvalConfig",
     "LoggerConfig",
     "RunConfig",
     "TDConfig",
@@ -35,7 +38,11 @@ OBS_PARTS = ("mine_sonar", "agent_sonar", "target_bearing", "target_range")
 class RunConfig:
     name: str = field(default="run", metadata={"help": "run name: output goes to <logdir>/<name>/<timestamp>/"})
     seed: int = field(default=0, metadata={"range": (0, None), "help": "seeds the env, the networks and every RNG"})
-    trials: int = field(default=2000, metadata={"range": (1, None), "help": "trials (one field's episode) to train"})
+    trials: int = field(default=2000, metadata={"range": (1, None), "help": "trials (one field's episode) to train; gym: episodes, used when run.env_steps is null"})
+    env_steps: int | None = field(
+        default=None,
+        metadata={"range": (1, None), "help": "env.kind gym: train this many env steps (transitions, summed over env.num_envs); null: run.trials episodes"},
+    )
     device: str = field(default="cpu", metadata={"help": "torch device of the networks and the env"})
     threads: int = field(default=1, metadata={"range": (1, None), "help": "torch.set_num_threads"})
     logdir: str = field(default="runs", metadata={"help": "root of the run directories (--logdir overrides)"})
@@ -43,6 +50,97 @@ class RunConfig:
     def __post_init__(self) -> None:
         if not self.name or any(c in self.name for c in "/\\") or self.name in (".", ".."):
             raise ValueError(f"run.name={self.name!r} is invalid: allowed values are a non-empty name without '/' or '\\'")
+
+
+#: The gym-only keys of ``env`` (every other ``env`` key is :class:`MinefieldConfig`'s).
+GYM_KEYS = ("kind", "id", "kwargs", "max_episode_steps", "inputs", "obs_low", "obs_high", "success_return")
+#: MinefieldConfig keys that also apply to gym envs.
+_SHARED_ENV_KEYS = ("num_envs", "seed", "device")
+
+
+@dataclass
+class EnvConfig(MinefieldConfig):
+    """The ``env`` section: the minefield (:class:`MinefieldConfig`, default) or a gymnasium env.
+
+    ``kind: gym`` builds ``torchrl.envs.GymEnv(id, **kwargs)`` (see
+    :func:`torchrl_falcon.gym_envs.make_gym_env`); of the minefield keys only ``num_envs``
+    and ``seed`` apply then, and setting another one is an error.
+    """
+
+    kind: Literal["minefield", "gym"] = field(default="minefield", metadata={"help": "minefield (the paper's env) or gym (a gymnasium env id)"})
+    id: str | None = field(default=None, metadata={"help": "gym: the gymnasium env id, e.g. FrozenLake-v1"})
+    kwargs: dict[str, Any] = field(default_factory=dict, metadata={"help": "gym: keyword arguments of gymnasium.make, e.g. {is_slippery: false}"})
+    max_episode_steps: int | None = field(
+        default=None, metadata={"range": (1, None), "help": "gym: TimeLimit in steps (null: the registered one; required if there is none)"}
+    )
+    inputs: Literal["falcon", "raw"] = field(
+        default="falcon",
+        metadata={"help": "gym: falcon: discrete obs one-hot, bounded Box scaled to [0, 1] (needed by FALCON); raw: as the env gives them (Box only)"},
+    )
+    obs_low: list[float] | None = field(default=None, metadata={"help": "gym, inputs falcon: Box lower bounds replacing the space's (needed for unbounded dims)"})
+    obs_high: list[float] | None = field(default=None, metadata={"help": "gym, inputs falcon: Box upper bounds replacing the space's"})
+    success_return: float | None = field(
+        default=None, metadata={"help": "gym: an episode succeeds when its return >= this (null: no success rate)"}
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.kind == "minefield":
+            set_gym = [k for k in GYM_KEYS[1:] if getattr(self, k) != _ENV_DEFAULTS[k]]
+            if set_gym:
+                raise ValueError(
+                    f"env.{set_gym[0]} is set but env.kind is 'minefield': the keys {list(GYM_KEYS[1:])} are for "
+                    "env.kind: gym (set env.kind: gym, or remove them)"
+                )
+            return
+        if not self.id:
+            raise ValueError("env.kind is 'gym' but env.id is not set: give a gymnasium env id, e.g. env.id: FrozenLake-v1")
+        set_mf = [
+            f.name
+            for f in dataclasses.fields(MinefieldConfig)
+            if f.name not in _SHARED_ENV_KEYS and getattr(self, f.name) != _ENV_DEFAULTS[f.name]
+        ]
+        if set_mf:
+            raise ValueError(
+                f"env.{set_mf[0]}={getattr(self, set_mf[0])!r} is a minefield key but env.kind is 'gym': "
+                f"only {list(_SHARED_ENV_KEYS[:2])} and the gym keys {list(GYM_KEYS[1:])} apply (remove it)"
+            )
+        for name in ("obs_low", "obs_high"):
+            if getattr(self, name) is not None and self.inputs != "falcon":
+                raise ValueError(f"env.{name} is set but env.inputs is {self.inputs!r}: bounds are used by inputs: falcon only")
+
+    def minefield(self) -> MinefieldConfig:
+        """The :class:`MinefieldConfig` part (what ``MinefieldEnv`` takes)."""
+        return MinefieldConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(MinefieldConfig) if f.init})
+
+
+_ENV_DEFAULTS: dict[str, Any] = {
+    f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())  # type: ignore[misc]
+    for f in dataclasses.fields(EnvConfig)
+}
+
+
+@dataclass
+class EvalConfig:
+    """Greedy evaluation (no exploration, no learning) on held-out episodes (``evaluation.Evaluator``)."""
+
+    every: int = field(default=100, metadata={"range": (0, None), "help": "evaluate every N units (eval.unit) and at the end of a completed run; 0: never"})
+    unit: Literal["trials", "env_steps"] = field(default="trials", metadata={"help": "eval.every counts trials (gym: episodes) or env steps"})
+    episodes: int = field(default=200, metadata={"range": (1, None), "help": "held-out episodes per evaluation (minefield: fields)"})
+    seed: int = field(default=12345, metadata={"range": (0, None), "help": "seed of the held-out episodes: the same ones at every evaluation, for every run.seed and algo"})
+    num_envs: int | None = field(
+        default=None, metadata={"range": (1, None), "help": "minefield: fields evaluated at once (must divide eval.episodes; null: all); gym: 1 env, episodes in turn"}
+    )
+    max_steps: int | None = field(
+        default=None, metadata={"range": (1, None), "help": "gym: stop an eval episode after this many steps (null: the env's time limit)"}
+    )
+
+    def __post_init__(self) -> None:
+        if self.num_envs is not None and self.episodes % self.num_envs:
+            raise ValueError(
+                f"eval.num_envs={self.num_envs} is invalid: allowed values divide eval.episodes={self.episodes} "
+                "(the held-out fields run in equal waves)"
+            )
 
 
 @dataclass
@@ -130,7 +228,7 @@ class TrainConfig:
         default="falcon", metadata={"help": "learner: falcon (TD-FALCON) or dqn (TorchRL DQN baseline, section dqn)"}
     )
     run: RunConfig = field(default_factory=RunConfig)
-    env: MinefieldConfig = field(default_factory=MinefieldConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
     falcon: TDFalconConfig = field(default_factory=TDFalconConfig)
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
     agents: AgentsConfig = field(default_factory=AgentsConfig)
@@ -139,8 +237,21 @@ class TrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     dqn: DQNConfig = field(default_factory=DQNConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
     def __post_init__(self) -> None:
+        if type(self.env) is MinefieldConfig:  # built in code with the plain minefield config
+            self.env = EnvConfig(**{f.name: getattr(self.env, f.name) for f in dataclasses.fields(MinefieldConfig) if f.init})
+        gym = self.env.kind == "gym"
+        if self.run.env_steps is not None and not gym:
+            raise ValueError(
+                f"run.env_steps={self.run.env_steps} is set but env.kind is 'minefield': a minefield run trains run.trials trials "
+                "(remove run.env_steps, or set env.kind: gym)"
+            )
+        if gym and self.agents.complement_parts is not None:
+            raise ValueError("agents.complement_parts names minefield observation parts; env.kind 'gym' has none (remove it)")
+        if gym and self.collector.kind != "falcon":
+            raise ValueError("collector.kind='torchrl' is for the minefield; env.kind 'gym' uses collector.kind: falcon")
         parts = self.agents.complement_parts
         if parts is not None and "agent_sonar" in parts and not self.env.use_agent_sonar:
             raise ValueError(

@@ -16,6 +16,7 @@ A run directory holds ``config.yaml``, ``metrics.csv``, TensorBoard event files 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import datetime as _dt
@@ -72,6 +73,19 @@ METRICS_COLUMNS = (
     "env_steps",
     "decisions_per_s",
 )
+#: metrics.csv columns of a gym run (env.kind: gym): per block of episodes.
+GYM_METRICS_COLUMNS = (
+    "episodes",
+    "return",
+    "length",
+    "success",
+    "nodes",
+    "epsilon",
+    "wall_s",
+    "env_steps",
+    "decisions_per_s",
+)
+EVAL_NAME = "eval.csv"
 #: Columns that depend on the machine's speed, not on the run's randomness.
 TIMING_COLUMNS = ("wall_s", "decisions_per_s")
 _REQUIRED_KEYS = ("trainer", "policy", "collector", "rng", "config")
@@ -95,8 +109,16 @@ def seed_everything(seed: int) -> None:
 
 
 def make_env(cfg: TrainConfig) -> MinefieldEnv:
-    """The batched minefield of ``cfg.env``; device from ``run.device``, seed from ``run.seed``."""
-    kwargs = dataclasses.asdict(cfg.env)
+    """The batched minefield of ``cfg.env``; device from ``run.device``, seed from ``run.seed``.
+
+    ``env.kind: gym``: ``TransformedEnv(GymEnv(env.id), inputs)`` (:func:`~torchrl_falcon.gym_envs.make_gym_env`).
+    """
+    if cfg.env.kind == "gym":
+        from torchrl_falcon.gym_envs import make_gym_env
+
+        seed = cfg.env.seed if cfg.env.seed is not None else cfg.run.seed
+        return make_gym_env(cfg.env, device=cfg.run.device, seed=seed)
+    kwargs = dataclasses.asdict(cfg.env.minefield())
     kwargs["device"] = cfg.run.device
     if kwargs["seed"] is None:
         kwargs["seed"] = cfg.run.seed
@@ -124,7 +146,13 @@ def make_policy(cfg: TrainConfig, env: MinefieldEnv) -> FalconPolicy:
     Sequential moves with a shared network and a Q-learning rule: the policy queries only
     the mover (``acting_key=("agents", "mask")``, see :class:`FalconPolicy`); the others'
     actions are ignored by the env and their transitions are not learned.
+
+    ``env.kind: gym``: ``FalconPolicy.from_env`` (flat single-agent env).
     """
+    if cfg.env.kind == "gym":
+        if not hasattr(FalconPolicy, "from_env"):
+            raise NotImplementedError("algo: falcon on env.kind: gym needs FalconPolicy.from_env (branch api); use algo: dqn meanwhile")
+        return FalconPolicy.from_env(env, cfg.falcon, epsilon=cfg.epsilon.value(0), seed=cfg.run.seed + 1)
     sequential = bool(getattr(getattr(env, "dynamics", None), "sequential", False))
     turn_only = sequential and cfg.agents.shared and env.n_agents > 1 and not cfg.falcon.td_rule.endswith("sarsa")
     return FalconPolicy.build(
@@ -153,6 +181,8 @@ def make_collector(
 ):
     """``FalconCollector`` (default) or ``torchrl.collectors.Collector``, one env step per batch."""
     sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
+    if cfg.env.kind == "gym":  # flat keys; no trail images
+        return FalconCollector(env, policy, next_action=sarsa, action_key="action")
     if cfg.collector.kind == "falcon":
         return FalconCollector(env, policy, next_action=sarsa, pre_reset_hook=pre_reset_hook)
     if sarsa:
@@ -198,6 +228,8 @@ class BlockStats:
     nodes_created: int = 0
     q_clipped: int = 0
     learner: dict[str, float] = dataclasses.field(default_factory=dict)  # other learners' sums (DQN)
+    return_sum: float = 0.0  # gym: episode returns and lengths
+    length_sum: float = 0.0
 
     def rates(self) -> dict[str, float]:
         t = max(self.trials, 1)
@@ -243,6 +275,26 @@ def trial_records(next_td: TensorDictBase, pursuit: bool) -> list[dict[str, floa
                 "nstep_count": int(ok[i].sum()),
             }
         )
+    return out
+
+
+def episode_records(next_td: TensorDictBase, returns: torch.Tensor, lengths: torch.Tensor, success_return: float | None) -> list[dict[str, float]]:
+    """Gym: one record per episode that ended at this step (env order), from the running sums.
+
+    ``returns`` / ``lengths`` ``[num_envs]`` already include this step; the ended entries are
+    zeroed here (the next episode starts). ``success``: return >= ``success_return`` (nan if None).
+    """
+    done = next_td.get("done").reshape(-1)
+    if not bool(done.any()):
+        return []
+    idx = done.nonzero().squeeze(-1)
+    out = []
+    for i in idx.tolist():
+        r = float(returns[i])
+        rec = {"success": math.nan if success_return is None else float(r >= success_return), "return": r, "length": float(lengths[i])}
+        out.append({"hit_mine": 0.0, "collision": 0.0, "timeout": 0.0, "nstep_sum": 0.0, "nstep_count": 0, **rec})
+    returns[idx] = 0.0
+    lengths[idx] = 0.0
     return out
 
 
@@ -319,6 +371,18 @@ class FalconTrainer:
         self.env = make_env(cfg)
         self._build_learner()  # policy, loss, collector
         self.pursuit = cfg.env.task == "pursuit"
+        self.gym = cfg.env.kind == "gym"
+        self.metrics_columns = GYM_METRICS_COLUMNS if self.gym else METRICS_COLUMNS
+        self._action_key = "action" if self.gym else ("agents", "action")
+        if self.gym:  # running sums of the episodes in flight
+            n = int(self.env.batch_size.numel()) or 1
+            self._ep_return = torch.zeros(n, dtype=torch.float64)
+            self._ep_length = torch.zeros(n, dtype=torch.float64)
+        self.evaluator = None
+        if cfg.eval.every:
+            from torchrl_falcon.evaluation import Evaluator
+
+            self.evaluator = Evaluator(cfg, transform=getattr(self.env, "transform", None))
 
         # counters (all in the checkpoint)
         self.trials = 0
@@ -330,9 +394,12 @@ class FalconTrainer:
         self.next_checkpoint_trial = cfg.checkpoint.every_trials or 0
         self.rows: list[dict[str, float]] = []
         self._image_due = False
+        self.next_eval = cfg.eval.every  # trials/episodes or env steps (eval.unit)
+        self.eval_rows: list[dict[str, float]] = []
 
         self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
         self.metrics_path = self.run_dir / "metrics.csv"
+        self.eval_path = self.run_dir / EVAL_NAME
         if resume:
             self.load(self.checkpoint_path)
         else:
@@ -343,16 +410,16 @@ class FalconTrainer:
 
     # ------------------------------------------------------------------ the loop
     def train(self) -> TrainResult:
-        """Train until ``run.trials`` trials; returns how it ended (completed/interrupted)."""
+        """Train until ``run.trials`` trials (gym: ``run.env_steps`` steps if set); returns how it ended."""
         cfg = self.cfg
-        total = cfg.run.trials
+        total = math.inf if self.gym and cfg.run.env_steps else cfg.run.trials
         pbar = self._progress_bar()
         old_handler = self._install_sigint()
         status = "completed"
         t_last = time.perf_counter()
         try:
             collector = iter(self.collector)
-            while self.trials < total:
+            while not self._finished(total):
                 batch = next(collector)                    # sense + act (every env, one step)
                 metrics = self._learn(batch)               # learn (FALCON: TD target + ART, in place)
                 self._account(batch, metrics, total)       # trials ended, blocks, epsilon
@@ -360,15 +427,20 @@ class FalconTrainer:
                 self.block.wall_s += now - t_last
                 self.wall_s += now - t_last
                 t_last = now
-                if self.block.trials >= cfg.logger.block_trials or (self.trials >= total and self.block.trials):
+                if self.block.trials >= cfg.logger.block_trials or (self._finished(total) and self.block.trials):
                     self._end_block()
+                if self._eval_due():
+                    self.evaluate()
+                    t_last = time.perf_counter()  # evaluation time is not training time
                 if self._checkpoint_due(total):
                     self.save()
-                if pbar is not None and (self.env_steps % cfg.logger.progress_every_steps == 0 or self.trials >= total):
+                if pbar is not None and (self.env_steps % cfg.logger.progress_every_steps == 0 or self._finished(total)):
                     self._update_bar(pbar)
                 self._run_callbacks()
                 if self._stop_reason is not None:
                     raise _StopRequested
+            if self.evaluator is not None and self._eval_point() not in {r[self._eval_unit_key()] for r in self.eval_rows}:
+                self.evaluate()  # a completed run ends with an evaluation
             self.save()
         except _StopRequested:
             status = "interrupted"
@@ -388,8 +460,9 @@ class FalconTrainer:
             self.collector.shutdown(close_env=False)
         if status == "completed":
             last = self.rows[-1] if self.rows else {}
+            unit = "episodes" if self.gym else "trials"
             self._say(
-                f"done: {self.trials} trials in {self.wall_s:.1f} s; last block success "
+                f"done: {self.trials} {unit} in {self.wall_s:.1f} s; last block success "
                 f"{100 * last.get('success', float('nan')):.1f}%; run dir {self.run_dir}"
             )
         return TrainResult(status, self.run_dir, self.trials, self.env_steps, self.checkpoint_path, list(self.rows))
@@ -398,18 +471,66 @@ class FalconTrainer:
         """Stop at the next step boundary, with a checkpoint (what Ctrl-C does)."""
         self._stop_reason = reason
 
+    def _finished(self, total: float) -> bool:
+        if self.gym and self.cfg.run.env_steps:
+            return self.env_steps >= self.cfg.run.env_steps
+        return self.trials >= total
+
+    # ------------------------------------------------------------------ evaluation
+    def _eval_unit_key(self) -> str:
+        return "env_steps" if self.cfg.eval.unit == "env_steps" else "trials"
+
+    def _eval_point(self) -> int:
+        return self.env_steps if self.cfg.eval.unit == "env_steps" else self.trials
+
+    def _eval_due(self) -> bool:
+        if self.evaluator is None or self._eval_point() < self.next_eval:
+            return False
+        while self.next_eval <= self._eval_point():
+            self.next_eval += self.cfg.eval.every
+        return True
+
+    def evaluate(self) -> dict[str, float]:
+        """Greedy evaluation on the held-out episodes now (``evaluation.Evaluator``); logged and returned."""
+        if self.evaluator is None:
+            raise RuntimeError("evaluation is off (eval.every: 0)")
+        with self._greedy_policy() as policy:
+            res = self.evaluator.evaluate(policy, self._eval_generators())
+        row = {"trials": self.trials, "env_steps": self.env_steps, **res}
+        self.eval_rows.append(row)
+        with self.eval_path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=_eval_columns()).writerow({k: _fmt_num(row[k]) for k in _eval_columns()})
+        if self.logger is not None:
+            step = self._tb_step()
+            for key, tag in (("success_rate", "eval/success_rate"), ("normalized_step", "eval/normalized_step"),
+                             ("return", "eval/return"), ("length", "eval/length")):
+                if not math.isnan(row[key]):
+                    self.logger.log_scalar(tag, row[key], step)
+        if self.quiet:
+            ns, sr = row["normalized_step"], row["success_rate"]
+            self._say(
+                f"eval at {self.trials} {'episodes' if self.gym else 'trials'} / {self.env_steps} steps: "
+                f"success {'n/a' if math.isnan(sr) else f'{100 * sr:.1f}%'}  return {row['return']:.3f}  "
+                f"length {row['length']:.1f}" + ("" if math.isnan(ns) else f"  norm_step {ns:.3f}")
+            )
+        return row
+
+    def _tb_step(self) -> int:
+        """TensorBoard x-axis: trials (minefield) or env steps (gym)."""
+        return self.env_steps if self.gym else self.trials
+
     # ------------------------------------------------------------------ per step
     def _account(self, batch: TensorDictBase, metrics: TensorDictBase, total: int) -> None:
         flat = flatten_transitions(batch)
         self.env_steps += 1
         active = flat.get(("agents", "mask"), None)
-        n_dec = int(active.sum()) if active is not None else int(flat.get(("agents", "action")).numel())
+        n_dec = int(active.sum()) if active is not None else int(flat.get(self._action_key).numel())
         self.decisions += n_dec
         b = self.block
         b.decisions += n_dec
         b.env_steps += 1
         self._account_learner(metrics)
-        for rec in trial_records(flat.get("next"), self.pursuit):
+        for rec in self._episode_records(flat):
             if self.trials >= total:
                 break  # several fields may finish in the last step: count only `total` trials
             self.trials += 1
@@ -420,9 +541,21 @@ class FalconTrainer:
             b.timeout += rec["timeout"]
             b.nstep_sum += rec["nstep_sum"]
             b.nstep_count += rec["nstep_count"]
+            if self.gym:
+                b.return_sum += rec["return"]
+                b.length_sum += rec["length"]
             if self.next_image_trial and self.trials >= self.next_image_trial:
                 self._image_due = True
         self._set_exploration()
+
+    def _episode_records(self, flat: TensorDictBase) -> list[dict[str, float]]:
+        """Records of the trials (gym: episodes) that ended at this step."""
+        if not self.gym:
+            return trial_records(flat.get("next"), self.pursuit)
+        nxt = flat.get("next")
+        self._ep_return += nxt.get("reward").reshape(-1).to(torch.float64).cpu()
+        self._ep_length += 1
+        return episode_records(nxt, self._ep_return, self._ep_length, self.cfg.env.success_return)
 
     # ------------------------------------------------------------------ learner hooks (FALCON)
     def _build_learner(self) -> None:
@@ -473,6 +606,20 @@ class FalconTrainer:
     def _bar_learner(self) -> dict[str, str]:
         return {"eps": f"{self.policy.epsilon:.3f}", "nodes": f"{float(self.policy.num_nodes.double().mean()):.0f}"}
 
+    @contextlib.contextmanager
+    def _greedy_policy(self):
+        """The policy without exploration, for evaluation (epsilon restored afterwards)."""
+        eps = self.policy.epsilon
+        self.policy.epsilon = 0.0
+        try:
+            yield self.policy
+        finally:
+            self.policy.epsilon = eps
+
+    def _eval_generators(self) -> list[torch.Generator]:
+        """The learner's own generators (tie breaks), restored after an evaluation."""
+        return [self.policy.falcon.generator]
+
     def _learner_state(self) -> dict[str, Any]:
         """Checkpoint entries besides ``policy`` (FALCON: none)."""
         return {}
@@ -497,6 +644,8 @@ class FalconTrainer:
             self.next_image_trial += every
 
     def _end_block(self) -> None:
+        if self.gym:
+            return self._end_block_gym()
         b = self.block
         row = {"trials": self.trials, **b.rates()}
         row.update(
@@ -523,6 +672,40 @@ class FalconTrainer:
                 log("perf/decisions_per_s", row["decisions_per_s"], step)
         if self.quiet:
             self._say(self._row_text(row))
+        self.block = BlockStats()
+
+    def _end_block_gym(self) -> None:
+        b = self.block
+        t = max(b.trials, 1)
+        row = {
+            "episodes": self.trials,
+            "return": b.return_sum / t,
+            "length": b.length_sum / t,
+            "success": b.success / t,  # nan without env.success_return
+            "nodes": self._model_size(),
+            "epsilon": self._epsilon(),
+            "wall_s": self.wall_s,
+            "env_steps": self.env_steps,
+            "decisions_per_s": b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
+        }
+        self.rows.append(row)
+        self._write_row(row)
+        if self.logger is not None:
+            step, log = self.env_steps, self.logger.log_scalar
+            log("train/return", row["return"], step)
+            log("train/length", row["length"], step)
+            if not math.isnan(row["success"]):
+                log("train/success_rate", row["success"], step)
+            self._log_learner(log, step, row)
+            log("policy/epsilon", row["epsilon"], step)
+            if not math.isnan(row["decisions_per_s"]):
+                log("perf/decisions_per_s", row["decisions_per_s"], step)
+        if self.quiet:
+            self._say(
+                f"episodes {row['episodes']:>6d}  steps {row['env_steps']:>8d}  return {row['return']:8.3f}  "
+                f"length {row['length']:6.1f}  success {100 * row['success']:5.1f}%  nodes {row['nodes']:7.1f}  "
+                f"eps {row['epsilon']:.3f}  {row['decisions_per_s']:7.0f} steps/s  {row['wall_s']:7.1f} s"
+            )
         self.block = BlockStats()
 
     def _checkpoint_due(self, total: int) -> bool:
@@ -555,6 +738,8 @@ class FalconTrainer:
                 "next_checkpoint_trial": self.next_checkpoint_trial,
                 "image_due": self._image_due,
                 "rows": [dict(r) for r in self.rows],
+                "next_eval": self.next_eval,
+                "eval_rows": [dict(r) for r in self.eval_rows],
             },
             "policy": self.policy.state_dict(),
             "collector": self._collector_state(),
@@ -588,7 +773,11 @@ class FalconTrainer:
         self.next_checkpoint_trial = int(t["next_checkpoint_trial"])
         self._image_due = bool(t["image_due"])
         self.rows = [dict(r) for r in t["rows"]]
-        if isinstance(self.collector, FalconCollector):
+        self.next_eval = int(t.get("next_eval", self.cfg.eval.every))
+        self.eval_rows = [dict(r) for r in t.get("eval_rows", [])]
+        if self.gym:
+            self._say("note: a gym env's state cannot be checkpointed; the episode in flight restarts")
+        elif isinstance(self.collector, FalconCollector):
             try:
                 self.collector.load_state_dict(data["collector"])
             except (KeyError, ValueError, RuntimeError) as exc:
@@ -601,6 +790,8 @@ class FalconTrainer:
         random.setstate(_as_random_state(rng["python"]))
         np.random.set_state(rng["numpy"])
         self._set_exploration()
+        if self.gym:
+            self.collector.reset()  # new episodes (the env and running sums start afresh)
 
     def _collector_state(self) -> dict[str, Any]:
         if isinstance(self.collector, FalconCollector):
@@ -611,7 +802,7 @@ class FalconTrainer:
     def _make_logger(self):
         from torchrl.record.loggers import TensorboardLogger
 
-        purge = self.trials if self.trials > 0 else None
+        purge = self._tb_step() if self.trials > 0 or self.env_steps > 0 else None
 
         class _Logger(TensorboardLogger):
             """TensorboardLogger writing into the run dir; on resume, events after the checkpoint are purged."""
@@ -629,11 +820,15 @@ class FalconTrainer:
         metrics = {}
         if last is not None:
             metrics["hparam/success_rate"] = last["success"]
-            if not math.isnan(last["normalized_step"]):
+            if not math.isnan(last.get("normalized_step", math.nan)):
                 metrics["hparam/normalized_step"] = last["normalized_step"]
         metrics["hparam/trials"] = float(self.trials)
+        if self.eval_rows:
+            metrics["hparam/eval_return"] = self.eval_rows[-1]["return"]
+            if not math.isnan(self.eval_rows[-1]["success_rate"]):
+                metrics["hparam/eval_success_rate"] = self.eval_rows[-1]["success_rate"]
         try:
-            self.logger.experiment.add_hparams(flat, metrics, run_name=".", global_step=self.trials)
+            self.logger.experiment.add_hparams(flat, metrics, run_name=".", global_step=self._tb_step())
         except TypeError:  # older torch: no global_step
             self.logger.experiment.add_hparams(flat, metrics, run_name=".")
 
@@ -641,15 +836,23 @@ class FalconTrainer:
         """Rewrite metrics.csv with exactly the rows of the current state (after a resume too)."""
         tmp = self.metrics_path.with_name(".metrics.csv.tmp")
         with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=METRICS_COLUMNS)
+            w = csv.DictWriter(f, fieldnames=self.metrics_columns)
             w.writeheader()
             for r in self.rows:
-                w.writerow({k: _fmt_num(r[k]) for k in METRICS_COLUMNS})
+                w.writerow({k: _fmt_num(r[k]) for k in self.metrics_columns})
         os.replace(tmp, self.metrics_path)
+        if self.evaluator is not None:
+            tmp = self.eval_path.with_name(".eval.csv.tmp")
+            with tmp.open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=_eval_columns())
+                w.writeheader()
+                for r in self.eval_rows:
+                    w.writerow({k: _fmt_num(r[k]) for k in _eval_columns()})
+            os.replace(tmp, self.eval_path)
 
     def _write_row(self, row: dict[str, float]) -> None:
         with self.metrics_path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=METRICS_COLUMNS).writerow({k: _fmt_num(row[k]) for k in METRICS_COLUMNS})
+            csv.DictWriter(f, fieldnames=self.metrics_columns).writerow({k: _fmt_num(row[k]) for k in self.metrics_columns})
 
     def _row_text(self, row: dict[str, float]) -> str:
         ns = row["normalized_step"]
@@ -668,10 +871,15 @@ class FalconTrainer:
             return None
         from tqdm import tqdm
 
+        if self.gym:
+            steps = self.cfg.run.env_steps
+            total, initial, unit = (steps, self.env_steps, "step") if steps else (self.cfg.run.trials, self.trials, "episode")
+        else:
+            total, initial, unit = self.cfg.run.trials, self.trials, "trial"
         return tqdm(
-            total=self.cfg.run.trials,
-            initial=self.trials,
-            unit="trial",
+            total=total,
+            initial=initial,
+            unit=unit,
             desc=self.cfg.run.name,
             file=self.stream,
             dynamic_ncols=True,
@@ -686,7 +894,7 @@ class FalconTrainer:
         else:
             success = math.nan
         dps = b.decisions / b.wall_s if b.wall_s > 0 else math.nan
-        pbar.n = self.trials
+        pbar.n = self.env_steps if self.gym and self.cfg.run.env_steps else self.trials
         pbar.set_postfix(
             success=f"{100 * success:.1f}%",
             **self._bar_learner(),
@@ -715,6 +923,12 @@ class FalconTrainer:
 # ============================================================================================
 # helpers
 # ============================================================================================
+
+
+def _eval_columns() -> tuple[str, ...]:
+    from torchrl_falcon.evaluation import EVAL_COLUMNS
+
+    return EVAL_COLUMNS
 
 
 def _fmt_num(v: Any) -> str:
