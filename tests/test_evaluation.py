@@ -1,0 +1,191 @@
+"""Greedy evaluation (evaluation.Evaluator): held-out episodes, no effect on training, determinism, resume."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+from typing import ClassVar
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_falcon.config import ConfigError
+from torchrl_falcon.evaluation import EVAL_COLUMNS, Evaluator
+from torchrl_falcon.trainer import TIMING_COLUMNS, load_train_config, make_trainer
+
+TINY = [
+    "run.name=tiny",
+    "run.trials=30",
+    "env.num_envs=2",
+    "env.n_agents=2",
+    "env.grid_size=8",
+    "env.n_mines=3",
+    "env.max_steps=8",
+    "logger.block_trials=10",
+    "logger.image_every_trials=0",
+    "logger.tensorboard=false",
+    "checkpoint.every_trials=10",
+    "epsilon.decay=0.02",
+    "eval.episodes=20",
+]
+DQN = ["algo=dqn", "agents.shared=true", "dqn.hidden=[16]", "dqn.batch_size=8", "dqn.buffer_size=500",
+       "dqn.learning_starts=16", "dqn.eps_anneal=20"]
+
+
+def rows(path: Path, drop=(*TIMING_COLUMNS, "eval_wall_s")) -> list[dict[str, str]]:
+    with path.open() as f:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+
+
+def run(tmp_path: Path, name: str, *extra: str, **kw):
+    tr = make_trainer(load_train_config(None, [*TINY, *extra]), tmp_path / name, quiet=True, stream=sys.stdout, **kw)
+    return tr, tr.train()
+
+
+class Constant(TensorDictModuleBase):
+    """Always the same action (a policy without randomness, for hand-checked results)."""
+
+    def __init__(self, action: int, key="action", obs="observation") -> None:
+        super().__init__()
+        self.action, self.key, self.obs = action, key, obs
+        self.in_keys, self.out_keys = [obs], [key]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(self.key, torch.full(td.get(self.obs).shape[:-1], self.action, dtype=torch.long))
+        return td
+
+
+class FirstAllowed(TensorDictModuleBase):
+    """Minefield: every agent takes its first allowed action (no randomness)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = [("agents", "action_mask")], [("agents", "action")]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(("agents", "action"), td.get(("agents", "action_mask")).to(torch.uint8).argmax(-1))
+        return td
+
+
+class FrozenLakeOptimal(TensorDictModuleBase):
+    """The shortest path on the deterministic 4x4 map: down, down, right, down, right, right."""
+
+    TABLE: ClassVar[dict[int, int]] = {0: 1, 4: 1, 8: 2, 9: 1, 13: 2, 14: 2}
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        cell = td.get("observation").argmax(-1)  # the one-hot input
+        td.set("action", torch.tensor([self.TABLE[int(c)] for c in cell], dtype=torch.long))
+        return td
+
+
+# --------------------------------------------------------------------------- training is untouched
+@pytest.mark.parametrize("algo", [(), DQN], ids=["falcon", "dqn"])
+def test_evaluation_does_not_change_training(tmp_path, algo) -> None:
+    on, _ = run(tmp_path, "on", *algo, "eval.every=10")
+    off, _ = run(tmp_path, "off", *algo, "eval.every=0")
+    assert rows(tmp_path / "on" / "metrics.csv") == rows(tmp_path / "off" / "metrics.csv")
+    assert [int(r["trials"]) for r in rows(tmp_path / "on" / "eval.csv")] == [10, 20, 30]
+    assert not (tmp_path / "off" / "eval.csv").exists()
+    if algo:
+        for a, b in zip(on.qnet.parameters(), off.qnet.parameters(), strict=True):
+            assert torch.equal(a, b)
+    else:
+        n = int(on.policy.num_nodes.max())
+        assert torch.equal(on.policy.num_nodes, off.policy.num_nodes)
+        assert torch.equal(on.policy.falcon.art.weight[:, :n], off.policy.falcon.art.weight[:, :n])
+
+
+def test_evaluate_restores_epsilon_and_generators(tmp_path) -> None:
+    tr = make_trainer(load_train_config(None, [*TINY, "eval.every=10"]), tmp_path / "r", quiet=True, stream=sys.stdout)
+    tr.policy.epsilon = 0.37
+    gen, glob = tr.policy.falcon.generator.get_state(), torch.get_rng_state()
+    a = tr.evaluate()
+    b = tr.evaluate()
+    assert abs(tr.policy.epsilon - 0.37) < 1e-7
+    assert torch.equal(tr.policy.falcon.generator.get_state(), gen) and torch.equal(torch.get_rng_state(), glob)
+    assert {k: v for k, v in a.items() if k != "eval_wall_s"} == {k: v for k, v in b.items() if k != "eval_wall_s"}
+    assert a["episodes"] == 20 and 0.0 <= a["success_rate"] <= 1.0
+
+
+def test_held_out_fields_do_not_depend_on_the_run_seed() -> None:
+    # A policy without randomness sees the same fields, hence the same results, for any run.seed.
+    results = []
+    for seed in (0, 7):
+        cfg = load_train_config(None, [*TINY, f"run.seed={seed}"])
+        results.append(Evaluator(cfg).evaluate(FirstAllowed()))
+    for r in results:
+        r.pop("eval_wall_s")
+    assert results[0] == results[1]
+    cfg = load_train_config(None, [*TINY, "eval.seed=999"])  # other held-out fields, other numbers
+    other = Evaluator(cfg).evaluate(FirstAllowed())
+    other.pop("eval_wall_s")
+    assert other != results[0]
+
+
+def test_resume_keeps_the_evaluations(tmp_path) -> None:
+    run(tmp_path, "full", "eval.every=10")
+
+    def stop(tr) -> None:
+        if tr.env_steps == 45:  # after the eval at trial 10, before the one at 20
+            tr.request_stop("test stop")
+
+    part, res = run(tmp_path, "part", "eval.every=10", callbacks=[stop])
+    assert res.status == "interrupted" and len(part.eval_rows) == 1
+    resumed = make_trainer(load_train_config(None, [*TINY, "eval.every=10"]), tmp_path / "part", resume=True,
+                           quiet=True, stream=sys.stdout)
+    assert resumed.train().status == "completed"
+    assert rows(tmp_path / "part" / "eval.csv") == rows(tmp_path / "full" / "eval.csv")
+    assert rows(tmp_path / "part" / "metrics.csv") == rows(tmp_path / "full" / "metrics.csv")
+
+
+@pytest.mark.slow
+def test_same_seed_same_evaluations(tmp_path) -> None:
+    for name in ("a", "b"):
+        run(tmp_path, name, *DQN, "eval.every=10", "run.trials=40")
+    for name in ("c", "d"):
+        run(tmp_path, name, "eval.every=10", "run.trials=40")
+    assert rows(tmp_path / "a" / "eval.csv") == rows(tmp_path / "b" / "eval.csv")
+    assert rows(tmp_path / "c" / "eval.csv") == rows(tmp_path / "d" / "eval.csv")
+    assert len(rows(tmp_path / "a" / "eval.csv")) == 4
+    with (tmp_path / "a" / "eval.csv").open() as f:
+        assert tuple(next(csv.reader(f))) == EVAL_COLUMNS
+
+
+# --------------------------------------------------------------------------- gym, hand-checked
+GYM = ["env.kind=gym", "env.id=FrozenLake-v1", "env.kwargs={is_slippery: false}", "env.success_return=1.0",
+       "eval.episodes=3"]
+
+
+def test_gym_evaluation_hand_checked() -> None:
+    from torchrl_falcon.gym_envs import make_gym_env
+
+    cfg = load_train_config(None, GYM)
+    ev = Evaluator(cfg, transform=make_gym_env(cfg.env).transform)
+    best = ev.evaluate(FrozenLakeOptimal())
+    assert (best["success_rate"], best["return"], best["length"], best["episodes"]) == (1.0, 1.0, 6.0, 3)
+    # LEFT from the start cell never moves: every episode runs into the time limit (100; or eval.max_steps).
+    stuck = ev.evaluate(Constant(0))
+    assert (stuck["success_rate"], stuck["return"], stuck["length"]) == (0.0, 0.0, 100.0)
+    cfg = load_train_config(None, [*GYM, "eval.max_steps=7"])
+    short = Evaluator(cfg, transform=make_gym_env(cfg.env).transform).evaluate(Constant(0))
+    assert short["length"] == 7.0
+
+
+@pytest.mark.parametrize(
+    ("overrides", "expect"),
+    [
+        (["eval.episodes=20", "eval.num_envs=3"], "eval.num_envs=3 is invalid: allowed values divide eval.episodes=20"),
+        (["eval.every=-1"], "eval.every: value -1 is out of range"),
+        (["eval.unit=steps"], "did you mean 'env_steps'"),
+    ],
+)
+def test_eval_config_errors(overrides, expect) -> None:
+    with pytest.raises(ConfigError, match=expect.replace("(", r"\(").replace(")", r"\)")):
+        load_train_config(None, overrides)
