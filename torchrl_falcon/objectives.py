@@ -28,7 +28,9 @@ Semantics:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -36,7 +38,7 @@ from torchrl.objectives import LossModule
 from torchrl.trainers import OptimizationStepper
 
 from torchrl_falcon.fusion_art import LearnResult
-from torchrl_falcon.policy import FalconPolicy
+from torchrl_falcon.policy import FalconPolicy, missing_key_error
 from torchrl_falcon.td_falcon import TDUpdate
 
 __all__ = ["FalconLoss", "FalconStepper", "flatten_transitions"]
@@ -70,13 +72,15 @@ class FalconLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
+        """The entries read (the defaults are the policy's keys, see :class:`FalconLoss`)."""
+
         observation: NestedKey = ("agents", "observation")
         action: NestedKey = ("agents", "action")
-        action_mask: NestedKey = ("agents", "action_mask")
-        mask: NestedKey = ("agents", "mask")
+        action_mask: NestedKey | None = ("agents", "action_mask")
+        mask: NestedKey | None = ("agents", "mask")
         reward: NestedKey = ("agents", "reward")
         terminated: NestedKey = ("agents", "terminated")
-        truncated: NestedKey = ("agents", "truncated")
+        truncated: NestedKey | None = ("agents", "truncated")
 
     default_keys = _AcceptedKeys
 
@@ -84,8 +88,50 @@ class FalconLoss(LossModule):
         super().__init__()
         self.policy = policy
         self.bootstrap_on_truncation = bool(bootstrap_on_truncation)
+        # The policy is where keys are set (FalconPolicy.from_env reads them from the env's
+        # specs); set_keys(name=None) goes back to the policy's key, not a hard-coded one.
+        policy_keys = dict(
+            observation=policy.observation_key,
+            action=policy.action_key,
+            action_mask=policy.action_mask_key,
+            mask=policy.mask_key,
+            reward=policy.reward_key,
+            terminated=policy.terminated_key,
+            truncated=policy.truncated_key,
+        )
+        self.default_keys = functools.partial(self._AcceptedKeys, **policy_keys)
+        self._tensor_keys = self.default_keys()
         # (update, single): single = the update is [N] (one transition per network), unsqueezed on access.
         self._last: tuple[TDUpdate | None, bool] = (None, False)
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """Entries read: s, a and the active mask at the root; r, s', done flags, next mask under ``"next"``."""
+        k = self.tensor_keys
+        keys: list[NestedKey] = [k.observation, k.action]
+        if k.mask is not None:
+            keys.append(k.mask)
+        keys += [_next(k.observation), _next(k.reward), _next(k.terminated)]
+        if k.truncated is not None:
+            keys.append(_next(k.truncated))
+        if k.action_mask is not None:
+            keys.append(_next(k.action_mask))
+        if self.needs_next_action:
+            keys.append(_next(k.action))
+        return keys
+
+    @in_keys.setter
+    def in_keys(self, value: Any) -> None:  # the keys follow tensor_keys; TensorDictModuleBase may assign
+        pass
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The metrics :meth:`forward` returns (no ``loss_*`` key: nothing to back-propagate)."""
+        return [*self._MEAN_KEYS, "nodes_created", "q_clipped", "num_updates", "num_nodes", "num_nodes_mean"]
+
+    @out_keys.setter
+    def out_keys(self, value: Any) -> None:
+        pass
 
     @property
     def last_update(self) -> TDUpdate | None:
@@ -129,34 +175,51 @@ class FalconLoss(LossModule):
         x = x.reshape(*x.shape[:2], 1)
         return self._net(x).squeeze(-1)
 
+    def _need(self, td: TensorDictBase, key: NestedKey, what: str, option: str) -> torch.Tensor:
+        x = td.get(key, None)
+        if x is None:
+            raise missing_key_error(td, key, what, option, "FalconLoss")
+        return x
+
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
+        policy = self.policy
         flat = flatten_transitions(tensordict)
-        obs = flat.get(keys.observation)
-        m, n = obs.shape[0], obs.shape[1]
-        falcon = self.policy.falcon
-        dtype = falcon.art.weight.dtype
-        obs = _cast(obs, dtype)
-        next_obs = _cast(flat.get(_next(keys.observation)), dtype)
-        action = flat.get(keys.action)
-        reward = _cast(flat.get(_next(keys.reward)), dtype)
-        terminal = _cast(flat.get(_next(keys.terminated)), torch.bool)
-        truncated = flat.get(_next(keys.truncated), None)
-        if truncated is not None and not self.bootstrap_on_truncation:
-            terminal = terminal | truncated.bool()
-        active = flat.get(keys.mask, None)
-        active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else _cast(active, torch.bool)
-        next_mask = flat.get(_next(keys.action_mask), None)
-        next_mask = None if next_mask is None else _cast(next_mask, torch.bool)
+        need = self._need
+        obs = need(flat, keys.observation, "observation", "observation")
+        next_obs = need(flat, _next(keys.observation), "next observation", "observation")
+        action = policy.action_index(need(flat, keys.action, "action", "action"))
+        reward = need(flat, _next(keys.reward), "reward", "reward")
+        terminal = need(flat, _next(keys.terminated), "terminated flag", "terminated")
+        truncated = None if keys.truncated is None else flat.get(_next(keys.truncated), None)
+        active = None if keys.mask is None else flat.get(keys.mask, None)
+        next_mask = None if keys.action_mask is None else flat.get(_next(keys.action_mask), None)
         next_action = None
-        if falcon.config.td_rule.endswith("sarsa"):  # self.needs_next_action
+        if policy.falcon.config.td_rule.endswith("sarsa"):  # self.needs_next_action
             next_action = flat.get(_next(keys.action), None)
             if next_action is None:
                 raise KeyError(
                     f"td_rule={self.falcon.config.td_rule!r} needs the next action at {_next(keys.action)}; "
                     "collect with FalconCollector(..., next_action=True)"
                 )
+            next_action = policy.action_index(next_action)
+        if not policy.agent_dim:  # flat env: one agent without the agent dim, added here
+            obs, next_obs, action = obs.unsqueeze(1), next_obs.unsqueeze(1), action.unsqueeze(1)
+            next_mask = None if next_mask is None else next_mask.unsqueeze(1)
+            next_action = None if next_action is None else next_action.unsqueeze(1)
+        m, n = obs.shape[0], obs.shape[1]
+        falcon = policy.falcon
+        dtype = falcon.art.weight.dtype
+        obs = _cast(obs, dtype)
+        next_obs = _cast(next_obs, dtype)
+        # Per-agent scalars [M, n] (a root/team entry [M, 1] applies to every agent).
+        reward = _cast(_per_agent(reward, m, n, keys.reward), dtype)
+        terminal = _cast(_per_agent(terminal, m, n, keys.terminated), torch.bool)
+        if truncated is not None and not self.bootstrap_on_truncation:
+            terminal = terminal | _per_agent(truncated, m, n, keys.truncated).bool()
+        active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else _cast(_per_agent(active, m, n, keys.mask), torch.bool)
+        next_mask = None if next_mask is None else _cast(next_mask, torch.bool)
         if m == 1 and (n == 1 or not self.policy.shared):
             return self._update_one(n, obs, next_obs, action, reward, terminal, active, next_mask, next_action)
 
@@ -252,6 +315,15 @@ class FalconLoss(LossModule):
         vals["num_nodes_mean"] = nodes.mean()
         # Every value is a tensor on `dev`, made here: no validation needed.
         return TensorDict._new_unsafe(vals, batch_size=torch.Size([]), device=dev)
+
+
+def _per_agent(x: torch.Tensor, m: int, n: int, key: NestedKey) -> torch.Tensor:
+    """``[M, n]`` from ``[M, n]`` / ``[M, n, 1]``, or ``[M]`` / ``[M, 1]`` expanded to every agent."""
+    if x.shape[:2] == (m, n) and x.numel() == m * n:
+        return x if x.dim() == 2 else x.reshape(m, n)
+    if x.numel() == m:
+        return x.reshape(m, 1).expand(m, n)
+    raise ValueError(f"FalconLoss: the entry at {key!r} has shape {list(x.shape)}; expected one value per agent [{m}, {n}] or per env [{m}, 1]")
 
 
 def _cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

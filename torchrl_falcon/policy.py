@@ -1,8 +1,15 @@
 """``FalconPolicy``: TD-FALCON as a TorchRL policy module (TensorDict in, TensorDict out).
 
-Reads ``("agents", "observation")`` ``[*B, n, d]`` and ``("agents", "action_mask")``
-``[*B, n, A]``; writes ``("agents", "action")`` ``[*B, n]`` (int64) and
-``("agents", "action_value")`` ``[*B, n, A]`` (Q of every action, paper 3.1).
+Build it from an env's specs with :meth:`FalconPolicy.from_env` (reads the state width,
+action count, agent count and every key), or by hand with :meth:`FalconPolicy.build`.
+
+Grouped (multi-agent) envs, any group name: reads ``(group, "observation")`` ``[*B, n, d]``
+and ``(group, "action_mask")`` ``[*B, n, A]``; writes ``(group, "action")`` (``[*B, n]``
+int64 for a Categorical spec, ``[*B, n, A]`` for OneHot) and ``(group, "action_value")``
+``[*B, n, A]`` (Q of every action, paper 3.1). Flat (single-agent) envs: ``"observation"``
+``[*B, d]``, ``"action"`` ``[*B]`` (or ``[*B, A]`` one-hot), ``"action_value"`` ``[*B, A]``;
+a flat env is one agent without the agent dim (``agent_dim=False``): the agent dim is added
+on entry and dropped on exit, and the same layout code below serves both.
 
 Agents map onto the networks of one :class:`~torchrl_falcon.td_falcon.TDFalcon` (no Python
 list of networks):
@@ -10,6 +17,11 @@ list of networks):
 - independent (the paper): ``n_networks = n_agents``; agent ``i`` is network ``i`` and the
   env batch becomes the network's batch: ``[*B, n, d] -> [n, prod(B), d]``;
 - ``shared=True``: one network for every agent: ``[*B, n, d] -> [1, prod(B) * n, d]``.
+
+Exploration follows TorchRL's convention: epsilon-greedy under
+``set_exploration_type(ExplorationType.RANDOM)`` or when no type is set; greedy (epsilon
+ignored) under ``DETERMINISTIC`` / ``MODE`` / ``MEAN`` / ``MEDIAN`` (evaluation), as
+``torchrl.modules.EGreedyModule`` does.
 
 ``acting_key`` (shared network only; default None: off) names a ``[*B, n]`` bool entry,
 e.g. ``("agents", "mask")`` under ``move_order="sequential"``, marking the agents whose
@@ -22,6 +34,11 @@ agents only), so the random stream differs from the full computation's. The trai
 it on for sequential moves with a shared network and a Q-learning rule (SARSA bootstraps
 from the next action chosen for every agent, so it keeps the full computation).
 
+The policy also records the transition keys :class:`~torchrl_falcon.objectives.FalconLoss`
+reads (``mask_key``, ``reward_key``, ``terminated_key``, ``truncated_key``): by default the
+group's ``"mask"``/``"reward"``/``"terminated"``/``"truncated"``; ``from_env`` takes them from
+the env's specs, so the keys are set in one place.
+
 ``epsilon`` is a registered buffer (a 0-d float tensor), so it travels with the weights
 when a multi-process collector syncs them (see ``docs/training.md``).
 """
@@ -29,17 +46,53 @@ when a multi-process collector syncs them (see ``docs/training.md``).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import InteractionType, TensorDictModuleBase, interaction_type
 
 from torchrl_falcon.td_falcon import TDFalcon, TDFalconConfig
 
-__all__ = ["FalconPolicy"]
+if TYPE_CHECKING:
+    from torchrl.data import TensorSpec
+    from torchrl.envs import EnvBase
+
+__all__ = ["EnvLayout", "FalconPolicy", "env_layout"]
 
 NestedKey = str | tuple[str, ...]
+ActionEncoding = Literal["categorical", "one_hot"]
+
+#: The keyword arguments ``FalconPolicy.from_env`` accepts to override a key read from the specs.
+KEY_OPTIONS = (
+    "observation_key",
+    "action_key",
+    "action_mask_key",
+    "action_value_key",
+    "acting_key",
+    "mask_key",
+    "reward_key",
+    "terminated_key",
+    "truncated_key",
+)
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _in_group(group: tuple[str, ...], name: str) -> NestedKey:
+    return (*group, name) if group else name
+
+
+def missing_key_error(td: TensorDictBase, key: NestedKey, what: str, option: str, owner: str) -> KeyError:
+    """A KeyError naming the missing entry, the keys present and the option that renames it."""
+    present = [k for k in td.keys(include_nested=True, leaves_only=True)]
+    return KeyError(
+        f"{owner}: no {what} at {key!r}; the TensorDict has {present}. "
+        f"Name the entry with {option}=... (FalconPolicy.from_env(env, {option}=...) or loss.set_keys)"
+    )
 
 
 class FalconPolicy(TensorDictModuleBase):
@@ -48,12 +101,19 @@ class FalconPolicy(TensorDictModuleBase):
     Args:
         falcon: the networks; ``falcon.n_networks`` must be ``n_agents`` (independent) or 1
             (``shared=True``).
-        n_agents: agents per field.
+        n_agents: agents per field (1 for a flat env).
         shared: one network for all agents.
         epsilon: exploration rate in [0, 1] (settable later: ``policy.epsilon = 0.1``).
         observation_key, action_mask_key, action_key, action_value_key: TensorDict keys.
         acting_key: query only the agents this ``[*B, n]`` bool entry marks (see the
             module doc); needs ``shared=True``. None: every agent is queried.
+        agent_dim: False for a flat env (no agent dim; ``n_agents`` must be 1).
+        action_encoding: ``"categorical"`` writes the action index, ``"one_hot"`` a one-hot
+            vector (what the env's action spec expects), as ``action_dtype``.
+        mask_key, reward_key, terminated_key, truncated_key: the transition keys the loss
+            reads (None: the group's ``"mask"``, ``"reward"``, ``"terminated"``,
+            ``"truncated"``, the group being ``action_key`` without its last name; no active
+            mask for a flat env).
     """
 
     def __init__(
@@ -68,10 +128,21 @@ class FalconPolicy(TensorDictModuleBase):
         action_key: NestedKey = ("agents", "action"),
         action_value_key: NestedKey = ("agents", "action_value"),
         acting_key: NestedKey | None = None,
+        agent_dim: bool = True,
+        action_encoding: ActionEncoding = "categorical",
+        action_dtype: torch.dtype = torch.int64,
+        mask_key: NestedKey | None = None,
+        reward_key: NestedKey | None = None,
+        terminated_key: NestedKey | None = None,
+        truncated_key: NestedKey | None = None,
     ) -> None:
         super().__init__()
         if acting_key is not None and not shared:
             raise ValueError("FalconPolicy: acting_key (query only the acting agents) needs shared=True")
+        if not agent_dim and n_agents != 1:
+            raise ValueError(f"FalconPolicy: agent_dim=False (a flat, single-agent env) needs n_agents=1, got {n_agents}")
+        if action_encoding not in ("categorical", "one_hot"):
+            raise ValueError(f"FalconPolicy: action_encoding must be 'categorical' or 'one_hot', got {action_encoding!r}")
         expected = 1 if shared else n_agents
         if falcon.n_networks != expected:
             mode = "shared=True needs 1 network" if shared else f"independent agents need n_networks = n_agents = {n_agents}"
@@ -79,11 +150,22 @@ class FalconPolicy(TensorDictModuleBase):
         self.falcon = falcon
         self.n_agents = int(n_agents)
         self.shared = bool(shared)
+        self.agent_dim = bool(agent_dim)
+        self.action_encoding = action_encoding
+        self.action_dtype = action_dtype
         self.observation_key = observation_key
         self.action_mask_key = action_mask_key
         self.action_key = action_key
         self.action_value_key = action_value_key
         self.acting_key = acting_key
+        group = _as_tuple(action_key)[:-1]
+        self.group = group
+        if mask_key is None and group:
+            mask_key = (*group, "mask")
+        self.mask_key = mask_key
+        self.reward_key = reward_key if reward_key is not None else _in_group(group, "reward")
+        self.terminated_key = terminated_key if terminated_key is not None else _in_group(group, "terminated")
+        self.truncated_key = truncated_key if truncated_key is not None else _in_group(group, "truncated")
         self.in_keys = [observation_key] + ([action_mask_key] if action_mask_key is not None else [])
         if acting_key is not None:
             self.in_keys.append(acting_key)
@@ -117,6 +199,62 @@ class FalconPolicy(TensorDictModuleBase):
             device=device,
         )
         return cls(falcon, n_agents, shared=shared, epsilon=epsilon, **keys)
+
+    @classmethod
+    def from_env(
+        cls,
+        env: EnvBase,
+        config: TDFalconConfig | None = None,
+        *,
+        shared: bool = False,
+        preset: str | None = None,
+        epsilon: float = 0.0,
+        seed: int | None = None,
+        **key_overrides: Any,
+    ) -> FalconPolicy:
+        """A policy for ``env``, with sizes and keys read from its specs (see :func:`env_layout`).
+
+        Args:
+            env: a TorchRL env: flat (``"observation"`` ``[*B, d]``, a Categorical ``[*B]`` or
+                OneHot ``[*B, A]`` ``"action"``) or grouped (``(group, "observation")``
+                ``[*B, n, d]``, ``(group, "action")``); the observation must be a float spec
+                in [0, 1] (wrap the env in :class:`~torchrl_falcon.transforms.FalconInputs`).
+            config: the TD-FALCON parameters (default ``TDFalconConfig()``: the paper's).
+            shared: one network for all agents (default: one per agent, the paper).
+            preset: ``"tabular"`` or ``"continuous"``: a config from
+                :func:`torchrl_falcon.presets.falcon_preset` (instead of ``config``).
+            epsilon: exploration rate in [0, 1].
+            seed: seeds the networks' generator (exploration, tie-breaks).
+            **key_overrides: any of :data:`KEY_OPTIONS` to name an entry the specs do not
+                reveal or to pick another one.
+
+        Raises:
+            KeyError: a key is not in the specs (the message lists the keys present).
+            ValueError: an action spec the policy cannot write (continuous, MultiDiscrete,
+                Binary, a shape that is not one action per agent), several action keys, or an
+                observation that is not a float vector in [0, 1].
+        """
+        if preset is not None:
+            if config is not None:
+                raise ValueError(
+                    "FalconPolicy.from_env: pass config or preset, not both "
+                    "(falcon_preset(name, **changes) gives a preset with changed fields)"
+                )
+            from torchrl_falcon.presets import falcon_preset
+
+            config = falcon_preset(preset)
+        layout = env_layout(env, **key_overrides)
+        return cls.build(
+            layout.state_dim,
+            layout.n_actions,
+            layout.n_agents,
+            config,
+            shared=shared,
+            epsilon=epsilon,
+            seed=seed,
+            device=layout.device,
+            **layout.policy_kwargs(),
+        )
 
     # ------------------------------------------------------------------ epsilon
     @property
@@ -157,33 +295,60 @@ class FalconPolicy(TensorDictModuleBase):
         return y.transpose(0, 1).reshape(*batch, self.n_agents, *tail)
 
     # ------------------------------------------------------------------ acting
+    @staticmethod
+    def explores() -> bool:
+        """Epsilon applies: exploration type RANDOM or unset (TorchRL's ``EGreedyModule`` rule)."""
+        kind = interaction_type()
+        return kind is None or kind == InteractionType.RANDOM
+
+    def action_index(self, action: torch.Tensor) -> torch.Tensor:
+        """The action index (int64) of an ``action`` entry in this policy's encoding."""
+        if self.action_encoding == "one_hot":
+            return action.argmax(-1)
+        return action if action.dtype is torch.long else action.long()
+
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         falcon = self.falcon
-        obs = tensordict.get(self.observation_key)
-        batch = obs.shape[:-2]
+        obs = tensordict.get(self.observation_key, None)
+        if obs is None:
+            raise missing_key_error(tensordict, self.observation_key, "observation", "observation_key", "FalconPolicy")
         mask = None if self.action_mask_key is None else tensordict.get(self.action_mask_key, None)
+        acting = None if self.acting_key is None else tensordict.get(self.acting_key, None)
+        if not self.agent_dim:  # a flat env is one agent without the agent dim: add it here, drop it in _write
+            obs = obs.unsqueeze(-2)
+            mask = None if mask is None else mask.unsqueeze(-2)
+            acting = None if acting is None else acting.unsqueeze(-1)
+        epsilon = self.epsilon if self.explores() else 0.0
+        batch = obs.shape[:-2]
         dtype = falcon.art.weight.dtype
         state = self.to_networks(obs if obs.dtype is dtype else obs.to(dtype))
         net_mask = None if mask is None else self.to_networks(mask if mask.dtype is torch.bool else mask.bool())
-        acting = None if self.acting_key is None else tensordict.get(self.acting_key, None)
         if acting is not None:
-            action, q = self._act_acting(state, net_mask, acting)
-            tensordict.set(self.action_key, action.reshape(*batch, self.n_agents))
-            tensordict.set(self.action_value_key, q.reshape(*batch, self.n_agents, q.shape[-1]))
-            return tensordict
-        action, q = falcon.act(state, self.epsilon, net_mask)
+            action, q = self._act_acting(state, net_mask, acting, epsilon)
+            return self._write(tensordict, action.reshape(*batch, self.n_agents), q.reshape(*batch, self.n_agents, q.shape[-1]))
+        action, q = falcon.act(state, epsilon, net_mask)
         # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
         if self.shared or action.shape[1] == 1:
             action = action.reshape(*batch, self.n_agents)  # what from_networks does for these layouts
         else:
             action = self.from_networks(action.unsqueeze(-1), batch).squeeze(-1)
+        return self._write(tensordict, action, self.from_networks(q, batch))
+
+    def _write(self, tensordict: TensorDictBase, action: torch.Tensor, q: torch.Tensor) -> TensorDictBase:
+        """Write ``action`` ``[*B, n]`` and ``q`` ``[*B, n, A]`` in the env's layout and encoding."""
+        if not self.agent_dim:
+            action, q = action.squeeze(-1), q.squeeze(-2)
+        if self.action_encoding == "one_hot":
+            action = torch.nn.functional.one_hot(action, self.falcon.n_actions).to(self.action_dtype)
+        elif action.dtype is not self.action_dtype:
+            action = action.to(self.action_dtype)
         tensordict.set(self.action_key, action)
-        tensordict.set(self.action_value_key, self.from_networks(q, batch))
+        tensordict.set(self.action_value_key, q)
         return tensordict
 
     def _act_acting(
-        self, state: torch.Tensor, net_mask: torch.Tensor | None, acting: torch.Tensor
+        self, state: torch.Tensor, net_mask: torch.Tensor | None, acting: torch.Tensor, epsilon: float
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Shared network, ``state`` ``[1, M, d]``: query the acting agents only (see the module doc).
 
@@ -202,7 +367,7 @@ class FalconPolicy(TensorDictModuleBase):
         q = torch.zeros(m, falcon.n_actions, dtype=falcon.art.weight.dtype, device=state.device)
         if idx.numel() > 0:
             sub_mask = None if net_mask is None else net_mask[:, idx]
-            sub_action, sub_q = falcon.act(state[:, idx], self.epsilon, sub_mask)
+            sub_action, sub_q = falcon.act(state[:, idx], epsilon, sub_mask)
             action[idx] = sub_action[0]
             q[idx] = sub_q[0].to(q.dtype)
         return action, q
@@ -241,3 +406,202 @@ class FalconPolicy(TensorDictModuleBase):
         art = self.falcon.art
         if art.capacity < want:
             art.reserve(want)
+
+
+# ---------------------------------------------------------------------- reading an env's specs
+@dataclass
+class EnvLayout:
+    """What :meth:`FalconPolicy.from_env` read from an env's specs."""
+
+    state_dim: int
+    n_actions: int
+    n_agents: int
+    agent_dim: bool  # False: a flat env (no agent dim)
+    action_encoding: ActionEncoding
+    action_dtype: torch.dtype
+    observation_key: NestedKey
+    action_key: NestedKey
+    action_mask_key: NestedKey | None
+    action_value_key: NestedKey
+    acting_key: NestedKey | None
+    mask_key: NestedKey | None
+    reward_key: NestedKey
+    terminated_key: NestedKey
+    truncated_key: NestedKey | None
+    device: torch.device | None
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """The :class:`FalconPolicy` keyword arguments (keys, layout and encoding)."""
+        names = ("observation_key", "action_key", "action_mask_key", "action_value_key", "acting_key",
+                 "mask_key", "reward_key", "terminated_key", "truncated_key", "agent_dim",
+                 "action_encoding", "action_dtype")
+        return {k: getattr(self, k) for k in names}
+
+
+def _spec_at(spec: Any, key: NestedKey, what: str, option: str) -> TensorSpec:
+    try:
+        return spec[key]
+    except KeyError:
+        pass
+    present = list(spec.keys(include_nested=True, leaves_only=True))
+    raise KeyError(
+        f"FalconPolicy.from_env: the env has no {what} spec at {key!r}; its {what} specs are {present}. "
+        f"Name the entry with FalconPolicy.from_env(env, {option}=...)"
+    )
+
+
+def _has(spec: Any, key: NestedKey) -> bool:
+    try:
+        spec[key]
+    except KeyError:
+        return False
+    return True
+
+
+def _action_encoding(spec: TensorSpec, key: NestedKey, batch: int, agent_dims: tuple[int, ...]) -> tuple[ActionEncoding, int]:
+    """``("categorical" | "one_hot", n_actions)`` of a discrete action spec, or a ValueError."""
+    from torchrl.data import Binary, Categorical, MultiCategorical, MultiOneHot, OneHot
+
+    rest = tuple(spec.shape[batch:])
+    supported = (
+        "FalconPolicy writes one discrete action per agent: a Categorical (integer index, shape [*B] flat or "
+        "[*B, n_agents] grouped) or OneHot (shape [*B, A] or [*B, n_agents, A]) action spec"
+    )
+    if isinstance(spec, (MultiOneHot, MultiCategorical, Binary)) or not isinstance(spec, (OneHot, Categorical)):
+        raise ValueError(
+            f"{supported}; the action at {key!r} is {type(spec).__name__} (shape {list(spec.shape)}, {spec.dtype}). "
+            "Continuous (Box / Bounded / Unbounded), MultiDiscrete (MultiCategorical / MultiOneHot) and Binary "
+            "actions are not supported: discretize the action space (e.g. one action per combination)"
+        )
+    encoding: ActionEncoding = "one_hot" if isinstance(spec, OneHot) else "categorical"
+    n = int(spec.space.n)
+    expected = (*agent_dims, n) if encoding == "one_hot" else agent_dims
+    if rest != expected:
+        raise ValueError(
+            f"{supported}; the {type(spec).__name__} action at {key!r} has shape {list(spec.shape)} "
+            f"(per env {list(rest)}), but one action per agent needs per-env shape {list(expected)} "
+            f"({'flat env' if not agent_dims else f'{agent_dims[0]} agents'}): is the encoding or the group right?"
+        )
+    if n < 2:
+        raise ValueError(f"FalconPolicy needs at least 2 actions; the action at {key!r} has {n}")
+    return encoding, n
+
+
+def _check_unit_box(spec: TensorSpec, key: NestedKey) -> None:
+    """The observation must be a float spec bounded in [0, 1] (fusion ART's input domain)."""
+    from torchrl.data import Bounded
+
+    fix = (
+        f"Wrap the env: TransformedEnv(env, FalconInputs(in_keys=[{key!r}])) (from torchrl_falcon import "
+        "FalconInputs) scales a bounded Box into [0, 1] from its bounds (pass low=/high= for unbounded "
+        "dimensions) and one-hot encodes a discrete observation"
+    )
+    if not isinstance(spec, Bounded) or not spec.dtype.is_floating_point:
+        raise ValueError(
+            f"FalconPolicy needs the observation at {key!r} as a float vector in [0, 1] (a Bounded float spec "
+            f"with low >= 0 and high <= 1); it is {type(spec).__name__} ({spec.dtype}). {fix}"
+        )
+    low, high = spec.space.low, spec.space.high
+    if bool((low < 0).any()) or bool((high > 1).any()):
+        raise ValueError(
+            f"FalconPolicy needs the observation at {key!r} in [0, 1]; its spec bounds are "
+            f"[{float(low.min()):.6g}, {float(high.max()):.6g}]. {fix}"
+        )
+
+
+def env_layout(env: EnvBase, **overrides: Any) -> EnvLayout:
+    """Read sizes, layout and keys from ``env``'s specs (see :meth:`FalconPolicy.from_env`).
+
+    The group is ``action_key`` without its last name (``("agents", "action")`` -> ``agents``;
+    any name works); a group's Composite shape beyond the env batch is the agent dim. Other
+    keys default to names in that group (``"observation"``, ``"action_mask"`` and ``"mask"``
+    if the observation specs have them, ``"reward"``, ``"terminated"``, ``"truncated"``),
+    else to the root entries (a team reward or root done flags apply to every agent).
+    """
+    unknown = sorted(set(overrides) - set(KEY_OPTIONS))
+    if unknown:
+        raise TypeError(f"FalconPolicy.from_env got unexpected keyword arguments {unknown}; the key overrides are {list(KEY_OPTIONS)}")
+    batch = len(env.batch_size)
+    action_specs = env.full_action_spec
+    obs_specs = env.full_observation_spec
+
+    action_key = overrides.get("action_key")
+    if action_key is None:
+        keys = list(env.action_keys)
+        if len(keys) != 1:
+            raise ValueError(
+                f"FalconPolicy drives one action entry; the env has {keys}. Pick one with "
+                "FalconPolicy.from_env(env, action_key=...) (one policy per group)"
+            )
+        action_key = keys[0]
+    action_spec = _spec_at(action_specs, action_key, "action", "action_key")
+    group = _as_tuple(action_key)[:-1]
+    agent_dims: tuple[int, ...] = ()
+    if group:
+        agent_dims = tuple(action_specs[group].shape[batch:])
+        if len(agent_dims) > 1:
+            raise ValueError(f"FalconPolicy supports one agent dim; the group {group} has per-env shape {list(agent_dims)}")
+    n_agents = agent_dims[0] if agent_dims else 1
+    encoding, n_actions = _action_encoding(action_spec, action_key, batch, agent_dims)
+
+    def pick(option: str, name: str, specs: Any, required: bool) -> NestedKey | None:
+        """An override, else ``name`` in the group, else at the root (None if absent and optional)."""
+        if option in overrides:
+            key = overrides[option]
+            if key is not None:
+                _spec_at(specs, key, name, option)
+            return key
+        for key in ([_in_group(group, name)] if group else []) + [name]:
+            if _has(specs, key):
+                return key
+        if required:
+            _spec_at(specs, _in_group(group, name), name, option)  # raises, listing the keys present
+        return None
+
+    obs_key = pick("observation_key", "observation", obs_specs, True)
+    obs_spec = obs_specs[obs_key]
+    _check_unit_box(obs_spec, obs_key)
+    rest = tuple(obs_spec.shape[batch:])
+    if len(rest) != len(agent_dims) + 1 or rest[:-1] != agent_dims:
+        raise ValueError(
+            f"FalconPolicy needs the observation at {obs_key!r} as one vector per agent (per-env shape "
+            f"{[*agent_dims, 'd']}); its spec has per-env shape {list(rest)}"
+        )
+
+    # Per-agent entries: the group's (or the root's for a flat env) if the specs have them.
+    mask_key = pick("action_mask_key", "action_mask", obs_specs, False)
+    if "mask_key" in overrides:
+        active_key = pick("mask_key", "mask", obs_specs, False)
+    else:  # the active-agent mask of a group (a flat env's only agent is always active)
+        active_key = (*group, "mask") if group and _has(obs_specs, (*group, "mask")) else None
+    if mask_key is not None:
+        mrest = tuple(obs_specs[mask_key].shape[batch:])
+        if mrest != (*agent_dims, n_actions):
+            raise ValueError(
+                f"the action mask at {mask_key!r} has per-env shape {list(mrest)}; FalconPolicy needs "
+                f"{[*agent_dims, n_actions]} (one bool per action and agent)"
+            )
+    reward_key = pick("reward_key", "reward", env.full_reward_spec, True)
+    done_specs = env.full_done_spec
+    terminated_key = pick("terminated_key", "terminated", done_specs, True)
+    truncated_key = pick("truncated_key", "truncated", done_specs, False)
+    value_key = overrides.get("action_value_key") or _in_group(group, "action_value")
+    device = obs_spec.device if obs_spec.device is not None else env.device
+    return EnvLayout(
+        state_dim=int(rest[-1]),
+        n_actions=n_actions,
+        n_agents=n_agents,
+        agent_dim=bool(agent_dims),
+        action_encoding=encoding,
+        action_dtype=action_spec.dtype,
+        observation_key=obs_key,
+        action_key=action_key,
+        action_mask_key=mask_key,
+        action_value_key=value_key,
+        acting_key=overrides.get("acting_key"),
+        mask_key=active_key,
+        reward_key=reward_key,
+        terminated_key=terminated_key,
+        truncated_key=truncated_key,
+        device=device,
+    )
