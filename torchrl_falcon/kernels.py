@@ -54,6 +54,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+import torchrl_falcon.numba_cache  # noqa: F401  (numba caches to a user folder; must precede @njit)
+
 try:
     import numba
     from numba import types as _nbtypes

@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+import torchrl_falcon.numba_cache  # noqa: F401  (numba caches to a user folder; must precede @njit)
+
 try:  # numba is a dependency, but the torch path must keep working without it
     import numba
 
