@@ -53,7 +53,7 @@ class RunConfig:
 
 
 #: The gym-only keys of ``env`` (every other ``env`` key is :class:`MinefieldConfig`'s).
-GYM_KEYS = ("kind", "id", "kwargs", "max_episode_steps", "inputs", "obs_low", "obs_high", "success_return")
+GYM_KEYS = ("kind", "id", "kwargs", "max_episode_steps", "inputs", "obs_low", "obs_high", "obs_clamp", "success_return")
 #: MinefieldConfig keys that also apply to gym envs.
 _SHARED_ENV_KEYS = ("num_envs", "seed", "device")
 
@@ -79,6 +79,7 @@ class EnvConfig(MinefieldConfig):
     )
     obs_low: list[float] | None = field(default=None, metadata={"help": "gym, inputs falcon: Box lower bounds replacing the space's (needed for unbounded dims)"})
     obs_high: list[float] | None = field(default=None, metadata={"help": "gym, inputs falcon: Box upper bounds replacing the space's"})
+    obs_clamp: bool = field(default=False, metadata={"help": "gym, inputs falcon: clip observations outside the bounds into [0, 1] (false: raise)"})
     success_return: float | None = field(
         default=None, metadata={"help": "gym: an episode succeeds when its return >= this (null: no success rate)"}
     )
@@ -105,8 +106,8 @@ class EnvConfig(MinefieldConfig):
                 f"env.{set_mf[0]}={getattr(self, set_mf[0])!r} is a minefield key but env.kind is 'gym': "
                 f"only {list(_SHARED_ENV_KEYS[:2])} and the gym keys {list(GYM_KEYS[1:])} apply (remove it)"
             )
-        for name in ("obs_low", "obs_high"):
-            if getattr(self, name) is not None and self.inputs != "falcon":
+        for name in ("obs_low", "obs_high", "obs_clamp"):
+            if getattr(self, name) not in (None, False) and self.inputs != "falcon":
                 raise ValueError(f"env.{name} is set but env.inputs is {self.inputs!r}: bounds are used by inputs: falcon only")
 
     def minefield(self) -> MinefieldConfig:
