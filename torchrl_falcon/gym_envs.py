@@ -84,8 +84,9 @@ def make_gym_env(
             raise ValueError(f"env.obs_low/obs_high are for Box observations; {env_id!r} has a discrete one (remove them)")
         try:
             env = TransformedEnv(base, FalconInputs(low=env_cfg.obs_low, high=env_cfg.obs_high, clamp=env_cfg.obs_clamp))
+            env.observation_spec  # noqa: B018  (the transformed spec is built lazily: fail here, not at the first step)
         except ValueError as exc:  # e.g. unbounded dimensions without env.obs_low / env.obs_high
-            raise ValueError(f"env.id={env_id!r}: {exc} (set env.obs_low / env.obs_high)") from None
+            raise ValueError(f"env.id={env_id!r}: {exc} (config: env.obs_low / env.obs_high, env.obs_clamp)") from None
     if seed is not None:
         env.set_seed(int(seed))
     return env

@@ -427,7 +427,9 @@ class FalconTrainer:
                 self.block.wall_s += now - t_last
                 self.wall_s += now - t_last
                 t_last = now
-                if self.block.trials >= cfg.logger.block_trials or (self._finished(total) and self.block.trials):
+                if self.block.trials >= cfg.logger.block_trials or (
+                    self._finished(total) and (self.block.trials or (self.gym and self.block.env_steps))
+                ):  # gym: a last row at the step budget even if no episode ended since the previous one
                     self._end_block()
                 if self._eval_due():
                     self.evaluate()
@@ -676,7 +678,7 @@ class FalconTrainer:
 
     def _end_block_gym(self) -> None:
         b = self.block
-        t = max(b.trials, 1)
+        t = b.trials if b.trials else math.nan  # a last row at the budget may hold no finished episode
         row = {
             "episodes": self.trials,
             "return": b.return_sum / t,
@@ -692,10 +694,9 @@ class FalconTrainer:
         self._write_row(row)
         if self.logger is not None:
             step, log = self.env_steps, self.logger.log_scalar
-            log("train/return", row["return"], step)
-            log("train/length", row["length"], step)
-            if not math.isnan(row["success"]):
-                log("train/success_rate", row["success"], step)
+            for key, tag in (("return", "train/return"), ("length", "train/length"), ("success", "train/success_rate")):
+                if not math.isnan(row[key]):
+                    log(tag, row[key], step)
             self._log_learner(log, step, row)
             log("policy/epsilon", row["epsilon"], step)
             if not math.isnan(row["decisions_per_s"]):

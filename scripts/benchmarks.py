@@ -1,0 +1,279 @@
+#!/usr/bin/env python
+"""FALCON vs DQN on five gymnasium envs at the same env-step budget; writes docs/benchmarks.md.
+
+    python scripts/benchmarks.py                          # every env, both algos, 5 seeds (long!)
+    python scripts/benchmarks.py --seeds 1 --steps small  # smoke: 1 seed, 1,000 steps per run
+    python scripts/benchmarks.py --envs cliffwalking,taxi --seeds 5 --jobs 2 --out /tmp/b.md
+
+Each run is ``scripts/train.py --config configs/gym/<env>_<algo>.yaml --set run.seed=<s>``
+in its own process (``--jobs`` at once, default 1: the dev machine has 2 cores), i.e. the
+trainer class with its greedy evaluation protocol (``eval.*``: every N env steps on fixed
+held-out episodes). The FALCON and DQN configs of an env must have the same
+``run.env_steps`` and ``eval`` section (checked). Per env and algo the table reports, over
+the seeds:
+
+- env steps to the threshold: the first evaluation whose greedy mean return reaches it;
+  median and range over the seeds that reached it, and how many did;
+- final greedy return: the last evaluation's mean return, IQM (mean of the middle half of
+  the seeds) and range;
+- model size: FALCON's committed nodes (mean over seeds), DQN's parameters;
+- wall seconds per 1,000 training env steps (evaluation excluded), median over seeds.
+
+Raw per-run numbers go to ``--json`` (default next to ``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import csv
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import re
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+#: env name -> (title, threshold on the greedy mean return)
+ENVS: dict[str, tuple[str, float]] = {
+    "frozenlake": ("FrozenLake-v1 (deterministic)", 1.0),
+    "frozenlake_slippery": ("FrozenLake-v1 (slippery)", 0.70),
+    "cliffwalking": ("CliffWalking-v1", -13.0),
+    "taxi": ("Taxi-v4", 7.0),
+    "cartpole": ("CartPole-v1", 195.0),
+}
+ALGOS = ("falcon", "dqn")
+SMALL_STEPS = 1000
+
+
+@dataclass
+class RunResult:
+    env: str
+    algo: str
+    seed: int
+    run_dir: str
+    evals: list[tuple[int, float]]  # (env_steps, greedy mean return)
+    env_steps: int
+    wall_s: float
+    size_kind: str
+    size: float
+
+    def steps_to(self, threshold: float) -> int | None:
+        return steps_to_threshold(self.evals, threshold)
+
+
+# --------------------------------------------------------------------------- statistics
+def steps_to_threshold(evals: list[tuple[int, float]], threshold: float) -> int | None:
+    """Env steps of the first evaluation whose return reaches ``threshold`` (None: never).
+
+    A small tolerance (1e-9) absorbs float noise in means such as -13.000000000000002.
+    """
+    for steps, ret in evals:
+        if ret >= threshold - 1e-9:
+            return steps
+    return None
+
+
+def iqm(values: list[float]) -> float:
+    """Interquartile mean: the mean of the middle half (25% trimmed each side; all values for n < 4)."""
+    v = sorted(values)
+    n = len(v)
+    if n == 0:
+        return math.nan
+    k = n // 4
+    mid = v[k : n - k]
+    return sum(mid) / len(mid)
+
+
+def median(values: list[float]) -> float:
+    v = sorted(values)
+    n = len(v)
+    if n == 0:
+        return math.nan
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+
+
+# --------------------------------------------------------------------------- runs
+def config_path(env: str, algo: str) -> Path:
+    return ROOT / "configs" / "gym" / f"{env}_{algo}.yaml"
+
+
+def check_same_budget(env: str) -> tuple[int, dict]:
+    """The env-step budget and eval section shared by the env's configs (raises if they differ)."""
+    from torchrl_falcon.config import to_dict
+    from torchrl_falcon.trainer import load_train_config
+
+    cfgs = {a: load_train_config(config_path(env, a)) for a in ALGOS}
+    budgets = {a: c.run.env_steps for a, c in cfgs.items()}
+    evals = {a: to_dict(c.eval) for a, c in cfgs.items()}
+    envs = {a: {k: v for k, v in to_dict(c.env).items() if k != "seed"} for a, c in cfgs.items()}
+    if len(set(budgets.values())) != 1 or budgets["falcon"] is None:
+        raise SystemExit(f"{env}: the configs must share run.env_steps, got {budgets}")
+    if evals["falcon"] != evals["dqn"] or envs["falcon"] != envs["dqn"]:
+        raise SystemExit(f"{env}: the FALCON and DQN configs must have the same env and eval sections")
+    return int(budgets["falcon"]), evals["falcon"]
+
+
+def run_one(env: str, algo: str, seed: int, steps: int | None, logdir: Path) -> RunResult:
+    """One ``scripts/train.py`` process; returns what its eval.csv and metrics.csv say."""
+    sets = [f"run.seed={seed}", "logger.tensorboard=false", f"run.name={env}_{algo}_s{seed}"]
+    if steps is not None:
+        sets += [f"run.env_steps={steps}", f"eval.every={max(steps // 4, 1)}"]
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "--config", str(config_path(env, algo)),
+           "--logdir", str(logdir), "--quiet"]
+    for s in sets:
+        cmd += ["--set", s]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    m = re.search(r"run dir: (.+)", proc.stderr)
+    if proc.returncode != 0 or m is None:
+        raise RuntimeError(f"{env} {algo} seed {seed} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    run_dir = Path(m.group(1).strip())
+    with (run_dir / "eval.csv").open() as f:
+        evals = [(int(r["env_steps"]), float(r["return"])) for r in csv.DictReader(f)]
+    with (run_dir / "metrics.csv").open() as f:
+        last = list(csv.DictReader(f))[-1]
+    if algo == "falcon":
+        kind, size = "nodes", float(last["nodes"])
+    else:
+        kind, size = "parameters", float(dqn_parameters(run_dir / "config.yaml"))
+    return RunResult(env, algo, seed, str(run_dir), evals, int(last["env_steps"]), float(last["wall_s"]), kind, size)
+
+
+def dqn_parameters(config: Path) -> int:
+    from torchrl_falcon.dqn import make_flat_dqn_policy, num_parameters
+    from torchrl_falcon.trainer import load_train_config, make_env
+
+    cfg = load_train_config(config)
+    qnet, _, _ = make_flat_dqn_policy(cfg, make_env(cfg))
+    return num_parameters(qnet)
+
+
+# --------------------------------------------------------------------------- report
+def _num(x: float) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.2f}"
+
+
+def table(results: list[RunResult], envs: list[str], budgets: dict[str, int]) -> str:
+    lines = [
+        "| env | budget (steps) | algo | steps to threshold: median (range), reached | final greedy return: IQM (range) | nodes / parameters | wall s per 1,000 steps |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for env in envs:
+        title, thr = ENVS[env]
+        for algo in ALGOS:
+            rs = [r for r in results if r.env == env and r.algo == algo]
+            if not rs:
+                continue
+            reached = [s for r in rs if (s := r.steps_to(thr)) is not None]
+            if reached:
+                hit = f"{_num(median(reached))} ({_num(min(reached))}–{_num(max(reached))}), {len(reached)}/{len(rs)}"
+            else:
+                hit = f"not reached, 0/{len(rs)}"
+            finals = [r.evals[-1][1] for r in rs]
+            final = f"{iqm(finals):.2f} ({min(finals):.2f} – {max(finals):.2f})"
+            sizes = [r.size for r in rs]
+            size = f"{sum(sizes) / len(sizes):,.0f} {rs[0].size_kind}"
+            wall = median([1000 * r.wall_s / max(r.env_steps, 1) for r in rs])
+            lines.append(f"| {title} (>= {thr:g}) | {budgets[env]:,} | {algo} | {hit} | {final} | {size} | {wall:.1f} |")
+    return "\n".join(lines)
+
+
+def commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + (" (with uncommitted changes)" if dirty else "")
+
+
+def write_report(path: Path, results: list[RunResult], envs: list[str], budgets: dict[str, int], evals: dict[str, dict],
+                 argv: list[str], seeds: int) -> None:
+    cpus = os.cpu_count()
+    eval_lines = "\n".join(
+        f"- {ENVS[e][0]}: every {evals[e]['every']:,} env steps, {evals[e]['episodes']} held-out episodes (seed {evals[e]['seed']})"
+        for e in envs
+    )
+    text = f"""# Benchmarks: TD-FALCON vs DQN on gymnasium envs
+
+Generated by `python scripts/benchmarks.py {' '.join(argv)}` at commit `{commit()}` on
+{_dt.datetime.now(_dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} ({platform.machine()}, {cpus} CPU cores, torch
+threads 1 per run). Every run is `scripts/train.py --config configs/gym/<env>_<algo>.yaml
+--set run.seed=<s>` (seeds 0..{seeds - 1}); the FALCON and DQN configs of an env share the env, the
+env-step budget (`run.env_steps`) and the evaluation section (checked by the script).
+
+Greedy evaluation (`eval.*`, docs/training.md "Evaluation"): no exploration, no learning, on
+the same held-out episodes at every evaluation, for every seed and both algorithms:
+
+{eval_lines}
+
+Columns: env steps to the threshold = env steps of the first evaluation whose greedy mean
+return reaches the threshold (median and range over the seeds that reached it; "reached" =
+how many seeds did); final greedy return = the last evaluation (at the budget), IQM over
+seeds (mean of the middle half) and range; FALCON's committed nodes or DQN's parameters
+(mean over seeds); wall seconds per 1,000 training env steps (evaluation excluded; median
+over seeds; the machine may be shared, so compare within a row of one run of this script).
+
+{table(results, envs, budgets)}
+
+Raw numbers (every evaluation of every run): `{path.with_suffix('.json').name}`.
+"""
+    path.write_text(text)
+    path.with_suffix(".json").write_text(json.dumps([r.__dict__ for r in results], indent=1))
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", default=",".join(ENVS), help=f"comma-separated subset of {','.join(ENVS)}")
+    p.add_argument("--algos", default=",".join(ALGOS), help="falcon,dqn (default both)")
+    p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 per env and algo (default 5)")
+    p.add_argument("--steps", default="full", help="full (the configs' run.env_steps), small (1,000) or an integer; evaluation every quarter of a non-full budget")
+    p.add_argument("--jobs", type=int, default=1, help="runs at once (default 1)")
+    p.add_argument("--logdir", type=Path, default=ROOT / "runs" / "benchmarks", help="where the run directories go")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md", help="the report (and its .json)")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse_args(argv)
+    envs = [e for e in args.envs.split(",") if e]
+    algos = [a for a in args.algos.split(",") if a]
+    bad = [e for e in envs if e not in ENVS] + [a for a in algos if a not in ALGOS]
+    if bad or args.seeds < 1 or args.jobs < 1:
+        print(f"error: unknown env/algo {bad} (envs: {list(ENVS)}, algos: {list(ALGOS)}), or --seeds/--jobs < 1", file=sys.stderr)
+        return 2
+    steps = None if args.steps == "full" else SMALL_STEPS if args.steps == "small" else int(args.steps)
+    budgets, evals = {}, {}
+    for env in envs:
+        budget, ev = check_same_budget(env)
+        budgets[env] = budget if steps is None else steps
+        evals[env] = ev if steps is None else {**ev, "every": max(steps // 4, 1)}
+    jobs = [(e, a, s) for e in envs for a in algos for s in range(args.seeds)]
+    results: list[RunResult] = []
+    with cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {pool.submit(run_one, e, a, s, steps, args.logdir): (e, a, s) for e, a, s in jobs}
+        for fut in cf.as_completed(futures):
+            r = fut.result()
+            results.append(r)
+            thr = ENVS[r.env][1]
+            print(f"{r.env:20s} {r.algo:6s} seed {r.seed}: final return {r.evals[-1][1]:.3f}, "
+                  f"steps to {thr:g}: {r.steps_to(thr)}, {r.wall_s:.1f} s", file=sys.stderr, flush=True)
+    results.sort(key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_report(args.out, results, envs, budgets, evals, argv, args.seeds)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
