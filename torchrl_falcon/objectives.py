@@ -13,14 +13,15 @@ Semantics:
   ``"time"`` (TorchRL collectors), then env order. Independent networks learn their own
   agent's transitions (all agents in parallel, one network each); a shared network learns
   the agents of one env step in agent order.
-- Only agents active at s (``("agents", "mask")``) learn; an env step where no agent of
-  any network is active is skipped.
-- Terminal (no bootstrap) = ``("next", "agents", "terminated")``. A timeout
-  (``"truncated"``) bootstraps from s' by default; ``bootstrap_on_truncation=False``
-  treats it as terminal.
-- The max over next actions honours ``("next", "agents", "action_mask")``; the SARSA
-  rules need the next action at ``("next", "agents", "action")`` (``FalconCollector``
-  writes it with ``next_action=True``).
+- Only agents active at s (the policy's ``mask_key``, e.g. ``("agents", "mask")``) learn;
+  an env step where no agent of any network is active is skipped.
+- Terminal (no bootstrap) = ``("next", terminated_key)``. A timeout (``truncated_key``)
+  bootstraps from s' by default; ``bootstrap_on_truncation=False`` treats it as terminal.
+- The max over next actions honours ``("next", action_mask_key)``; the SARSA rules need
+  the next action at ``("next", action_key)`` (``FalconCollector`` writes it with
+  ``next_action=True``).
+- Keys (the examples are the minefield's) come from the policy; a flat env (one agent
+  without the agent dim) and one-hot actions are handled as the policy writes them.
 
 :class:`FalconStepper` is the thin adapter that runs the loss under
 ``torchrl.trainers.Trainer(optimizer=None, optimization_stepper=FalconStepper())``.
@@ -65,9 +66,33 @@ def flatten_transitions(batch: TensorDictBase) -> TensorDictBase:
 class FalconLoss(LossModule):
     """TD-FALCON update (paper Table 1, steps 5-6) over a batch of transitions.
 
+    Every key comes from the policy (``policy.observation_key``, ``action_key``,
+    ``action_mask_key``, ``mask_key``, ``reward_key``, ``terminated_key``,
+    ``truncated_key``; :meth:`FalconPolicy.from_env` reads them from the env's specs), so
+    they are set in one place. ``set_keys(name=key)`` still overrides one
+    (``set_keys(name=None)`` goes back to the policy's). A root reward or done flag in a
+    grouped env applies to every agent.
+
     Args:
         policy: the :class:`FalconPolicy` whose networks learn (in place).
         bootstrap_on_truncation: a timeout bootstraps from s' (default) or is terminal.
+
+    Example (a flat gymnasium env; ``tests/test_public_api.py`` runs it)::
+
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from torchrl_falcon import FalconCollector, FalconInputs, FalconLoss, FalconPolicy
+        >>> env = TransformedEnv(GymEnv("FrozenLake-v1", is_slippery=False), FalconInputs())
+        >>> policy = FalconPolicy.from_env(env, preset="tabular", epsilon=0.2, seed=1)
+        >>> loss = FalconLoss(policy)  # keys from the policy
+        >>> loss.in_keys[:2]
+        ['observation', 'action']
+        >>> for batch in FalconCollector(env, policy, total_frames=1000):  # one env step per batch
+        ...     metrics = loss(batch)  # learns in place; metrics only, no loss_* key
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):  # greedy
+        ...     episode = env.rollout(100, policy)
+        >>> episode["next", "reward"].sum().item()  # the greedy episode reaches the goal
+        1.0
     """
 
     @dataclass

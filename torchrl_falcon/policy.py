@@ -303,8 +303,8 @@ class FalconPolicy(TensorDictModuleBase):
 
     def action_index(self, action: torch.Tensor) -> torch.Tensor:
         """The action index (int64) of an ``action`` entry in this policy's encoding."""
-        if self.action_encoding == "one_hot":
-            return action.argmax(-1)
+        if self.action_encoding == "one_hot":  # argmax has no bool kernel (OneHot's default dtype)
+            return (action.to(torch.uint8) if action.dtype is torch.bool else action).argmax(-1)
         return action if action.dtype is torch.long else action.long()
 
     @torch.no_grad()

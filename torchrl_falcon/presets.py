@@ -1,0 +1,93 @@
+"""Starting configurations for envs other than the minefield: ``falcon_preset(name)``.
+
+The :class:`~torchrl_falcon.td_falcon.TDFalconConfig` defaults are the paper's minefield
+values (section 4.1): complement-coded sonar readings, bounded Q-learning (eq. 8), rewards
+in [0, 1]. Two kinds of gymnasium observation need other settings; both presets expect the
+observation mapped into [0, 1] by :class:`~torchrl_falcon.transforms.FalconInputs`.
+
+``"tabular"``: one-hot states (FrozenLake, CliffWalking, Taxi: a ``Discrete`` observation
+one-hot encoded). Why each setting:
+
+- ``state_complement=False``: complement coding ``(s, 1 - s)`` makes two different one-hot
+  states of ``n`` match at ``(n - 2) / n`` (they differ in 2 of ``2n`` inputs): 0.958 for
+  CliffWalking's 48 states, above any useful state vigilance, so states merge into one
+  category and their Q values mix. Without it a one-hot state matches a node of another
+  state at 0 (eq. 4), so every state keeps its own nodes at any ``rho_s > 0``.
+- ``predict_vigilance="state_action"``: when reading Q(s, a), only nodes of this state and
+  this action compete; an action never tried in ``s`` reads ``initial_q`` instead of the Q of
+  a node learned elsewhere.
+- ``td_rule="q_learning"`` (eq. 7): the plain TD target; the bounded rule (eq. 8) shrinks
+  updates near the ends of [0, 1], which slows tables whose values sit near 0.
+- ``rho`` reward 0 and ``reward_learning="overwrite"`` with ``beta`` 1: one node per
+  (state, action) whose reward template is replaced by the TD target, i.e. a Q table
+  updated by eq. 6-7 with rate ``td_alpha``. With the paper's fuzzy-AND reward learning
+  (eq. 5) a template can only decrease, and a reward vigilance above 0 splits a pair into
+  new nodes whenever its Q moves.
+- ``initial_q=0.0``: the Q of an untried pair is "reward 0" (rewards in [0, 1]). For raw
+  rewards mapped into [0, 1] (e.g. CliffWalking's -1 / -100), pass the mapped zero.
+- ``td_alpha=0.5``; use 0.1 for stochastic transitions (slippery FrozenLake), where one
+  outcome must not overwrite the average.
+
+``"continuous"``: a Box observation scaled into [0, 1] by its bounds (CartPole, MountainCar):
+
+- ``state_complement=True``: each category is a box in state space (fuzzy ART, eq. 2 with
+  complement coding); it is what lets a node cover a region of nearby states.
+- ``rho`` state 0.9: a box may span at most 10% of the summed width of the dimensions
+  (match = 1 - box size / d), so distinct regions get distinct nodes; lower values
+  generalize more coarsely and learn faster but plateau lower.
+- ``predict_vigilance="state_action"``, ``td_rule="q_learning"``, reward vigilance 0 with
+  ``reward_learning="overwrite"``: as for ``"tabular"``, one Q value per (region, action).
+- ``td_alpha=0.1``: a region holds many states, so each update moves its Q a little.
+
+Every preset is a plain config: ``falcon_preset("tabular", td_alpha=0.1)`` changes fields.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torchrl_falcon.td_falcon import TDFalconConfig
+
+__all__ = ["PRESETS", "falcon_preset"]
+
+#: Field values of each preset (documented in the module doc).
+PRESETS: dict[str, dict[str, Any]] = {
+    "tabular": dict(
+        state_complement=False,
+        predict_vigilance="state_action",
+        td_rule="q_learning",
+        rho=(0.5, 0.2, 0.0),
+        beta=(1.0, 1.0, 1.0),
+        reward_learning="overwrite",
+        initial_q=0.0,
+        td_alpha=0.5,
+        discount=0.95,
+    ),
+    "continuous": dict(
+        state_complement=True,
+        predict_vigilance="state_action",
+        td_rule="q_learning",
+        rho=(0.9, 0.2, 0.0),
+        beta=(1.0, 1.0, 1.0),
+        reward_learning="overwrite",
+        initial_q=0.0,
+        td_alpha=0.1,
+        discount=0.95,
+    ),
+}
+
+
+def falcon_preset(name: str, **changes: Any) -> TDFalconConfig:
+    """The ``name`` preset as a :class:`TDFalconConfig`, with ``changes`` applied.
+
+    Raises:
+        ValueError: an unknown preset (the message lists the presets).
+        TypeError: a change that is not a ``TDFalconConfig`` field.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown FALCON preset {name!r}; the presets are {sorted(PRESETS)} (see torchrl_falcon.presets)")
+    fields = set(TDFalconConfig.__dataclass_fields__)
+    unknown = sorted(set(changes) - fields)
+    if unknown:
+        raise TypeError(f"falcon_preset({name!r}): {unknown} are not TDFalconConfig fields")
+    return TDFalconConfig(**{**PRESETS[name], **changes})
