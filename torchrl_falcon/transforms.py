@@ -42,6 +42,7 @@ from torchrl.data import (
     MultiOneHot,
     OneHot,
     TensorSpec,
+    Unbounded,
 )
 from torchrl.envs.transforms import Transform
 
@@ -131,7 +132,7 @@ class FalconInputs(Transform):
             return _Map("multi_one_hot", n=int(nvec.sum()), offsets=offsets.to(spec.device))
         if isinstance(spec, Categorical):
             return _Map("one_hot", n=int(spec.space.n))
-        if isinstance(spec, Bounded) or (self.low is not None and self.high is not None):
+        if isinstance(spec, (Bounded, Unbounded)):
             like_low = spec.space.low.double() if isinstance(spec, Bounded) else torch.full(spec.shape, -torch.inf, dtype=torch.float64)
             like_high = spec.space.high.double() if isinstance(spec, Bounded) else torch.full(spec.shape, torch.inf, dtype=torch.float64)
             low = _bound(self.low, like_low, "low")
@@ -141,7 +142,7 @@ class FalconInputs(Transform):
                 dims = unbounded.reshape(-1, unbounded.shape[-1]).any(0).nonzero().flatten().tolist() if unbounded.dim() else [0]
                 raise ValueError(
                     f"FalconInputs: the {name} observation at {key!r} is unbounded in dimension(s) {dims} "
-                    "(spec bound +-inf or +-float32 max), so it cannot be scaled into [0, 1] from its spec. "
+                    "(no explicit bound, and the spec's is +-inf or +-float32 max), so it cannot be scaled into [0, 1]. "
                     "Pass explicit bounds: FalconInputs(low=..., high=...) (a number or one entry per "
                     "dimension; None keeps the spec's bound), and clamp=True if values may exceed them"
                 )
@@ -151,7 +152,7 @@ class FalconInputs(Transform):
             return _Map("scale", low=low.to(dtype), span=(high - low).to(dtype))
         raise ValueError(
             f"FalconInputs: cannot map the {name} observation at {key!r} ({spec.dtype}, shape {list(spec.shape)}) "
-            "into [0, 1]: supported are Bounded Boxes (or any Box with explicit low= and high=), "
+            "into [0, 1]: supported are Boxes (Bounded, or Unbounded with explicit low= and high=), "
             "Categorical / MultiCategorical (one-hot encoded) and OneHot / Binary (cast to float)"
         )
 
