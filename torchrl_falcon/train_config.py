@@ -41,7 +41,7 @@ class RunConfig:
     trials: int = field(default=2000, metadata={"range": (1, None), "help": "trials (one field's episode) to train; gym: episodes, used when run.env_steps is null"})
     env_steps: int | None = field(
         default=None,
-        metadata={"range": (1, None), "help": "env.kind gym: train this many env steps (transitions, summed over env.num_envs); null: run.trials episodes"},
+        metadata={"range": (1, None), "help": "env.kind gym: train this many env steps (null: run.trials episodes); the minefield counts run.trials"},
     )
     device: str = field(default="cpu", metadata={"help": "torch device of the networks and the env"})
     threads: int = field(default=1, metadata={"range": (1, None), "help": "torch.set_num_threads"})
@@ -130,7 +130,7 @@ class EvalConfig:
     episodes: int = field(default=200, metadata={"range": (1, None), "help": "held-out episodes per evaluation (minefield: fields)"})
     seed: int = field(default=12345, metadata={"range": (0, None), "help": "seed of the held-out episodes: the same ones at every evaluation, for every run.seed and algo"})
     num_envs: int | None = field(
-        default=None, metadata={"range": (1, None), "help": "minefield: fields evaluated at once (must divide eval.episodes; null: all); gym: 1 env, episodes in turn"}
+        default=None, metadata={"range": (1, None), "help": "minefield: fields evaluated at once, in waves seeded eval.seed + wave (must divide eval.episodes; null: all at once); gym: all episodes are batched"}
     )
     max_steps: int | None = field(
         default=None, metadata={"range": (1, None), "help": "gym: stop an eval episode after this many steps (null: the env's time limit)"}
