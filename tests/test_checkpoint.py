@@ -291,11 +291,10 @@ def test_unsafe_pickle_refused(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError) as info:
         load_checkpoint(path)
     msg = str(info.value)
-    assert (
-        "refuses" in msg
-        and "WeightsUnpickler error" in msg
-        and "not written by save_checkpoint" in msg
-    )
+    assert "refuses (Unsupported global: GLOBAL pathlib.PosixPath was not an allowed global by default)" in msg
+    assert "not written by save_checkpoint" in msg
+    # PyTorch's advice to load unsafely (weights_only=False, allow-listing globals) is not repeated
+    assert "weights_only" not in msg and "safe_globals" not in msg and "trust" not in msg
 
 
 def test_missing_required_keys(tmp_path: Path) -> None:

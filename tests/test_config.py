@@ -198,8 +198,10 @@ def test_per_position_ranges() -> None:
     assert msg.startswith("falcon.beta[1]: value -1.0 is out of range; allowed: value >= 0.0")
 
 
-def test_nan_is_out_of_range() -> None:
-    assert "out of range" in one_error({"falcon": {"gamma": float("nan")}})
+def test_nan_is_refused_as_non_finite() -> None:
+    assert one_error({"falcon": {"gamma": float("nan")}}).startswith(
+        "falcon.gamma: value nan is not a finite number; allowed: finite floats"
+    )
 
 
 def test_literal_lists_allowed_values_and_suggests() -> None:
@@ -468,7 +470,7 @@ finite = st.floats(min_value=0.0, max_value=1.0, allow_nan=False)
     seed=st.integers(min_value=-(2**40), max_value=2**40),
     name=st.text(max_size=8) | st.sampled_from(["1e-3", "-2.5E+4", "1.0e3", ".5e1", "yes"]),
     logdir=st.none() | st.text(max_size=5),
-    weights=st.dictionaries(st.text(max_size=3), st.floats(allow_nan=False), max_size=3),
+    weights=st.dictionaries(st.text(max_size=3), st.floats(allow_nan=False, allow_infinity=False), max_size=3),
     agents=st.sampled_from([1, 2, 4, 8]),
 )
 def test_round_trip_property(

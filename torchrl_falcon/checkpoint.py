@@ -6,9 +6,15 @@ Windows), so a crash mid-write never leaves a half-written checkpoint under the 
 Before the rename the current checkpoint is kept as ``<name>.prev``, so the last good state
 survives even if the newest file is later damaged.
 
-Every file carries a ``kind`` marker and a ``format_version``; :func:`load_checkpoint` checks
-them and raises :class:`CheckpointError` with the file, what looks wrong (empty, truncated,
-not a checkpoint, corrupt, missing keys, newer format) and what to do about it.
+Every file carries a ``kind`` marker, a ``format_version`` and (format 2) a ``digest``: the
+SHA-256 of a canonical encoding of everything else in the file (every key, number, string and
+every tensor's dtype, shape and bytes). :func:`load_checkpoint` checks them and raises
+:class:`CheckpointError` with the file, what looks wrong (empty, truncated, not a checkpoint,
+corrupt, altered content, missing keys, newer format) and what to do about it. The digest is
+what catches silent damage: most flipped bytes of a torch.save archive land in tensor data
+(network weights, env tables, RNG states), which unpickle without error; any change of the
+loaded content changes the digest. (Format-1 files, written before the digest, still load,
+unverified.) A digest detects damage, not a deliberate forgery (anyone can recompute it).
 
 Loading uses ``torch.load(weights_only=True)``: a checkpoint can never run code on load.
 What a checkpoint may hold is checked when *saving* (so a run does not discover an unloadable
@@ -23,6 +29,7 @@ is. Convert anything else (dataclasses: :func:`torchrl_falcon.config.to_dict`; p
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import pickle
 import shutil
@@ -38,10 +45,12 @@ import numpy as np
 import torch
 
 __all__ = [
+    "DIGEST_KEY",
     "FORMAT_VERSION",
     "KIND",
     "PREV_SUFFIX",
     "CheckpointError",
+    "content_digest",
     "latest_checkpoint",
     "load_checkpoint",
     "previous_path",
@@ -51,7 +60,9 @@ __all__ = [
 #: Value of the ``kind`` marker written into every checkpoint.
 KIND = "torchrl_falcon.checkpoint"
 #: Current on-disk format; files with a larger version are refused with a clear message.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Name of the digest entry of a format-2 file.
+DIGEST_KEY = "digest"
 #: Suffix of the kept previous checkpoint (``checkpoint.pt`` -> ``checkpoint.pt.prev``).
 PREV_SUFFIX = ".prev"
 
@@ -127,6 +138,59 @@ def _decode(value: Any) -> Any:
 
 
 # --------------------------------------------------------------------------------------------
+# Digest
+# --------------------------------------------------------------------------------------------
+
+
+def content_digest(obj: Any) -> str:
+    """SHA-256 (hex) of a canonical encoding of ``obj`` (what :func:`save_checkpoint` stores).
+
+    Types are tagged and lengths prefixed, so different structures never encode alike; dict
+    order counts (it is what the file holds); tensors contribute dtype, shape and their bytes
+    (on the CPU, contiguous), so the digest is the same whatever ``map_location`` was.
+    """
+    h = hashlib.sha256()
+    _feed(h, obj)
+    return h.hexdigest()
+
+
+def _feed(h: Any, v: Any) -> None:
+    t = type(v)
+    if t in (dict, OrderedDict):
+        h.update(b"D%d:" % len(v))
+        for k, x in v.items():
+            _feed(h, k)
+            _feed(h, x)
+    elif t in (list, tuple):
+        h.update(b"L%d:" % len(v) if t is list else b"T%d:" % len(v))
+        for x in v:
+            _feed(h, x)
+    elif v is None:
+        h.update(b"N")
+    elif t is bool:
+        h.update(b"B1" if v else b"B0")
+    elif t is int:
+        h.update(b"I%d;" % v)
+    elif t is float:
+        h.update(b"F" + float.hex(v).encode() + b";")
+    elif t is str:
+        raw = v.encode("utf-8", "surrogatepass")
+        h.update(b"S%d:" % len(raw) + raw)
+    elif isinstance(v, torch.Tensor):
+        x = v.detach()
+        if x.layout != torch.strided:
+            x = x.to_dense()
+        x = x.to("cpu").contiguous()
+        h.update(f"X{x.dtype}{tuple(x.shape)}:".encode())
+        if x.numel():
+            h.update(x.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif t in (torch.dtype, torch.device, torch.Size):
+        h.update(f"{t.__name__}({v});".encode())
+    else:  # what _encode lets through is covered above; be explicit rather than guess
+        raise TypeError(f"content_digest: unsupported type {t.__name__}")
+
+
+# --------------------------------------------------------------------------------------------
 # Saving
 # --------------------------------------------------------------------------------------------
 
@@ -183,6 +247,7 @@ def save_checkpoint(
         "saved_at_unix": time.time(),
         "payload": _encode(dict(obj), ""),
     }
+    record[DIGEST_KEY] = content_digest(record)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     tmp = Path(tmp_name)
@@ -281,15 +346,15 @@ def _load(path: Path, map_location: Any, required_keys: list[str]) -> dict[str, 
             f"is truncated ({size} bytes, the end of the zip archive is missing): the write "
             "was interrupted or the file was cut short",
         )
+    # Load on the CPU so the digest can read every byte (a "meta" map_location has none);
+    # move to map_location after verifying.
     try:
-        record = torch.load(path, map_location=map_location, weights_only=True)
+        record = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        detail = [ln for ln in lines if ln.startswith("WeightsUnpickler error")]
-        first = (detail or lines or [type(exc).__name__])[0]
         raise _Problem(
-            f"holds objects that torch.load(weights_only=True) refuses ({first}); it was not "
-            "written by save_checkpoint",
+            f"holds objects that a safe load refuses ({_refusal_detail(exc)}); it was not written "
+            "by save_checkpoint and may have been crafted to run code: do not load it by other "
+            "means",
         ) from exc
     except Exception as exc:  # anything torch.load trips over in a damaged file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -312,10 +377,24 @@ def _load(path: Path, map_location: Any, required_keys: list[str]) -> dict[str, 
             f"checkpoint {path} has format_version {version}, newer than this torchrl_falcon "
             f"reads (up to {FORMAT_VERSION}); upgrade torchrl_falcon to load it"
         )
+    if DIGEST_KEY in record or version >= 2:
+        stored = record.get(DIGEST_KEY)
+        rest = {k: v for k, v in record.items() if k != DIGEST_KEY}
+        try:
+            actual = content_digest(rest)
+        except TypeError as exc:
+            raise _Problem(f"holds content a checkpoint never has ({exc})") from exc
+        if type(stored) is not str or stored != actual:
+            raise _Problem(
+                "does not match its digest: its content was altered after it was written (a "
+                "damaged disk or copy, or an edit); nothing from it was used",
+            )
     payload = record.get("payload")
     if not isinstance(payload, dict):
         raise _Problem(f"has no payload dict (got {type(payload).__name__})")
     data = _decode(payload)
+    if map_location is not None:
+        data = _to_location(data, map_location, path)
     missing = [k for k in required_keys if k not in data]
     if missing:
         raise _Problem(
@@ -323,6 +402,46 @@ def _load(path: Path, map_location: Any, required_keys: list[str]) -> dict[str, 
             "an incompatible version or a different tool",
         )
     return data
+
+
+def _to_location(data: Any, map_location: Any, path: Path) -> Any:
+    """Apply ``map_location`` after a CPU load: devices by ``Tensor.to``; a dict or a callable
+    as torch.load applies it (by loading the verified file once more)."""
+    if isinstance(map_location, (str, torch.device)):
+        device = torch.device(map_location)
+        return data if device.type == "cpu" else _tree_to(data, device)
+    record = torch.load(path, map_location=map_location, weights_only=True)
+    return _decode(record["payload"])
+
+
+def _tree_to(v: Any, device: torch.device) -> Any:
+    if isinstance(v, torch.Tensor):
+        return v.to(device)
+    if type(v) in (dict, OrderedDict):
+        return type(v)((k, _tree_to(x, device)) for k, x in v.items())
+    if type(v) in (list, tuple):
+        return type(v)(_tree_to(x, device) for x in v)
+    return v
+
+
+def _refusal_detail(exc: BaseException) -> str:
+    """What PyTorch's weights_only refusal says is wrong, without its advice to load unsafely.
+
+    PyTorch's message suggests re-running with ``weights_only=False`` or allow-listing the
+    global: both would run whatever the file asks for, so only the diagnosis is kept.
+    """
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    diagnosis = [ln for ln in lines if ln.startswith(("WeightsUnpickler error", "Trying to load", "Unsupported"))]
+    keep = []
+    for ln in diagnosis:
+        ln = ln.removeprefix("WeightsUnpickler error:").strip()
+        # drop every sentence that tells how to get around the check
+        sentences = [
+            x for x in ln.split(". ") if not any(w in x for w in ("weights_only", "safe_globals", "Please use"))
+        ]
+        if sentences:
+            keep.append(". ".join(sentences).rstrip("."))
+    return keep[0] if keep else type(exc).__name__
 
 
 def latest_checkpoint(run_dir: str | os.PathLike[str], pattern: str = "*.pt") -> Path | None:

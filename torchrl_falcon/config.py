@@ -40,6 +40,12 @@ Field metadata understood (``dataclasses.field(metadata={...})``):
     applies per element on sequences.
 ``"help": "..."``
     shown in error messages and by :func:`describe`.
+``"allow_nonfinite": True``
+    accept ``inf``/``-inf``/``nan`` for a float field. Without it every float (also inside
+    tuples, lists and mappings) must be finite: ``.inf`` or ``.nan`` are config errors, since
+    they train silently into NaN weights or hang loops that count up to them.
+``"big_int": True``
+    accept ints beyond 64 bits (otherwise ``|value| <= 2**63 - 1``, :data:`INT_LIMIT`).
 
 A dataclass's own ``__post_init__`` raising ``ValueError``/``TypeError`` is reported as a
 config error naming the section.
@@ -54,6 +60,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import math
 import os
 import re
 import tempfile
@@ -81,7 +88,9 @@ __all__ = [
 T = TypeVar("T")
 
 #: Field-metadata keys this module interprets (others are ignored and left to their owners).
-METADATA_KEYS = ("range", "exclusive_low", "exclusive_high", "choices", "help")
+METADATA_KEYS = ("range", "exclusive_low", "exclusive_high", "choices", "help", "allow_nonfinite", "big_int")
+#: Largest ``int`` magnitude accepted (int64) unless a field sets ``"big_int": True``.
+INT_LIMIT = 2**63 - 1
 
 _MAX_LISTED_KEYS = 30
 
@@ -120,7 +129,27 @@ _NUMERIC_STR_RE = re.compile(r"^\s*[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][
 
 
 class _Loader(yaml.SafeLoader):
-    """Safe loader that reads ``1e-3`` as a float (YAML 1.2) and rejects duplicate keys."""
+    """Safe loader that reads ``1e-3`` as a float (YAML 1.2), rejects duplicate keys and aliases.
+
+    Anchors (``&a``) and aliases (``*a``, also ``<<: *a`` merges) are refused while composing,
+    before anything is built: a few hundred bytes of nested aliases ("billion laughs") expand to
+    an exponentially large document that hangs the loader with growing memory.
+    """
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()
+        anchor = getattr(event, "anchor", None)
+        if anchor is not None:
+            what = "alias" if isinstance(event, yaml.AliasEvent) else "anchor"
+            sign = "*" if what == "alias" else "&"
+            raise yaml.composer.ComposerError(
+                None,
+                None,
+                f"found YAML {what} {sign}{anchor}: anchors and aliases are not allowed in configs "
+                "(write each value out; an alias bomb would hang the loader)",
+                event.start_mark,
+            )
+        return super().compose_node(parent, index)
 
 
 # add_implicit_resolver copies the parent's resolver table on first use, so SafeLoader is untouched.
@@ -148,7 +177,14 @@ _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _constru
 
 
 class _Dumper(yaml.SafeDumper):
-    """Safe dumper that quotes strings :class:`_Loader` would read back as floats (``'1e-3'``)."""
+    """Safe dumper that quotes strings :class:`_Loader` would read back as floats (``'1e-3'``).
+
+    It never writes anchors/aliases (one list object used twice is written out twice), since
+    :class:`_Loader` refuses them.
+    """
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
 
 
 _Dumper.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_RE, list("-+0123456789."))
@@ -340,15 +376,32 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
         return value if isinstance(value, bool) else bad("bool (true or false)")
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > INT_LIMIT and not meta.get("big_int"):
+                errors.append(
+                    f"{key}: value {_short(str(value), 40)} is too large; allowed: integers with "
+                    f"|value| <= {INT_LIMIT} (2**63 - 1){_help_suffix(meta)}"
+                )
+                return _INVALID
             return _check_scalar(value, key, errors, meta)
         return bad()
     if tp is float:
         if isinstance(value, bool):
             return bad()
-        if isinstance(value, (int, float)):
-            return _check_scalar(float(value), key, errors, meta)
+        if isinstance(value, int):
+            try:
+                value = float(value)
+            except OverflowError:
+                value = math.inf if value > 0 else -math.inf
         if isinstance(value, str) and _NUMERIC_STR_RE.match(value):
-            return _check_scalar(float(value), key, errors, meta)
+            value = float(value)
+        if isinstance(value, float):
+            if not math.isfinite(value) and not meta.get("allow_nonfinite"):
+                errors.append(
+                    f"{key}: value {_fmt(value)} is not a finite number; allowed: finite floats"
+                    f"{_help_suffix(meta)}"
+                )
+                return _INVALID
+            return _check_scalar(value, key, errors, meta)
         return bad()
     if tp is str:
         if isinstance(value, str):
@@ -445,17 +498,26 @@ def _range_text(lo: Any, hi: Any, ex_lo: bool, ex_hi: bool) -> str:
     return "any value"
 
 
-def _unknown_key_message(cls: type, path: str, name: Any, ctx: _Ctx) -> str:
+def _unknown_key_message(
+    cls: type, path: str, name: Any, ctx: _Ctx, *, as_section: bool = False
+) -> str:
+    """``unknown key ...; did you mean ...? valid keys: ...``.
+
+    ``as_section``: the unknown name is used as a section (``foo.bar=1``, ``foo: {bar: 1}``);
+    then only a close key of the same level is suggested, never a leaf of another section
+    (``foo`` is not ``epsilon.floor``). A leaf name misplaced at the top level (``rho: 0.5``)
+    gets the section it belongs to only on an exact match; deeper, close leaf names too.
+    """
     key = _join(path, str(name))
     valid = [f.name for f in _fields(cls)]
     msg = f"unknown key {key!r}"
     hint = _suggest(str(name), valid) if isinstance(name, str) else None
     if hint is not None:
         msg += f"; did you mean {_join(path, hint)!r}?"
-    elif isinstance(name, str) and ctx.root is not None:
+    elif isinstance(name, str) and ctx.root is not None and not as_section:
         # Maybe it belongs to another section: compare with the last part of every dotted key.
         elsewhere = [k for k in _all_keys(ctx.root) if k.rsplit(".", 1)[-1] == name]
-        if not elsewhere:
+        if not elsewhere and path:
             leaves = {k.rsplit(".", 1)[-1]: k for k in _all_keys(ctx.root)}
             close = _suggest(name, list(leaves))
             elsewhere = [leaves[close]] if close else []
@@ -474,7 +536,9 @@ def _build(cls: type, data: Mapping[str, Any], path: str, ctx: _Ctx) -> Any:
     ok = True
     for name, value in data.items():
         if name not in fields:
-            ctx.errors.append(_unknown_key_message(cls, path, name, ctx))
+            ctx.errors.append(
+                _unknown_key_message(cls, path, name, ctx, as_section=isinstance(value, Mapping))
+            )
             ok = False
             continue
         f = fields[name]
@@ -589,7 +653,9 @@ def _check_override_key(schema_cls: type, keys: list[str], text: str) -> str | N
             return None
         fields = {f.name: f for f in _fields(cls)}
         if name not in fields:
-            msg = _unknown_key_message(cls, prefix, name, _Ctx([], schema_cls))
+            msg = _unknown_key_message(
+                cls, prefix, name, _Ctx([], schema_cls), as_section=depth < len(keys) - 1
+            )
             return f"override {text!r}: {msg}"
         if depth == len(keys) - 1:
             return None
