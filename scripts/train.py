@@ -4,12 +4,18 @@
     python scripts/train.py --config configs/quick.yaml [--set key.sub=value ...]
                             [--logdir DIR] [--resume RUN_DIR] [--quiet] [--describe]
 
-The config is validated before anything runs (unknown keys with a suggestion, wrong types,
-out-of-range values: exit status 2). Output: ``<logdir>/<run.name>/<timestamp>/`` with
-``config.yaml``, ``metrics.csv``, TensorBoard event files and ``checkpoints/``.
-``--resume RUN_DIR`` continues that run from its checkpoint with its saved ``config.yaml``
-(``--set`` still applies, e.g. ``--set run.trials=4000`` to train longer). Ctrl-C saves a
-checkpoint and exits with status 130. See ``docs/training.md``.
+The config is validated before anything is written (unknown keys with a suggestion, wrong
+types, out-of-range values, cross-key combinations: exit status 2). Output:
+``<logdir>/<run.name>/<timestamp>/`` with ``config.yaml``, ``metrics.csv``, TensorBoard event
+files and ``checkpoints/``. ``--resume RUN_DIR`` continues that run from its checkpoint with
+its saved ``config.yaml`` (``--set`` of run.trials, run.threads, ... still applies, e.g.
+``--set run.trials=4000`` to train longer). Ctrl-C or SIGTERM saves a checkpoint and exits
+with status 130.
+
+Exit status: 0 done, 1 internal error (a bug: traceback), 2 config error, 3 unusable
+checkpoint, 4 I/O error (read-only, disk full, a path that is a file), 5 the run directory is
+in use by another process, 130 interrupted (checkpoint saved). See docs/training.md,
+"Reliability".
 """
 
 from __future__ import annotations
@@ -23,9 +29,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl_falcon.checkpoint import CheckpointError
 from torchrl_falcon.config import ConfigError, describe
+from torchrl_falcon.run_guard import (
+    EXIT_CHECKPOINT,
+    EXIT_CONFIG,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_IO,
+    EXIT_LOCKED,
+    EXIT_OK,
+    RunLockedError,
+    check_train_config,
+    io_error_message,
+)
 from torchrl_falcon.train_config import TrainConfig
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_ERROR = EXIT_INTERNAL  # the name before distinct codes existed
+__all__ = ["EXIT_CHECKPOINT", "EXIT_CONFIG", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_IO", "EXIT_LOCKED", "EXIT_OK", "main"]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -41,6 +60,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run scripts/train.py; returns the exit status (see the module docstring)."""
+    try:
+        return _main(argv)
+    except SystemExit:
+        raise
+    except BaseException:  # a bug: show it, with its own exit status
+        import traceback
+
+        traceback.print_exc()
+        print("error: internal error (the traceback above); please report it", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.describe:
         print(describe(TrainConfig))
@@ -60,6 +93,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.config is None:
                 raise ConfigError("no config given: pass --config configs/quick.yaml (or --resume RUN_DIR)")
             cfg = load_train_config(args.config, args.overrides)
+        check_train_config(cfg)  # cross-key combinations and bounds: before any file is written
+        logdir = Path(args.logdir or cfg.run.logdir)
+        if args.resume is None and logdir.exists() and not logdir.is_dir():
+            raise ConfigError(f"--logdir {logdir} is a file, not a directory; pass a directory")
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -72,13 +109,23 @@ def main(argv: list[str] | None = None) -> int:
 
                 save_config(cfg, args.resume / "config.yaml")
         else:
-            run_dir = new_run_dir(args.logdir or cfg.run.logdir, cfg.run.name)
+            run_dir = new_run_dir(logdir, cfg.run.name)
             print(f"run dir: {run_dir}", file=sys.stderr)
             trainer = make_trainer(cfg, run_dir, quiet=args.quiet)
         result = trainer.train()
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
+        return EXIT_CHECKPOINT
+    except RunLockedError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_LOCKED
+    except OSError as exc:
+        print(f"error: {io_error_message(exc)}", file=sys.stderr)
+        return EXIT_IO
+    except KeyboardInterrupt:  # a second Ctrl-C/SIGTERM before the stop was reached
+        print("error: interrupted again before the checkpoint could be written; the last periodic "
+              "checkpoint (if any) is kept: continue with --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
     return EXIT_OK if result.status == "completed" else EXIT_INTERRUPTED
 
 

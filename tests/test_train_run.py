@@ -209,7 +209,7 @@ def test_corrupt_checkpoint_is_reported_and_previous_kept(tmp_path, capsys) -> N
         FalconTrainer(tiny_cfg(), run_dir, resume=True, quiet=True)
     assert str(prev) in str(info.value)  # tells where the previous good one is
     assert prev.read_bytes() == good
-    assert train_script.main(["--resume", str(run_dir), "--quiet"]) == train_script.EXIT_ERROR
+    assert train_script.main(["--resume", str(run_dir), "--quiet"]) == train_script.EXIT_CHECKPOINT
     assert "truncated" in capsys.readouterr().err
     # the kept previous checkpoint is usable
     prev.replace(ckpt)

@@ -22,7 +22,6 @@ import datetime as _dt
 import math
 import os
 import random
-import signal
 import sys
 import threading
 import time
@@ -34,6 +33,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_falcon import run_guard
 from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_falcon.collector import FalconCollector
 from torchrl_falcon.config import load_config, save_config, to_dict
@@ -166,12 +166,7 @@ def make_collector(
 def new_run_dir(logdir: str | os.PathLike[str], name: str) -> Path:
     """``<logdir>/<name>/<timestamp>/`` (a ``-k`` suffix if that second is taken)."""
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(logdir) / name
-    path, k = base / stamp, 1
-    while path.exists():
-        path, k = base / f"{stamp}-{k}", k + 1
-    path.mkdir(parents=True)
-    return path
+    return run_guard.make_unique_dir(Path(logdir) / name, stamp)  # atomic: parallel starts never collide
 
 
 # ============================================================================================
@@ -333,6 +328,7 @@ class FalconTrainer:
 
         self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
         self.metrics_path = self.run_dir / "metrics.csv"
+        self._run_lock = run_guard.RunLock(self.run_dir, create=not resume)  # one process per run dir; drops stale tmp files
         if resume:
             self.load(self.checkpoint_path)
         else:
@@ -378,6 +374,7 @@ class FalconTrainer:
                 f"checkpoint saved to {self.checkpoint_path}; continue with --resume {self.run_dir}"
             )
         finally:
+            self._run_lock.release()
             self._restore_sigint(old_handler)
             if pbar is not None:
                 pbar.close()
@@ -571,11 +568,14 @@ class FalconTrainer:
         """Write the checkpoint atomically (the previous one is kept as ``.prev``)."""
         if not self.cfg.checkpoint.enabled and path is None:
             return None
-        return save_checkpoint(self.state_dict(), Path(path) if path is not None else self.checkpoint_path)
+        with run_guard.signals_deferred():  # a Ctrl-C/SIGTERM during the write waits for it
+            return save_checkpoint(self.state_dict(), Path(path) if path is not None else self.checkpoint_path)
 
     def load(self, path: str | os.PathLike[str]) -> None:
         """Continue from a checkpoint (raises ``CheckpointError`` with what is wrong)."""
         data = load_checkpoint(path, map_location=self.cfg.run.device, required_keys=_REQUIRED_KEYS)
+        run_guard.check_resume_config(data["config"], self.cfg, path)  # same run: only run.trials & co. may change
+        run_guard.verify_derived_state(data["policy"], path)  # cached template norms match the templates
         try:
             self.policy.load_state_dict(data["policy"])
         except (RuntimeError, ValueError) as exc:
@@ -611,7 +611,8 @@ class FalconTrainer:
     def _make_logger(self):
         from torchrl.record.loggers import TensorboardLogger
 
-        purge = self.trials if self.trials > 0 else None
+        # The checkpoint at trial T is written after the events of step T: purge only later ones.
+        purge = self.trials + 1 if self.trials > 0 else None
 
         class _Logger(TensorboardLogger):
             """TensorboardLogger writing into the run dir; on resume, events after the checkpoint are purged."""
@@ -700,16 +701,12 @@ class FalconTrainer:
         if not self.handle_sigint or threading.current_thread() is not threading.main_thread():
             return None
 
-        def handler(signum, frame):
-            if self._stop_reason is not None:  # second Ctrl-C: give up at once
-                raise KeyboardInterrupt
-            self.request_stop("interrupted (Ctrl-C)")
-
-        return signal.signal(signal.SIGINT, handler)
+        # SIGINT and SIGTERM stop with a checkpoint; a second one gives up, except during a save
+        return run_guard.StopSignals(self.request_stop, lambda: self._stop_reason is not None)
 
     def _restore_sigint(self, old) -> None:
         if old is not None:
-            signal.signal(signal.SIGINT, old)
+            old.restore()
 
 
 # ============================================================================================
