@@ -113,20 +113,62 @@ def test_sweep_without_ray_says_how_to_install(monkeypatch, capsys, tmp_path) ->
     assert 'pip install -e ".[sweep]"' in capsys.readouterr().err
 
 
+def test_sweep_space_from_the_config_and_its_errors(tmp_path) -> None:
+    cfg = tmp_path / "s.yaml"
+    cfg.write_text(FALCON + "sweep:\n  epsilon.decay: {grid: [0.02, 0.05]}\n  falcon.discount: {uniform: [0.5, 0.99]}\n")
+    base, space = sweep.split_config(cfg)
+    assert "sweep" not in base and space == {"epsilon.decay": ("grid", [0.02, 0.05]), "falcon.discount": ("uniform", [0.5, 0.99])}
+    assert sweep.validate(base, [], space, 2).run.name == "cmpf"
+    with pytest.raises(ValueError, match=r"sweep.lr: expected one of \{grid: \[...\]\}"):
+        sweep.parse_space({"lr": [1, 2]})
+    with pytest.raises(ValueError, match=r"expected \[low, high\] with finite low < high"):
+        sweep.parse_space({"dqn.lr": {"uniform": [1.0, 0.1]}})
+    from torchrl_falcon.config import ConfigError
+
+    # every grid value and range end is validated before Ray starts, naming the value
+    with pytest.raises(ConfigError, match=r"sweep run.device \(grid\) value 'bogus': run.device: invalid value 'bogus'"):
+        sweep.validate(base, [], {"run.device": ("grid", ["cpu", "bogus"])}, 1)
+    with pytest.raises(ConfigError, match=r"sweep epsilon.decay \(uniform\) value -1.0: epsilon.decay"):
+        sweep.validate(base, [], {"epsilon.decay": ("uniform", [-1.0, 0.1])}, 1)
+    assert sweep.main(["--config", str(cfg), "--seeds", "1", "--grid", "run.device=cpu,bogus",
+                       "--logdir", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
+
+
 @pytest.mark.slow
-def test_sweep_two_runs_on_local_ray(tmp_path) -> None:
-    pytest.importorskip("ray")
-    _, d = _configs(tmp_path)
-    logdir = tmp_path / "sweep"
-    # 2 runs: seed 0 on cpu succeeds, the bogus device fails at run time; both are reported
-    rc = sweep.main(["--config", str(d), "--seeds", "1", "--grid", "run.device=cpu,bogus", "--logdir", str(logdir),
-                     "--num-cpus", "2", "--name", "t"])
-    assert rc == 1  # one run failed
-    (out_dir,) = (logdir / "t").glob("sweep-*")
-    with (out_dir / "summary.csv").open() as fh:
-        rows = list(csv.DictReader(fh))
-    assert [r["status"] for r in rows] == ["completed", "failed"]
-    assert "device" in rows[1]["error"]
-    assert Path(rows[0]["run_dir"], "metrics.csv").is_file()
-    md = (out_dir / "summary.md").read_text()
-    assert "1 failed" in md and "run.device=cpu" in md
+def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) -> None:
+    """A 2-node local cluster (ray.cluster_utils.Cluster); the driver runs outside the repository,
+    so a worker that needed the repository's relative paths would fail (the reported bug)."""
+    pytest.importorskip("ray.tune")
+    from ray.cluster_utils import Cluster
+
+    cfg = tmp_path / "cfg" / "s.yaml"
+    cfg.parent.mkdir()
+    cfg.write_text(FALCON + "sweep:\n  epsilon.decay: {grid: [0.02, 0.05]}\n")
+    monkeypatch.chdir(tmp_path)
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    cluster.add_node(num_cpus=1)
+    try:
+        cluster.wait_for_nodes()
+        logdir = tmp_path / "sweeps"
+        rc = sweep.main(["--config", "cfg/s.yaml", "--seeds", "2", "--address", cluster.address,
+                         "--logdir", str(logdir), "--name", "t"])
+        assert rc == 0
+        (out_dir,) = (logdir / "t").glob("sweep-*")
+        with (out_dir / "summary.csv").open() as fh:
+            rows = list(csv.DictReader(fh))
+        assert sorted((r["seed"], r["grid"]) for r in rows) == [
+            ("0", "epsilon.decay=0.02"), ("0", "epsilon.decay=0.05"), ("1", "epsilon.decay=0.02"), ("1", "epsilon.decay=0.05")]
+        assert all(r["status"] == "completed" and r["trials"] == "20" for r in rows)
+        for r in rows:
+            run_dir = Path(r["run_dir"])
+            assert (run_dir / "metrics.csv").is_file() and (run_dir / "summary.json").is_file()
+        md = (out_dir / "summary.md").read_text()
+        assert "4 runs, 0 failed" in md and "| epsilon.decay=0.02 | 2/2 |" in md
+        # the finished sweep resumes to the same table without training again
+        assert sweep.main(["--resume", str(out_dir), "--address", cluster.address]) == 0
+        with (out_dir / "summary.csv").open() as fh:
+            again = list(csv.DictReader(fh))
+        assert sorted(r["run_dir"] for r in again) == sorted(r["run_dir"] for r in rows)
+    finally:
+        cluster.shutdown()
