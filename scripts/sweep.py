@@ -344,7 +344,7 @@ def run_sweep(
             tuner = tune.Tuner(
                 trainable,
                 param_space=tune_space(space, seeds),
-                tune_config=tune.TuneConfig(num_samples=samples),
+                tune_config=tune.TuneConfig(num_samples=samples, reuse_actors=True),  # one process per CPU, not per trial
                 run_config=tune.RunConfig(
                     name=name,
                     storage_path=str(storage.resolve()),

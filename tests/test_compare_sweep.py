@@ -151,7 +151,9 @@ def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) 
     try:
         cluster.wait_for_nodes()
         logdir = tmp_path / "sweeps"
+        # torch backends: the workers' shipped copy has no numba cache (it would compile per worker)
         rc = sweep.main(["--config", "cfg/s.yaml", "--seeds", "2", "--address", cluster.address,
+                         "--set", "falcon.backend=torch", "--set", "env.backend=torch",
                          "--logdir", str(logdir), "--name", "t"])
         assert rc == 0
         (out_dir,) = (logdir / "t").glob("sweep-*")
