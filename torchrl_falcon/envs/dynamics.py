@@ -17,6 +17,7 @@ device; the only Python loops are over constant, tiny ranges.
 
 from __future__ import annotations
 
+import difflib
 import math
 import numbers
 from collections.abc import Mapping
@@ -33,6 +34,7 @@ __all__ = [
     "HEADING_DELTAS",
     "HEADING_NAMES",
     "MASKED_ACTIONS",
+    "MAX_SEED",
     "MOVE_ORDERS",
     "N_ACTIONS",
     "N_BEARINGS",
@@ -44,6 +46,8 @@ __all__ = [
     "Outcome",
     "bearing_index",
     "chebyshev",
+    "check_device",
+    "check_seed",
     "observation_parts",
     "resolve_backend",
 ]
@@ -95,6 +99,15 @@ def _check_int(name: str, value: Any, low: int, high: int | None = None) -> int:
     return int(value)
 
 
+#: Largest seed (``torch.Generator.manual_seed`` takes 64-bit seeds).
+MAX_SEED = 2**64 - 1
+
+
+def check_seed(seed: Any) -> int:
+    """``seed`` as an ``int`` in ``0..MAX_SEED``; else ``ValueError`` (the constructor's message)."""
+    return _check_int("seed", seed, 0, MAX_SEED)
+
+
 def _check_choice(name: str, value: Any, allowed: tuple[Any, ...]) -> Any:
     if value not in allowed:
         raise ValueError(f"{name}={value!r} is invalid: allowed values are {list(allowed)}")
@@ -135,9 +148,10 @@ class MinefieldConfig:
         masked_action: what an off-grid (masked) move does: ``"error"`` raises
             ``ValueError``; ``"noop"`` leaves the agent where it is with its
             heading unchanged (the step still counts).
-        check_actions: validate every action tensor (range, shape, dtype, mask).
-            Turning it off skips the host syncs the checks cost; a masked move
-            then acts as ``"noop"``.
+        check_actions: also reject masked (off-grid) moves of active agents. Off skips
+            that check (the action mask it needs); a masked move then acts as
+            ``"noop"``. The type, shape, dtype and range (0..4) of the actions are
+            checked either way: an action outside 0..4 is never applied.
         record_trails: keep each trial's positions for :func:`render`.
         device: torch device of all state tensors.
         seed: seed of the env's ``torch.Generator``; ``None`` draws a random one.
@@ -170,10 +184,12 @@ class MinefieldConfig:
     )
     agent_sonar: bool | None = field(default=None, metadata={"help": "5 agent sonars; null: on iff n_agents > 1"})
     masked_action: Literal["error", "noop"] = field(default="error", metadata={"help": "what an off-grid move does"})
-    check_actions: bool = field(default=True, metadata={"help": "validate every action tensor"})
+    check_actions: bool = field(
+        default=True, metadata={"help": "reject masked moves (false: they act as noop); range/shape/dtype are always checked"}
+    )
     record_trails: bool = field(default=True, metadata={"help": "keep positions for rendering trails"})
     device: str | torch.device = field(default="cpu", metadata={"help": "torch device of the state tensors"})
-    seed: int | None = field(default=None, metadata={"range": (0, None), "help": "env generator seed (null: random)"})
+    seed: int | None = field(default=None, metadata={"range": (0, MAX_SEED), "help": "env generator seed (null: random)"})
     backend: Literal["auto", "torch", "numba"] = field(
         default="auto", metadata={"help": "rules on torch ops or numba CPU kernels (same results); auto: numba on CPU"}
     )
@@ -201,7 +217,7 @@ class MinefieldConfig:
         _check_bool("check_actions", self.check_actions)
         _check_bool("record_trails", self.record_trails)
         if self.seed is not None:
-            self.seed = _check_int("seed", self.seed, 0)
+            self.seed = check_seed(self.seed)
         _check_choice("backend", self.backend, BACKENDS)
         _check_choice("move_order", self.move_order, MOVE_ORDERS)
         if self.agent_sonar_range is not None:
@@ -225,15 +241,47 @@ class MinefieldConfig:
             )
 
     @classmethod
+    def check_names(cls, names: Any) -> None:
+        """``ValueError`` naming every unknown parameter name, with a did-you-mean."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(names) - set(known), key=str)
+        if unknown:
+            close = {n: difflib.get_close_matches(str(n), known, n=1) for n in unknown}
+            hints = [f"{n!r} -> {c[0]!r}" for n, c in close.items() if c]
+            hint = f" (did you mean {', '.join(hints)}?)" if hints else ""
+            raise ValueError(
+                f"unknown minefield parameter(s) {unknown}{hint}: allowed names are {sorted(known)}"
+            )
+
+    @classmethod
     def from_mapping(cls, mapping: Mapping[str, Any]) -> MinefieldConfig:
         """Build from a plain mapping (e.g. a YAML section), rejecting unknown keys."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(mapping) - known)
-        if unknown:
-            raise ValueError(
-                f"unknown minefield parameter(s) {unknown}: allowed names are {sorted(known)}"
-            )
+        cls.check_names(mapping)
         return cls(**dict(mapping))
+
+    @classmethod
+    def build(cls, config: MinefieldConfig | Mapping[str, Any] | None = None, **overrides: Any) -> MinefieldConfig:
+        """A new, validated config: ``config`` (defaults if None; a config or a mapping of
+        its field names) with the fields in ``overrides`` replaced.
+
+        Unknown names (in the mapping or the overrides) raise ``ValueError`` with a
+        did-you-mean; ``config`` itself is not modified.
+        """
+        if config is None:
+            base: dict[str, Any] = {}
+        elif isinstance(config, MinefieldConfig):
+            base = {f.name: getattr(config, f.name) for f in fields(cls)}
+        elif isinstance(config, Mapping):
+            cls.check_names(config)
+            base = dict(config)
+        else:
+            raise ValueError(
+                f"config={config!r} is invalid: allowed values are None, a MinefieldConfig "
+                "or a mapping of its field names"
+            )
+        cls.check_names(overrides)
+        base.update(overrides)
+        return cls(**base)
 
     @property
     def use_agent_sonar(self) -> bool:
@@ -271,6 +319,27 @@ def resolve_backend(config: MinefieldConfig) -> str:
     from .fast_dynamics import numba_available
 
     return "numba" if numba_available() else "torch"
+
+
+def check_device(device: str | torch.device) -> torch.device:
+    """``torch.device(device)`` after checking that tensors can be made there.
+
+    Torch's own error for a missing CUDA is a bare ``AssertionError`` ("Torch not compiled
+    with CUDA enabled") raised deep inside the first allocation; this names the parameter.
+    """
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return dev
+    try:
+        torch.empty(0, device=dev)
+    except (AssertionError, RuntimeError) as err:
+        cuda = torch.cuda.is_available()
+        hint = (
+            f"{torch.cuda.device_count()} CUDA device(s) visible: use 'cuda:0'.." if cuda
+            else "CUDA is not available here (torch.cuda.is_available() is False): use 'cpu'"
+        )
+        raise ValueError(f"device={str(dev)!r} is invalid: it cannot hold tensors ({err}); {hint}") from err
+    return dev
 
 
 def observation_parts(agent_sonar: bool) -> dict[str, slice]:
@@ -336,7 +405,7 @@ class MinefieldDynamics:
 
     def __init__(self, config: MinefieldConfig) -> None:
         self.config = config
-        self.device = torch.device(config.device)
+        self.device = check_device(config.device)
         self.num_envs = config.num_envs
         self.n_agents = config.n_agents
         self.grid_size = config.grid_size
@@ -470,8 +539,12 @@ class MinefieldDynamics:
 
     # ------------------------------------------------------------------ seeding
     def seed(self, seed: int) -> None:
-        """Re-seed the generator all placement and prey moves draw from."""
-        self.generator.manual_seed(int(seed) % (2**64))
+        """Re-seed the generator all placement and prey moves draw from.
+
+        ``seed`` must be an integer in ``0..2**64-1`` (``ValueError`` otherwise, as the
+        constructor's ``seed``).
+        """
+        self.generator.manual_seed(check_seed(seed))
 
     def _rand(self, *shape: int) -> torch.Tensor:
         """Uniform [0, 1) draws of ``shape`` on the device."""
@@ -754,8 +827,16 @@ class MinefieldDynamics:
         self.target_trail[field] = target
 
     # ------------------------------------------------------------------ step
-    def check_actions(self, action: Any) -> torch.Tensor:
-        """Validate an action tensor; raise ``ValueError`` naming the agent and the field."""
+    def check_actions(self, action: Any, check_mask: bool | None = None) -> torch.Tensor:
+        """Validate an action tensor; raise ``ValueError`` naming the agent and the field.
+
+        Type, shape, dtype and the range 0..4 are always checked: a value outside 0..4 is
+        never applied (action 7 would turn 225 degrees). ``check_mask`` (default:
+        ``config.check_actions and config.masked_action == "error"``) also rejects masked
+        moves of active agents; that is the part ``check_actions=False`` skips.
+        """
+        if check_mask is None:
+            check_mask = self.config.check_actions and self.config.masked_action == "error"
         B, n = self.num_envs, self.n_agents
         if not isinstance(action, torch.Tensor):
             raise ValueError(
@@ -769,7 +850,7 @@ class MinefieldDynamics:
         if action.dtype != torch.int64:
             raise ValueError(f"action dtype must be torch.int64, got {action.dtype}")
         action = action.to(self.device)
-        if self._fast is not None and self._fast.actions_ok(self, action):
+        if self._fast is not None and self._fast.actions_ok(self, action, check_mask):
             return action  # the common case in one kernel call; errors are built below
         bad = (action < 0) | (action >= N_ACTIONS)
         if bool(bad.any()):
@@ -778,7 +859,7 @@ class MinefieldDynamics:
                 f"action {int(action[b, i])} of agent {i} in field {b} is invalid: "
                 f"allowed values are 0..{N_ACTIONS - 1} {list(ACTION_NAMES)}"
             )
-        if self.config.masked_action == "error":
+        if check_mask:
             allowed = self.action_mask()
             ok = allowed.gather(-1, action.unsqueeze(-1)).squeeze(-1)
             if not bool(ok.all()):
@@ -816,13 +897,14 @@ class MinefieldDynamics:
         ``1/(1+rd)`` (immediate mode) or 0 (delayed). Done agents are absorbing:
         frozen, reward 0.
         """
+        if not self.has_been_reset:
+            raise RuntimeError(
+                "step() called before any reset: the fields hold no trial yet; call env.reset() first"
+            )
         if self.sequential:
             return self._step_sequential(action)
-        if self.config.check_actions:
-            action = self.check_actions(action)
-        else:
-            action = action.to(self.device, torch.long)
-        if self._fast is not None and action.shape == (self.num_envs, self.n_agents):
+        action = self.check_actions(action)
+        if self._fast is not None:
             # The same single draw per step as _move_prey, so the stream matches.
             prey_rand = self._rand(self.num_envs, 8) if self.pursuit else None
             reward, mask = self._fast.step(self, action, prey_rand)
@@ -960,10 +1042,13 @@ class MinefieldDynamics:
         if not isinstance(action, torch.Tensor) or action.shape != (B, n) or action.dtype != torch.int64:
             action = self.check_actions(action)  # raises the shape / dtype error
         action = action.to(self.device)
-        if self.config.check_actions:
-            # Only the movers' actions are applied, so only theirs are checked.
+        # Only the movers' actions are applied, so only theirs are checked: the others get
+        # an allowed filler (any in-range value when masks are not checked).
+        if self.config.check_actions and self.config.masked_action == "error":
             filler = self.action_mask().to(torch.uint8).argmax(-1)
-            action = self.check_actions(torch.where(mover, action, filler))
+        else:
+            filler = torch.full_like(action, 2)
+        action = self.check_actions(torch.where(mover, action, filler))
         if self._fast is not None:
             # The same single draw per step as the torch rules below, so the stream matches.
             prey_rand = self._rand(B, 8) if self.pursuit else None

@@ -674,8 +674,8 @@ class NumbaBackend:
         self._tensors[k], self._arrays[k] = tensor, array
 
     # ---------------------------------------------------------------- step
-    def actions_ok(self, dyn: MinefieldDynamics, action: torch.Tensor) -> bool:
-        """Whether every action passes the range (and, in "error" mode, mask) checks."""
+    def actions_ok(self, dyn: MinefieldDynamics, action: torch.Tensor, check_mask: bool) -> bool:
+        """Whether every action passes the range (and, with ``check_mask``, mask) checks."""
         a = self.views(dyn)
         return bool(
             _actions_ok(
@@ -685,7 +685,7 @@ class NumbaBackend:
                 a[_ACTIVE],
                 self.feasible_table,
                 self.G,
-                dyn.config.masked_action == "error",
+                check_mask,
             )
         )
 

@@ -6,7 +6,6 @@ dynamics' tensors to TorchRL's multi-agent key conventions and specs.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -21,6 +20,7 @@ from .dynamics import (
     MinefieldConfig,
     MinefieldDynamics,
     Outcome,
+    check_device,
 )
 from .render import render_rgb, render_text
 
@@ -54,47 +54,15 @@ class MinefieldEnv(EnvBase):
       ``("stats", "outcome"|"steps"|"start_dist")`` ``[B,n]`` int64 (see
       :class:`~torchrl_falcon.envs.Outcome`)
 
-    Every keyword is a field of :class:`MinefieldConfig` (see there and
-    ``docs/minefield.md``). Build from a config with :meth:`from_config`.
+    Built from a :class:`MinefieldConfig` (or a mapping of its field names; ``None``: the
+    paper's defaults) plus keyword overrides of its fields (see there and
+    ``docs/minefield.md``): ``MinefieldEnv(num_envs=8, n_agents=4, seed=0)``,
+    ``MinefieldEnv(cfg, seed=1)``. Unknown names raise ``ValueError`` with a did-you-mean.
     """
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        n_agents: int = 1,
-        grid_size: int = 16,
-        n_mines: int = 10,
-        max_steps: int = 30,
-        task: str = "navigation",
-        reward_mode: str = "immediate",
-        agent_sonar: bool | None = None,
-        masked_action: str = "error",
-        check_actions: bool = True,
-        record_trails: bool = True,
-        device: str | torch.device = "cpu",
-        seed: int | None = None,
-        backend: str = "auto",
-        agent_sonar_range: int | None = None,
-        move_order: str = "simultaneous",
-    ) -> None:
-        config = MinefieldConfig(
-            num_envs=num_envs,
-            n_agents=n_agents,
-            grid_size=grid_size,
-            n_mines=n_mines,
-            max_steps=max_steps,
-            task=task,
-            reward_mode=reward_mode,
-            agent_sonar=agent_sonar,
-            masked_action=masked_action,
-            check_actions=check_actions,
-            record_trails=record_trails,
-            device=device,
-            seed=seed,
-            backend=backend,
-            agent_sonar_range=agent_sonar_range,
-            move_order=move_order,
-        )
+    def __init__(self, config: MinefieldConfig | Mapping[str, Any] | None = None, **overrides: Any) -> None:
+        config = MinefieldConfig.build(config, **overrides)
+        check_device(config.device)  # before EnvBase, whose own error is a bare AssertionError
         super().__init__(device=config.device, batch_size=torch.Size([config.num_envs]))
         self.config = config
         self.dynamics = MinefieldDynamics(config)
@@ -108,13 +76,9 @@ class MinefieldEnv(EnvBase):
     def from_config(
         cls, config: MinefieldConfig | Mapping[str, Any], **overrides: Any
     ) -> MinefieldEnv:
-        """Build from a :class:`MinefieldConfig` or a mapping with its field names."""
-        if isinstance(config, MinefieldConfig):
-            kwargs = dataclasses.asdict(config)
-        else:
-            kwargs = dataclasses.asdict(MinefieldConfig.from_mapping(config))
-        kwargs.update(overrides)
-        return cls(**kwargs)
+        """Build from a :class:`MinefieldConfig` or a mapping with its field names (same as
+        ``MinefieldEnv(config, **overrides)``)."""
+        return cls(config, **overrides)
 
     # ------------------------------------------------------------------ layout
     @property

@@ -15,16 +15,18 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .dynamics import N_ACTIONS, MinefieldConfig, MinefieldDynamics
+from .dynamics import ACTION_NAMES, N_ACTIONS, MinefieldConfig, MinefieldDynamics
 from .render import render_rgb, render_text
 
 __all__ = ["MinefieldParallelEnv"]
 
 
 def _as_action(value: Any, index: int, name: str) -> int:
-    """An integer scalar (Python, numpy or 0-d tensor/array) as ``int``; else ``ValueError``.
+    """An integer scalar (Python, numpy or 0-d tensor/array) in 0..4 as ``int``; else ``ValueError``.
 
-    Range and mask checks are left to the dynamics, which name the agent and field.
+    The range is checked here, with the dynamics' message, because a Python int outside
+    int64 (e.g. ``2**64``) cannot even become the action tensor; mask checks are left to
+    the dynamics, which name the agent and field.
     """
     if isinstance(value, torch.Tensor) and value.ndim == 0:
         ok = (
@@ -41,7 +43,13 @@ def _as_action(value: Any, index: int, name: str) -> int:
             f"action {value!r} of agent {index} ({name}) in field 0 is invalid: "
             f"allowed values are integer scalars 0..{N_ACTIONS - 1}"
         )
-    return int(value)
+    action = int(value)
+    if not 0 <= action < N_ACTIONS:
+        raise ValueError(
+            f"action {action} of agent {index} in field 0 is invalid: "
+            f"allowed values are 0..{N_ACTIONS - 1} {list(ACTION_NAMES)}"
+        )
+    return action
 
 
 # Shared with MinefieldAECEnv (pettingzoo_aec_env.py): one field, dict observations, renders.
@@ -61,7 +69,7 @@ def _one_field_config(
             f"render_mode={render_mode!r} is invalid: allowed values are "
             f"{[None, *metadata['render_modes']]}"
         )
-    return MinefieldConfig(**kwargs)
+    return MinefieldConfig.build(None, **kwargs)
 
 
 def observation_space(config: MinefieldConfig) -> spaces.Dict:
