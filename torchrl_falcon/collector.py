@@ -11,7 +11,7 @@ policy and loss also work with; see ``docs/training.md`` for the numbers):
 - exact resume: ``Collector`` re-resets the env when built and does not checkpoint the
   carried observation ("runtime environment state is not generally serializable"), so a
   resumed run would start new trials. Here :meth:`state_dict` holds the carried
-  TensorDict and the minefield's full state (fields, positions, trails, RNG);
+  TensorDict and ``MinefieldEnv.state_dict()`` (fields, positions, trails, RNG);
 - SARSA: with ``next_action=True`` the next action is chosen *before* learning and written
   to ``("next", "agents", "action")``, then used as the next step's action;
 - a ``pre_reset_hook`` sees the env after a trial ended and before its field is reset
@@ -32,6 +32,9 @@ from tensordict import TensorDictBase
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 
+from torchrl_falcon.envs import MinefieldEnv
+from torchrl_falcon.envs.dynamics import STATE_FORMAT, STATE_TENSORS
+
 __all__ = ["FalconCollector", "env_state", "load_env_state"]
 
 _SEP = "\x1f"
@@ -46,39 +49,59 @@ def _split_key(key: str) -> str | tuple[str, ...]:
     return parts[0] if len(parts) == 1 else tuple(parts)
 
 
-def env_state(env: EnvBase) -> dict[str, Any]:
-    """Everything needed to continue a :class:`~torchrl_falcon.envs.MinefieldEnv` exactly.
+def _minefield(env: EnvBase) -> MinefieldEnv | None:
+    """The :class:`MinefieldEnv` under ``env`` (itself or below ``TransformedEnv`` layers)."""
+    seen = 0
+    while not isinstance(env, MinefieldEnv) and seen < 64:
+        inner = getattr(env, "base_env", None)
+        if inner is None or inner is env:
+            return None
+        env, seen = inner, seen + 1
+    return env if isinstance(env, MinefieldEnv) else None
 
-    Every tensor attribute of its ``dynamics`` (state and trails), its generator state and
-    ``has_been_reset``. Envs without ``dynamics`` give an empty dict.
+
+#: Keys of the first collector env-state format (before ``MinefieldEnv.state_dict``): a copy
+#: of every tensor attribute of the dynamics, lookup tables included.
+_LEGACY_KEYS = ("tensors", "generator", "has_been_reset")
+
+
+def env_state(env: EnvBase) -> dict[str, Any]:
+    """``MinefieldEnv.state_dict()`` of ``env`` (or of the MinefieldEnv under its transforms).
+
+    Everything needed to continue exactly (fields, positions, trails, step counters, RNG;
+    no lookup tables). Other envs give an empty dict (their trials restart on resume).
     """
-    dyn = getattr(env, "dynamics", None)
-    if dyn is None:
-        return {}
-    tensors = {k: v.clone() for k, v in vars(dyn).items() if isinstance(v, torch.Tensor)}
-    return {
-        "tensors": tensors,
-        "generator": dyn.generator.get_state(),
-        "has_been_reset": bool(getattr(dyn, "has_been_reset", True)),
-    }
+    base = _minefield(env)
+    return {} if base is None else base.state_dict()
 
 
 def load_env_state(env: EnvBase, state: dict[str, Any]) -> None:
-    """Restore what :func:`env_state` saved (same env configuration required)."""
+    """Restore what :func:`env_state` saved; ``MinefieldEnv.load_state_dict`` validates it.
+
+    The first format (``{"tensors", "generator", "has_been_reset"}``, checkpoints written
+    before ``MinefieldEnv.state_dict``) is converted: its state tensors are taken, and its
+    copies of the lookup tables, mine list and caches are ignored (they are rebuilt).
+    """
     if not state:
         return
-    dyn = env.dynamics
-    for k, v in state["tensors"].items():
-        cur = getattr(dyn, k, None)
-        if not isinstance(cur, torch.Tensor) or cur.shape != v.shape:
-            got = None if not isinstance(cur, torch.Tensor) else tuple(cur.shape)
-            raise ValueError(
-                f"env state {k!r} has shape {tuple(v.shape)} but this env has {got}: "
-                "the checkpoint was written with another env configuration"
-            )
-        setattr(dyn, k, v.clone().to(cur.device))
-    dyn.generator.set_state(state["generator"])
-    dyn.has_been_reset = state["has_been_reset"]
+    base = _minefield(env)
+    if base is None:
+        raise ValueError(
+            f"the checkpoint holds a minefield env state but the env is a {type(env).__name__}: "
+            "the checkpoint was written with another env"
+        )
+    if set(state) == set(_LEGACY_KEYS):
+        tensors = state["tensors"]
+        missing = [k for k in STATE_TENSORS if k not in tensors]
+        if missing:
+            raise ValueError(f"the env state (first format) lacks the tensors {missing}")
+        state = {
+            "format": STATE_FORMAT,
+            **{k: tensors[k] for k in STATE_TENSORS},
+            "generator": state["generator"],
+            "has_been_reset": bool(state["has_been_reset"]),
+        }
+    base.load_state_dict(state)
 
 
 class FalconCollector(BaseCollector):

@@ -40,6 +40,8 @@ __all__ = [
     "N_BEARINGS",
     "N_SONARS",
     "REWARD_MODES",
+    "STATE_FORMAT",
+    "STATE_TENSORS",
     "TASKS",
     "MinefieldConfig",
     "MinefieldDynamics",
@@ -106,6 +108,15 @@ MAX_SEED = 2**64 - 1
 def check_seed(seed: Any) -> int:
     """``seed`` as an ``int`` in ``0..MAX_SEED``; else ``ValueError`` (the constructor's message)."""
     return _check_int("seed", seed, 0, MAX_SEED)
+
+
+#: Version of :meth:`MinefieldDynamics.state_dict` (``"format"``).
+STATE_FORMAT = 1
+#: The state tensors in :meth:`MinefieldDynamics.state_dict` (lookup tables are rebuilt).
+STATE_TENSORS: tuple[str, ...] = (
+    "mines", "target", "target_start", "pos", "heading", "active", "outcome", "steps",
+    "start_dist", "terminated", "truncated", "t", "turn", "obs", "trail", "target_trail",
+)
 
 
 def _check_choice(name: str, value: Any, allowed: tuple[Any, ...]) -> Any:
@@ -825,6 +836,137 @@ class MinefieldDynamics:
         )[0]
         self.trail[field] = pos
         self.target_trail[field] = target
+
+    # ------------------------------------------------------------------ state as an API
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue these fields exactly, as fresh tensors.
+
+        Keys: :data:`STATE_FORMAT` under ``"format"``; the per-field state tensors of
+        :data:`STATE_TENSORS` (their dtypes and shapes are in :meth:`_state_specs`); the
+        generator state ``"generator"`` (uint8) and ``"has_been_reset"`` (bool). Left out,
+        because they are rebuilt: every lookup table (from the config), the mine list
+        ``mine_cells``/``mine_valid`` (from ``mines``), the caches, and the last step's
+        reports ``last_reward``/``stats_valid`` (outputs, not state: after a load they
+        read 0/False until the next step).
+        """
+        state: dict[str, Any] = {"format": STATE_FORMAT}
+        for name in STATE_TENSORS:
+            state[name] = getattr(self, name).clone()
+        state["generator"] = self.generator.get_state()
+        state["has_been_reset"] = bool(self.has_been_reset)
+        return state
+
+    def _state_specs(self) -> dict[str, tuple[torch.dtype, tuple[int, ...], int, int]]:
+        """``name -> (dtype, shape, low, high)`` of every state tensor (inclusive bounds)."""
+        B, n, G, T = self.num_envs, self.n_agents, self.grid_size, self.max_steps
+        i64, b8 = torch.int64, torch.bool
+        rows = self.trail.shape[1]
+        return {
+            "mines": (b8, (B, G, G), 0, 1),
+            "target": (i64, (B, 2), 0, G - 1),
+            "target_start": (i64, (B, 2), 0, G - 1),
+            "pos": (i64, (B, n, 2), 0, G - 1),
+            "heading": (i64, (B, n), 0, 7),
+            "active": (b8, (B, n), 0, 1),
+            "outcome": (i64, (B, n), 0, max(Outcome)),
+            "steps": (i64, (B, n), 0, T),
+            "start_dist": (i64, (B, n), 0, G - 1),
+            "terminated": (b8, (B, n), 0, 1),
+            "truncated": (b8, (B, n), 0, 1),
+            "t": (i64, (B,), 0, T),
+            "turn": (i64, (B,), 0, n - 1),
+            "obs": (torch.float32, (B, n, self.obs_dim), 0, 1),
+            "trail": (i64, (B, rows, n, 2), 0, G - 1),
+            "target_trail": (i64, (B, rows, 2), 0, G - 1),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Continue from :meth:`state_dict` (of an env with the same configuration).
+
+        Everything is checked before anything is written: the keys, the format, each
+        tensor's dtype, shape and value range (cells on the grid, headings 0..7, step
+        counters 0..max_steps, observations in [0, 1], ...), the generator state, and that
+        the observation of every active agent is the one its state gives (which catches a
+        state saved with other observation rules). A failed check raises ``ValueError``
+        naming the entry and leaves the env unchanged.
+        """
+        if not isinstance(state, Mapping):
+            raise ValueError(f"env state must be a mapping from state_dict(), got {type(state).__name__}")
+        expected = {"format", "generator", "has_been_reset", *STATE_TENSORS}
+        missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected, key=str)
+        if missing or unexpected:
+            raise ValueError(
+                f"env state keys do not match: missing {missing}, unexpected {unexpected} "
+                "(state_dict() of a MinefieldEnv / MinefieldDynamics is expected)"
+            )
+        if state["format"] != STATE_FORMAT:
+            raise ValueError(
+                f"env state format={state['format']!r} is invalid: allowed values are [{STATE_FORMAT}]"
+            )
+        new: dict[str, torch.Tensor] = {}
+        for name, (dtype, shape, low, high) in self._state_specs().items():
+            value = state[name]
+            where = f"env state {name!r}"
+            if not isinstance(value, torch.Tensor):
+                raise ValueError(f"{where} must be a tensor, got {type(value).__name__}")
+            if value.dtype != dtype:
+                raise ValueError(f"{where} has dtype {value.dtype}; this env needs {dtype}")
+            if tuple(value.shape) != shape:
+                raise ValueError(
+                    f"{where} has shape {list(value.shape)} but this env needs {list(shape)}: the state "
+                    "was saved with another configuration (num_envs, n_agents, grid_size, max_steps, "
+                    "observation parts or record_trails)"
+                )
+            value = value.detach().to(self.device).clone()
+            if dtype != torch.bool:
+                bad = ~torch.isfinite(value) | (value < low) | (value > high)
+                if bool(bad.any()):
+                    index = [int(i) for i in bad.nonzero()[0]]
+                    raise ValueError(
+                        f"{where}{index} = {value[tuple(index)].item()} is invalid: allowed values are "
+                        f"{low}..{high}"
+                    )
+            new[name] = value
+        generator = torch.Generator(device="cpu")
+        gen_state = state["generator"]
+        try:
+            if not isinstance(gen_state, torch.Tensor) or gen_state.dtype != torch.uint8:
+                raise TypeError("not a uint8 tensor")
+            generator.set_state(gen_state.cpu())
+        except (TypeError, RuntimeError) as err:
+            raise ValueError(
+                f"env state 'generator' is invalid ({err}): a torch.Generator.get_state() of a CPU "
+                "generator is expected"
+            ) from err
+        if not isinstance(state["has_been_reset"], bool):
+            raise ValueError(
+                f"env state has_been_reset={state['has_been_reset']!r} is invalid: allowed values are True or False"
+            )
+        # The mine list the sonars read, rebuilt from the mine grid.
+        flat = new["mines"].view(self.num_envs, -1)
+        width = max(self.n_mines, int(flat.sum(-1).max()) if self.num_envs else 0)
+        order = torch.sort(flat.to(torch.uint8), dim=1, descending=True, stable=True).indices[:, :width]
+        valid = flat.gather(1, order)
+        mine_cells = torch.where(valid, order, torch.zeros_like(order))
+        act = new["active"]
+        if bool(act.any()):
+            fresh = self.compute_obs(new["pos"], new["heading"], new["target"], mine_cells, valid, act)
+            wrong = act & (fresh != new["obs"]).any(-1)
+            if bool(wrong.any()):
+                b, i = (int(x) for x in wrong.nonzero()[0])
+                raise ValueError(
+                    f"env state 'obs' of active agent {i} in field {b} is not the observation its "
+                    "state gives: the state was saved with other observation rules (sonar_coding, "
+                    "obs_parts, agent_sonar, agent_sonar_range) or is corrupt"
+                )
+        for name, value in new.items():
+            setattr(self, name, value)
+        self.mine_cells, self.mine_valid = mine_cells, valid
+        self.stats_valid = torch.zeros_like(self.stats_valid)
+        self.last_reward = torch.zeros_like(self.last_reward)
+        self.generator.set_state(generator.get_state())
+        self.has_been_reset = state["has_been_reset"]
+        self._version += 1  # cached action masks are stale
 
     # ------------------------------------------------------------------ step
     def check_actions(self, action: Any, check_mask: bool | None = None) -> torch.Tensor:

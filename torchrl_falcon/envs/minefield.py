@@ -252,6 +252,27 @@ class MinefieldEnv(EnvBase):
         tensordict.set(("agents", "action"), action)
         return tensordict
 
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
+        """The fields' state: everything needed to continue exactly (fresh tensors).
+
+        See :meth:`MinefieldDynamics.state_dict`: the state tensors (fields, positions,
+        trails, step counters, observations), the generator state and ``has_been_reset``,
+        under a ``"format"`` version; no lookup table (they are rebuilt from the config).
+        TorchRL's ``SerialEnv``/``ParallelEnv`` call this per worker.
+        """
+        return self.dynamics.state_dict()
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True) -> None:  # type: ignore[override]
+        """Continue from :meth:`state_dict` of an env with the same configuration.
+
+        Validated before anything is written (keys, format, dtypes, shapes, value ranges,
+        generator state, observations): a bad state raises ``ValueError`` naming the entry
+        and leaves the env unchanged. ``strict`` is accepted for ``nn.Module`` callers; the
+        state is always checked in full.
+        """
+        self.dynamics.load_state_dict(state_dict)
+
     # ------------------------------------------------------------------ rendering
     def render(self, index: int = 0, mode: str = "rgb_array", cell: int = 12) -> np.ndarray | str:
         """Frame of field ``index``: ``"rgb_array"`` -> ``[H,W,3]`` uint8, ``"ansi"`` -> str."""
