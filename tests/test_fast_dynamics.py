@@ -107,6 +107,29 @@ def test_numba_matches_torch_on_crowded_small_fields(task, extra):
         assert seen[Outcome.TEAM_CAPTURE] > 0
 
 
+@pytest.mark.parametrize("move_order", ["simultaneous", "sequential"])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {"sonar_coding": "inverse"},
+        {"timeout_reward": "zero", "reward_mode": "delayed"},
+        {"timeout_reward": "zero", "task": "pursuit"},
+        {"obs_parts": ["mine_sonar", "target_bearing"], "sonar_coding": "inverse", "timeout_reward": "zero"},
+        {"obs_parts": ["agent_sonar", "target_range"], "agent_sonar_range": 2},
+        {"obs_parts": ["target_bearing"], "task": "pursuit"},
+    ],
+)
+def test_numba_matches_torch_with_the_java_options(move_order, extra):
+    """The Java navigator's options (sonar_coding, timeout_reward, obs_parts): bitwise equal."""
+    ref, fast = _pair(
+        num_envs=16, n_agents=4, grid_size=6, n_mines=5, max_steps=10, seed=11, move_order=move_order,
+        masked_action="noop", **extra,
+    )
+    assert ref.obs_dim == fast.obs_dim == sum(sl.stop - sl.start for sl in ref.parts.values())
+    seen = _run(ref, fast, steps=120, seed=4, any_action=True)
+    assert seen[Outcome.TIMEOUT] > 0 and seen[Outcome.MINE] > 0
+
+
 def test_numba_matches_torch_after_set_state_and_corner_turns():
     ref, fast = _pair(num_envs=2, n_agents=3, seed=0, masked_action="noop")  # field 0 is random
     ref.reset()

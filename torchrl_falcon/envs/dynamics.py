@@ -39,10 +39,13 @@ __all__ = [
     "N_ACTIONS",
     "N_BEARINGS",
     "N_SONARS",
+    "PART_NAMES",
     "REWARD_MODES",
+    "SONAR_CODINGS",
     "STATE_FORMAT",
     "STATE_TENSORS",
     "TASKS",
+    "TIMEOUT_REWARDS",
     "MinefieldConfig",
     "MinefieldDynamics",
     "Outcome",
@@ -76,6 +79,10 @@ REWARD_MODES: tuple[str, ...] = ("immediate", "delayed")
 MASKED_ACTIONS: tuple[str, ...] = ("error", "noop")
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
 MOVE_ORDERS: tuple[str, ...] = ("simultaneous", "sequential")
+SONAR_CODINGS: tuple[str, ...] = ("inverse_plus_one", "inverse")
+TIMEOUT_REWARDS: tuple[str, ...] = ("utility", "zero")
+#: The observation parts, in layout order (``MinefieldConfig.obs_parts`` selects some).
+PART_NAMES: tuple[str, ...] = ("mine_sonar", "agent_sonar", "target_bearing", "target_range")
 # "auto" picks numba on CPU up to this many fields. Measured with scripts/bench_env.py
 # (docs/performance.md): numba wins at every batch size tried on CPU.
 AUTO_NUMBA_MAX_ENVS: int | None = None
@@ -117,6 +124,32 @@ STATE_TENSORS: tuple[str, ...] = (
     "mines", "target", "target_start", "pos", "heading", "active", "outcome", "steps",
     "start_dist", "terminated", "truncated", "t", "turn", "obs", "trail", "target_trail",
 )
+
+
+def _check_parts(parts: Any, agent_sonar: bool | None) -> list[str]:
+    """``obs_parts`` as a list: known, distinct, non-empty, in layout order, agreeing with ``agent_sonar``."""
+    allowed = f"a non-empty list of distinct names from {list(PART_NAMES)}, in that order"
+    if isinstance(parts, str) or not isinstance(parts, (list, tuple)) or not parts:
+        raise ValueError(f"obs_parts={parts!r} is invalid: allowed values are null or {allowed}")
+    unknown = [p for p in parts if p not in PART_NAMES]
+    if unknown:
+        close = {str(p): difflib.get_close_matches(str(p), PART_NAMES, n=1) for p in unknown}
+        hint = ", ".join(f"{p!r} -> {c[0]!r}" for p, c in close.items() if c)
+        raise ValueError(
+            f"obs_parts={list(parts)!r} is invalid: unknown part(s) {unknown}"
+            + (f" (did you mean {hint}?)" if hint else "") + f"; allowed values are {allowed}"
+        )
+    ordered = [p for p in PART_NAMES if p in parts]
+    if list(parts) != ordered:
+        raise ValueError(f"obs_parts={list(parts)!r} is invalid: allowed values are {allowed} (here: {ordered})")
+    has = "agent_sonar" in parts
+    if agent_sonar is not None and agent_sonar != has:
+        raise ValueError(
+            f"obs_parts={list(parts)!r} is invalid with agent_sonar={agent_sonar}: "
+            + ("list 'agent_sonar' too" if agent_sonar else "leave 'agent_sonar' out")
+            + " or set agent_sonar=null (obs_parts then decides)"
+        )
+    return list(parts)
 
 
 def _check_choice(name: str, value: Any, allowed: tuple[Any, ...]) -> Any:
@@ -180,6 +213,19 @@ class MinefieldConfig:
             agent that moves next is ``turn``, ``acting()`` marks it, and the others'
             actions are ignored. A round (one move of every active agent) is one of the
             ``max_steps`` cycles; see ``docs/minefield.md``.
+        sonar_coding: how a sonar codes the distance ``d`` (cells along the ray to the
+            obstacle; adjacent = 1): ``"inverse_plus_one"`` ``1/(1+d)`` (section 4.1: an
+            adjacent mine or border reads 1/2) or ``"inverse"`` ``1/d`` (the lab's Java
+            simulator: adjacent reads 1). Both sonar kinds; an agent sonar with nothing in
+            reach reads 0 either way (a mine sonar always meets the border, ``d <= G``).
+        timeout_reward: the reward of the step on which an agent times out: ``"utility"``
+            ``1/(1+rd)`` (both reward modes) or ``"zero"`` (the Java simulator's, which pays
+            nothing for running out of time). Applies in both reward modes.
+        obs_parts: the observation parts to include, a sub-list of :data:`PART_NAMES` in
+            that (layout) order; ``None``: all (``agent_sonar`` decides the agent sonars).
+            Listing ``"agent_sonar"`` turns the agent sonars on (``agent_sonar`` must not be
+            False); leaving it out turns them off (``agent_sonar`` must not be True). The
+            Java simulator's state is ``["mine_sonar", "target_bearing"]`` (no range).
     """
 
     # The metadata feeds the YAML loader (torchrl_falcon.config): ranges and help text in its
@@ -213,6 +259,21 @@ class MinefieldConfig:
         metadata={"help": "simultaneous: all agents move each step; sequential: one agent per step, in turn (the paper's simulator)"},
     )
 
+    sonar_coding: Literal["inverse_plus_one", "inverse"] = field(
+        default="inverse_plus_one",
+        metadata={"help": "sonar reading of an obstacle d cells away: 1/(1+d) (paper) or 1/d (the Java simulator)"},
+    )
+    timeout_reward: Literal["utility", "zero"] = field(
+        default="utility", metadata={"help": "reward of the step an agent times out on: utility 1/(1+rd) or 0 (the Java simulator)"}
+    )
+    obs_parts: list[str] | None = field(
+        default=None,
+        metadata={
+            "choices": PART_NAMES,
+            "help": "observation parts to include, in layout order (null: all; agent_sonar decides the agent sonars)",
+        },
+    )
+
     def __post_init__(self) -> None:
         self.num_envs = _check_int("num_envs", self.num_envs, 1)
         self.grid_size = _check_int("grid_size", self.grid_size, 2)
@@ -231,6 +292,10 @@ class MinefieldConfig:
             self.seed = check_seed(self.seed)
         _check_choice("backend", self.backend, BACKENDS)
         _check_choice("move_order", self.move_order, MOVE_ORDERS)
+        _check_choice("sonar_coding", self.sonar_coding, SONAR_CODINGS)
+        _check_choice("timeout_reward", self.timeout_reward, TIMEOUT_REWARDS)
+        if self.obs_parts is not None:
+            self.obs_parts = _check_parts(self.obs_parts, self.agent_sonar)
         if self.agent_sonar_range is not None:
             self.agent_sonar_range = _check_int("agent_sonar_range", self.agent_sonar_range, 1)
         if not isinstance(self.device, (str, torch.device)):
@@ -296,18 +361,27 @@ class MinefieldConfig:
 
     @property
     def use_agent_sonar(self) -> bool:
-        """Whether the observation holds the 5 agent sonars (``agent_sonar`` resolved)."""
+        """Whether the observation holds the 5 agent sonars (``obs_parts``, else ``agent_sonar``, resolved)."""
+        if self.obs_parts is not None:
+            return "agent_sonar" in self.obs_parts
         return self.n_agents > 1 if self.agent_sonar is None else bool(self.agent_sonar)
 
     @property
+    def included_parts(self) -> tuple[str, ...]:
+        """The names of the observation parts, in layout order (``obs_parts`` resolved)."""
+        if self.obs_parts is not None:
+            return tuple(self.obs_parts)
+        return tuple(p for p in PART_NAMES if p != "agent_sonar" or self.use_agent_sonar)
+
+    @property
     def obs_dim(self) -> int:
-        """Length of one agent's flat observation (14 without agent sonars, 19 with)."""
-        return N_SONARS * (2 if self.use_agent_sonar else 1) + N_BEARINGS + 1
+        """Length of one agent's flat observation (all parts: 14 without agent sonars, 19 with)."""
+        return sum(sl.stop - sl.start for sl in self.observation_parts.values())
 
     @property
     def observation_parts(self) -> dict[str, slice]:
         """Named slices of the flat observation, in layout order."""
-        return observation_parts(self.use_agent_sonar)
+        return observation_parts(self.use_agent_sonar, self.included_parts)
 
 
 def resolve_backend(config: MinefieldConfig) -> str:
@@ -353,17 +427,22 @@ def check_device(device: str | torch.device) -> torch.device:
     return dev
 
 
-def observation_parts(agent_sonar: bool) -> dict[str, slice]:
-    """Layout of one agent's observation: mine sonars, [agent sonars], bearing, range."""
+_PART_SIZES = {"mine_sonar": N_SONARS, "agent_sonar": N_SONARS, "target_bearing": N_BEARINGS, "target_range": 1}
+
+
+def observation_parts(agent_sonar: bool, include: tuple[str, ...] | list[str] | None = None) -> dict[str, slice]:
+    """Layout of one agent's observation: mine sonars, [agent sonars], bearing, range.
+
+    ``include`` (default: all) keeps only those parts, in this order; ``agent_sonar``
+    decides whether the agent sonars are among them.
+    """
     parts: dict[str, slice] = {}
     start = 0
-    sizes = [("mine_sonar", N_SONARS)]
-    if agent_sonar:
-        sizes.append(("agent_sonar", N_SONARS))
-    sizes += [("target_bearing", N_BEARINGS), ("target_range", 1)]
-    for name, size in sizes:
-        parts[name] = slice(start, start + size)
-        start += size
+    for name in PART_NAMES:
+        if (include is not None and name not in include) or (name == "agent_sonar" and not agent_sonar):
+            continue
+        parts[name] = slice(start, start + _PART_SIZES[name])
+        start += _PART_SIZES[name]
     return parts
 
 
@@ -431,6 +510,9 @@ class MinefieldDynamics:
         self.agent_sonar_reach = min(reach, config.grid_size) if self.agent_sonar else 0
         self.obs_dim = config.obs_dim
         self.parts = config.observation_parts
+        self.timeout_pays = config.timeout_reward == "utility"
+        # Start column of each part in the flat observation, -1 if left out (PART_NAMES order).
+        self.part_offsets = tuple(self.parts[p].start if p in self.parts else -1 for p in PART_NAMES)
 
         self.generator = torch.Generator(device="cpu")
         if config.seed is None:
@@ -533,7 +615,11 @@ class MinefieldDynamics:
         self._offset_rows = code.numel()  # offset of the all-UNSEEN half
         # Distance to the first off-grid cell along each (cell, heading).
         self._wall_table = ((ray == G * G).to(torch.uint8).argmax(-1) + 1).to(dev)
-        inv = 1.0 / (1.0 + torch.arange(G + 2, dtype=torch.float64))
+        # Sonar reading per distance d = 0..G+1 (d = 0 never occurs: an object's own cell is
+        # on no ray; G + 1 = "nothing on this ray", which agent sonars map to 0).
+        d = torch.arange(G + 2, dtype=torch.float64)
+        # "inverse": 1/d, adjacent (d = 1) reads 1; else 1/(1+d), section 4.1: adjacent reads 1/2.
+        inv = 1.0 / d.clamp(min=1.0) if self.config.sonar_coding == "inverse" else 1.0 / (1.0 + d)
         self._inv_dist = inv.to(torch.float32).to(dev)
 
     def _flat(self, pos: torch.Tensor) -> torch.Tensor:
@@ -666,19 +752,23 @@ class MinefieldDynamics:
         front-right, ..., 4 = behind, ..., 7 = front-left; on the target cell it
         reads 0). Range: ``1/(1 + Chebyshev distance)``.
         """
-        dirs = self._sensor_dirs(heading)
-        wall = _lookup(self._wall_table, self._flat(pos).unsqueeze(-1) * 8 + dirs)
-        mine = self._nearest_on_rays(pos, heading, mine_cells, mine_valid)
-        parts = [_lookup(self._inv_dist, torch.minimum(wall, mine))]
+        parts = []
+        if "mine_sonar" in self.parts:
+            dirs = self._sensor_dirs(heading)
+            wall = _lookup(self._wall_table, self._flat(pos).unsqueeze(-1) * 8 + dirs)
+            mine = self._nearest_on_rays(pos, heading, mine_cells, mine_valid)
+            parts.append(_lookup(self._inv_dist, torch.minimum(wall, mine)))
         if self.agent_sonar:
             # An agent's own offset is 0, which lies on no ray: no need to exclude it.
             near = self._nearest_on_rays(pos, heading, self._flat(pos), active)
             parts.append(torch.where(near <= self.agent_sonar_reach, _lookup(self._inv_dist, near), 0.0))
         off = self._offset_index(pos, target)
-        rel = (_lookup(self._bearing_table, off) - heading) % 8
-        rel = torch.where(_lookup(self._on_target_table, off), 0, rel)
-        parts.append(_lookup(self._one_hot8, rel))
-        parts.append(_lookup(self._range_table, off).unsqueeze(-1))
+        if "target_bearing" in self.parts:
+            rel = (_lookup(self._bearing_table, off) - heading) % 8
+            rel = torch.where(_lookup(self._on_target_table, off), 0, rel)
+            parts.append(_lookup(self._one_hot8, rel))
+        if "target_range" in self.parts:
+            parts.append(_lookup(self._range_table, off).unsqueeze(-1))
         return torch.cat(parts, dim=-1)
 
     def observe(self) -> torch.Tensor:
@@ -1145,7 +1235,8 @@ class MinefieldDynamics:
         utility = _lookup(self._range_table, self._offset_index(new_pos, target))  # 1 / (1 + rd)
         zero = torch.zeros_like(utility)
         reward = torch.where(earns, utility, zero) if self.immediate else zero
-        reward = torch.where(timeout | team, utility, reward)
+        # A timeout pays the utility unless timeout_reward="zero" (then 0: not in `earns`).
+        reward = torch.where((timeout | team) if self.timeout_pays else team, utility, reward)
         reward = torch.where(at_target, torch.ones_like(utility), reward)
         new_obs = self.compute_obs(
             new_pos, new_heading, target, self.mine_cells, self.mine_valid, still

@@ -5,8 +5,7 @@ At small batches the torch path is per-operator overhead: a step is ~150 tiny to
 fields, the action mask and the action checks are each one ``@numba.njit`` call over
 numpy views of the dynamics' CPU tensors (``tensor.numpy()`` shares memory), so the torch
 tensors stay the single source of truth: the TorchRL and PettingZoo front ends, the
-renderer and collector snapshots (``vars(dynamics)``) see the same attributes as with the
-torch path.
+renderer and ``state_dict()`` see the same attributes as with the torch path.
 
 The rules are a line-by-line transcription of the torch path in ``dynamics.py`` (same
 lookup tables, so every float is a table entry and bit-identical); the random draws stay
@@ -85,7 +84,7 @@ def _mine_keys(keys, b, mine_cells, mine_valid, cell_row, cell_col, G):
 
 @_inline
 def _observe(
-    out, near, mine_keys, n_mines, b, i, pos, heading, target, active, agent_sonar, G,
+    out, near, mine_keys, n_mines, b, i, pos, heading, target, active, agent_sonar, layout, G,
     wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
 ):
     """Observation of agent ``i`` of field ``b`` into ``out[:]`` (``compute_obs`` for one agent).
@@ -93,8 +92,10 @@ def _observe(
     ``mine_keys[:n_mines]`` come from :func:`_mine_keys`; ``active`` is the mask of agents
     the agent sonars sense; ``agent_sonar`` is their reach in cells (0: no agent sonars;
     an agent farther along the ray reads 0); ``near`` is int64 scratch of 6 (5 rays + the "on no ray"
-    bucket), passed in to keep allocations out of the agent loop. As in the torch path,
-    an object's row of the sonar code table is ``object key - agent key``.
+    bucket), passed in to keep allocations out of the agent loop. ``layout`` holds the start
+    column of each part (mine sonars, agent sonars, bearing, range; -1: left out, see
+    ``MinefieldConfig.obs_parts``). As in the torch path, an object's row of the sonar code
+    table is ``object key - agent key``.
     """
     no_hit = G + 1
     wide = 2 * G - 1
@@ -105,16 +106,17 @@ def _observe(
     agent_key = (r * wide + c - ((G - 1) * wide + G - 1)) * 8 - h
     # Mine sonars: nearest listed mine on each ray (the code table says which ray, how
     # far), capped by the distance to the first off-grid cell.
-    near[:] = no_hit
-    for m in range(n_mines):
-        code = sonar_code_table[mine_keys[m] - agent_key]
-        s = code & 7
-        if (code >> 3) < near[s]:
-            near[s] = code >> 3
-    for s in range(5):
-        wall = wall_table[cell * 8 + (h + s - 2) % 8]
-        out[s] = inv_dist[min(wall, near[s])]
-    base = 5
+    mo = layout[0]
+    if mo >= 0:
+        near[:] = no_hit
+        for m in range(n_mines):
+            code = sonar_code_table[mine_keys[m] - agent_key]
+            s = code & 7
+            if (code >> 3) < near[s]:
+                near[s] = code >> 3
+        for s in range(5):
+            wall = wall_table[cell * 8 + (h + s - 2) % 8]
+            out[mo + s] = inv_dist[min(wall, near[s])]
     if agent_sonar:
         near[:] = no_hit
         for j in range(pos.shape[1]):
@@ -124,17 +126,20 @@ def _observe(
                 s = code & 7
                 if (code >> 3) < near[s]:
                     near[s] = code >> 3
+        ao = layout[1]
         for s in range(5):
-            out[5 + s] = inv_dist[near[s]] if near[s] <= agent_sonar else 0.0
-        base = 10
+            out[ao + s] = inv_dist[near[s]] if near[s] <= agent_sonar else 0.0
     off = (target[b, 0] - r + G - 1) * wide + target[b, 1] - c + G - 1
-    rel = (bearing_table[off] - h) % 8
-    if on_target_table[off]:
-        rel = 0
-    for k in range(8):
-        out[base + k] = 0.0
-    out[base + rel] = 1.0
-    out[base + 8] = range_table[off]
+    bo = layout[2]
+    if bo >= 0:
+        rel = (bearing_table[off] - h) % 8
+        if on_target_table[off]:
+            rel = 0
+        for k in range(8):
+            out[bo + k] = 0.0
+        out[bo + rel] = 1.0
+    if layout[3] >= 0:
+        out[layout[3]] = range_table[off]
 
 
 @_inline
@@ -184,7 +189,7 @@ def _prey_move(b, tf, cells, still, occupancy, dest8, move_table, mines_flat, pr
 @_inline
 def _finish_field(
     b, still, active, obs, new_obs, new_mask, new_pos, new_heading, new_target, new_active,
-    near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, feasible_table,
+    near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, layout, feasible_table,
     wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
     record_trails, trail, target_trail, row,
 ):
@@ -199,7 +204,7 @@ def _finish_field(
         if active[b, i]:
             _observe(
                 new_obs[b, i], near, mine_keys, nm, b, i, new_pos, new_heading, new_target,
-                new_active, agent_sonar, G, wall_table, sonar_code_table, bearing_table,
+                new_active, agent_sonar, layout, G, wall_table, sonar_code_table, bearing_table,
                 range_table, on_target_table, inv_dist,
             )
         else:
@@ -218,7 +223,7 @@ def _step_kernel(
     t, terminated, truncated, obs, prey_rand,
     new_pos, new_heading, new_target, new_active, new_outcome, new_steps, new_t,
     new_terminated, new_truncated, new_obs, new_stats_valid, reward, new_mask, trail,
-    target_trail, G, max_steps, pursuit, immediate, agent_sonar, record_trails,
+    target_trail, G, max_steps, pursuit, immediate, timeout_pays, agent_sonar, layout, record_trails,
     move_table, stuck_table, wall_table, sonar_code_table, bearing_table, range_table,
     on_target_table, inv_dist, feasible_table, cell_row, cell_col, occupancy,
 ):
@@ -337,7 +342,7 @@ def _step_kernel(
             off = (tr0 - new_pos[b, i, 0] + G - 1) * wide + tr1 - new_pos[b, i, 1] + G - 1
             utility = range_table[off]  # 1 / (1 + rd)
             rw = utility if (still[i] and immediate) else np.float32(0.0)
-            if timeout[i] or team[i]:
+            if (timeout[i] and timeout_pays) or team[i]:
                 rw = utility
             if at_target[i]:
                 rw = np.float32(1.0)
@@ -347,7 +352,7 @@ def _step_kernel(
         new_stats_valid[b] = running and not any_still
         _finish_field(
             b, still, active, obs, new_obs, new_mask, new_pos, new_heading, new_target, new_active,
-            near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, feasible_table,
+            near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, layout, feasible_table,
             wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
             record_trails, trail, target_trail, min(tb, max_steps),
         )
@@ -359,7 +364,7 @@ def _step_sequential_kernel(
     t, terminated, truncated, obs, turn, prey_rand,
     new_pos, new_heading, new_target, new_active, new_outcome, new_steps, new_t,
     new_terminated, new_truncated, new_obs, new_stats_valid, reward, new_turn, new_mask, trail,
-    target_trail, G, max_steps, pursuit, immediate, agent_sonar, record_trails,
+    target_trail, G, max_steps, pursuit, immediate, timeout_pays, agent_sonar, layout, record_trails,
     move_table, stuck_table, wall_table, sonar_code_table, bearing_table, range_table,
     on_target_table, inv_dist, feasible_table, cell_row, cell_col, occupancy,
 ):
@@ -491,7 +496,7 @@ def _step_sequential_kernel(
             off = (tr0 - new_pos[b, i, 0] + G - 1) * wide + tr1 - new_pos[b, i, 1] + G - 1
             utility = range_table[off]  # 1 / (1 + rd)
             rw = utility if (still[i] and mover[i] and immediate) else np.float32(0.0)
-            if timeout[i] or team[i]:
+            if (timeout[i] and timeout_pays) or team[i]:
                 rw = utility
             if at_target[i]:
                 rw = np.float32(1.0)
@@ -504,7 +509,7 @@ def _step_sequential_kernel(
         # Trail row k: positions in the k-th round (rewritten by each move of the round).
         _finish_field(
             b, still, active, obs, new_obs, new_mask, new_pos, new_heading, new_target, new_active,
-            near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, feasible_table,
+            near, mine_keys, mine_cells, mine_valid, cell_row, cell_col, G, agent_sonar, layout, feasible_table,
             wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
             record_trails, trail, target_trail, min(tb, max_steps),
         )
@@ -514,7 +519,7 @@ def _step_sequential_kernel(
 def _reset_kernel(
     idx, cells, mines_flat, mine_cells, mine_valid, target, target_start, pos, heading,
     active, outcome, steps, start_dist, terminated, truncated, t, stats_valid, last_reward,
-    obs, trail, target_trail, G, n_mines, agent_sonar,
+    obs, trail, target_trail, G, n_mines, agent_sonar, layout,
     wall_table, sonar_code_table, bearing_table, range_table, on_target_table, inv_dist,
     cell_row, cell_col,
 ):
@@ -563,7 +568,7 @@ def _reset_kernel(
         for i in range(n):
             _observe(
                 obs[b, i], near, mine_keys, nm, b, i, pos, heading, target, active, agent_sonar,
-                G, wall_table, sonar_code_table, bearing_table, range_table, on_target_table,
+                layout, G, wall_table, sonar_code_table, bearing_table, range_table, on_target_table,
                 inv_dist,
             )
         for row in range(trail.shape[1]):
@@ -626,7 +631,7 @@ class NumbaBackend:
     Holds numpy views of the constant lookup tables and of the state tensors. The state
     views are reused while every state attribute is still the very tensor they were made
     from: the dynamics rebinds its state on every step (this class records the new
-    tensors as it binds them) and collectors restore snapshots with ``setattr`` (then the
+    tensors as it binds them) and ``load_state_dict`` binds new tensors (then the
     views are rebuilt). ``tensor.numpy()`` costs ~1 us and a step reads ~15 tensors.
     """
 
@@ -647,6 +652,7 @@ class NumbaBackend:
         self.range_table = dyn._range_table.numpy()
         self.on_target_table = dyn._on_target_table.numpy()
         self.inv_dist = dyn._inv_dist.numpy()
+        self.layout = np.array(dyn.part_offsets, dtype=np.int64)
         self.occupancy = np.zeros(self.G * self.G + 1, dtype=np.uint8)
         cells = np.arange(self.G * self.G + 1, dtype=np.int64)  # + the off-grid sentinel
         self.cell_row, self.cell_col = cells // self.G, cells % self.G
@@ -748,8 +754,8 @@ class NumbaBackend:
             new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
             new["t"], new["terminated"], new["truncated"], new["obs"], new["stats_valid"],
             new["last_reward"], mask, arrays[_TRAIL], arrays[_TARGET_TRAIL],
-            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar_reach,
-            dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
+            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.timeout_pays, dyn.agent_sonar_reach,
+            self.layout, dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
             self.inv_dist, self.feasible_table, self.cell_row, self.cell_col, self.occupancy,
         )
@@ -771,8 +777,8 @@ class NumbaBackend:
             new["pos"], new["heading"], new_target, new["active"], new["outcome"], new["steps"],
             new["t"], new["terminated"], new["truncated"], new["obs"], new["stats_valid"],
             new["last_reward"], new["turn"], mask, arrays[_TRAIL], arrays[_TARGET_TRAIL],
-            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.agent_sonar_reach,
-            dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
+            self.G, dyn.max_steps, dyn.pursuit, dyn.immediate, dyn.timeout_pays, dyn.agent_sonar_reach,
+            self.layout, dyn.config.record_trails, self.move_table, self.stuck_table, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
             self.inv_dist, self.feasible_table, self.cell_row, self.cell_col, self.occupancy,
         )
@@ -787,7 +793,7 @@ class NumbaBackend:
             a["target_start"], a["pos"], a["heading"], a["active"], a["outcome"], a["steps"],
             a["start_dist"], a["terminated"], a["truncated"], a["t"], a["stats_valid"],
             a["last_reward"], a["obs"], a["trail"], a["target_trail"], self.G, dyn.n_mines,
-            dyn.agent_sonar_reach, self.wall_table,
+            dyn.agent_sonar_reach, self.layout, self.wall_table,
             self.sonar_code_table, self.bearing_table, self.range_table, self.on_target_table,
             self.inv_dist, self.cell_row, self.cell_col,
         )

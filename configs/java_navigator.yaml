@@ -1,0 +1,62 @@
+# The lab's Java minefield navigator (Minefield Simulator Pack, 2008), 1 agent, as far as
+# this library's options go (docs/minefield.md, "The Java navigator's options").
+# Not expressible yet (TD-FALCON options of the core module): the Java overwrites the
+# whole node on an exact state match, and labels a success with Q = 1 (see the report of
+# issue 15). Its curve to match (20 runs, success % per 100-trial block over 2,000 trials):
+#   17 43 59 69 74 80 84 87 91 93 94 94 94 95 95 96 95 95 95 95, ~570 nodes at the end.
+algo: falcon
+run:
+  name: java_navigator
+  seed: 0
+  trials: 2000
+  device: cpu
+  threads: 1
+env:
+  n_agents: 1
+  task: navigation
+  grid_size: 16
+  n_mines: 10
+  max_steps: 30
+  num_envs: 1
+  reward_mode: delayed           # the Java: 1 on success, 0 on a mine, nothing in between
+  timeout_reward: zero           # ... and nothing for running out of time
+  sonar_coding: inverse          # sonar 1/d (adjacent mine or border reads 1)
+  obs_parts: [mine_sonar, target_bearing]   # 5 sonars + 8-way bearing, no range input
+agents:
+  shared: false
+  complement_parts: [mine_sonar] # only the sonars are complement-coded
+falcon:
+  alpha: [0.1, 0.1, 0.1]         # choice (eq. 1)
+  beta: [1.0, 1.0, 1.0]          # learning rate (eq. 5)
+  gamma: [0.5, 0.5, 0.0]         # contribution: state and action only
+  rho: [0.2, 0.2, 0.5]           # vigilance (eq. 4)
+  state_complement: true         # per part: agents.complement_parts
+  action_complement: false
+  td_rule: q_learning            # eq. 7
+  td_alpha: 0.5
+  discount: 0.9
+  initial_q: 0.5
+  q_readout: lower
+  reward_learning: fuzzy_and
+  predict_vigilance: none
+  failure_target: td
+  match_tracking: true           # on the state channel
+  match_tracking_eps: 0.001
+  action_selection: per_action
+  tie_break: index
+  initial_capacity: 64
+  max_nodes: null
+  capacity_policy: error
+epsilon:
+  initial: 0.5
+  decay: 0.0005                  # per completed trial
+  floor: 0.005
+  schedule: linear
+td:
+  bootstrap_on_truncation: true
+logger:
+  block_trials: 100
+  tensorboard: true
+  image_every_trials: 500
+checkpoint:
+  every_trials: 500
