@@ -17,6 +17,7 @@ device; the only Python loops are over constant, tiny ranges.
 
 from __future__ import annotations
 
+import difflib
 import math
 import numbers
 from collections.abc import Mapping
@@ -33,17 +34,25 @@ __all__ = [
     "HEADING_DELTAS",
     "HEADING_NAMES",
     "MASKED_ACTIONS",
+    "MAX_SEED",
     "MOVE_ORDERS",
     "N_ACTIONS",
     "N_BEARINGS",
     "N_SONARS",
+    "PART_NAMES",
     "REWARD_MODES",
+    "SONAR_CODINGS",
+    "STATE_FORMAT",
+    "STATE_TENSORS",
     "TASKS",
+    "TIMEOUT_REWARDS",
     "MinefieldConfig",
     "MinefieldDynamics",
     "Outcome",
     "bearing_index",
     "chebyshev",
+    "check_device",
+    "check_seed",
     "observation_parts",
     "resolve_backend",
 ]
@@ -70,6 +79,10 @@ REWARD_MODES: tuple[str, ...] = ("immediate", "delayed")
 MASKED_ACTIONS: tuple[str, ...] = ("error", "noop")
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
 MOVE_ORDERS: tuple[str, ...] = ("simultaneous", "sequential")
+SONAR_CODINGS: tuple[str, ...] = ("inverse_plus_one", "inverse")
+TIMEOUT_REWARDS: tuple[str, ...] = ("utility", "zero")
+#: The observation parts, in layout order (``MinefieldConfig.obs_parts`` selects some).
+PART_NAMES: tuple[str, ...] = ("mine_sonar", "agent_sonar", "target_bearing", "target_range")
 # "auto" picks numba on CPU up to this many fields. Measured with scripts/bench_env.py
 # (docs/performance.md): numba wins at every batch size tried on CPU.
 AUTO_NUMBA_MAX_ENVS: int | None = None
@@ -93,6 +106,50 @@ def _check_int(name: str, value: Any, low: int, high: int | None = None) -> int:
     if value < low or (high is not None and value > high):
         raise ValueError(f"{name}={value!r} is invalid: allowed values are {allowed}")
     return int(value)
+
+
+#: Largest seed (``torch.Generator.manual_seed`` takes 64-bit seeds).
+MAX_SEED = 2**64 - 1
+
+
+def check_seed(seed: Any) -> int:
+    """``seed`` as an ``int`` in ``0..MAX_SEED``; else ``ValueError`` (the constructor's message)."""
+    return _check_int("seed", seed, 0, MAX_SEED)
+
+
+#: Version of :meth:`MinefieldDynamics.state_dict` (``"format"``).
+STATE_FORMAT = 1
+#: The state tensors in :meth:`MinefieldDynamics.state_dict` (lookup tables are rebuilt).
+STATE_TENSORS: tuple[str, ...] = (
+    "mines", "target", "target_start", "pos", "heading", "active", "outcome", "steps",
+    "start_dist", "terminated", "truncated", "t", "turn", "obs", "trail", "target_trail",
+)
+
+
+def _check_parts(parts: Any, agent_sonar: bool | None) -> list[str]:
+    """``obs_parts`` as a list: known, distinct, non-empty, in layout order, agreeing with ``agent_sonar``."""
+    allowed = f"a non-empty list of distinct names from {list(PART_NAMES)}, in that order"
+    if isinstance(parts, str) or not isinstance(parts, (list, tuple)) or not parts:
+        raise ValueError(f"obs_parts={parts!r} is invalid: allowed values are null or {allowed}")
+    unknown = [p for p in parts if p not in PART_NAMES]
+    if unknown:
+        close = {str(p): difflib.get_close_matches(str(p), PART_NAMES, n=1) for p in unknown}
+        hint = ", ".join(f"{p!r} -> {c[0]!r}" for p, c in close.items() if c)
+        raise ValueError(
+            f"obs_parts={list(parts)!r} is invalid: unknown part(s) {unknown}"
+            + (f" (did you mean {hint}?)" if hint else "") + f"; allowed values are {allowed}"
+        )
+    ordered = [p for p in PART_NAMES if p in parts]
+    if list(parts) != ordered:
+        raise ValueError(f"obs_parts={list(parts)!r} is invalid: allowed values are {allowed} (here: {ordered})")
+    has = "agent_sonar" in parts
+    if agent_sonar is not None and agent_sonar != has:
+        raise ValueError(
+            f"obs_parts={list(parts)!r} is invalid with agent_sonar={agent_sonar}: "
+            + ("list 'agent_sonar' too" if agent_sonar else "leave 'agent_sonar' out")
+            + " or set agent_sonar=null (obs_parts then decides)"
+        )
+    return list(parts)
 
 
 def _check_choice(name: str, value: Any, allowed: tuple[Any, ...]) -> Any:
@@ -135,9 +192,10 @@ class MinefieldConfig:
         masked_action: what an off-grid (masked) move does: ``"error"`` raises
             ``ValueError``; ``"noop"`` leaves the agent where it is with its
             heading unchanged (the step still counts).
-        check_actions: validate every action tensor (range, shape, dtype, mask).
-            Turning it off skips the host syncs the checks cost; a masked move
-            then acts as ``"noop"``.
+        check_actions: also reject masked (off-grid) moves of active agents. Off skips
+            that check (the action mask it needs); a masked move then acts as
+            ``"noop"``. The type, shape, dtype and range (0..4) of the actions are
+            checked either way: an action outside 0..4 is never applied.
         record_trails: keep each trial's positions for :func:`render`.
         device: torch device of all state tensors.
         seed: seed of the env's ``torch.Generator``; ``None`` draws a random one.
@@ -155,6 +213,19 @@ class MinefieldConfig:
             agent that moves next is ``turn``, ``acting()`` marks it, and the others'
             actions are ignored. A round (one move of every active agent) is one of the
             ``max_steps`` cycles; see ``docs/minefield.md``.
+        sonar_coding: how a sonar codes the distance ``d`` (cells along the ray to the
+            obstacle; adjacent = 1): ``"inverse_plus_one"`` ``1/(1+d)`` (section 4.1: an
+            adjacent mine or border reads 1/2) or ``"inverse"`` ``1/d`` (the lab's Java
+            simulator: adjacent reads 1). Both sonar kinds; an agent sonar with nothing in
+            reach reads 0 either way (a mine sonar always meets the border, ``d <= G``).
+        timeout_reward: the reward of the step on which an agent times out: ``"utility"``
+            ``1/(1+rd)`` (both reward modes) or ``"zero"`` (the Java simulator's, which pays
+            nothing for running out of time). Applies in both reward modes.
+        obs_parts: the observation parts to include, a sub-list of :data:`PART_NAMES` in
+            that (layout) order; ``None``: all (``agent_sonar`` decides the agent sonars).
+            Listing ``"agent_sonar"`` turns the agent sonars on (``agent_sonar`` must not be
+            False); leaving it out turns them off (``agent_sonar`` must not be True). The
+            Java simulator's state is ``["mine_sonar", "target_bearing"]`` (no range).
     """
 
     # The metadata feeds the YAML loader (torchrl_falcon.config): ranges and help text in its
@@ -170,10 +241,12 @@ class MinefieldConfig:
     )
     agent_sonar: bool | None = field(default=None, metadata={"help": "5 agent sonars; null: on iff n_agents > 1"})
     masked_action: Literal["error", "noop"] = field(default="error", metadata={"help": "what an off-grid move does"})
-    check_actions: bool = field(default=True, metadata={"help": "validate every action tensor"})
+    check_actions: bool = field(
+        default=True, metadata={"help": "reject masked moves (false: they act as noop); range/shape/dtype are always checked"}
+    )
     record_trails: bool = field(default=True, metadata={"help": "keep positions for rendering trails"})
     device: str | torch.device = field(default="cpu", metadata={"help": "torch device of the state tensors"})
-    seed: int | None = field(default=None, metadata={"range": (0, None), "help": "env generator seed (null: random)"})
+    seed: int | None = field(default=None, metadata={"range": (0, MAX_SEED), "help": "env generator seed (null: random)"})
     backend: Literal["auto", "torch", "numba"] = field(
         default="auto", metadata={"help": "rules on torch ops or numba CPU kernels (same results); auto: numba on CPU"}
     )
@@ -184,6 +257,21 @@ class MinefieldConfig:
     move_order: Literal["simultaneous", "sequential"] = field(
         default="simultaneous",
         metadata={"help": "simultaneous: all agents move each step; sequential: one agent per step, in turn (the paper's simulator)"},
+    )
+
+    sonar_coding: Literal["inverse_plus_one", "inverse"] = field(
+        default="inverse_plus_one",
+        metadata={"help": "sonar reading of an obstacle d cells away: 1/(1+d) (paper) or 1/d (the Java simulator)"},
+    )
+    timeout_reward: Literal["utility", "zero"] = field(
+        default="utility", metadata={"help": "reward of the step an agent times out on: utility 1/(1+rd) or 0 (the Java simulator)"}
+    )
+    obs_parts: list[str] | None = field(
+        default=None,
+        metadata={
+            "choices": PART_NAMES,
+            "help": "observation parts to include, in layout order (null: all; agent_sonar decides the agent sonars)",
+        },
     )
 
     def __post_init__(self) -> None:
@@ -201,9 +289,13 @@ class MinefieldConfig:
         _check_bool("check_actions", self.check_actions)
         _check_bool("record_trails", self.record_trails)
         if self.seed is not None:
-            self.seed = _check_int("seed", self.seed, 0)
+            self.seed = check_seed(self.seed)
         _check_choice("backend", self.backend, BACKENDS)
         _check_choice("move_order", self.move_order, MOVE_ORDERS)
+        _check_choice("sonar_coding", self.sonar_coding, SONAR_CODINGS)
+        _check_choice("timeout_reward", self.timeout_reward, TIMEOUT_REWARDS)
+        if self.obs_parts is not None:
+            self.obs_parts = _check_parts(self.obs_parts, self.agent_sonar)
         if self.agent_sonar_range is not None:
             self.agent_sonar_range = _check_int("agent_sonar_range", self.agent_sonar_range, 1)
         if not isinstance(self.device, (str, torch.device)):
@@ -225,30 +317,71 @@ class MinefieldConfig:
             )
 
     @classmethod
+    def check_names(cls, names: Any) -> None:
+        """``ValueError`` naming every unknown parameter name, with a did-you-mean."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(names) - set(known), key=str)
+        if unknown:
+            close = {n: difflib.get_close_matches(str(n), known, n=1) for n in unknown}
+            hints = [f"{n!r} -> {c[0]!r}" for n, c in close.items() if c]
+            hint = f" (did you mean {', '.join(hints)}?)" if hints else ""
+            raise ValueError(
+                f"unknown minefield parameter(s) {unknown}{hint}: allowed names are {sorted(known)}"
+            )
+
+    @classmethod
     def from_mapping(cls, mapping: Mapping[str, Any]) -> MinefieldConfig:
         """Build from a plain mapping (e.g. a YAML section), rejecting unknown keys."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(mapping) - known)
-        if unknown:
-            raise ValueError(
-                f"unknown minefield parameter(s) {unknown}: allowed names are {sorted(known)}"
-            )
+        cls.check_names(mapping)
         return cls(**dict(mapping))
+
+    @classmethod
+    def build(cls, config: MinefieldConfig | Mapping[str, Any] | None = None, **overrides: Any) -> MinefieldConfig:
+        """A new, validated config: ``config`` (defaults if None; a config or a mapping of
+        its field names) with the fields in ``overrides`` replaced.
+
+        Unknown names (in the mapping or the overrides) raise ``ValueError`` with a
+        did-you-mean; ``config`` itself is not modified.
+        """
+        if config is None:
+            base: dict[str, Any] = {}
+        elif isinstance(config, MinefieldConfig):
+            base = {f.name: getattr(config, f.name) for f in fields(cls)}
+        elif isinstance(config, Mapping):
+            cls.check_names(config)
+            base = dict(config)
+        else:
+            raise ValueError(
+                f"config={config!r} is invalid: allowed values are None, a MinefieldConfig "
+                "or a mapping of its field names"
+            )
+        cls.check_names(overrides)
+        base.update(overrides)
+        return cls(**base)
 
     @property
     def use_agent_sonar(self) -> bool:
-        """Whether the observation holds the 5 agent sonars (``agent_sonar`` resolved)."""
+        """Whether the observation holds the 5 agent sonars (``obs_parts``, else ``agent_sonar``, resolved)."""
+        if self.obs_parts is not None:
+            return "agent_sonar" in self.obs_parts
         return self.n_agents > 1 if self.agent_sonar is None else bool(self.agent_sonar)
 
     @property
+    def included_parts(self) -> tuple[str, ...]:
+        """The names of the observation parts, in layout order (``obs_parts`` resolved)."""
+        if self.obs_parts is not None:
+            return tuple(self.obs_parts)
+        return tuple(p for p in PART_NAMES if p != "agent_sonar" or self.use_agent_sonar)
+
+    @property
     def obs_dim(self) -> int:
-        """Length of one agent's flat observation (14 without agent sonars, 19 with)."""
-        return N_SONARS * (2 if self.use_agent_sonar else 1) + N_BEARINGS + 1
+        """Length of one agent's flat observation (all parts: 14 without agent sonars, 19 with)."""
+        return sum(sl.stop - sl.start for sl in self.observation_parts.values())
 
     @property
     def observation_parts(self) -> dict[str, slice]:
         """Named slices of the flat observation, in layout order."""
-        return observation_parts(self.use_agent_sonar)
+        return observation_parts(self.use_agent_sonar, self.included_parts)
 
 
 def resolve_backend(config: MinefieldConfig) -> str:
@@ -273,17 +406,43 @@ def resolve_backend(config: MinefieldConfig) -> str:
     return "numba" if numba_available() else "torch"
 
 
-def observation_parts(agent_sonar: bool) -> dict[str, slice]:
-    """Layout of one agent's observation: mine sonars, [agent sonars], bearing, range."""
+def check_device(device: str | torch.device) -> torch.device:
+    """``torch.device(device)`` after checking that tensors can be made there.
+
+    Torch's own error for a missing CUDA is a bare ``AssertionError`` ("Torch not compiled
+    with CUDA enabled") raised deep inside the first allocation; this names the parameter.
+    """
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return dev
+    try:
+        torch.empty(0, device=dev)
+    except (AssertionError, RuntimeError) as err:
+        cuda = torch.cuda.is_available()
+        hint = (
+            f"{torch.cuda.device_count()} CUDA device(s) visible: use 'cuda:0'.." if cuda
+            else "CUDA is not available here (torch.cuda.is_available() is False): use 'cpu'"
+        )
+        raise ValueError(f"device={str(dev)!r} is invalid: it cannot hold tensors ({err}); {hint}") from err
+    return dev
+
+
+_PART_SIZES = {"mine_sonar": N_SONARS, "agent_sonar": N_SONARS, "target_bearing": N_BEARINGS, "target_range": 1}
+
+
+def observation_parts(agent_sonar: bool, include: tuple[str, ...] | list[str] | None = None) -> dict[str, slice]:
+    """Layout of one agent's observation: mine sonars, [agent sonars], bearing, range.
+
+    ``include`` (default: all) keeps only those parts, in this order; ``agent_sonar``
+    decides whether the agent sonars are among them.
+    """
     parts: dict[str, slice] = {}
     start = 0
-    sizes = [("mine_sonar", N_SONARS)]
-    if agent_sonar:
-        sizes.append(("agent_sonar", N_SONARS))
-    sizes += [("target_bearing", N_BEARINGS), ("target_range", 1)]
-    for name, size in sizes:
-        parts[name] = slice(start, start + size)
-        start += size
+    for name in PART_NAMES:
+        if (include is not None and name not in include) or (name == "agent_sonar" and not agent_sonar):
+            continue
+        parts[name] = slice(start, start + _PART_SIZES[name])
+        start += _PART_SIZES[name]
     return parts
 
 
@@ -336,7 +495,7 @@ class MinefieldDynamics:
 
     def __init__(self, config: MinefieldConfig) -> None:
         self.config = config
-        self.device = torch.device(config.device)
+        self.device = check_device(config.device)
         self.num_envs = config.num_envs
         self.n_agents = config.n_agents
         self.grid_size = config.grid_size
@@ -351,6 +510,9 @@ class MinefieldDynamics:
         self.agent_sonar_reach = min(reach, config.grid_size) if self.agent_sonar else 0
         self.obs_dim = config.obs_dim
         self.parts = config.observation_parts
+        self.timeout_pays = config.timeout_reward == "utility"
+        # Start column of each part in the flat observation, -1 if left out (PART_NAMES order).
+        self.part_offsets = tuple(self.parts[p].start if p in self.parts else -1 for p in PART_NAMES)
 
         self.generator = torch.Generator(device="cpu")
         if config.seed is None:
@@ -453,7 +615,11 @@ class MinefieldDynamics:
         self._offset_rows = code.numel()  # offset of the all-UNSEEN half
         # Distance to the first off-grid cell along each (cell, heading).
         self._wall_table = ((ray == G * G).to(torch.uint8).argmax(-1) + 1).to(dev)
-        inv = 1.0 / (1.0 + torch.arange(G + 2, dtype=torch.float64))
+        # Sonar reading per distance d = 0..G+1 (d = 0 never occurs: an object's own cell is
+        # on no ray; G + 1 = "nothing on this ray", which agent sonars map to 0).
+        d = torch.arange(G + 2, dtype=torch.float64)
+        # "inverse": 1/d, adjacent (d = 1) reads 1; else 1/(1+d), section 4.1: adjacent reads 1/2.
+        inv = 1.0 / d.clamp(min=1.0) if self.config.sonar_coding == "inverse" else 1.0 / (1.0 + d)
         self._inv_dist = inv.to(torch.float32).to(dev)
 
     def _flat(self, pos: torch.Tensor) -> torch.Tensor:
@@ -470,8 +636,12 @@ class MinefieldDynamics:
 
     # ------------------------------------------------------------------ seeding
     def seed(self, seed: int) -> None:
-        """Re-seed the generator all placement and prey moves draw from."""
-        self.generator.manual_seed(int(seed) % (2**64))
+        """Re-seed the generator all placement and prey moves draw from.
+
+        ``seed`` must be an integer in ``0..2**64-1`` (``ValueError`` otherwise, as the
+        constructor's ``seed``).
+        """
+        self.generator.manual_seed(check_seed(seed))
 
     def _rand(self, *shape: int) -> torch.Tensor:
         """Uniform [0, 1) draws of ``shape`` on the device."""
@@ -582,19 +752,23 @@ class MinefieldDynamics:
         front-right, ..., 4 = behind, ..., 7 = front-left; on the target cell it
         reads 0). Range: ``1/(1 + Chebyshev distance)``.
         """
-        dirs = self._sensor_dirs(heading)
-        wall = _lookup(self._wall_table, self._flat(pos).unsqueeze(-1) * 8 + dirs)
-        mine = self._nearest_on_rays(pos, heading, mine_cells, mine_valid)
-        parts = [_lookup(self._inv_dist, torch.minimum(wall, mine))]
+        parts = []
+        if "mine_sonar" in self.parts:
+            dirs = self._sensor_dirs(heading)
+            wall = _lookup(self._wall_table, self._flat(pos).unsqueeze(-1) * 8 + dirs)
+            mine = self._nearest_on_rays(pos, heading, mine_cells, mine_valid)
+            parts.append(_lookup(self._inv_dist, torch.minimum(wall, mine)))
         if self.agent_sonar:
             # An agent's own offset is 0, which lies on no ray: no need to exclude it.
             near = self._nearest_on_rays(pos, heading, self._flat(pos), active)
             parts.append(torch.where(near <= self.agent_sonar_reach, _lookup(self._inv_dist, near), 0.0))
         off = self._offset_index(pos, target)
-        rel = (_lookup(self._bearing_table, off) - heading) % 8
-        rel = torch.where(_lookup(self._on_target_table, off), 0, rel)
-        parts.append(_lookup(self._one_hot8, rel))
-        parts.append(_lookup(self._range_table, off).unsqueeze(-1))
+        if "target_bearing" in self.parts:
+            rel = (_lookup(self._bearing_table, off) - heading) % 8
+            rel = torch.where(_lookup(self._on_target_table, off), 0, rel)
+            parts.append(_lookup(self._one_hot8, rel))
+        if "target_range" in self.parts:
+            parts.append(_lookup(self._range_table, off).unsqueeze(-1))
         return torch.cat(parts, dim=-1)
 
     def observe(self) -> torch.Tensor:
@@ -753,9 +927,148 @@ class MinefieldDynamics:
         self.trail[field] = pos
         self.target_trail[field] = target
 
+    # ------------------------------------------------------------------ state as an API
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue these fields exactly, as fresh tensors.
+
+        Keys: :data:`STATE_FORMAT` under ``"format"``; the per-field state tensors of
+        :data:`STATE_TENSORS` (their dtypes and shapes are in :meth:`_state_specs`); the
+        generator state ``"generator"`` (uint8) and ``"has_been_reset"`` (bool). Left out,
+        because they are rebuilt: every lookup table (from the config), the mine list
+        ``mine_cells``/``mine_valid`` (from ``mines``), the caches, and the last step's
+        reports ``last_reward``/``stats_valid`` (outputs, not state: after a load they
+        read 0/False until the next step).
+        """
+        state: dict[str, Any] = {"format": STATE_FORMAT}
+        for name in STATE_TENSORS:
+            state[name] = getattr(self, name).clone()
+        state["generator"] = self.generator.get_state()
+        state["has_been_reset"] = bool(self.has_been_reset)
+        return state
+
+    def _state_specs(self) -> dict[str, tuple[torch.dtype, tuple[int, ...], int, int]]:
+        """``name -> (dtype, shape, low, high)`` of every state tensor (inclusive bounds)."""
+        B, n, G, T = self.num_envs, self.n_agents, self.grid_size, self.max_steps
+        i64, b8 = torch.int64, torch.bool
+        rows = self.trail.shape[1]
+        return {
+            "mines": (b8, (B, G, G), 0, 1),
+            "target": (i64, (B, 2), 0, G - 1),
+            "target_start": (i64, (B, 2), 0, G - 1),
+            "pos": (i64, (B, n, 2), 0, G - 1),
+            "heading": (i64, (B, n), 0, 7),
+            "active": (b8, (B, n), 0, 1),
+            "outcome": (i64, (B, n), 0, max(Outcome)),
+            "steps": (i64, (B, n), 0, T),
+            "start_dist": (i64, (B, n), 0, G - 1),
+            "terminated": (b8, (B, n), 0, 1),
+            "truncated": (b8, (B, n), 0, 1),
+            "t": (i64, (B,), 0, T),
+            "turn": (i64, (B,), 0, n - 1),
+            "obs": (torch.float32, (B, n, self.obs_dim), 0, 1),
+            "trail": (i64, (B, rows, n, 2), 0, G - 1),
+            "target_trail": (i64, (B, rows, 2), 0, G - 1),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Continue from :meth:`state_dict` (of an env with the same configuration).
+
+        Everything is checked before anything is written: the keys, the format, each
+        tensor's dtype, shape and value range (cells on the grid, headings 0..7, step
+        counters 0..max_steps, observations in [0, 1], ...), the generator state, and that
+        the observation of every active agent is the one its state gives (which catches a
+        state saved with other observation rules). A failed check raises ``ValueError``
+        naming the entry and leaves the env unchanged.
+        """
+        if not isinstance(state, Mapping):
+            raise ValueError(f"env state must be a mapping from state_dict(), got {type(state).__name__}")
+        expected = {"format", "generator", "has_been_reset", *STATE_TENSORS}
+        missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected, key=str)
+        if missing or unexpected:
+            raise ValueError(
+                f"env state keys do not match: missing {missing}, unexpected {unexpected} "
+                "(state_dict() of a MinefieldEnv / MinefieldDynamics is expected)"
+            )
+        if state["format"] != STATE_FORMAT:
+            raise ValueError(
+                f"env state format={state['format']!r} is invalid: allowed values are [{STATE_FORMAT}]"
+            )
+        new: dict[str, torch.Tensor] = {}
+        for name, (dtype, shape, low, high) in self._state_specs().items():
+            value = state[name]
+            where = f"env state {name!r}"
+            if not isinstance(value, torch.Tensor):
+                raise ValueError(f"{where} must be a tensor, got {type(value).__name__}")
+            if value.dtype != dtype:
+                raise ValueError(f"{where} has dtype {value.dtype}; this env needs {dtype}")
+            if tuple(value.shape) != shape:
+                raise ValueError(
+                    f"{where} has shape {list(value.shape)} but this env needs {list(shape)}: the state "
+                    "was saved with another configuration (num_envs, n_agents, grid_size, max_steps, "
+                    "observation parts or record_trails)"
+                )
+            value = value.detach().to(self.device).clone()
+            if dtype != torch.bool:
+                bad = ~torch.isfinite(value) | (value < low) | (value > high)
+                if bool(bad.any()):
+                    index = [int(i) for i in bad.nonzero()[0]]
+                    raise ValueError(
+                        f"{where}{index} = {value[tuple(index)].item()} is invalid: allowed values are "
+                        f"{low}..{high}"
+                    )
+            new[name] = value
+        generator = torch.Generator(device="cpu")
+        gen_state = state["generator"]
+        try:
+            if not isinstance(gen_state, torch.Tensor) or gen_state.dtype != torch.uint8:
+                raise TypeError("not a uint8 tensor")
+            generator.set_state(gen_state.cpu())
+        except (TypeError, RuntimeError) as err:
+            raise ValueError(
+                f"env state 'generator' is invalid ({err}): a torch.Generator.get_state() of a CPU "
+                "generator is expected"
+            ) from err
+        if not isinstance(state["has_been_reset"], bool):
+            raise ValueError(
+                f"env state has_been_reset={state['has_been_reset']!r} is invalid: allowed values are True or False"
+            )
+        # The mine list the sonars read, rebuilt from the mine grid.
+        flat = new["mines"].view(self.num_envs, -1)
+        width = max(self.n_mines, int(flat.sum(-1).max()) if self.num_envs else 0)
+        order = torch.sort(flat.to(torch.uint8), dim=1, descending=True, stable=True).indices[:, :width]
+        valid = flat.gather(1, order)
+        mine_cells = torch.where(valid, order, torch.zeros_like(order))
+        act = new["active"]
+        if bool(act.any()):
+            fresh = self.compute_obs(new["pos"], new["heading"], new["target"], mine_cells, valid, act)
+            wrong = act & (fresh != new["obs"]).any(-1)
+            if bool(wrong.any()):
+                b, i = (int(x) for x in wrong.nonzero()[0])
+                raise ValueError(
+                    f"env state 'obs' of active agent {i} in field {b} is not the observation its "
+                    "state gives: the state was saved with other observation rules (sonar_coding, "
+                    "obs_parts, agent_sonar, agent_sonar_range) or is corrupt"
+                )
+        for name, value in new.items():
+            setattr(self, name, value)
+        self.mine_cells, self.mine_valid = mine_cells, valid
+        self.stats_valid = torch.zeros_like(self.stats_valid)
+        self.last_reward = torch.zeros_like(self.last_reward)
+        self.generator.set_state(generator.get_state())
+        self.has_been_reset = state["has_been_reset"]
+        self._version += 1  # cached action masks are stale
+
     # ------------------------------------------------------------------ step
-    def check_actions(self, action: Any) -> torch.Tensor:
-        """Validate an action tensor; raise ``ValueError`` naming the agent and the field."""
+    def check_actions(self, action: Any, check_mask: bool | None = None) -> torch.Tensor:
+        """Validate an action tensor; raise ``ValueError`` naming the agent and the field.
+
+        Type, shape, dtype and the range 0..4 are always checked: a value outside 0..4 is
+        never applied (action 7 would turn 225 degrees). ``check_mask`` (default:
+        ``config.check_actions and config.masked_action == "error"``) also rejects masked
+        moves of active agents; that is the part ``check_actions=False`` skips.
+        """
+        if check_mask is None:
+            check_mask = self.config.check_actions and self.config.masked_action == "error"
         B, n = self.num_envs, self.n_agents
         if not isinstance(action, torch.Tensor):
             raise ValueError(
@@ -769,7 +1082,7 @@ class MinefieldDynamics:
         if action.dtype != torch.int64:
             raise ValueError(f"action dtype must be torch.int64, got {action.dtype}")
         action = action.to(self.device)
-        if self._fast is not None and self._fast.actions_ok(self, action):
+        if self._fast is not None and self._fast.actions_ok(self, action, check_mask):
             return action  # the common case in one kernel call; errors are built below
         bad = (action < 0) | (action >= N_ACTIONS)
         if bool(bad.any()):
@@ -778,7 +1091,7 @@ class MinefieldDynamics:
                 f"action {int(action[b, i])} of agent {i} in field {b} is invalid: "
                 f"allowed values are 0..{N_ACTIONS - 1} {list(ACTION_NAMES)}"
             )
-        if self.config.masked_action == "error":
+        if check_mask:
             allowed = self.action_mask()
             ok = allowed.gather(-1, action.unsqueeze(-1)).squeeze(-1)
             if not bool(ok.all()):
@@ -816,13 +1129,14 @@ class MinefieldDynamics:
         ``1/(1+rd)`` (immediate mode) or 0 (delayed). Done agents are absorbing:
         frozen, reward 0.
         """
+        if not self.has_been_reset:
+            raise RuntimeError(
+                "step() called before any reset: the fields hold no trial yet; call env.reset() first"
+            )
         if self.sequential:
             return self._step_sequential(action)
-        if self.config.check_actions:
-            action = self.check_actions(action)
-        else:
-            action = action.to(self.device, torch.long)
-        if self._fast is not None and action.shape == (self.num_envs, self.n_agents):
+        action = self.check_actions(action)
+        if self._fast is not None:
             # The same single draw per step as _move_prey, so the stream matches.
             prey_rand = self._rand(self.num_envs, 8) if self.pursuit else None
             reward, mask = self._fast.step(self, action, prey_rand)
@@ -921,7 +1235,8 @@ class MinefieldDynamics:
         utility = _lookup(self._range_table, self._offset_index(new_pos, target))  # 1 / (1 + rd)
         zero = torch.zeros_like(utility)
         reward = torch.where(earns, utility, zero) if self.immediate else zero
-        reward = torch.where(timeout | team, utility, reward)
+        # A timeout pays the utility unless timeout_reward="zero" (then 0: not in `earns`).
+        reward = torch.where((timeout | team) if self.timeout_pays else team, utility, reward)
         reward = torch.where(at_target, torch.ones_like(utility), reward)
         new_obs = self.compute_obs(
             new_pos, new_heading, target, self.mine_cells, self.mine_valid, still
@@ -960,10 +1275,13 @@ class MinefieldDynamics:
         if not isinstance(action, torch.Tensor) or action.shape != (B, n) or action.dtype != torch.int64:
             action = self.check_actions(action)  # raises the shape / dtype error
         action = action.to(self.device)
-        if self.config.check_actions:
-            # Only the movers' actions are applied, so only theirs are checked.
+        # Only the movers' actions are applied, so only theirs are checked: the others get
+        # an allowed filler (any in-range value when masks are not checked).
+        if self.config.check_actions and self.config.masked_action == "error":
             filler = self.action_mask().to(torch.uint8).argmax(-1)
-            action = self.check_actions(torch.where(mover, action, filler))
+        else:
+            filler = torch.full_like(action, 2)
+        action = self.check_actions(torch.where(mover, action, filler))
         if self._fast is not None:
             # The same single draw per step as the torch rules below, so the stream matches.
             prey_rand = self._rand(B, 8) if self.pursuit else None
