@@ -527,7 +527,7 @@ def test_exit_codes_are_distinct_and_internal_errors_are_1(tmp_path: Path, capsy
     assert "ZeroDivisionError: a bug" in err and "internal error" in err
 
 
-def test_concurrent_threads_hold_no_lock_across_processes(tmp_path: Path) -> None:
+def test_run_lock_is_shared_by_the_threads_of_one_process(tmp_path: Path) -> None:
     """RunLock is per process: threads of one process share it (documented)."""
     run_dir = tmp_path / "r"
     errors = []

@@ -365,8 +365,10 @@ class RunLock:
         remove_stale_tmp(self.run_dir)
 
     def _acquire(self) -> None:
-        import fcntl
-
+        try:
+            import fcntl
+        except ImportError:  # not POSIX (Windows): no lock, documented
+            return
         key = os.path.realpath(self.run_dir)
         with RunLock._mutex:
             held = RunLock._held.get(key)
