@@ -142,6 +142,8 @@ def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) 
     pytest.importorskip("ray.tune")
     from ray.cluster_utils import Cluster
 
+    from torchrl_falcon.checkpoint import load_checkpoint
+
     cfg = tmp_path / "cfg" / "s.yaml"
     cfg.parent.mkdir()
     cfg.write_text(FALCON + "sweep:\n  epsilon.decay: {grid: [0.02, 0.05]}\n")
@@ -154,6 +156,7 @@ def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) 
         # torch backends: the workers' shipped copy has no numba cache (it would compile per worker)
         rc = sweep.main(["--config", "cfg/s.yaml", "--seeds", "2", "--address", cluster.address,
                          "--set", "falcon.backend=torch", "--set", "env.backend=torch",
+                         "--set", "checkpoint.enabled=true", "--set", "checkpoint.every_trials=10",
                          "--logdir", str(logdir), "--name", "t"])
         assert rc == 0
         (out_dir,) = (logdir / "t").glob("sweep-*")
@@ -165,6 +168,9 @@ def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) 
         for r in rows:
             run_dir = Path(r["run_dir"])
             assert (run_dir / "metrics.csv").is_file() and (run_dir / "summary.json").is_file()
+        # each trial handed its latest checkpoint to Tune (what --resume continues a trial from)
+        kept = list(out_dir.glob("tune/*/checkpoint_*/checkpoint.pt"))
+        assert len(kept) == 4 and all(load_checkpoint(p)["trainer"]["trials"] in (10, 20) for p in kept)
         md = (out_dir / "summary.md").read_text()
         assert "4 runs, 0 failed" in md and "| epsilon.decay=0.02 | 2/2 |" in md
         # the finished sweep resumes to the same table without training again
