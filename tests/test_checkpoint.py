@@ -364,3 +364,30 @@ def test_hint_checks_prev_has_the_required_keys(tmp_path: Path) -> None:
     path.write_bytes(b"junk")
     with pytest.raises(CheckpointError, match=r"cannot be used either \(it lacks required keys"):
         load_checkpoint(path, required_keys=["network"])
+
+
+def test_digest_covers_the_whole_record_and_old_files_still_load(tmp_path: Path) -> None:
+    from torchrl_falcon.checkpoint import DIGEST_KEY, content_digest
+
+    path = tmp_path / "c.pt"
+    save_checkpoint({"w": torch.arange(4.0), "n": 3}, path)
+    raw = torch.load(path, weights_only=True)
+    assert raw[DIGEST_KEY] == content_digest({k: v for k, v in raw.items() if k != DIGEST_KEY})
+    # an edit of any entry (here the payload, then a marker) with the old digest is refused
+    for edit in (lambda r: r["payload"].__setitem__("n", 4), lambda r: r.__setitem__("torch_version", "0")):
+        bad = torch.load(path, weights_only=True)
+        edit(bad)
+        torch.save(bad, tmp_path / "bad.pt")
+        with pytest.raises(CheckpointError, match="does not match its digest"):
+            load_checkpoint(tmp_path / "bad.pt")
+    # format 2 without a digest is refused; format 1 (before digests) loads unverified
+    del raw[DIGEST_KEY]
+    torch.save(raw, tmp_path / "nodigest.pt")
+    with pytest.raises(CheckpointError, match="does not match its digest"):
+        load_checkpoint(tmp_path / "nodigest.pt")
+    raw["format_version"] = 1
+    torch.save(raw, tmp_path / "v1.pt")
+    assert load_checkpoint(tmp_path / "v1.pt")["n"] == 3
+    # tensors digest by dtype, shape and bytes: equal values of another dtype differ
+    assert content_digest(torch.zeros(2)) != content_digest(torch.zeros(2, dtype=torch.float64))
+    assert content_digest([1]) != content_digest((1,)) != content_digest([True])
