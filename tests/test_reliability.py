@@ -394,6 +394,28 @@ def test_a_signal_during_a_periodic_save_stops_after_it(tmp_path: Path, monkeypa
     assert len(calls) == 2 and calls[1] == calls[0]  # stopped right after the deferred signal
 
 
+def test_second_signal_outside_a_save_gives_up_and_train_script_exits_130(capsys, monkeypatch, tmp_path) -> None:
+    reasons: list[str] = []
+    guard = run_guard.StopSignals(reasons.append, lambda: bool(reasons))
+    try:
+        signal.raise_signal(signal.SIGTERM)  # first: ask to stop
+        assert reasons == ["interrupted (SIGTERM)"]
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)  # second, not during a save: give up
+    finally:
+        guard.restore()
+
+    class GivesUp:
+        def train(self):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer_mod, "make_trainer", lambda *a, **k: GivesUp())
+    args = ["--config", str(tiny_yaml(tmp_path)), "--logdir", str(tmp_path / "logs"), "--quiet"]
+    assert train_script.main(args) == train_script.EXIT_INTERRUPTED
+    err = capsys.readouterr().err
+    assert "interrupted again before the checkpoint could be written" in err and "Traceback" not in err
+
+
 def test_sigterm_to_train_script_exits_130_with_checkpoint(tmp_path: Path) -> None:
     """A real process: SIGTERM (timeout, docker stop, Slurm) -> checkpoint, exit status 130."""
     cfg = tiny_yaml(tmp_path, "run.trials=100000", "checkpoint.every_trials=0")

@@ -374,7 +374,6 @@ class FalconTrainer:
                 f"checkpoint saved to {self.checkpoint_path}; continue with --resume {self.run_dir}"
             )
         finally:
-            self._run_lock.release()
             self._restore_sigint(old_handler)
             if pbar is not None:
                 pbar.close()
@@ -383,6 +382,7 @@ class FalconTrainer:
                 self.logger.experiment.flush()
                 self.logger.experiment.close()
             self.collector.shutdown(close_env=False)
+            self._run_lock.release()  # last: the run dir is ours until every file is closed
         if status == "completed":
             last = self.rows[-1] if self.rows else {}
             self._say(
