@@ -394,6 +394,28 @@ def test_a_signal_during_a_periodic_save_stops_after_it(tmp_path: Path, monkeypa
     assert len(calls) == 2 and calls[1] == calls[0]  # stopped right after the deferred signal
 
 
+def test_second_signal_outside_a_save_gives_up_and_train_script_exits_130(capsys, monkeypatch, tmp_path) -> None:
+    reasons: list[str] = []
+    guard = run_guard.StopSignals(reasons.append, lambda: bool(reasons))
+    try:
+        signal.raise_signal(signal.SIGTERM)  # first: ask to stop
+        assert reasons == ["interrupted (SIGTERM)"]
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)  # second, not during a save: give up
+    finally:
+        guard.restore()
+
+    class GivesUp:
+        def train(self):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer_mod, "make_trainer", lambda *a, **k: GivesUp())
+    args = ["--config", str(tiny_yaml(tmp_path)), "--logdir", str(tmp_path / "logs"), "--quiet"]
+    assert train_script.main(args) == train_script.EXIT_INTERRUPTED
+    err = capsys.readouterr().err
+    assert "interrupted again before the checkpoint could be written" in err and "Traceback" not in err
+
+
 def test_sigterm_to_train_script_exits_130_with_checkpoint(tmp_path: Path) -> None:
     """A real process: SIGTERM (timeout, docker stop, Slurm) -> checkpoint, exit status 130."""
     cfg = tiny_yaml(tmp_path, "run.trials=100000", "checkpoint.every_trials=0")
@@ -527,7 +549,7 @@ def test_exit_codes_are_distinct_and_internal_errors_are_1(tmp_path: Path, capsy
     assert "ZeroDivisionError: a bug" in err and "internal error" in err
 
 
-def test_concurrent_threads_hold_no_lock_across_processes(tmp_path: Path) -> None:
+def test_run_lock_is_shared_by_the_threads_of_one_process(tmp_path: Path) -> None:
     """RunLock is per process: threads of one process share it (documented)."""
     run_dir = tmp_path / "r"
     errors = []
