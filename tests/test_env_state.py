@@ -138,3 +138,20 @@ def test_collector_uses_env_state_dict_and_reads_the_first_format():
     for x, y in zip(_play(env, 20, seed=4), _play(other, 20, seed=4), strict=True):
         assert torch.equal(x, y)
     assert env_state(torch.nn.Module()) == {}  # type: ignore[arg-type]
+
+
+def test_serial_env_saves_and_loads_each_worker():
+    from torchrl.envs import SerialEnv
+
+    a = SerialEnv(2, lambda: MinefieldEnv(num_envs=2, n_agents=2, seed=0))
+    a.reset()
+    a.set_seed(3)
+    a.reset()
+    state = a.state_dict()
+    assert set(state) == {"worker0", "worker1"} and state["worker0"]["format"] == STATE_FORMAT
+    b = SerialEnv(2, lambda: MinefieldEnv(num_envs=2, n_agents=2, seed=9))
+    b.reset()
+    b.load_state_dict(state)
+    for k in range(2):
+        assert torch.equal(a._envs[k].dynamics.pos, b._envs[k].dynamics.pos)
+        assert torch.equal(a._envs[k].dynamics.generator.get_state(), b._envs[k].dynamics.generator.get_state())
