@@ -202,3 +202,18 @@ def test_benchmark_script_one_seed_tiny_budget(tmp_path) -> None:
     assert "| FrozenLake-v1 (deterministic) (>= 1) | 200 | dqn |" in text
     assert "at commit `" in text and "parameters" in text and "nodes" in text
     assert out.with_suffix(".json").is_file()
+
+
+@pytest.mark.slow
+def test_cliffwalking_falcon_reaches_the_optimal_return(tmp_path) -> None:
+    from torchrl_falcon.td_falcon import TDFalconConfig
+
+    if "q_range" not in TDFalconConfig.__dataclass_fields__:
+        pytest.skip("needs TDFalconConfig.q_range (branch core)")
+    args = ["--config", str(ROOT / "configs" / "gym" / "cliffwalking_falcon.yaml"), "--logdir", str(tmp_path / "runs"),
+            "--quiet", "--set", "run.env_steps=4000", "--set", "logger.tensorboard=false"]
+    assert train_script.main(args) == train_script.EXIT_OK
+    (run_dir,) = (tmp_path / "runs" / "cliffwalking_falcon").iterdir()
+    rows = read(run_dir / "metrics.csv")
+    assert any(float(r["return"]) == -13.0 for r in rows)  # a block of 20 episodes all on the optimal path
+    assert float(read(run_dir / "eval.csv")[-1]["return"]) == -13.0
