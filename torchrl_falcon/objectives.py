@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -145,18 +144,10 @@ class FalconLoss(LossModule):
             keys.append(_next(k.action))
         return keys
 
-    @in_keys.setter
-    def in_keys(self, value: Any) -> None:  # the keys follow tensor_keys; TensorDictModuleBase may assign
-        pass
-
     @property
     def out_keys(self) -> list[str]:
         """The metrics :meth:`forward` returns (no ``loss_*`` key: nothing to back-propagate)."""
         return [*self._MEAN_KEYS, "nodes_created", "q_clipped", "num_updates", "num_nodes", "num_nodes_mean"]
-
-    @out_keys.setter
-    def out_keys(self, value: Any) -> None:
-        pass
 
     @property
     def last_update(self) -> TDUpdate | None:
