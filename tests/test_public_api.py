@@ -6,6 +6,7 @@ import copy
 import doctest
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -347,3 +348,23 @@ def test_loss_docstring_example_runs() -> None:
         runner.run(t)
     result = runner.summarize(verbose=False)
     assert result.failed == 0 and result.attempted >= 5
+
+
+# ---------------------------------------------------------------------- README snippet
+def _readme_snippet() -> str:
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## FALCON in your own TorchRL loop", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+@pytest.mark.slow
+def test_readme_snippet_trains_cliffwalking(capsys: pytest.CaptureFixture[str]) -> None:
+    """The README's "FALCON in your own TorchRL loop" snippet, run as is: the greedy path is optimal."""
+    if "q_range" not in TDFalconConfig.__dataclass_fields__:
+        pytest.skip("needs TDFalconConfig.q_range (branch core)")
+    code = _readme_snippet()
+    assert len(code.strip().splitlines()) <= 10
+    assert "torchrl_falcon." not in code  # public imports only
+    exec(compile(code, "README.md", "exec"), {})
+    ret = float(capsys.readouterr().out.strip().splitlines()[-1].removeprefix("tensor(").removesuffix(")"))
+    assert ret == -13.0
