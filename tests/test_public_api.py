@@ -41,7 +41,8 @@ class ToyEnv(EnvBase):
     """
 
     def __init__(self, group: str | None = "team", n_agents: int = 2, action: str = "categorical",
-                 num_envs: int = 4, team_reward: bool = False, obs_name: str = "observation", seed: int = 0) -> None:
+                 num_envs: int = 4, team_reward: bool = False, obs_name: str = "observation", seed: int = 0,
+                 only: int | None = None) -> None:
         super().__init__(batch_size=torch.Size([num_envs]))
         self.group, self.n, self.kind, self.team_reward, self.obs_name = group, n_agents, action, team_reward, obs_name
         agent = () if group is None else (n_agents,)
@@ -72,6 +73,7 @@ class ToyEnv(EnvBase):
                 self.reward_spec_unbatched = Composite({group: Composite(reward=rew, shape=agent)})
         self.gen = torch.Generator().manual_seed(seed)
         self._target = None
+        self.only = only  # the action mask allows this action only (None: all)
 
     def _key(self, name: str):
         return name if self.group is None else (self.group, name)
@@ -81,6 +83,8 @@ class ToyEnv(EnvBase):
         self._target = torch.randint(0, A, shape, generator=self.gen)
         obs = torch.nn.functional.one_hot(self._target, A).float()
         mask = torch.ones(*shape, A, dtype=torch.bool)
+        if self.only is not None:
+            mask[:] = torch.arange(A) == self.only
         entries = {self.obs_name: obs, "action_mask": mask}
         if self.group is None:
             return TensorDict(entries, batch_size=self.batch_size)
@@ -196,6 +200,16 @@ def test_flat_env_learns_through_public_api(encoding: str) -> None:
     idx = td["action"].long().argmax(-1) if encoding == "one_hot" else td["action"]
     assert td["action"].shape == ((4,) if encoding == "categorical" else (4, A))
     assert torch.equal(idx, td["observation"].argmax(-1))  # every context answered right
+
+
+@pytest.mark.parametrize("group", [None, "team"])
+def test_action_mask_from_the_specs_is_honoured(group: str | None) -> None:
+    env = ToyEnv(group=group, only=2, action="one_hot")
+    policy = FalconPolicy.from_env(env, epsilon=1.0, seed=0)
+    assert policy.action_mask_key == ("action_mask" if group is None else (group, "action_mask"))
+    td = env.rollout(10, policy)
+    action = td["action" if group is None else (group, "action")]
+    assert bool((action.long().argmax(-1) == 2).all())  # random actions, but only the allowed one
 
 
 def test_flat_gym_one_hot_action_is_not_always_zero() -> None:
