@@ -88,7 +88,7 @@ def medians_us(fn, reps: int, warmup: int = 5) -> tuple[float, float]:
 def node_pool(nodes: int, seed: int = 0) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """``nodes / 5`` random states x 5 actions: (states [P, D], insert_nodes inputs [1, J, .])."""
     g = torch.Generator().manual_seed(seed)
-    p = max(1, nodes // N_ACTIONS)
+    p = max(1, -(-nodes // N_ACTIONS))  # ceil: the last state gets the remaining actions (nodes need not be a multiple of 5)
     states = torch.rand(p, STATE_DIM, generator=g)
     s = states.repeat_interleave(N_ACTIONS, 0)[:nodes]
     a = torch.eye(N_ACTIONS).repeat(p, 1)[:nodes]
@@ -301,8 +301,8 @@ def bench_artlib(nodes: int, states: torch.Tensor) -> float | None:
 
         mods = [FuzzyART(0.5, 0.001, 1.0), FuzzyART(0.2, 0.001, 1.0), FuzzyART(0.5, 0.001, 1.0)]
         agent = TD_FALCON(mods[0], mods[1], mods[2], gamma_values=np.array([0.5, 0.5, 0.0]), channel_dims=[STATE_DIM, N_ACTIONS, 2])
-        s = states[: max(1, nodes // N_ACTIONS)].numpy().repeat(N_ACTIONS, 0)[:nodes]
-        a = np.tile(np.eye(N_ACTIONS), (max(1, nodes // N_ACTIONS), 1))[:nodes]
+        s = states[: max(1, -(-nodes // N_ACTIONS))].numpy().repeat(N_ACTIONS, 0)[:nodes]
+        a = np.tile(np.eye(N_ACTIONS), (max(1, -(-nodes // N_ACTIONS)), 1))[:nodes]
         r = np.random.rand(nodes, 1)
         agent.fit(s, a, r)
         probe = states[:1].numpy()

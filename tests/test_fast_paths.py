@@ -107,7 +107,7 @@ class PlainFusionART(FusionART):
         old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(old), old)
         beta = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(self._beta_vec), self._beta_vec)
         target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)
-        new = (1.0 - beta) * old + beta * target
+        new = torch.where(beta == 1.0, target, old + beta * (target - old))  # eq. (5) without drift (issue 14)
         if bool(learned.any()):
             sel = learned.nonzero().flatten()
             self.weight[sel, row[sel]] = new[sel]
@@ -159,7 +159,7 @@ class PlainTDFalcon(TDFalcon):
     def act(self, state, epsilon=0.0, action_mask=None):
         q = self.q_values(state)
         mask = check_action_mask(action_mask, q.shape)
-        action, _ = epsilon_greedy(q, epsilon, mask, self.generator)
+        action, _ = epsilon_greedy(q, epsilon, mask, self.generator, tie_break=self.config.tie_break)
         return action, q
 
     def learn_target(self, state, action, q_new, active=None):

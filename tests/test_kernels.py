@@ -130,6 +130,14 @@ CONFIGS = {
     "match_tracking": {"match_tracking": True, "rho": (0.6, 0.2, 0.5)},
     "freeze": {"max_nodes": 12, "capacity_policy": "freeze", "initial_capacity": 4, "rho": (0.8, 0.2, 0.5)},
     "growth_gamma_reward": {"initial_capacity": 1, "gamma": (0.4, 0.4, 0.2), "alpha": (0.1, 0.01, 0.5)},
+    # q_range (raw units outside, normalized in the reward field); rewards 0/.5/1 lie inside
+    "q_range_q_learning": {"q_range": (-1.0, 2.0), "td_rule": "q_learning", "initial_q": 0.5, "td_alpha": 0.7},
+    "q_range_bounded_failure": {"q_range": (-0.5, 1.0), "failure_target": "reward", "reward_learning": "overwrite"},
+    # reward_learning="mean" (per-node counts), with and without the step's floor
+    "mean": {"reward_learning": "mean", "rho": (0.6, 0.2, 0.0), "td_rule": "q_learning"},
+    "mean_floor_groups": {"reward_learning": "mean", "reward_lr": 0.1, "state_groups": [5, 8, 1], "rho": (0.6, 0.2, 0.3)},
+    # slow learning on every channel: eq. (5) as w + beta (x ^ w - w)
+    "slow_beta": {"beta": (0.3, 0.5, 0.7), "rho": (0.7, 0.2, 0.5)},
     # the shipped tuned setting (docs/results.md): terminal failures learned as the reward itself
     "tuned_failure_target": {"alpha": (1.0, 1.0, 1.0), "rho": (0.9, 0.2, 0.8), "reward_learning": "overwrite",
                              "predict_vigilance": "action", "failure_target": "reward"},

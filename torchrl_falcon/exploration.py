@@ -14,6 +14,9 @@ from typing import Literal
 
 import torch
 
+from torchrl_falcon.validation import as_bool_flags
+
+TieBreak = Literal["random", "index"]
 
 @dataclass
 class EpsilonConfig:
@@ -55,7 +58,7 @@ def check_action_mask(mask: torch.Tensor | None, shape: torch.Size, name: str = 
     if mask.shape != shape:
         raise ValueError(f"{name} has shape {tuple(mask.shape)}, expected {tuple(shape)} (one bool per action)")
     if mask.dtype != torch.bool:
-        mask = mask.to(torch.bool)
+        mask = as_bool_flags(name, mask)  # 0.5 or NaN is an error, not True
     # Small masks: one host read instead of three ops and a sync.
     if mask.numel() <= _SMALL and all(any(row) for row in mask.reshape(-1, mask.shape[-1]).tolist()):
         return mask
@@ -83,7 +86,8 @@ def _argmax_keys(keys: list[float], allowed: list[bool]) -> int:
 
 
 def _epsilon_greedy_small(
-    values: torch.Tensor, eps: torch.Tensor, mask: torch.Tensor | None, generator: torch.Generator | None
+    values: torch.Tensor, eps: torch.Tensor, mask: torch.Tensor | None, generator: torch.Generator | None,
+    tie_break: TieBreak = "random",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     n_act = values.shape[-1]
     batch = values.shape[:-1]
@@ -94,7 +98,8 @@ def _epsilon_greedy_small(
     for v, m, k in zip(rows, masks, keys, strict=True):
         vm = [x if ok else float("-inf") for x, ok in zip(v, m, strict=True)]
         top = max(vm)
-        greedy.append(_argmax_keys(k, [x == top and ok for x, ok in zip(vm, m, strict=True)]))
+        best = [x == top and ok for x, ok in zip(vm, m, strict=True)]
+        greedy.append(best.index(True) if tie_break == "index" else _argmax_keys(k, best))
     explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)
     flags = explore.reshape(-1).tolist()
     if any(flags):
@@ -104,15 +109,20 @@ def _epsilon_greedy_small(
 
 
 def masked_argmax(
-    values: torch.Tensor, mask: torch.Tensor | None = None, generator: torch.Generator | None = None
+    values: torch.Tensor, mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+    tie_break: TieBreak = "random",
 ) -> torch.Tensor:
-    """Argmax over the last dim among feasible entries, ties broken uniformly at random."""
+    """Argmax over the last dim among feasible entries; ties uniformly at random, or the
+    lowest index with ``tie_break="index"`` (the keys are drawn either way, so the random
+    stream does not depend on the tie-break rule)."""
     if mask is not None:
         values = values.masked_fill(~mask, float("-inf"))
     is_max = values == values.max(-1, keepdim=True).values
     if mask is not None:
         is_max &= mask
     keys = torch.rand(values.shape, generator=generator).to(values.device)
+    if tie_break == "index":
+        return is_max.to(torch.int8).argmax(-1)  # first maximal feasible index
     return keys.masked_fill(~is_max, -1.0).argmax(-1)
 
 
@@ -133,12 +143,15 @@ def epsilon_greedy(
     generator: torch.Generator | None = None,
     *,
     mask_checked: bool = False,
+    tie_break: TieBreak = "random",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Epsilon-greedy over the last dim (paper 3.1): returns ``(action, explored)``.
 
     With probability ``epsilon`` a uniformly random feasible action, else the greedy one; so
     the greedy action has total probability 1 - eps + eps/|A(s)|, as in the paper.
     ``mask_checked=True``: the caller already ran :func:`check_action_mask` on ``mask``.
+    ``tie_break``: greedy ties uniformly at random (default) or the lowest action index
+    (deterministic; the same random draws are made either way).
     """
     if isinstance(epsilon, (int, float)) and not isinstance(epsilon, bool):
         eps = torch.tensor(float(epsilon), dtype=torch.float32)
@@ -151,9 +164,9 @@ def epsilon_greedy(
     if not mask_checked:
         mask = check_action_mask(mask, values.shape)
     if values.numel() <= _SMALL and torch.broadcast_shapes(values.shape[:-1], eps.shape) == values.shape[:-1]:
-        return _epsilon_greedy_small(values, eps, mask, generator)
+        return _epsilon_greedy_small(values, eps, mask, generator, tie_break)
     batch = values.shape[:-1]
-    greedy = masked_argmax(values, mask, generator)
+    greedy = masked_argmax(values, mask, generator, tie_break)
     explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)
     if not bool(explore.any()):
         return greedy, explore

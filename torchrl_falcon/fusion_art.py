@@ -7,7 +7,8 @@ Environment", section 2. Equation numbers below refer to that paper:
 * (2) winner   J = argmax_j T_j (winner-take-all)
 * (3) readout  x_k(new) = x_k ^ w_Jk
 * (4) match    m_Jk = |x_k ^ w_Jk| / |x_k| >= rho_k, else mismatch reset of J
-* (5) learning w_Jk(new) = (1 - beta_k) w_Jk + beta_k (x_k ^ w_Jk)
+* (5) learning w_Jk(new) = (1 - beta_k) w_Jk + beta_k (x_k ^ w_Jk), computed as
+  w + beta ((x ^ w) - w) (exactly w when x ^ w = w; exactly x ^ w when beta = 1)
 
 ``^`` is the fuzzy AND (element-wise min) and ``|.|`` the L1 norm.
 
@@ -39,11 +40,11 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from torchrl_falcon.validation import check_range, check_unit_tensor, per_channel
+from torchrl_falcon.validation import as_bool_flags, check_range, check_unit_tensor, per_channel
 
 TieBreak = Literal["random", "index"]
 CapacityPolicy = Literal["error", "freeze"]
-LearningRule = Literal["fuzzy_and", "average"]
+LearningRule = Literal["fuzzy_and", "average", "mean"]
 
 
 def keyed(fn: Callable) -> Callable:
@@ -132,7 +133,11 @@ class FusionART(nn.Module):
         learning: per channel template learning of committed nodes: ``"fuzzy_and"`` is
             eq. (5); ``"average"`` is w <- (1 - beta) w + beta x (beta = 1 overwrites the
             template with the input; a choice beyond the paper, useful for the reward field
-            whose fuzzy-AND box can only widen, so its lower edge, the Q readout, only falls).
+            whose fuzzy-AND box can only widen, so its lower edge, the Q readout, only falls);
+            ``"mean"`` is the running mean of the inputs a node learned,
+            w <- w + max(1 / n_j, beta) (x - w) with n_j the node's presentation count
+            (``node_count``, saved in the state_dict); beta is the step's floor (0: the
+            exact mean; > 0: the mean, then a constant rate once 1 / n_j < beta).
         channel_names: names used in error messages (default ``channel0``...).
         n_networks: number of independent networks held (leading dim of every input).
         initial_capacity: preallocated nodes per network; doubles when full.
@@ -200,8 +205,8 @@ class FusionART(nn.Module):
         if isinstance(learning, str):
             learning = [learning] * k
         self.learning = list(learning)
-        if len(self.learning) != k or any(r not in ("fuzzy_and", "average") for r in self.learning):
-            raise ValueError(f"learning must be 'fuzzy_and' or 'average' per channel ({k}), got {learning!r}")
+        if len(self.learning) != k or any(r not in ("fuzzy_and", "average", "mean") for r in self.learning):
+            raise ValueError(f"learning must be 'fuzzy_and' or 'average' (or 'mean') per channel ({k}), got {learning!r}")
         if isinstance(complement, bool):
             complement = [complement] * k
         if len(complement) != k:
@@ -253,6 +258,14 @@ class FusionART(nn.Module):
         self.register_buffer("_beta_vec", beta_vec.to(device), persistent=False)
         fuzzy = torch.cat([torch.full((w,), r == "fuzzy_and") for w, r in zip(self.widths, self.learning, strict=True)])
         self.register_buffer("_fuzzy_vec", fuzzy.to(device), persistent=False)
+        self.register_buffer("_beta_one", (beta_vec == 1.0).to(device), persistent=False)
+        # "mean" channels: per-node presentation counts (only when some channel uses it, so
+        # the state_dict of every other configuration is unchanged).
+        self.has_mean = "mean" in self.learning
+        mean = torch.cat([torch.full((w,), r == "mean") for w, r in zip(self.widths, self.learning, strict=True)])
+        self.register_buffer("_mean_vec", mean.to(device), persistent=False)
+        if self.has_mean:
+            self.register_buffer("node_count", torch.zeros(n_networks, cap, dtype=torch.long, device=device))
         self.register_buffer("_alpha_vec", torch.tensor(self.alpha, dtype=dtype, device=device), persistent=False)
         self.generator = torch.Generator()
         if seed is not None:
@@ -734,6 +747,10 @@ class FusionART(nn.Module):
         norm[:, :keep] = self.weight_norm[:, :keep]
         self.weight = weight
         self.weight_norm = norm
+        if self.has_mean:
+            count = torch.zeros(n, new_cap, dtype=torch.long, device=self.device)
+            count[:, :keep] = self.node_count[:, :keep]
+            self.node_count = count
         self._den = None
         self._den_key = None
         self._new_token()
@@ -767,7 +784,7 @@ class FusionART(nn.Module):
         if all_active:
             active = torch.ones(n, dtype=torch.bool, device=self.device)
         else:
-            active = active.to(device=self.device, dtype=torch.bool).reshape(n)
+            active = as_bool_flags("active", active).to(self.device).reshape(n)
         j = self._sync_counts()
         if overlaps is None:
             overlaps = [self.channel_overlap(k, e, j) for k, e in enumerate(enc)]
@@ -808,8 +825,14 @@ class FusionART(nn.Module):
         cur = self.weight[ar, rowc]
         old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(cur), cur)
         beta = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(self._beta_vec), self._beta_vec)
-        target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)  # eq. (5) or "average"
-        new = (1.0 - beta) * old + beta * target
+        target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)  # eq. (5) or "average"/"mean"
+        if self.has_mean:
+            n_old = self.node_count[ar, rowc]
+            n_new = torch.where(uncommitted, torch.ones_like(n_old), n_old + 1)
+            step = torch.maximum(1.0 / n_new.to(x.dtype).unsqueeze(-1), beta)  # [N, W]: 1 for a new node
+            beta = torch.where(self._mean_vec, step, beta)
+        # eq. (5) as w + beta (target - w): no drift when target = w; beta = 1 gives target exactly
+        new = torch.where(beta == 1.0, target, old + beta * (target - old))
         norms = torch.stack([new[:, sl].sum(-1) for sl in self.slices], dim=-1)
         den = self._den_table()  # valid for the buffers before this write
         den_new = torch.stack([self.alpha[c] + norms[:, c] for c in range(self.num_channels)], dim=-1)
@@ -823,6 +846,8 @@ class FusionART(nn.Module):
         self.weight[ar, rowc] = new
         self.weight_norm[ar, rowc] = norms
         den[ar, rowc] = den_new
+        if self.has_mean:
+            self.node_count[ar, rowc] = n_new if every else torch.where(learned, n_new, n_old)
         if new_counts is not None:
             self.num_nodes += create.long()
             self._set_counts(new_counts)
@@ -865,16 +890,25 @@ class FusionART(nn.Module):
             row = self._counts[0]
             self._ensure_capacity(row + 1)
             new = x
+            n_new = 1
         else:
             row = w
             old = self.weight[0, row]
             target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)
-            new = (1.0 - self._beta_vec) * old + self._beta_vec * target
+            beta, beta_one = self._beta_vec, self._beta_one
+            if self.has_mean:
+                n_new = int(self.node_count[0, row]) + 1
+                step = torch.maximum(1.0 / torch.tensor(n_new, dtype=x.dtype, device=x.device), beta)
+                beta = torch.where(self._mean_vec, step, beta)
+                beta_one = beta == 1.0
+            new = torch.where(beta_one, target, old + beta * (target - old))  # eq. (5), see the batched commit
         norms = torch.stack([new[sl].sum(-1) for sl in self.slices], dim=-1)
         den = self._den_table()
         self.weight[0, row] = new
         self.weight_norm[0, row] = norms
         den[0, row] = self._alpha_vec + norms  # = alpha_k + |w_k| per channel, bitwise
+        if self.has_mean:
+            self.node_count[0, row] = n_new
         if created:
             self.num_nodes += 1
             self._set_counts([row + 1])
@@ -926,6 +960,8 @@ class FusionART(nn.Module):
         ar = torch.arange(self.n_networks, device=self.device).unsqueeze(1).expand_as(rows)
         self.weight[ar, rows] = x
         self.weight_norm[ar, rows] = torch.stack([x[..., s].sum(-1) for s in self.slices], dim=-1)
+        if self.has_mean:
+            self.node_count[ar, rows] = 1  # each inserted template counts as one presentation
         self.num_nodes += m
         self._new_token()
         return rows
@@ -958,8 +994,9 @@ class FusionART(nn.Module):
         super()._save_to_state_dict(destination, prefix, keep_vars)
         # Save only the committed part of the buffer: a 10-node network is small on disk.
         used = max(int(self.num_nodes.max()), 1)
-        for name in ("weight", "weight_norm"):
-            destination[prefix + name] = destination[prefix + name][:, :used].clone()
+        for name in ("weight", "weight_norm", "node_count"):
+            if prefix + name in destination:
+                destination[prefix + name] = destination[prefix + name][:, :used].clone()
 
     def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
         key = prefix + "weight"
@@ -977,6 +1014,16 @@ class FusionART(nn.Module):
                 raise ValueError(f"{key} holds values outside [0, 1] or non-finite: corrupt checkpoint")
             if self.max_nodes is not None and counts is not None and int(counts.max()) > self.max_nodes:
                 raise ValueError(f"checkpoint holds {int(counts.max())} nodes, more than max_nodes={self.max_nodes}")
+            if self.has_mean:
+                cnt_key = prefix + "node_count"
+                if cnt_key not in state_dict:
+                    raise ValueError(
+                        f"{cnt_key} is missing: this FusionART learns a channel by 'mean' and needs the per-node "
+                        "presentation counts; the checkpoint was saved with another learning rule"
+                    )
+                nc = state_dict[cnt_key]
+                if tuple(nc.shape) != (self.n_networks, saved.shape[1]) or bool((nc < 0).any()):
+                    raise ValueError(f"{cnt_key} has shape {tuple(nc.shape)} or negative counts: corrupt checkpoint")
             # Resize to the saved row count so the default loader's shape check passes; the
             # buffer grows again (doubling) on the next new node.
             self._resize(saved.shape[1])
@@ -988,4 +1035,6 @@ class FusionART(nn.Module):
                 spare = torch.arange(self.capacity, device=self.device) >= self.num_nodes.unsqueeze(1)
                 self.weight.masked_fill_(spare.unsqueeze(-1), 1.0)
                 self.weight_norm.masked_fill_(spare.unsqueeze(-1), 0.0)
+                if self.has_mean:
+                    self.node_count.masked_fill_(spare, 0)
             self._new_token()

@@ -22,13 +22,15 @@ operation is the torch path's, in the same dtype and order. Two details make tha
   (lanes of the CPU vector width, ILP accumulators, a scalar tail), not left to right.
   :func:`torch_sum_plan` writes that order down as a small program of adds; the kernels
   execute it, and :func:`calibrate_lanes` checks at first use, against torch itself on
-  random rows, which lane count this torch build uses (no match: the backend is off);
+  random rows, which lane count this torch build uses (no match: see below);
 * Python floats are cast to the tensor dtype before use, as torch does with scalars, and
   the kernels never mix in a float64 literal (``error_model="numpy"`` keeps 0/0 = nan, as
   the torch path's unguarded vigilance quotient gives).
 
 So with ``tie_break="index"`` the two backends take the same decisions, node for node; the
-tests check it on long streams. With ``tie_break="random"`` ties are broken uniformly at
+tests check it on long streams. Where calibration finds no match (another CPU or torch
+build), the kernels run in their own order (``FALLBACK_LANES``) and warn once
+(``ORDER_WARNING``): decisions may then differ from the torch path's in the last ulp. With ``tie_break="random"`` ties are broken uniformly at
 random in both, but from another stream: the kernels' splitmix64 generator is seeded per
 call from two uniforms drawn from the module's torch generator, so all random state stays
 in ``FusionART.generator`` (checkpoints and resume unchanged). The epsilon-greedy draws
@@ -49,10 +51,13 @@ writes a fresh token into the module so every torch-side cache sees the change.
 from __future__ import annotations
 
 import random
+import warnings
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+from torchrl_falcon.validation import as_bool_flags
 
 try:
     import numba
@@ -82,10 +87,12 @@ _SET_MIN, _ADD_MIN, _ADD_REG, _SET_REG = 0, 1, 2, 3
 
 # Integer config slots (``ci``).
 (_K, _G, _A, _W, _WS, _D, _TIE_RANDOM, _MT, _PV, _QMID, _BOUNDED, _SARSA, _MAXN, _FREEZE, _OFF_A, _OFF_R,
- _N, _RA, _RR, _RN, _RAT, _RRT, _RQ, _NS, _NOPS, _FAILR) = range(26)
-_CI_LEN = 26
+ _N, _RA, _RR, _RN, _RAT, _RRT, _RQ, _NS, _NOPS, _FAILR, _QSCALED, _MEAN) = range(28)
+_CI_LEN = 28
 # Float scalar slots (``sc``).
-_ONE, _ZERO, _HALF, _NEGINF, _TINY, _INITQ, _DISC, _TDA, _MTEPS, _ANORM = range(10)
+_ONE, _ZERO, _HALF, _NEGINF, _TINY, _INITQ, _DISC, _TDA, _MTEPS, _ANORM, _QLO, _QHI, _QSCALE, _QINV = range(14)
+# Per-dim template learning codes (``fuzzy``): eq. (5)'s fuzzy AND, "average", "mean".
+_L_AVG, _L_FUZZY, _L_MEAN = 0, 1, 2
 
 
 def torch_sum_plan(n: int, lanes: int) -> list[tuple[int, int, int]]:
@@ -194,6 +201,17 @@ def _plan_numpy(ops: list[tuple[int, int, int]], x: np.ndarray, w: np.ndarray) -
 
 
 _LANES: dict[torch.dtype, int | None] = {}
+
+# When no lane count reproduces torch's order (another CPU or torch build), the kernels sum
+# in this one, their own: decisions may then differ from the torch path's in the last ulp
+# of a choice value (a near-tie), which is said once (ORDER_WARNING), not silently.
+FALLBACK_LANES = 8
+ORDER_WARNING = (
+    "numba backend: no summation order reproducing torch's sum bitwise was found for this CPU/torch build "
+    "({dtype}); the fused kernels sum in their own order, so their decisions may differ from the torch path "
+    "in the last ulp (near-ties). They are still used (~30x faster); set falcon.backend=torch for bitwise torch results"
+)
+_ORDER_WARNED: set[torch.dtype] = set()
 
 
 def calibrate_lanes(dtype: torch.dtype, widths: range = range(1, 72)) -> int | None:
@@ -384,10 +402,10 @@ if NUMBA_AVAILABLE:
         gr = chan[1, g + 1]
         # unpresented reward channel (all ones, the paper's N): |1 ^ w_r| = w_r0 + w_r1
         tab[n, ci[_RRT], j] = (gr * (w0 + w1)) / (chan[0, g + 1] + wn[n, j, g + 1])
-        if ci[_QMID] == 1:
-            tab[n, ci[_RQ], j] = sc[_HALF] * ((w0 + sc[_ONE]) - w1)
-        else:
-            tab[n, ci[_RQ], j] = w0
+        qr = sc[_HALF] * ((w0 + sc[_ONE]) - w1) if ci[_QMID] == 1 else w0
+        if ci[_QSCALED] == 1:
+            qr = sc[_QLO] + sc[_QSCALE] * qr  # q_range units (TDFalcon._raw_q)
+        tab[n, ci[_RQ], j] = qr
 
     @_jit
     def build_tables(w, wn, cnt, tab, ci, chan, sc):
@@ -692,14 +710,19 @@ if NUMBA_AVAILABLE:
                 if (mask_addr == 0 or mask[n, a] != 0) and q[n, a] > top:
                     top = q[n, a]
             bestk = -2.0
-            idx = 0
+            idx = -1
             for a in range(na):
                 ok = mask_addr == 0 or mask[n, a] != 0
+                if ci[_TIE_RANDOM] == 0:
+                    if ok and q[n, a] == top:  # tie_break="index": the lowest maximal action
+                        idx = a
+                        break
+                    continue
                 kk = u[n * na + a] if (ok and q[n, a] == top) else -1.0
                 if kk > bestk:
                     bestk = kk
                     idx = a
-            act[n] = idx
+            act[n] = idx if idx >= 0 else 0
             flags[n] = 1 if u[nn * na + n] < eps[0] else 0
             if flags[n] == 1:
                 explore = True
@@ -852,7 +875,7 @@ if NUMBA_AVAILABLE:
     @_jit
     def k_update(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, na_addr, act_addr, qv_addr, u,
                  fo, io, info,
-                 w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp, beta, omb, fuzzy,
+                 w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp, beta, nc, fuzzy,
                  sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, ibuf, regs, regs1, rs, qbuf, xf):
         """One TD-FALCON update per network (Table 1 steps 5-6; eqs. 6-8, then 1, 2, 4, 5)."""
         nn = ci[_N]
@@ -868,8 +891,10 @@ if NUMBA_AVAILABLE:
         # ---- input checks (a failure goes back to the torch path, which raises the precise error)
         if not (_check_unit(x, nn, d) and _check_unit(x2, nn, d)):
             return BAD_INPUT
+        qlo = sc[_QLO]
+        qhi = sc[_QHI]
         for n in range(nn):
-            if not (reward[n] >= 0 and reward[n] <= 1):
+            if not (reward[n] >= qlo and reward[n] <= qhi):  # q_range (NaN fails)
                 return BAD_INPUT
             if action[n] < 0 or action[n] >= na:
                 return BAD_INPUT
@@ -896,6 +921,10 @@ if NUMBA_AVAILABLE:
         s = _slot_for(x, -1, cnt, tab, ci, ops, po, off, src, comp, sc, sx, sxe, snorm, so, meta, regs, regs1)
         if qv_addr != 0:
             qv = numba.carray(_voidptr(qv_addr), (nn, na), w.dtype)
+            for n in range(nn):
+                for a in range(na):
+                    if not (qv[n, a] >= qlo and qv[n, a] <= qhi):
+                        return BAD_INPUT
         else:
             qv = qbuf[0]
             for n in range(nn):
@@ -916,21 +945,28 @@ if NUMBA_AVAILABLE:
                     if ok and qn_[n, a] > nv:
                         nv = qn_[n, a]
             boot = zero if term[n] != 0 else sc[_DISC] * nv
-            tde = (reward[n] + boot) - q
+            tde = (reward[n] + boot) - q  # eq. (7) in q_range units
             delta = sc[_TDA] * tde
             if ci[_BOUNDED] == 1:
-                delta = delta * (one - q)
+                qn0 = (q - qlo) * sc[_QINV] if ci[_QSCALED] == 1 else q
+                delta = delta * (one - qn0)  # eq. (8) with the normalized Q
             qnew = q + delta
-            io[4, n] = 1 if (qnew < 0 or qnew > 1) else 0
-            if qnew < 0:
-                qnew = zero
-            elif qnew > 1:
-                qnew = one
+            io[4, n] = 1 if (qnew < qlo or qnew > qhi) else 0
+            if qnew < qlo:
+                qnew = qlo
+            elif qnew > qhi:
+                qnew = qhi
             if ci[_FAILR] == 1 and term[n] != 0 and reward[n] < qnew:
                 qnew = reward[n]  # failure_target="reward" (TDFalcon.td_target)
             fo[0, n] = q
             fo[1, n] = qnew
             fo[2, n] = tde
+            # the reward field's value (TDFalcon.normalized_q)
+            if ci[_QSCALED] == 1:
+                v = (qnew - qlo) * sc[_QINV]
+                fo[3, n] = zero if v < zero else (one if v > one else v)
+            else:
+                fo[3, n] = qnew
         # ---- search per network, then capacity checks, then writes (nothing written on an error)
         maxn = ci[_MAXN]
         needed = 0
@@ -944,7 +980,7 @@ if NUMBA_AVAILABLE:
             io[3, n] = 0
             if not on:
                 continue
-            win, resets = _search(n, s, action[n], fo[1, n], cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, ibuf, rs)
+            win, resets = _search(n, s, action[n], fo[3, n], cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, ibuf, rs)
             created = win == cnt[n]
             if created and maxn >= 0 and cnt[n] >= maxn:
                 if ci[_FREEZE] == 1:
@@ -978,18 +1014,30 @@ if NUMBA_AVAILABLE:
                 xf[e] = sxe[n, s, e]
             for a in range(na):
                 xf[oa + a] = one if a == action[n] else zero
-            xf[orr] = fo[1, n]
-            xf[orr + 1] = one - fo[1, n]
+            xf[orr] = fo[3, n]
+            xf[orr + 1] = one - fo[3, n]
             row = io[0, n]
             wr = w[n, row]
             if io[2, n] == 1:
                 for e in range(ci[_W]):
                     wr[e] = xf[e]  # a new node takes 1 ^ x = x
+                if ci[_MEAN] == 1:
+                    nc[n, row] = 1
             else:
+                step = one
+                if ci[_MEAN] == 1:
+                    nc[n, row] += 1
+                    fo[4, n] = nc[n, row]  # the count in the weights' dtype, as torch's n.to(dtype)
+                    step = one / fo[4, n]
                 for e in range(ci[_W]):
                     old = wr[e]
-                    tg = min(xf[e], old) if fuzzy[e] == 1 else xf[e]
-                    wr[e] = omb[e] * old + beta[e] * tg  # eq. (5) or "average"
+                    f = fuzzy[e]
+                    tg = min(xf[e], old) if f == _L_FUZZY else xf[e]
+                    b = beta[e]
+                    if f == _L_MEAN:
+                        b = max(step, b)  # "mean": max(1 / n_j, floor)
+                    # eq. (5) as w + beta (target - w) (FusionART._learn_encoded)
+                    wr[e] = tg if b == one else old + b * (tg - old)
             for k in range(ci[_K]):
                 wn[n, row, k] = _plan_row(ops, po[k], po[k + 1], wr, off[k], wr, off[k], regs1)
             if io[2, n] == 1:
@@ -1088,9 +1136,7 @@ def unsupported_reason(falcon: TDFalcon) -> str | None:
         return "action_complement=True"
     if any(art.complement_masks[falcon.reward_channel]) or art.widths[falcon.reward_channel] != 2:
         return "a complement-coded reward channel"
-    lanes = calibrate_lanes(art.weight.dtype)
-    if lanes is None:
-        return "no summation order reproducing torch's sum bitwise was found for this torch build"
+    lanes = calibrate_lanes(art.weight.dtype) or FALLBACK_LANES
     if max(art.widths) >= 64 * lanes:
         return f"a channel wider than {64 * lanes - 1} (torch's multi-level cascade sum is not reproduced)"
     return None
@@ -1121,6 +1167,12 @@ class FusedTDFalcon:
         dt = _NP_DTYPES[self.tdt]
         self.dt = dt
         lanes = calibrate_lanes(self.tdt)
+        self.exact_order = lanes is not None
+        if lanes is None:
+            lanes = FALLBACK_LANES
+            if self.tdt not in _ORDER_WARNED:
+                _ORDER_WARNED.add(self.tdt)
+                warnings.warn(ORDER_WARNING.format(dtype=self.tdt), RuntimeWarning, stacklevel=4)
         k = art.num_channels
         g = len(falcon.state_groups)
         na = falcon.n_actions
@@ -1150,15 +1202,16 @@ class FusedTDFalcon:
         self.comp = np.asarray(comp, dtype=np.int64)
         # Python floats become tensor-dtype values first, as torch casts scalars.
         self.chan = np.array([art.alpha, art.gamma, art.rho, [float(w) for w in art.widths]], dtype=dt)
-        sc = np.zeros(10, dtype=dt)
+        sc = np.zeros(14, dtype=dt)
         sc[_ONE], sc[_ZERO], sc[_HALF], sc[_NEGINF] = 1.0, 0.0, 0.5, -np.inf
         sc[_TINY] = torch.finfo(self.tdt).tiny
         sc[_INITQ], sc[_DISC], sc[_TDA], sc[_MTEPS] = cfg.initial_q, cfg.discount, cfg.td_alpha, art.match_tracking_eps
         sc[_ANORM] = falcon._action_norm
+        sc[_QLO], sc[_QHI], sc[_QSCALE], sc[_QINV] = falcon._q_lo, falcon._q_hi, falcon._q_scale, falcon._q_inv
         self.sc = sc
         self.beta = art._beta_vec.cpu().numpy().astype(dt)
-        self.omb = (1.0 - art._beta_vec.cpu()).numpy().astype(dt)  # torch's (1 - beta), same rounding
-        self.fuzzy = art._fuzzy_vec.cpu().numpy().astype(np.int64)
+        self.fuzzy = (art._fuzzy_vec.cpu().numpy().astype(np.int64) * _L_FUZZY
+                      + art._mean_vec.cpu().numpy().astype(np.int64) * _L_MEAN)
         ci = np.zeros(_CI_LEN, dtype=np.int64)
         ci[_K], ci[_G], ci[_A], ci[_W], ci[_WS], ci[_D] = k, g, na, art.total_width, ws, falcon.state_dim
         ci[_TIE_RANDOM] = art.tie_break == "random"
@@ -1168,6 +1221,8 @@ class FusedTDFalcon:
         ci[_BOUNDED] = cfg.td_rule.startswith("bounded")
         ci[_SARSA] = cfg.td_rule.endswith("sarsa")
         ci[_FAILR] = cfg.failure_target == "reward"
+        ci[_QSCALED] = falcon._q_scaled
+        ci[_MEAN] = art.has_mean
         ci[_MAXN] = -1 if art.max_nodes is None else art.max_nodes
         ci[_FREEZE] = art.capacity_policy == "freeze"
         ci[_OFF_A], ci[_OFF_R] = off[g], off[g + 1]
@@ -1218,6 +1273,8 @@ class FusedTDFalcon:
         except RuntimeError:  # inference tensors have no version counter: rebuild at every call
             versions = (None, None, None, None)
         self.w, self.wn, self.cnt = w.detach().numpy(), wn.detach().numpy(), c.detach().numpy()
+        # "mean" learning's per-node counts (written in place like the weights); a dummy otherwise
+        self.nc = b["node_count"].detach().numpy() if self.art.has_mean else np.zeros((1, 1), dtype=np.int64)
         self._tok_np = tok.detach().numpy()
         n, cap = w.shape[0], w.shape[1]
         if cap != self._cap:
@@ -1294,7 +1351,7 @@ class FusedTDFalcon:
             if action_mask.shape != qshape or not action_mask.is_cpu:
                 return None
             if action_mask.dtype is not torch.bool:
-                action_mask = action_mask.bool()
+                action_mask = as_bool_flags("action_mask", action_mask)
             if not action_mask.is_contiguous():
                 action_mask = action_mask.contiguous()
             maddr = action_mask.data_ptr()
@@ -1382,7 +1439,7 @@ class FusedTDFalcon:
         if reward.dtype is not tdt:
             reward = reward.to(tdt)
         if terminated.dtype is not torch.bool:
-            terminated = terminated.bool()
+            terminated = as_bool_flags("terminated", terminated)
         maddr = naddr = aaddr = qaddr = 0
         if self.ci[_SARSA] == 1:
             if not isinstance(next_action, torch.Tensor) or next_action.shape != (n,) or next_action.dtype.is_floating_point \
@@ -1394,14 +1451,16 @@ class FusedTDFalcon:
             if next_action_mask.numel() != n * a:
                 return None
             if next_action_mask.dtype is not torch.bool:
-                next_action_mask = next_action_mask.bool()
+                next_action_mask = as_bool_flags("next_action_mask", next_action_mask)
             if not next_action_mask.is_contiguous():
                 next_action_mask = next_action_mask.contiguous()
             maddr = next_action_mask.data_ptr()
         if active is not None:
             if active.numel() != n:
                 return None
-            active = active.to(torch.bool).contiguous()
+            if active.dtype is not torch.bool:
+                active = as_bool_flags("active", active)
+            active = active.contiguous()
             aaddr = active.data_ptr()
         if q_values is not None:
             if q_values.numel() != n * a:
@@ -1417,13 +1476,13 @@ class FusedTDFalcon:
             terminated = terminated.contiguous()
         self._sync()
         u = self._draw(2) if self.ci[_TIE_RANDOM] == 1 else self.sc
-        fo = np.empty((3, n), dtype=self.dt)
+        fo = np.empty((5, n), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
         io = np.empty((5, n), dtype=np.int64)
         while True:
             st = k_update(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
                           aaddr, qaddr, u, fo, io, self.info,
                           self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc, self.ops, self.po, self.off,
-                          self.src, self.comp, self.beta, self.omb, self.fuzzy, self.sx, self.sxe, self.snorm, self.so,
+                          self.src, self.comp, self.beta, self.nc, self.fuzzy, self.sx, self.sxe, self.snorm, self.so,
                           self.meta, self.tmp, self.tmpi, self.bmx, self.pb, self.ibuf, self.regs, self.regs1, self.rs, self.qbuf, self.xf)
             if st != NEED_GROW:
                 break

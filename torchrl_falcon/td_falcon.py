@@ -16,6 +16,7 @@ resonance search on (S, all-ones A, R = (1, 0)) and read the action from the win
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -29,10 +30,11 @@ from torchrl_falcon.exploration import (
     random_action,
 )
 from torchrl_falcon.fusion_art import FusionART, LearnResult, keyed
-from torchrl_falcon.validation import check_unit_tensor
+from torchrl_falcon.validation import as_bool_flags, check_interval_tensor, check_unit_tensor
 
 TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
 STATE, ACTION, REWARD = 0, 1, 2  # indices into TDFalconConfig's (state, action, reward) tuples
+_Q_RANGE_FIX = "set falcon.q_range=[lo, hi] to cover your rewards/returns"
 
 
 @dataclass
@@ -53,13 +55,33 @@ class TDFalconConfig:
     td_rule: TDRule = field(default="bounded_q", metadata={"help": "eq. 7 (q_learning), SARSA, eq. 8 (bounded_*)"})
     td_alpha: float = field(default=0.5, metadata={"range": (0.0, 1.0), "help": "TD learning rate (eq. 6)"})
     discount: float = field(default=0.95, metadata={"range": (0.0, 1.0), "help": "discount gamma (eq. 7)"})
-    initial_q: float = field(default=0.0, metadata={"range": (0.0, 1.0), "help": "Q of the uncommitted node"})
+    initial_q: float = field(default=0.0, metadata={"help": "Q of the uncommitted node, in q_range units (paper: 0)"})
+    q_range: tuple[float, float] = field(
+        default=(0.0, 1.0),
+        metadata={
+            "help": "[lo, hi]: the units of rewards, Q values, initial_q and TD targets (beyond the paper; default the paper's "
+            "[0, 1]). The reward field stores (Q - lo) / (hi - lo); eq. (7) is computed in these raw units (a terminal "
+            "bootstrap is a raw 0) and eq. (8)'s (1 - Q) factor uses the normalized Q"
+        },
+    )
     q_readout: Literal["lower", "midpoint"] = field(
         default="lower", metadata={"help": "Q from the reward template (w_r, w_rbar): w_r (paper), or the box midpoint"}
     )
-    reward_learning: Literal["fuzzy_and", "overwrite"] = field(
+    reward_learning: Literal["fuzzy_and", "overwrite", "mean"] = field(
         default="fuzzy_and",
-        metadata={"help": "reward template learning: eq. 5 (paper), or (1-beta_r) w + beta_r (Q, 1-Q) (beyond the paper)"},
+        metadata={
+            "help": "reward template learning: eq. 5 (paper); overwrite: (1-beta_r) w + beta_r (Q, 1-Q); mean: the running "
+            "mean of the TD targets the node learned, w <- w + max(1/n_j, reward_lr) ((Q, 1-Q) - w), n_j its presentation "
+            "count (averages stochastic outcomes; beyond the paper)"
+        },
+    )
+    reward_lr: float = field(
+        default=0.0,
+        metadata={
+            "range": (0.0, 1.0),
+            "help": "reward_learning=mean only: floor of the step 1/n_j (0: the exact mean; e.g. 0.05: the mean, then a "
+            "constant rate, so a node keeps following targets that change as the values downstream are learned)",
+        },
     )
     predict_vigilance: Literal["none", "action", "state_action"] = field(
         default="none",
@@ -110,10 +132,30 @@ class TDFalconConfig:
         valid = ("q_learning", "sarsa", "bounded_q", "bounded_sarsa")
         if self.td_rule not in valid:
             raise ValueError(f"td_rule must be one of {valid}, got {self.td_rule!r}")
+        if self.reward_learning not in ("fuzzy_and", "overwrite", "mean"):
+            raise ValueError(f"reward_learning must be 'fuzzy_and', 'overwrite' or 'mean', got {self.reward_learning!r}")
+        self.reward_lr = float(self.reward_lr)
+        if not 0.0 <= self.reward_lr <= 1.0:
+            raise ValueError(f"reward_lr must be in [0, 1], got {self.reward_lr}")
+        if self.reward_lr > 0 and self.reward_learning != "mean":
+            raise ValueError(f"reward_lr is the floor of reward_learning='mean''s step; set reward_learning: mean (got {self.reward_learning!r})")
         if self.failure_target not in ("td", "reward"):
             raise ValueError(f"failure_target must be 'td' or 'reward', got {self.failure_target!r}")
         if self.backend not in ("auto", "torch", "numba"):
             raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {self.backend!r}")
+        try:
+            lo, hi = (float(v) for v in self.q_range)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"q_range must be two numbers [lo, hi], got {self.q_range!r}") from exc
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"q_range must be finite [lo, hi] with lo < hi, got {[lo, hi]}")
+        self.q_range = (lo, hi)
+        self.initial_q = float(self.initial_q)
+        if not lo <= self.initial_q <= hi:  # NaN fails too
+            raise ValueError(
+                f"initial_q = {self.initial_q} is outside q_range [{lo:g}, {hi:g}]; set initial_q inside it "
+                "(or widen falcon.q_range)"
+            )
 
 
 @dataclass
@@ -171,12 +213,13 @@ class TDFalcon(nn.Module):
         self.art = FusionART(
             [*groups, n_actions, 2],
             alpha=[cfg.alpha[STATE]] * n_groups + [cfg.alpha[ACTION], cfg.alpha[REWARD]],
-            beta=[cfg.beta[STATE]] * n_groups + [cfg.beta[ACTION], cfg.beta[REWARD]],
+            # "mean": the reward channel's beta is the floor of its step 1 / n_j (reward_lr).
+            beta=[cfg.beta[STATE]] * n_groups + [cfg.beta[ACTION], cfg.reward_lr if cfg.reward_learning == "mean" else cfg.beta[REWARD]],
             # The state's contribution is shared equally by its groups.
             gamma=[cfg.gamma[STATE] / n_groups] * n_groups + [cfg.gamma[ACTION], cfg.gamma[REWARD]],
             rho=[*state_rho, cfg.rho[ACTION], cfg.rho[REWARD]],
             complement=[*state_masks, cfg.action_complement, False],
-            learning=["fuzzy_and"] * (n_groups + 1) + ["fuzzy_and" if cfg.reward_learning == "fuzzy_and" else "average"],
+            learning=["fuzzy_and"] * (n_groups + 1) + [{"fuzzy_and": "fuzzy_and", "overwrite": "average", "mean": "mean"}[cfg.reward_learning]],
             channel_names=(["state"] if n_groups == 1 else [f"state{g}" for g in range(n_groups)]) + ["action", "reward"],
             n_networks=n_networks,
             initial_capacity=cfg.initial_capacity,
@@ -191,6 +234,12 @@ class TDFalcon(nn.Module):
             device=device,
         )
         self.register_buffer("_eye", torch.eye(n_actions, dtype=dtype, device=device), persistent=False)
+        # q_range: raw units lo..hi outside, (Q - lo) / (hi - lo) in the reward field. The
+        # default [0, 1] skips both conversions (the paper's arithmetic, bit for bit).
+        self._q_lo, self._q_hi = cfg.q_range
+        self._q_scale = self._q_hi - self._q_lo
+        self._q_inv = 1.0 / self._q_scale
+        self._q_scaled = cfg.q_range != (0.0, 1.0)
         # Largest [N, batch, actions, J + 1] choice tensor built at once; bigger batches are
         # done in chunks of queries.
         self.choice_chunk_elems = 1 << 20
@@ -313,7 +362,17 @@ class TDFalcon(nn.Module):
             q = w[..., 0].gather(1, idx)
         else:
             q = 0.5 * (w[..., 0].gather(1, idx) + 1.0 - w[..., 1].gather(1, idx))
+        q = self._raw_q(q)
         return torch.where(flat == j, cfg.initial_q, q).reshape(winner.shape)
+
+    def _raw_q(self, qn: torch.Tensor) -> torch.Tensor:
+        """Reward-field value in [0, 1] -> Q in q_range units (lo + (hi - lo) * qn)."""
+        return self._q_lo + self._q_scale * qn if self._q_scaled else qn
+
+    def normalized_q(self, q: torch.Tensor) -> torch.Tensor:
+        """Q in q_range units -> the reward field's [0, 1] value (Q - lo) / (hi - lo), clamped
+        against the last-ulp overshoot of the product with 1 / (hi - lo)."""
+        return ((q - self._q_lo) * self._q_inv).clamp(0.0, 1.0) if self._q_scaled else q
 
     def _patch_scans(self, result: LearnResult, key_before: tuple | None) -> None:
         """After one learning step: recompute the learned row's column of the cached scans."""
@@ -414,7 +473,7 @@ class TDFalcon(nn.Module):
     def node_q(self, n_cols: int) -> torch.Tensor:
         """Q read from each node's reward template, uncommitted (``initial_q``) last: ``[N, J + 1]``."""
         w = self.art.weight[:, :n_cols, self.art.slices[self.reward_channel]]
-        q = w[..., 0] if self.config.q_readout == "lower" else 0.5 * (w[..., 0] + 1.0 - w[..., 1])
+        q = self._raw_q(w[..., 0] if self.config.q_readout == "lower" else 0.5 * (w[..., 0] + 1.0 - w[..., 1]))
         unc = torch.full((q.shape[0], 1), self.config.initial_q, dtype=q.dtype, device=q.device)
         return torch.cat([q, unc], dim=1)
 
@@ -559,11 +618,12 @@ class TDFalcon(nn.Module):
         """:meth:`act` on the torch path."""
         q = self.q_values(state)
         mask = check_action_mask(action_mask, q.shape)
+        tie = self.config.tie_break
         if self.config.action_selection == "per_action":
-            action, _ = epsilon_greedy(q, epsilon, mask, self.generator, mask_checked=True)
+            action, _ = epsilon_greedy(q, epsilon, mask, self.generator, mask_checked=True, tie_break=tie)
             return action, q
         greedy = self.direct_access(state, mask)
-        action, explored = epsilon_greedy(q, epsilon, mask, self.generator, mask_checked=True)
+        action, explored = epsilon_greedy(q, epsilon, mask, self.generator, mask_checked=True, tie_break=tie)
         return torch.where(explored, action, greedy), q
 
     @torch.no_grad()
@@ -580,7 +640,7 @@ class TDFalcon(nn.Module):
         rows = rows.masked_fill(winner.unsqueeze(-1) == j, 0.0)
         if action_mask is not None:
             rows = rows.masked_fill(~action_mask, 0.0)
-        read = masked_argmax(rows, action_mask, self.generator)
+        read = masked_argmax(rows, action_mask, self.generator, self.config.tie_break)
         nothing = rows.amax(-1) <= 0
         rand = random_action(lead, self.n_actions, action_mask, self.generator, dev)
         return torch.where(nothing, rand, read)
@@ -596,19 +656,24 @@ class TDFalcon(nn.Module):
         """Q_new from eqs. (6)-(8); returns ``(q_new, td_error, clipped)``.
 
         ``next_value`` is max_a' Q(s', a') (Q-learning, eq. 7) or Q(s', a') of the next
-        chosen action (SARSA); it is ignored where ``terminated``. The reward field holds
-        values in [0, 1]: a Q_new outside it (possible with the unbounded rules) is clipped
-        into it and reported in ``clipped``, never silently.
+        chosen action (SARSA); it is ignored where ``terminated``. Everything is in
+        ``q_range`` units ([lo, hi], default [0, 1]): eq. (7) in raw units (a terminal
+        bootstrap is a raw 0), eq. (8)'s factor ``1 - Q`` with the normalized
+        (Q - lo) / (hi - lo). The reward field holds [lo, hi]: a Q_new outside it (possible
+        with the unbounded rules) is clipped into it and reported in ``clipped``, never
+        silently.
         """
         cfg = self.config
         bootstrap = torch.where(terminated.bool(), torch.zeros_like(next_value), cfg.discount * next_value)
         td_error = reward + bootstrap - q  # eq. (7)
         delta = cfg.td_alpha * td_error  # eq. (6)
         if cfg.td_rule.startswith("bounded"):
-            delta = delta * (1.0 - q)  # eq. (8)
+            qn = (q - self._q_lo) * self._q_inv if self._q_scaled else q
+            delta = delta * (1.0 - qn)  # eq. (8)
         q_new = q + delta
-        clipped = (q_new < 0) | (q_new > 1)
-        q_new = q_new.clamp(0.0, 1.0)
+        lo, hi = self._q_lo, self._q_hi
+        clipped = (q_new < lo) | (q_new > hi)
+        q_new = q_new.clamp(lo, hi)
         if cfg.failure_target == "reward":
             # Under eq. (8) a terminal 0 moves Q by at most td_alpha * Q (1 - Q) <= 0.125, so
             # the reward match 1 - (Q - Q_new) passes rho_r = 0.8 and the failure merges into
@@ -640,9 +705,13 @@ class TDFalcon(nn.Module):
 
     @keyed
     def learn_target(self, state: torch.Tensor, action: torch.Tensor, q_new: torch.Tensor, active: torch.Tensor | None = None) -> LearnResult:
-        """Present (S, one-hot A, (Q_new, 1 - Q_new)) for learning (step 6 of Table 1): ``[N, ...]``."""
+        """Present (S, one-hot A, (Q_new, 1 - Q_new)) for learning (step 6 of Table 1): ``[N, ...]``.
+
+        ``q_new`` is in ``q_range`` units; the reward field gets its normalized value.
+        """
         action = self._check_action(action, state.shape[:-1])
         onehot = self._eye[action]
+        q_new = self.normalized_q(q_new)
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1)
         parts = torch.split(state, self.state_groups, dim=-1)
         art = self.art
@@ -650,6 +719,79 @@ class TDFalcon(nn.Module):
         result = art.learn([*parts, onehot, reward.to(onehot.dtype)], active)
         self._patch_scans(result, key_before)
         return result
+
+    def _check_shape(self, name: str, x: Any, shape: tuple[int, ...]) -> torch.Tensor:
+        """``x`` must be a tensor of ``prod(shape)`` entries laid out as ``shape`` (a trailing
+        or inner dim of 1 is accepted: ``[N, 1]`` for ``[N]``); returns it reshaped."""
+        want = "[" + ", ".join(("n_networks=" if i == 0 else "") + str(d) for i, d in enumerate(shape)) + "]"
+        if not isinstance(x, torch.Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor of shape {want}, got {type(x).__name__}")
+        numel = math.prod(shape)
+        if x.numel() != numel or (x.dim() > 0 and x.shape[0] != shape[0]):
+            raise ValueError(f"{name} has shape {tuple(x.shape)}; expected {want}")
+        return x.reshape(shape)
+
+    def _check_update(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_state: torch.Tensor,
+        terminated: torch.Tensor,
+        next_action_mask: torch.Tensor | None,
+        next_action: torch.Tensor | None,
+        active: torch.Tensor | None,
+        q_values: torch.Tensor | None,
+        check_states: bool = True,
+    ) -> tuple[Any, ...]:
+        """Validate one update's inputs before anything is learned; returns them canonical
+        (``action, reward, terminated, next_action_mask, next_action, active, q_values``).
+
+        Every problem is a ``ValueError`` naming the argument: wrong shapes, a reward or
+        ``q_values`` outside ``q_range`` or non-finite, flags (``terminated``, ``active``,
+        masks) that are not bools or exact 0/1, out-of-range actions, states outside [0, 1]
+        (``check_states``; the torch path checks them when encoding, still before learning).
+        """
+        n, a = self.n_networks, self.n_actions
+        dt = self.art.weight.dtype
+        lead = torch.Size([n])
+        for name, x in (("state", state), ("next_state", next_state)):
+            if not isinstance(x, torch.Tensor) or x.dim() < 2 or x.shape[0] != n or x.shape[-1] != self.state_dim \
+                    or x.numel() != n * self.state_dim:
+                shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+                raise ValueError(f"{name} has shape {shape}; expected [n_networks={n}, {self.state_dim}]")
+            if check_states:
+                check_unit_tensor(name, x)
+        if not isinstance(action, torch.Tensor):
+            raise ValueError(f"action must be a torch.Tensor of shape [n_networks={n}], got {type(action).__name__}")
+        action = self._check_action(action, lead)
+        reward = self._check_shape("reward", reward, (n,))
+        if reward.dtype != dt:
+            if not reward.is_floating_point():
+                raise ValueError(f"reward must be a floating-point tensor, got dtype {reward.dtype}")
+            reward = reward.to(dt)
+        check_interval_tensor("reward", reward, self._q_lo, self._q_hi, _Q_RANGE_FIX)
+        terminated = as_bool_flags("terminated", self._check_shape("terminated", terminated, (n,)))
+        if active is not None:
+            active = as_bool_flags("active", self._check_shape("active", active, (n,)))
+        if self.config.td_rule.endswith("sarsa"):
+            if next_action is None:
+                raise ValueError(f"td_rule={self.config.td_rule!r} needs next_action (the action taken in s')")
+            next_action = self._check_action(self._check_shape("next_action", next_action, (n,)), lead, "next_action")
+        elif next_action_mask is not None:
+            next_action_mask = as_bool_flags("next_action_mask", self._check_shape("next_action_mask", next_action_mask, (n, a)))
+            check_action_mask(next_action_mask | terminated.unsqueeze(-1), torch.Size([n, a]), "next_action_mask")
+        if q_values is not None:
+            q_values = self._check_shape("q_values", q_values, (n, a))
+            if q_values.dtype != dt:
+                if not q_values.is_floating_point():
+                    raise ValueError(f"q_values must be a floating-point tensor, got dtype {q_values.dtype}")
+                q_values = q_values.to(dt)
+            check_interval_tensor(
+                "q_values", q_values, self._q_lo, self._q_hi,
+                "pass the Q values act() returned for this state (in q_range units), or None to recompute them",
+            )
+        return action, reward, terminated, next_action_mask, next_action, active, q_values
 
     def update(
         self,
@@ -695,43 +837,23 @@ class TDFalcon(nn.Module):
     ) -> TDUpdate:
         """:meth:`update` on the torch path."""
         n = self.n_networks
-        lead = torch.Size([n])
         art = self.art
-        action = self._check_action(action, lead)
-        reward = reward.reshape(lead)
-        if reward.dtype != art.weight.dtype:
-            reward = reward.to(art.weight.dtype)
-        check_unit_tensor("reward", reward)
-        terminated = terminated.reshape(lead)
-        if terminated.dtype != torch.bool:
-            terminated = terminated.bool()
-        if not isinstance(state, torch.Tensor) or state.shape[-1:] != (self.state_dim,):
-            self.encode_state(state)  # raises the shape error
+        action, reward, terminated, next_action_mask, next_action, active, q_values = self._check_update(
+            state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values, check_states=False
+        )
         # The state's scan is usually cached from acting on it; the next state's scan is
         # kept for the next decision (see the cache notes).
         enc, o_s, j = self._state_scan(state.reshape(n, 1, -1))
-        if q_values is None:
-            q_all = self._q_from_scan(enc, o_s, j).squeeze(1)  # [N, A]
-        else:
-            q_all = q_values.reshape(n, self.n_actions)
-            if q_all.dtype != art.weight.dtype:
-                q_all = q_all.to(art.weight.dtype)
+        q_all = self._q_from_scan(enc, o_s, j).squeeze(1) if q_values is None else q_values  # [N, A]
         q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         enc_next, o_next, j_next = self._state_scan(next_state.reshape(n, 1, -1))
         q_next = self._q_from_scan(enc_next, o_next, j_next).squeeze(1)
         if self.config.td_rule.endswith("sarsa"):
-            if next_action is None:
-                raise ValueError(f"td_rule={self.config.td_rule!r} needs next_action (the action taken in s')")
-            next_action = self._check_action(next_action, lead, "next_action")
             next_value = q_next.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
         else:
             if next_action_mask is not None:
-                next_action_mask = next_action_mask.reshape(n, self.n_actions)
-                if next_action_mask.dtype != torch.bool:
-                    next_action_mask = next_action_mask.bool()
                 # A terminal next state needs no feasible action: its value is not used.
-                next_action_mask = next_action_mask | terminated.unsqueeze(-1)
-                check_action_mask(next_action_mask, q_next.shape, "next_action_mask")
+                next_action_mask = next_action_mask | terminated.unsqueeze(-1)  # checked in _check_update
                 q_next = q_next.masked_fill(~next_action_mask, float("-inf"))
             next_value = q_next.amax(-1)
         q_new, td_error, clipped = self.td_target(q, reward, next_value, terminated)
@@ -760,6 +882,7 @@ class TDFalcon(nn.Module):
         n = self.n_networks
         ka, kr = self.action_channel, self.reward_channel
         enc_a = art._complement(ka, self._eye[action])  # [N, w_a]
+        q_new = self.normalized_q(q_new)
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1).to(art.weight.dtype)
         enc_r = art._complement(kr, reward)
         if self._action_complemented:
@@ -788,12 +911,31 @@ class TDFalcon(nn.Module):
         next_action: torch.Tensor | None = None,
         active: torch.Tensor | None = None,
     ) -> TDUpdate:
-        """``S`` transitions per network learned in order (exact sequential semantics): ``[N, S, ...]``."""
+        """``S`` transitions per network learned in order (exact sequential semantics): ``[N, S, ...]``.
+
+        Atomic: every step's inputs are validated before any step is learned, so a bad input
+        at step 2 raises with steps 0-1 not learned either.
+        """
+        n = self.n_networks
+        if not isinstance(state, torch.Tensor) or state.dim() != 3 or state.shape[0] != n or state.shape[-1] != self.state_dim:
+            shape = tuple(state.shape) if isinstance(state, torch.Tensor) else type(state).__name__
+            raise ValueError(f"state has shape {shape}; expected [n_networks={n}, steps, {self.state_dim}]")
         steps = state.shape[1]
+        seq = {"action": action, "reward": reward, "next_state": next_state, "terminated": terminated,
+               "next_action_mask": next_action_mask, "next_action": next_action, "active": active}
+        for name, x in seq.items():
+            if x is not None and (not isinstance(x, torch.Tensor) or x.dim() < 2 or x.shape[0] != n or x.shape[1] != steps):
+                shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+                raise ValueError(f"{name} has shape {shape}; expected [n_networks={n}, steps={steps}, ...]")
 
         def pick(x: torch.Tensor | None, s: int) -> torch.Tensor | None:
             return None if x is None else x[:, s]
 
+        for s in range(steps):
+            self._check_update(
+                state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
+                pick(next_action_mask, s), pick(next_action, s), pick(active, s), None,
+            )
         outs = [
             self.update(
                 state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],

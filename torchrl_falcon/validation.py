@@ -63,19 +63,62 @@ def check_unit_tensor(name: str, x: torch.Tensor) -> None:
     _explain_unit_tensor(name, x)
 
 
-def _explain_unit_tensor(name: str, x: torch.Tensor) -> None:
+def check_interval_tensor(name: str, x: torch.Tensor, low: float, high: float, fix: str) -> None:
+    """Check a tensor is finite and lies in [low, high]; the error names the entry and ``fix``.
+
+    Same fast path as :func:`check_unit_tensor` (one host read for small tensors).
+    """
+    if not torch.is_floating_point(x):
+        raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    if x.numel() == 0:
+        return
+    if x.numel() <= 64:
+        if all(low <= v <= high for v in x.reshape(-1).tolist()):
+            return
+    else:
+        lo, hi = torch.aminmax(x)
+        if float(lo) >= low and float(hi) <= high:
+            return
+    _explain_unit_tensor(name, x, low, high, fix)
+
+
+def as_bool_flags(name: str, x: torch.Tensor) -> torch.Tensor:
+    """``x`` as a bool tensor: bool as is, numbers only when every entry is exactly 0 or 1.
+
+    A float 0.5 or NaN is an error, not "nonzero, so True".
+    """
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of bools (or exact 0/1 numbers), got {type(x).__name__}")
+    if x.dtype == torch.bool:
+        return x
+    if x.is_complex():
+        raise ValueError(f"{name} must hold bools or exact 0/1 numbers, got dtype {x.dtype}")
+    if x.numel() <= 64:
+        ok = all(v == 0 or v == 1 for v in x.reshape(-1).tolist())
+    else:
+        ok = bool(((x == 0) | (x == 1)).all())
+    if not ok:
+        bad = ~((x == 0) | (x == 1))
+        idx = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(
+            f"{name} has value {x[idx].item()} at index {idx}; it must be a bool (or exactly 0/1): pass a bool tensor"
+        )
+    return x.bool()
+
+
+def _explain_unit_tensor(
+    name: str, x: torch.Tensor, low: float = 0.0, high: float = 1.0,
+    fix: str = "scale the input into [0, 1] before presenting it (nothing is clamped for you)",
+) -> None:
     """The detailed (slow) form of :func:`check_unit_tensor`: raise naming the bad entry."""
     finite = torch.isfinite(x)
     if not bool(finite.all()):
         idx = tuple(int(i) for i in (~finite).nonzero()[0])
         raise ValueError(
             f"{name} contains a non-finite value ({x[idx].item()}) at index {idx}; "
-            "FALCON inputs must be finite values in [0, 1]"
+            f"FALCON inputs must be finite values in [{low:g}, {high:g}]"
         )
-    outside = (x < 0) | (x > 1)
+    outside = (x < low) | (x > high)
     if bool(outside.any()):
         idx = tuple(int(i) for i in outside.nonzero()[0])
-        raise ValueError(
-            f"{name} has value {x[idx].item():.6g} at index {idx} outside the allowed range [0, 1]; "
-            "scale the input into [0, 1] before presenting it (nothing is clamped for you)"
-        )
+        raise ValueError(f"{name} has value {x[idx].item():.6g} at index {idx} outside the allowed range [{low:g}, {high:g}]; {fix}")
