@@ -23,10 +23,14 @@ one-hot encoded). Why each setting:
   updated by eq. 6-7 with rate ``td_alpha``. With the paper's fuzzy-AND reward learning
   (eq. 5) a template can only decrease, and a reward vigilance above 0 splits a pair into
   new nodes whenever its Q moves.
-- ``initial_q=0.0``: the Q of an untried pair is "reward 0" (rewards in [0, 1]). For raw
-  rewards mapped into [0, 1] (e.g. CliffWalking's -1 / -100), pass the mapped zero.
-- ``td_alpha=0.5``; use 0.1 for stochastic transitions (slippery FrozenLake), where one
-  outcome must not overwrite the average.
+- ``initial_q=0.0``: the Q of an untried pair, in ``q_range`` units. Rewards outside
+  [0, 1] (CliffWalking's -1 / -100, Taxi's -10 .. 20): pass ``q_range=(lo, hi)`` covering
+  the rewards and returns, e.g. ``falcon_preset("tabular", q_range=(-100, 0))``; Q is then
+  in raw reward units, 0 stays "no reward yet" (the shifted zero of the reward field), and
+  with every reward <= 0 it is optimistic, so untried moves are tried first.
+- ``td_alpha=0.5``. Stochastic transitions (slippery FrozenLake): ``td_alpha=0.1`` and
+  ``reward_learning="mean"`` (the template is the running mean of the TD targets), so one
+  slip does not overwrite a (state, action) value.
 
 ``"continuous"``: a Box observation scaled into [0, 1] by its bounds (CartPole, MountainCar):
 
@@ -38,6 +42,9 @@ one-hot encoded). Why each setting:
 - ``predict_vigilance="state_action"``, ``td_rule="q_learning"``, reward vigilance 0 with
   ``reward_learning="overwrite"``: as for ``"tabular"``, one Q value per (region, action).
 - ``td_alpha=0.1``: a region holds many states, so each update moves its Q a little.
+- Rewards: CartPole's +1 per step needs ``q_range=(0, 1 / (1 - discount))`` (= (0, 20)), else
+  every target is clipped at 1 and nothing is learned. Regions multiply with the dimensions:
+  raise ``initial_capacity`` (e.g. 1024) to avoid re-allocations.
 
 Every preset is a plain config: ``falcon_preset("tabular", td_alpha=0.1)`` changes fields.
 """
