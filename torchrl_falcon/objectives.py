@@ -217,7 +217,7 @@ class FalconLoss(LossModule):
             if next_action is None:
                 raise KeyError(
                     f"td_rule={self.falcon.config.td_rule!r} needs the next action at {_next(keys.action)}; "
-                    "collect with FalconCollector(..., next_action=True)"
+                    f"collect with FalconCollector(env, policy, next_action=True, action_key={keys.action!r})"
                 )
             next_action = policy.action_index(next_action)
         if not policy.agent_dim:  # flat env: one agent without the agent dim, added here
