@@ -249,3 +249,44 @@ def test_numba_without_calibration_runs_in_its_own_order_and_warns_once(monkeypa
     with capsys.disabled():
         print(f"\nown-order numba vs torch: {same}/{steps} = {rate:.4f} steps with equal decisions (action, Q and learning winner), {int(net.num_nodes)} nodes")
     assert rate >= 0.97
+
+
+# ---------------------------------------------------------------------------- issue 15 rules (options, off by default)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_state_overwrite_replaces_the_exact_state_node(backend: str) -> None:
+    def run(on: bool) -> TDFalcon:
+        net = TDFalcon(3, 2, TDFalconConfig(state_complement=False, rho=(0.5, 0.5, 0.8), td_rule="q_learning", td_alpha=1.0,
+                                            reward_learning="overwrite", tie_break="index", state_overwrite=on, backend=backend), seed=0)
+        net.update(S, a(0), torch.tensor([1.0]), S2, YES)  # node 0: (S, a0, (1, 0))
+        # Q(S, a0) = 1, terminal 0: Q_new = 0; the reward match of (0, 1) with (1, 0) is 0 < rho_r .8: node 0 fails,
+        # though its state match is exactly 1
+        u = net.update(S, a(0), torch.tensor([0.0]), S2, YES)
+        assert u.target.item() == 0.0
+        return net
+
+    off, on = run(False), run(True)
+    assert int(off.num_nodes) == 2  # the paper: a second node for the same (state, action)
+    assert int(on.num_nodes) == 1  # overwritten whole: (S, a0, (0, 1))
+    assert on.art.weight[0, 0].tolist() == [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0]
+    assert on.q_values(S.unsqueeze(0))[0, 0, 0].item() == 0.0
+    # a node of another action for this state is overwritten with the current action too
+    on.update(S, a(1), torch.tensor([0.5]), S2, YES)
+    assert int(on.num_nodes) == 1 and on.art.weight[0, 0].tolist() == [1.0, 0.0, 0.0, 0.0, 1.0, 0.5, 0.5]
+    with pytest.raises(ValueError, match="state_overwrite is not available with match_tracking"):
+        TDFalconConfig(state_overwrite=True, match_tracking=True)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_success_target_reward_learns_successes_at_once(backend: str) -> None:
+    q, nxt, term = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.5, 0.5, 0.5]), torch.tensor([True, True, False])
+    r = torch.tensor([1.0, 0.7, 1.0])
+    paper = TDFalcon(3, 2, TDFalconConfig(backend=backend)).td_target(q, r, nxt, term)[0]
+    # eq. (8) from Q = 0: .5 * r (terminal), .5 * (1 + .95 * .5) (not terminal)
+    assert paper.tolist() == pytest.approx([0.5, 0.35, 0.7375])
+    succ = TDFalcon(3, 2, TDFalconConfig(success_target="reward", success_threshold=0.8, backend=backend)).td_target(q, r, nxt, term)[0]
+    assert succ.tolist() == pytest.approx([1.0, 0.35, 0.7375])  # only the terminal r >= .8 is learned as r
+    net = tabular(backend, td_rule="bounded_q", success_target="reward", q_range=(-1.0, 1.0))  # threshold: hi = 1
+    u = net.update(S, a(0), torch.tensor([1.0]), S2, YES)
+    assert u.target.item() == 1.0 and net.q_values(S.unsqueeze(0))[0, 0, 0].item() == 1.0
+    with pytest.raises(ValueError, match=r"success_threshold = 2.0 is outside q_range \[0, 1\]"):
+        TDFalconConfig(success_target="reward", success_threshold=2.0)

@@ -138,6 +138,11 @@ CONFIGS = {
     "mean_floor_groups": {"reward_learning": "mean", "reward_lr": 0.1, "state_groups": [5, 8, 1], "rho": (0.6, 0.2, 0.3)},
     # slow learning on every channel: eq. (5) as w + beta (x ^ w - w)
     "slow_beta": {"beta": (0.3, 0.5, 0.7), "rho": (0.7, 0.2, 0.5)},
+    # issue 15 rules: exact-state overwrite in the learning search, successes learned as r
+    "state_overwrite_success": {"state_overwrite": True, "rho": (0.7, 0.5, 0.8), "reward_learning": "overwrite",
+                                "success_target": "reward", "success_threshold": 0.5, "td_rule": "q_learning"},
+    "state_overwrite_mean_groups": {"state_overwrite": True, "reward_learning": "mean", "state_groups": [5, 8, 1],
+                                    "state_rho": [0.5, 0.9, 0.5], "rho": (0.6, 0.3, 0.7)},
     # the shipped tuned setting (docs/results.md): terminal failures learned as the reward itself
     "tuned_failure_target": {"alpha": (1.0, 1.0, 1.0), "rho": (0.9, 0.2, 0.8), "reward_learning": "overwrite",
                              "predict_vigilance": "action", "failure_target": "reward"},

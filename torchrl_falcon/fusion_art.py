@@ -148,6 +148,10 @@ class FusionART(nn.Module):
         match_tracking: on a mismatch reset raise the vigilance of ``match_tracking_channel``
             to ``max(rho, m + match_tracking_eps)`` for the rest of the search (off in the
             paper).
+        exact_overwrite: channels (e.g. the state's): in the learning search a node whose
+            match is exactly 1 on all of them but that fails another channel's vigilance is
+            not reset but overwritten whole with the input (beyond the paper, issue 15; not
+            with match tracking). Empty (default): the paper's search.
         tie_break: ``"random"`` (default) or ``"index"`` (lowest node index).
         seed: seed of the module's generator (tie-breaking).
         validate: check every input is finite and in [0, 1] (raises ValueError).
@@ -175,6 +179,7 @@ class FusionART(nn.Module):
         match_tracking: bool = False,
         match_tracking_channel: int = 0,
         match_tracking_eps: float = 1e-3,
+        exact_overwrite: Sequence[int] = (),
         tie_break: TieBreak = "random",
         seed: int | None = None,
         validate: bool = True,
@@ -241,6 +246,11 @@ class FusionART(nn.Module):
         self.match_tracking = bool(match_tracking)
         self.match_tracking_channel = int(match_tracking_channel)
         self.match_tracking_eps = float(match_tracking_eps)
+        self.exact_overwrite = sorted({int(c) for c in exact_overwrite})
+        if any(not 0 <= c < k for c in self.exact_overwrite):
+            raise ValueError(f"exact_overwrite channels must be in 0..{k - 1}, got {list(exact_overwrite)}")
+        if self.exact_overwrite and self.match_tracking:
+            raise ValueError("exact_overwrite is not available with match_tracking (turn one of them off)")
         self.tie_break = tie_break
         self.validate = validate
 
@@ -681,8 +691,14 @@ class FusionART(nn.Module):
         rho: Sequence[float],
         j: int,
         norms_positive: bool = False,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        overwrite: bool = False,
+    ) -> Any:
         """The search without match tracking, without sorting: ``(winner, resets)``.
+
+        ``overwrite=True`` returns ``(winner, resets, over)``: with ``exact_overwrite``
+        channels, a node matching them exactly (m = 1) but failing another channel's
+        vigilance is a candidate too, and ``over [N, ...]`` says the winner is such a node
+        (None when the option is off).
 
         Without match tracking the vigilance does not change during the search, so the
         first resonating node in the search order is the best resonating node under that
@@ -693,6 +709,16 @@ class FusionART(nn.Module):
         drawing one 24-bit float32 key: probability about 6e-8 per tied pair).
         """
         passes = self._matches(enc, overlaps, rho, norms_positive)
+        exact = None
+        if self.exact_overwrite and passes is not None:
+            for c in self.exact_overwrite:
+                norm_x = enc[c].sum(-1, keepdim=True)
+                m = overlaps[c] / norm_x if norms_positive else self._channel_match(enc[c], overlaps[c], norm_x)
+                e = m >= 1.0
+                exact = e if exact is None else exact & e
+            exact = exact & ~passes
+            exact[..., j] = False
+            passes = passes | exact
         if passes is None:
             cand_t = t
         else:
@@ -711,7 +737,10 @@ class FusionART(nn.Module):
             w = winner.unsqueeze(-1)
             kw = keys.gather(-1, w)
             ahead = (t > best) | ((t == best) & ((keys < kw) | ((keys == kw) & (idx < w))))
-        return winner, ahead.sum(-1)
+        if not overwrite:
+            return winner, ahead.sum(-1)
+        over = None if exact is None else exact.gather(-1, winner.unsqueeze(-1)).squeeze(-1)
+        return winner, ahead.sum(-1), over
 
     def _ensure_capacity(self, needed: int) -> None:
         """Grow the category buffer (doubling) so every network can hold ``needed`` nodes."""
@@ -792,10 +821,12 @@ class FusionART(nn.Module):
         if self.match_tracking:
             winner, resets = self._sorted_search(t, enc, overlaps, self.rho, j)
         else:
-            winner, resets = self._first_resonating(t, enc, overlaps, self.rho, j, norms_positive)
+            winner, resets, over = self._first_resonating(t, enc, overlaps, self.rho, j, norms_positive, overwrite=True)
+        if self.match_tracking:
+            over = None
         self._last_row = None
         if n == 1:
-            return self._commit_one(enc, winner, resets, j, None if all_active else active)
+            return self._commit_one(enc, winner, resets, j, None if all_active else active, over)
         uncommitted = winner == j
         counts = self.num_nodes
         if self.max_nodes is None:
@@ -826,9 +857,13 @@ class FusionART(nn.Module):
         old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(cur), cur)
         beta = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(self._beta_vec), self._beta_vec)
         target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)  # eq. (5) or "average"/"mean"
+        if over is not None:  # exact_overwrite: the node takes the input whole
+            target = torch.where(over.unsqueeze(-1), x, target)
+            beta = torch.where(over.unsqueeze(-1), torch.ones_like(beta), beta)
         if self.has_mean:
             n_old = self.node_count[ar, rowc]
-            n_new = torch.where(uncommitted, torch.ones_like(n_old), n_old + 1)
+            fresh = uncommitted if over is None else uncommitted | over
+            n_new = torch.where(fresh, torch.ones_like(n_old), n_old + 1)
             step = torch.maximum(1.0 / n_new.to(x.dtype).unsqueeze(-1), beta)  # [N, W]: 1 for a new node
             beta = torch.where(self._mean_vec, step, beta)
         # eq. (5) as w + beta (target - w): no drift when target = w; beta = 1 gives target exactly
@@ -862,7 +897,8 @@ class FusionART(nn.Module):
         )
 
     def _commit_one(
-        self, enc: Sequence[torch.Tensor], winner: torch.Tensor, resets: torch.Tensor, j: int, active: torch.Tensor | None
+        self, enc: Sequence[torch.Tensor], winner: torch.Tensor, resets: torch.Tensor, j: int, active: torch.Tensor | None,
+        over: torch.Tensor | None = None,
     ) -> LearnResult:
         """Eq. (5) for a single network: host reads of the winner (and ``active``), Python branches.
 
@@ -886,9 +922,10 @@ class FusionART(nn.Module):
             no = torch.zeros_like(winner, dtype=torch.bool)
             return LearnResult(winner=torch.full_like(winner, -1), created=no, learned=no.clone(), resets=torch.zeros_like(resets))
         x = torch.cat(list(enc), dim=-1)[0]  # [W]
-        if created:
-            row = self._counts[0]
-            self._ensure_capacity(row + 1)
+        if created or (over is not None and bool(over[0])):  # a new node, or exact_overwrite: the input whole
+            row = self._counts[0] if created else w
+            if created:
+                self._ensure_capacity(row + 1)
             new = x
             n_new = 1
         else:

@@ -87,10 +87,10 @@ _SET_MIN, _ADD_MIN, _ADD_REG, _SET_REG = 0, 1, 2, 3
 
 # Integer config slots (``ci``).
 (_K, _G, _A, _W, _WS, _D, _TIE_RANDOM, _MT, _PV, _QMID, _BOUNDED, _SARSA, _MAXN, _FREEZE, _OFF_A, _OFF_R,
- _N, _RA, _RR, _RN, _RAT, _RRT, _RQ, _NS, _NOPS, _FAILR, _QSCALED, _MEAN) = range(28)
-_CI_LEN = 28
+ _N, _RA, _RR, _RN, _RAT, _RRT, _RQ, _NS, _NOPS, _FAILR, _QSCALED, _MEAN, _SUCR, _XOVER) = range(30)
+_CI_LEN = 30
 # Float scalar slots (``sc``).
-_ONE, _ZERO, _HALF, _NEGINF, _TINY, _INITQ, _DISC, _TDA, _MTEPS, _ANORM, _QLO, _QHI, _QSCALE, _QINV = range(14)
+_ONE, _ZERO, _HALF, _NEGINF, _TINY, _INITQ, _DISC, _TDA, _MTEPS, _ANORM, _QLO, _QHI, _QSCALE, _QINV, _SUCT = range(15)
 # Per-dim template learning codes (``fuzzy``): eq. (5)'s fuzzy AND, "average", "mean".
 _L_AVG, _L_FUZZY, _L_MEAN = 0, 1, 2
 
@@ -790,9 +790,23 @@ if NUMBA_AVAILABLE:
             for j in range(cnt_n):
                 pb[j] = 1
             _vigilance(n, s, 0, cnt_n, g, chan, so, snorm, aw, anorm, orr, rnorm, sc[_ZERO], pb)
+            if ci[_XOVER] == 1:
+                # state_overwrite: a node matching every state group exactly (m = 1) that fails
+                # another channel is a candidate too (pb = 2: it is overwritten, FusionART.exact_overwrite)
+                for j in range(cnt_n):
+                    if pb[j] == 1:
+                        continue
+                    ex = True
+                    for gg in range(g):
+                        nx = snorm[n, s, gg]
+                        if nx > 0 and not (so[n, s, gg][j] / nx >= one):
+                            ex = False
+                            break
+                    if ex:
+                        pb[j] = 2
             ct = tmp[4]
             for j in range(cnt_n):
-                ct[j] = tt[j] if pb[j] == 1 else neginf  # candidates: resonating nodes
+                ct[j] = tt[j] if pb[j] >= 1 else neginf  # candidates: resonating nodes
             win = _argmax_ties(ct, tmpi[4], cnt_n, tu, False, rs, bmx)
             best = tu if win == cnt_n else tt[win]
             above = 0
@@ -818,7 +832,7 @@ if NUMBA_AVAILABLE:
                 if (tt[j] if j < cnt_n else tu) == best:
                     kj = _rand(rs)
                     keys[j] = kj
-                    cand = j == cnt_n or pb[j] == 1
+                    cand = j == cnt_n or pb[j] >= 1
                     if cand and kj < kw:
                         kw = kj
                         win = j
@@ -958,6 +972,8 @@ if NUMBA_AVAILABLE:
                 qnew = qhi
             if ci[_FAILR] == 1 and term[n] != 0 and reward[n] < qnew:
                 qnew = reward[n]  # failure_target="reward" (TDFalcon.td_target)
+            if ci[_SUCR] == 1 and term[n] != 0 and reward[n] >= sc[_SUCT]:
+                qnew = reward[n]  # success_target="reward"
             fo[0, n] = q
             fo[1, n] = qnew
             fo[2, n] = tde
@@ -978,10 +994,12 @@ if NUMBA_AVAILABLE:
             io[1, n] = 0
             io[2, n] = 0
             io[3, n] = 0
+            io[5, n] = 0
             if not on:
                 continue
             win, resets = _search(n, s, action[n], fo[3, n], cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, ibuf, rs)
             created = win == cnt[n]
+            io[5, n] = 1 if (ci[_XOVER] == 1 and not created and pb[win] == 2) else 0
             if created and maxn >= 0 and cnt[n] >= maxn:
                 if ci[_FREEZE] == 1:
                     continue
@@ -1018,9 +1036,9 @@ if NUMBA_AVAILABLE:
             xf[orr + 1] = one - fo[3, n]
             row = io[0, n]
             wr = w[n, row]
-            if io[2, n] == 1:
+            if io[2, n] == 1 or io[5, n] == 1:
                 for e in range(ci[_W]):
-                    wr[e] = xf[e]  # a new node takes 1 ^ x = x
+                    wr[e] = xf[e]  # a new node takes 1 ^ x = x; state_overwrite: the input whole
                 if ci[_MEAN] == 1:
                     nc[n, row] = 1
             else:
@@ -1202,12 +1220,13 @@ class FusedTDFalcon:
         self.comp = np.asarray(comp, dtype=np.int64)
         # Python floats become tensor-dtype values first, as torch casts scalars.
         self.chan = np.array([art.alpha, art.gamma, art.rho, [float(w) for w in art.widths]], dtype=dt)
-        sc = np.zeros(14, dtype=dt)
+        sc = np.zeros(15, dtype=dt)
         sc[_ONE], sc[_ZERO], sc[_HALF], sc[_NEGINF] = 1.0, 0.0, 0.5, -np.inf
         sc[_TINY] = torch.finfo(self.tdt).tiny
         sc[_INITQ], sc[_DISC], sc[_TDA], sc[_MTEPS] = cfg.initial_q, cfg.discount, cfg.td_alpha, art.match_tracking_eps
         sc[_ANORM] = falcon._action_norm
         sc[_QLO], sc[_QHI], sc[_QSCALE], sc[_QINV] = falcon._q_lo, falcon._q_hi, falcon._q_scale, falcon._q_inv
+        sc[_SUCT] = falcon.success_threshold
         self.sc = sc
         self.beta = art._beta_vec.cpu().numpy().astype(dt)
         self.fuzzy = (art._fuzzy_vec.cpu().numpy().astype(np.int64) * _L_FUZZY
@@ -1223,6 +1242,8 @@ class FusedTDFalcon:
         ci[_FAILR] = cfg.failure_target == "reward"
         ci[_QSCALED] = falcon._q_scaled
         ci[_MEAN] = art.has_mean
+        ci[_SUCR] = cfg.success_target == "reward"
+        ci[_XOVER] = bool(art.exact_overwrite)
         ci[_MAXN] = -1 if art.max_nodes is None else art.max_nodes
         ci[_FREEZE] = art.capacity_policy == "freeze"
         ci[_OFF_A], ci[_OFF_R] = off[g], off[g + 1]
@@ -1477,7 +1498,7 @@ class FusedTDFalcon:
         self._sync()
         u = self._draw(2) if self.ci[_TIE_RANDOM] == 1 else self.sc
         fo = np.empty((5, n), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
-        io = np.empty((5, n), dtype=np.int64)
+        io = np.empty((6, n), dtype=np.int64)  # winner, resets, created, learned, clipped, overwritten
         while True:
             st = k_update(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
                           aaddr, qaddr, u, fo, io, self.info,
@@ -1533,7 +1554,7 @@ def _lazy_class() -> type:
                 raise AttributeError(name)
             fo, io = raw
             self.q, self.target, self.td_error = (torch.from_numpy(fo[i]) for i in range(3))
-            flags = torch.from_numpy(io[2:]).bool()
+            flags = torch.from_numpy(io[2:5]).bool()
             self.clipped = flags[2]
             self.learn = LearnResult(winner=torch.from_numpy(io[0]), created=flags[0], learned=flags[1], resets=torch.from_numpy(io[1]))
             del self.__dict__["_raw"]

@@ -94,6 +94,24 @@ class TDFalconConfig:
             "learn the eqs. 6-8 target (paper), or the reward itself, Q_new = r (beyond the paper, docs/results.md section 4)"
         },
     )
+    success_target: Literal["td", "reward"] = field(
+        default="td",
+        metadata={
+            "help": "a terminal transition whose reward is >= success_threshold (a success): learn the eqs. 6-8 target "
+            "(paper), or the reward itself, Q_new = r (beyond the paper; mirrors failure_target, issue 15)"
+        },
+    )
+    success_threshold: float | None = field(
+        default=None, metadata={"help": "success_target=reward: the reward (q_range units) from which a terminal transition is a success; null: q_range's hi"}
+    )
+    state_overwrite: bool = field(
+        default=False,
+        metadata={
+            "help": "learning search: a node whose state match is exactly 1 but that fails another channel's vigilance "
+            "(another action's or reward's node for this very state) is overwritten whole with the current state, "
+            "action and reward instead of being reset (beyond the paper, issue 15; not with match_tracking)"
+        },
+    )
     match_tracking: bool = field(default=False, metadata={"help": "raise state vigilance on reset (off in the paper)"})
     match_tracking_eps: float = field(default=0.001, metadata={"range": (0.0, 1.0)})
     state_groups: list[int] | None = field(
@@ -150,6 +168,14 @@ class TDFalconConfig:
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"q_range must be finite [lo, hi] with lo < hi, got {[lo, hi]}")
         self.q_range = (lo, hi)
+        if self.state_overwrite and self.match_tracking:
+            raise ValueError("state_overwrite is not available with match_tracking; turn one of them off")
+        if self.success_target not in ("td", "reward"):
+            raise ValueError(f"success_target must be 'td' or 'reward', got {self.success_target!r}")
+        if self.success_threshold is not None:
+            self.success_threshold = float(self.success_threshold)
+            if not lo <= self.success_threshold <= hi:
+                raise ValueError(f"success_threshold = {self.success_threshold} is outside q_range [{lo:g}, {hi:g}]")
         self.initial_q = float(self.initial_q)
         if not lo <= self.initial_q <= hi:  # NaN fails too
             raise ValueError(
@@ -228,6 +254,7 @@ class TDFalcon(nn.Module):
             match_tracking=cfg.match_tracking,
             match_tracking_channel=0,
             match_tracking_eps=cfg.match_tracking_eps,
+            exact_overwrite=list(range(n_groups)) if cfg.state_overwrite else [],
             tie_break=cfg.tie_break,
             seed=seed,
             dtype=dtype,
@@ -240,6 +267,7 @@ class TDFalcon(nn.Module):
         self._q_scale = self._q_hi - self._q_lo
         self._q_inv = 1.0 / self._q_scale
         self._q_scaled = cfg.q_range != (0.0, 1.0)
+        self.success_threshold = cfg.success_threshold if cfg.success_threshold is not None else self._q_hi
         # Largest [N, batch, actions, J + 1] choice tensor built at once; bigger batches are
         # done in chunks of queries.
         self.choice_chunk_elems = 1 << 20
@@ -681,6 +709,11 @@ class TDFalcon(nn.Module):
             # the failure its own node. Only failures: presenting r = 1 at a success would
             # write Q = 1, a fixed point of eq. (8) (docs/results.md, section 4).
             q_new = torch.where(terminated.bool() & (reward < q_new), reward, q_new)
+        if cfg.success_target == "reward":
+            # A success learned as its reward outright (issue 15): under eq. (8) a terminal
+            # success only creeps towards r, so an action that reached the goal once still
+            # reads a low Q next to others; r itself is the exact value of the transition.
+            q_new = torch.where(terminated.bool() & (reward >= self.success_threshold), reward, q_new)
         return q_new, td_error, clipped
 
     def _check_action(self, action: torch.Tensor, shape: torch.Size, name: str = "action") -> torch.Tensor:
