@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -321,10 +322,18 @@ def test_numba_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None
     net.act(torch.rand(1, 1, D))
 
 
-def test_fallbacks_to_the_torch_path() -> None:
-    # action_complement: the kernels read |e_a ^ w| as w_a, exact only for a plain one-hot
-    net = TDFalcon(D, A, TDFalconConfig(backend="numba", action_complement=True))
-    assert net._kernel() is None and "action_complement" in net._fused_reason
+def test_fallbacks_to_the_torch_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    # action_complement: the kernels read |e_a ^ w| as w_a, exact only for a plain one-hot;
+    # the fallback is said once (a RuntimeWarning naming the configuration), never silently
+    from torchrl_falcon import td_falcon
+
+    monkeypatch.setattr(td_falcon, "_FALLBACK_WARNED", set())
+    with pytest.warns(RuntimeWarning, match=r"do not implement this configuration \(action_complement=True\)"):
+        net = TDFalcon(D, A, TDFalconConfig(backend="numba", action_complement=True))
+        assert net._kernel() is None and "action_complement" in net._fused_reason
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once: a second module of that configuration is quiet
+        assert TDFalcon(D, A, TDFalconConfig(backend="auto", action_complement=True))._kernel() is None
     net.update(torch.rand(1, D), torch.tensor([1]), torch.tensor([0.5]), torch.rand(1, D), torch.tensor([False]))
     assert TDFalcon(D, A, TDFalconConfig(backend="torch"))._kernel() is None
     # direct_access acts on the torch path (its update runs the kernel): same decisions

@@ -17,6 +17,7 @@ resonance search on (S, all-ones A, R = (1, 0)) and read the action from the win
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -35,6 +36,7 @@ from torchrl_falcon.validation import as_bool_flags, check_interval_tensor, chec
 TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
 STATE, ACTION, REWARD = 0, 1, 2  # indices into TDFalconConfig's (state, action, reward) tuples
 _Q_RANGE_FIX = "set falcon.q_range=[lo, hi] to cover your rewards/returns"
+_FALLBACK_WARNED: set[str] = set()  # configurations the numba kernels cannot serve, warned about once
 
 
 @dataclass
@@ -329,6 +331,15 @@ class TDFalcon(nn.Module):
         if reason is not None:
             if backend == "numba" and not kernels.NUMBA_AVAILABLE:
                 raise ImportError(reason)
+            if kernels.NUMBA_AVAILABLE and reason not in _FALLBACK_WARNED:
+                # Never silently ~30x slower: the configuration the kernels cannot do is named once.
+                _FALLBACK_WARNED.add(reason)
+                warnings.warn(
+                    f"falcon.backend={backend}: the numba kernels do not implement this configuration ({reason}); "
+                    "this TDFalcon runs the torch path (same results, ~30x slower per decision)",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
             return None
         self._fused = kernels.FusedTDFalcon(self)
         return self._fused
