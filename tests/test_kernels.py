@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -138,6 +139,11 @@ CONFIGS = {
     "mean_floor_groups": {"reward_learning": "mean", "reward_lr": 0.1, "state_groups": [5, 8, 1], "rho": (0.6, 0.2, 0.3)},
     # slow learning on every channel: eq. (5) as w + beta (x ^ w - w)
     "slow_beta": {"beta": (0.3, 0.5, 0.7), "rho": (0.7, 0.2, 0.5)},
+    # issue 15 rules: exact-state overwrite in the learning search, successes learned as r
+    "state_overwrite_success": {"state_overwrite": True, "rho": (0.7, 0.5, 0.8), "reward_learning": "overwrite",
+                                "success_target": "reward", "success_threshold": 0.5, "td_rule": "q_learning"},
+    "state_overwrite_mean_groups": {"state_overwrite": True, "reward_learning": "mean", "state_groups": [5, 8, 1],
+                                    "state_rho": [0.5, 0.9, 0.5], "rho": (0.6, 0.3, 0.7)},
     # the shipped tuned setting (docs/results.md): terminal failures learned as the reward itself
     "tuned_failure_target": {"alpha": (1.0, 1.0, 1.0), "rho": (0.9, 0.2, 0.8), "reward_learning": "overwrite",
                              "predict_vigilance": "action", "failure_target": "reward"},
@@ -316,10 +322,18 @@ def test_numba_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None
     net.act(torch.rand(1, 1, D))
 
 
-def test_fallbacks_to_the_torch_path() -> None:
-    # action_complement: the kernels read |e_a ^ w| as w_a, exact only for a plain one-hot
-    net = TDFalcon(D, A, TDFalconConfig(backend="numba", action_complement=True))
-    assert net._kernel() is None and "action_complement" in net._fused_reason
+def test_fallbacks_to_the_torch_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    # action_complement: the kernels read |e_a ^ w| as w_a, exact only for a plain one-hot;
+    # the fallback is said once (a RuntimeWarning naming the configuration), never silently
+    from torchrl_falcon import td_falcon
+
+    monkeypatch.setattr(td_falcon, "_FALLBACK_WARNED", set())
+    with pytest.warns(RuntimeWarning, match=r"do not implement this configuration \(action_complement=True\)"):
+        net = TDFalcon(D, A, TDFalconConfig(backend="numba", action_complement=True))
+        assert net._kernel() is None and "action_complement" in net._fused_reason
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once: a second module of that configuration is quiet
+        assert TDFalcon(D, A, TDFalconConfig(backend="auto", action_complement=True))._kernel() is None
     net.update(torch.rand(1, D), torch.tensor([1]), torch.tensor([0.5]), torch.rand(1, D), torch.tensor([False]))
     assert TDFalcon(D, A, TDFalconConfig(backend="torch"))._kernel() is None
     # direct_access acts on the torch path (its update runs the kernel): same decisions
