@@ -45,6 +45,12 @@ one-hot encoded). Why each setting:
 - Rewards: CartPole's +1 per step needs ``q_range=(0, 1 / (1 - discount))`` (= (0, 20)), else
   every target is clipped at 1 and nothing is learned. Regions multiply with the dimensions:
   raise ``initial_capacity`` (e.g. 1024) to avoid re-allocations.
+- Measured (CartPole-v1, ``FalconInputs`` bounds x 2.4, v 3, angle 0.21, angular v 3.5 with
+  ``clamp=True``, ``q_range=(0, 20)``, epsilon 0.1, seed 0): the greedy return over 5 episodes
+  rises from 10-12 (5k steps) to 30-100 (15k-30k steps), 304 nodes; it learns, but does
+  not reach CartPole's 195 in 30k steps (rho 0.95 / discount 0.99 / td_alpha 0.2 did not do
+  better). The tabular preset reaches the optimum: CliffWalking -13 in 3k steps (seeds 0-3,
+  ``q_range=(-100, 0)``), deterministic FrozenLake 1.0 in 0.5-1.1k steps (seeds 0-2).
 
 Every preset is a plain config: ``falcon_preset("tabular", td_alpha=0.1)`` changes fields.
 """
