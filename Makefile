@@ -4,12 +4,14 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 CONFIG ?= configs/quick.yaml
+# Extras installed into .venv: CI adds "sweep" (Ray Tune, ~520 MB) so the cluster test runs.
+EXTRAS ?= dev
 
 .PHONY: run test lint bench clean-venv
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c constraints.txt -e ".[dev]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $@
 
 run: $(VENV)/.installed
