@@ -811,9 +811,9 @@ class TDFalcon(nn.Module):
         action = self._check_action(action, lead)
         reward = self._check_shape("reward", reward, (n,))
         if reward.dtype != dt:
-            if not reward.is_floating_point():
-                raise ValueError(f"reward must be a floating-point tensor, got dtype {reward.dtype}")
-            reward = reward.to(dt)
+            if reward.dtype == torch.bool or reward.is_complex():
+                raise ValueError(f"reward must be a real-valued tensor, got dtype {reward.dtype}")
+            reward = reward.to(dt)  # integer rewards are exact numbers, as the kernels take them
         check_interval_tensor("reward", reward, self._q_lo, self._q_hi, _Q_RANGE_FIX)
         terminated = as_bool_flags("terminated", self._check_shape("terminated", terminated, (n,)))
         if active is not None:
@@ -828,7 +828,7 @@ class TDFalcon(nn.Module):
         if q_values is not None:
             q_values = self._check_shape("q_values", q_values, (n, a))
             if q_values.dtype != dt:
-                if not q_values.is_floating_point():
+                if not q_values.is_floating_point():  # the kernels take only floats: one rule for both backends
                     raise ValueError(f"q_values must be a floating-point tensor, got dtype {q_values.dtype}")
                 q_values = q_values.to(dt)
             check_interval_tensor(
