@@ -25,6 +25,7 @@ __all__ = [
     "EnvConfig",
     "EvalConfig",
     "LoggerConfig",
+    "PropagationConfig",
     "RunConfig",
     "TDConfig",
     "TrainConfig",
@@ -224,6 +225,40 @@ class DQNConfig:
 
 
 @dataclass
+class PropagationConfig:
+    """Faster value propagation for FALCON (``torchrl_falcon.value_propagation``; docs/results.md section 6).
+
+    Every option is off by default (the paper's one-step TD update, eqs. 6-8); ignored by ``algo: dqn``.
+    """
+
+    backward_replay: bool = field(
+        default=False,
+        metadata={"help": "at the end of each agent's trial, re-present its transitions last to first with TD targets from the current network"},
+    )
+    passes: int = field(default=1, metadata={"range": (1, None), "help": "backward_replay: backward passes over the trial"})
+    n_step: int = field(
+        default=1,
+        metadata={"range": (1, None), "help": "TD target r_t + ... + g^(n-1) r_(t+n-1) + g^n max Q(s_(t+n)); learned n steps late (1: eq. 7)"},
+    )
+    replay_k: int = field(
+        default=0, metadata={"range": (0, None), "help": "experience replay: re-learn k sampled transitions after each env step (0: off)"}
+    )
+    replay_size: int = field(default=10_000, metadata={"range": (1, None), "help": "experience replay: capacity in transitions (LazyTensorStorage)"})
+
+    def __post_init__(self) -> None:
+        if self.passes != 1 and not self.backward_replay:
+            raise ValueError(
+                f"propagation.passes={self.passes} is set but propagation.backward_replay is false: "
+                "set propagation.backward_replay: true, or remove propagation.passes"
+            )
+
+    @property
+    def enabled(self) -> bool:
+        """Any option on (off: the learner is ``FalconLoss`` alone)."""
+        return self.backward_replay or self.n_step > 1 or self.replay_k > 0
+
+
+@dataclass
 class TrainConfig:
     algo: Literal["falcon", "dqn"] = field(
         default="falcon", metadata={"help": "learner: falcon (TD-FALCON) or dqn (TorchRL DQN baseline, section dqn)"}
@@ -239,6 +274,7 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     dqn: DQNConfig = field(default_factory=DQNConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    propagation: PropagationConfig = field(default_factory=PropagationConfig)
 
     def __post_init__(self) -> None:
         if type(self.env) is MinefieldConfig:  # built in code with the plain minefield config

@@ -562,9 +562,16 @@ class FalconTrainer:
         self.policy = make_policy(self.cfg, self.env)
         self.loss = make_loss(self.cfg, self.policy)
         self.collector = make_collector(self.cfg, self.env, self.policy, self._pre_reset)
+        self.propagation = None  # the propagation options (docs/results.md section 6), off by default
+        if self.cfg.propagation.enabled:
+            from torchrl_falcon.value_propagation import ValuePropagation
+
+            self.propagation = ValuePropagation(self.loss, self.cfg.propagation, seed=self.cfg.run.seed + 3)
 
     def _learn(self, batch: TensorDictBase) -> Any:
         """Learn from one collector batch; returns the learner's metrics."""
+        if self.propagation is not None:
+            return self.propagation(batch)
         return self.loss(batch)
 
     def _account_learner(self, metrics: Any) -> None:
@@ -620,11 +627,21 @@ class FalconTrainer:
         return [self.policy.falcon.generator]
 
     def _learner_state(self) -> dict[str, Any]:
-        """Checkpoint entries besides ``policy`` (FALCON: none)."""
-        return {}
+        """Checkpoint entries besides ``policy`` (FALCON: the propagation options' buffers, if on)."""
+        if self.propagation is None:
+            return {}
+        return {"propagation": self.propagation.state_dict()}
 
     def _load_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
-        pass
+        if self.propagation is None:
+            return
+        state = data.get("propagation")
+        if state is None:
+            raise CheckpointError(f"checkpoint {path}: no 'propagation' entry (written with the propagation options off); cannot resume this run from it")
+        try:
+            self.propagation.load_state_dict(state)
+        except (KeyError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"checkpoint {path}: the propagation buffers do not fit this config ({exc!r})") from exc
 
     def _pre_reset(self, env: MinefieldEnv, step_td: TensorDictBase) -> None:
         """After a step, before reset: render a field whose trial just ended, if an image is due."""
