@@ -242,3 +242,26 @@ def test_resume_with_every_option_gives_the_same_run(tmp_path, extra) -> None:
     assert torch.equal(resumed.policy.num_nodes, full.policy.num_nodes)
     n = int(full.policy.num_nodes.max())
     assert torch.equal(resumed.policy.falcon.art.weight[:, :n], full.policy.falcon.art.weight[:, :n])
+
+
+def test_dqn_with_propagation_is_a_config_error():
+    from torchrl_falcon.config import ConfigError, load_config
+    from torchrl_falcon.train_config import TrainConfig
+
+    with pytest.raises(ConfigError, match=r"propagation\.\* options are FALCON's"):
+        load_config(TrainConfig, None, ["algo=dqn", "propagation.backward_replay=true"])
+
+
+def test_checkpoint_without_the_propagation_keys_resumes_with_their_defaults(tmp_path):
+    """A checkpoint written before a config section existed holds that section's defaults."""
+    from torchrl_falcon.config import load_config, to_dict
+    from torchrl_falcon.run_guard import CheckpointMismatchError, check_resume_config
+    from torchrl_falcon.train_config import TrainConfig
+
+    cfg = load_config(TrainConfig, None, [])
+    saved = to_dict(cfg)
+    del saved["propagation"]
+    check_resume_config(saved, cfg, tmp_path / "c.pt")  # defaults: no mismatch
+    changed = load_config(TrainConfig, None, ["propagation.backward_replay=true"])
+    with pytest.raises(CheckpointMismatchError, match="propagation.backward_replay"):
+        check_resume_config(saved, changed, tmp_path / "c.pt")

@@ -222,6 +222,12 @@ def check_resume_config(saved: Mapping[str, Any], cfg: Any, path: str | os.PathL
     """Raise :class:`CheckpointMismatchError` naming every key (outside
     :data:`RESUME_MUTABLE_KEYS`) whose value differs between the checkpoint and ``cfg``."""
     a, b = _flat(saved), _flat(to_dict(cfg))
+    # A key the checkpoint lacks was added to the schema after it was written: it held the
+    # key's default then, so compare against the default (an older checkpoint stays resumable).
+    defaults = _flat(to_dict(type(cfg)()))
+    for k in set(b) - set(a):
+        if k in defaults:
+            a[k] = defaults[k]
     diff = [
         k
         for k in sorted(set(a) | set(b))

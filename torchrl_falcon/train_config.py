@@ -289,6 +289,11 @@ class TrainConfig:
             raise ValueError("agents.complement_parts names minefield observation parts; env.kind 'gym' has none (remove it)")
         if gym and self.collector.kind != "falcon":
             raise ValueError("collector.kind='torchrl' is for the minefield; env.kind 'gym' uses collector.kind: falcon")
+        if self.algo == "dqn" and self.propagation.enabled:
+            raise ValueError(
+                "propagation.* options are FALCON's (value_propagation.py); algo 'dqn' has its own replay buffer "
+                "(dqn.buffer_size, dqn.updates_per_step): remove the propagation section or set algo: falcon"
+            )
         parts = self.agents.complement_parts
         if parts is not None and "agent_sonar" in parts and not self.env.use_agent_sonar:
             raise ValueError(
