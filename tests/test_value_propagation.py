@@ -263,5 +263,5 @@ def test_checkpoint_without_the_propagation_keys_resumes_with_their_defaults(tmp
     del saved["propagation"]
     check_resume_config(saved, cfg, tmp_path / "c.pt")  # defaults: no mismatch
     changed = load_config(TrainConfig, None, ["propagation.backward_replay=true"])
-    with pytest.raises(CheckpointMismatchError, match="propagation.backward_replay"):
+    with pytest.raises(CheckpointMismatchError, match=r"propagation\.backward_replay"):
         check_resume_config(saved, changed, tmp_path / "c.pt")
