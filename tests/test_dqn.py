@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import csv
-import importlib.util
 import math
 import sys
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import ROOT, load_script, read_rows, strip_timing, tiny_minefield
 from tensordict import TensorDict
 
 from torchrl_falcon.config import ConfigError
@@ -18,32 +16,17 @@ from torchrl_falcon.envs import MinefieldEnv
 from torchrl_falcon.trainer import (
     CHECKPOINT_NAME,
     METRICS_COLUMNS,
-    TIMING_COLUMNS,
     load_train_config,
     make_env,
     make_trainer,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-
 TINY_DQN = [
     "algo=dqn",
-    "run.name=tinydqn",
-    "run.trials=30",
-    "env.num_envs=2",
-    "env.n_agents=2",
-    "env.grid_size=8",
-    "env.n_mines=3",
-    "env.max_steps=8",
-    "logger.block_trials=10",
-    "logger.image_every_trials=10",
-    "checkpoint.every_trials=10",
-    "agents.shared=true",
-    "dqn.hidden=[16]",
-    "dqn.batch_size=8",
-    "dqn.buffer_size=500",
-    "dqn.learning_starts=16",
-    "dqn.eps_anneal=20",
+    *tiny_minefield(
+        "agents.shared=true", "dqn.hidden=[16]", "dqn.batch_size=8", "dqn.buffer_size=500",
+        "dqn.learning_starts=16", "dqn.eps_anneal=20", name="tinydqn",
+    ),
 ]
 
 
@@ -51,20 +34,8 @@ def tiny(*extra: str):
     return load_train_config(None, [*TINY_DQN, *extra])
 
 
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
-
-
-def strip_timing(rows):
-    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
-
-
 def _train_script():
-    spec = importlib.util.spec_from_file_location("train_script_dqn", ROOT / "scripts" / "train.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("train_script_dqn")
 
 
 # --------------------------------------------------------------------------- config

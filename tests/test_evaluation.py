@@ -9,6 +9,7 @@ from typing import ClassVar
 
 import pytest
 import torch
+from helpers import read_rows, strip_timing, tiny_minefield
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
@@ -16,28 +17,13 @@ from torchrl_falcon.config import ConfigError
 from torchrl_falcon.evaluation import EVAL_COLUMNS, Evaluator
 from torchrl_falcon.trainer import TIMING_COLUMNS, load_train_config, make_trainer
 
-TINY = [
-    "run.name=tiny",
-    "run.trials=30",
-    "env.num_envs=2",
-    "env.n_agents=2",
-    "env.grid_size=8",
-    "env.n_mines=3",
-    "env.max_steps=8",
-    "logger.block_trials=10",
-    "logger.image_every_trials=0",
-    "logger.tensorboard=false",
-    "checkpoint.every_trials=10",
-    "epsilon.decay=0.02",
-    "eval.episodes=20",
-]
+TINY = tiny_minefield("logger.tensorboard=false", "epsilon.decay=0.02", "eval.episodes=20", image_every=0)
 DQN = ["algo=dqn", "agents.shared=true", "dqn.hidden=[16]", "dqn.batch_size=8", "dqn.buffer_size=500",
        "dqn.learning_starts=16", "dqn.eps_anneal=20"]
 
 
 def rows(path: Path, drop=(*TIMING_COLUMNS, "eval_wall_s")) -> list[dict[str, str]]:
-    with path.open() as f:
-        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+    return strip_timing(read_rows(path), drop)
 
 
 def run(tmp_path: Path, name: str, *extra: str, **kw):

@@ -9,7 +9,6 @@ errors and the exit codes of scripts/train.py.
 from __future__ import annotations
 
 import errno
-import importlib.util
 import os
 import random
 import shutil
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import ROOT, load_script, tiny_minefield
 
 from torchrl_falcon import run_guard
 from torchrl_falcon import trainer as trainer_mod
@@ -34,31 +34,8 @@ from torchrl_falcon.config import ConfigError, dump_yaml, load_config, load_yaml
 from torchrl_falcon.run_guard import CheckpointMismatchError, RunLock, check_train_config
 from torchrl_falcon.trainer import CHECKPOINT_NAME, FalconTrainer, load_train_config, new_run_dir
 
-ROOT = Path(__file__).resolve().parents[1]
-
-TINY = [
-    "run.name=tiny",
-    "run.trials=20",
-    "env.num_envs=2",
-    "env.n_agents=2",
-    "env.grid_size=8",
-    "env.n_mines=3",
-    "env.max_steps=8",
-    "logger.block_trials=10",
-    "logger.image_every_trials=0",
-    "checkpoint.every_trials=10",
-    "epsilon.decay=0.02",
-]
-
-
-def _load_script():
-    spec = importlib.util.spec_from_file_location("train_script_rel", ROOT / "scripts" / "train.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-train_script = _load_script()
+TINY = tiny_minefield("epsilon.decay=0.02", trials=20, image_every=0)
+train_script = load_script("train_script_rel")
 
 
 def tiny_cfg(*extra: str):

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import csv
-import importlib.util
 import sys
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import ROOT, load_script, read_rows
 from tensordict import TensorDict
 
 from torchrl_falcon.config import ConfigError
@@ -20,8 +18,6 @@ from torchrl_falcon.trainer import (
     make_env,
     make_trainer,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
 
 FL = [
     "env.kind=gym",
@@ -41,21 +37,11 @@ FALCON = ["falcon.state_complement=false", "falcon.predict_vigilance=state_actio
           "falcon.rho=[1.0,1.0,0.5]", "falcon.alpha=[0.1,0.1,0.1]", "epsilon.initial=1.0", "epsilon.decay=0.02"]
 
 
-def _load(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+train_script = load_script("train_script_gym")
+benchmarks = load_script("benchmarks_script", "benchmarks.py")
 
 
-train_script = _load("train_script_gym", ROOT / "scripts" / "train.py")
-benchmarks = _load("benchmarks_script", ROOT / "scripts" / "benchmarks.py")
-
-
-def read(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
+read = read_rows
 
 
 # --------------------------------------------------------------------------- end to end

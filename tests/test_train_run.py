@@ -2,60 +2,26 @@
 
 from __future__ import annotations
 
-import csv
-import importlib.util
 import signal
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from helpers import ROOT, load_script, read_rows, strip_timing, tiny_minefield
 
 from torchrl_falcon.checkpoint import CheckpointError, previous_path
 from torchrl_falcon.config import ConfigError
-from torchrl_falcon.trainer import CHECKPOINT_NAME, TIMING_COLUMNS, FalconTrainer, load_train_config
+from torchrl_falcon.trainer import CHECKPOINT_NAME, FalconTrainer, load_train_config
 
-ROOT = Path(__file__).resolve().parents[1]
-
-TINY = [
-    "run.name=tiny",
-    "run.trials=30",
-    "env.num_envs=2",
-    "env.n_agents=2",
-    "env.grid_size=8",
-    "env.n_mines=3",
-    "env.max_steps=8",
-    "logger.block_trials=10",
-    "logger.image_every_trials=10",
-    "checkpoint.every_trials=10",
-    "epsilon.decay=0.02",
-]
-
-
-def _load_script():
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-train_script = _load_script()
+TINY = tiny_minefield("epsilon.decay=0.02")
+train_script = load_script("train_script")
 
 
 def tiny_cfg(*extra: str):
     return load_train_config(None, [*TINY, *extra])
 
 
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
-
-
-def strip_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
-    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
-
-
-# --------------------------------------------------------------------------- config errors
 def write(tmp_path: Path, text: str) -> Path:
     p = tmp_path / "cfg.yaml"
     p.write_text(text)
