@@ -337,11 +337,14 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
     errors = ctx.errors
     origin, args = typing.get_origin(tp), typing.get_args(tp)
 
+    def refuse(problem: str) -> Any:
+        errors.append(f"{key}: {problem}{_help_suffix(meta)}")
+        return _INVALID
+
     def bad(expected: str | None = None) -> Any:
         expected = expected or _type_name(tp)
         got = "null" if value is None else f"{type(value).__name__} {_fmt(value)}"
-        errors.append(f"{key}: expected {expected}, got {got}{_help_suffix(meta)}")
-        return _INVALID
+        return refuse(f"expected {expected}, got {got}")
 
     if tp is Any:
         return value
@@ -377,11 +380,8 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
             if abs(value) > INT_LIMIT and not meta.get("big_int"):
-                errors.append(
-                    f"{key}: value {_short(str(value), 40)} is too large; allowed: integers with "
-                    f"|value| <= {INT_LIMIT} (2**63 - 1){_help_suffix(meta)}"
-                )
-                return _INVALID
+                return refuse(f"value {_short(str(value), 40)} is too large; allowed: integers with "
+                              f"|value| <= {INT_LIMIT} (2**63 - 1)")
             return _check_scalar(value, key, errors, meta)
         return bad()
     if tp is float:
@@ -396,11 +396,7 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
             value = float(value)
         if isinstance(value, float):
             if not math.isfinite(value) and not meta.get("allow_nonfinite"):
-                errors.append(
-                    f"{key}: value {_fmt(value)} is not a finite number; allowed: finite floats"
-                    f"{_help_suffix(meta)}"
-                )
-                return _INVALID
+                return refuse(f"value {_fmt(value)} is not a finite number; allowed: finite floats")
             return _check_scalar(value, key, errors, meta)
         return bad()
     if tp is str:
@@ -415,11 +411,7 @@ def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) 
             elem_types = [args[0] if args else Any] * len(value)
         else:
             if len(value) != len(args):
-                errors.append(
-                    f"{key}: expected {_type_name(tp)}, got {len(value)} value"
-                    f"{'s' if len(value) != 1 else ''} {_fmt(value)}{_help_suffix(meta)}"
-                )
-                return _INVALID
+                return refuse(f"expected {_type_name(tp)}, got {len(value)} value{'s' if len(value) != 1 else ''} {_fmt(value)}")
             elem_types = list(args)
         out = []
         for i, (et, v) in enumerate(zip(elem_types, value, strict=True)):

@@ -63,30 +63,24 @@ from torchrl_falcon.td_falcon import TDFalconConfig
 
 __all__ = ["PRESETS", "falcon_preset"]
 
-#: Field values of each preset (documented in the module doc).
+_TABULAR: dict[str, Any] = dict(
+    state_complement=False,
+    predict_vigilance="state_action",
+    td_rule="q_learning",
+    rho=(0.5, 0.2, 0.0),
+    beta=(1.0, 1.0, 1.0),
+    reward_learning="overwrite",
+    initial_q=0.0,
+    td_alpha=0.5,
+    discount=0.95,
+)
+
+#: Field values of each preset (documented in the module doc). "continuous" differs from
+#: "tabular" only where a continuous state needs it: complement coding, a finer state
+#: vigilance and a smaller TD step.
 PRESETS: dict[str, dict[str, Any]] = {
-    "tabular": dict(
-        state_complement=False,
-        predict_vigilance="state_action",
-        td_rule="q_learning",
-        rho=(0.5, 0.2, 0.0),
-        beta=(1.0, 1.0, 1.0),
-        reward_learning="overwrite",
-        initial_q=0.0,
-        td_alpha=0.5,
-        discount=0.95,
-    ),
-    "continuous": dict(
-        state_complement=True,
-        predict_vigilance="state_action",
-        td_rule="q_learning",
-        rho=(0.9, 0.2, 0.0),
-        beta=(1.0, 1.0, 1.0),
-        reward_learning="overwrite",
-        initial_q=0.0,
-        td_alpha=0.1,
-        discount=0.95,
-    ),
+    "tabular": _TABULAR,
+    "continuous": {**_TABULAR, "state_complement": True, "rho": (0.9, 0.2, 0.0), "td_alpha": 0.1},
 }
 
 
