@@ -66,7 +66,7 @@ import re
 import tempfile
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union
 
@@ -77,6 +77,7 @@ __all__ = [
     "apply_overrides",
     "describe",
     "dump_yaml",
+    "flatten_keys",
     "from_dict",
     "load_config",
     "load_yaml",
@@ -325,6 +326,18 @@ _INVALID: Any = _Invalid()
 class _Ctx:
     errors: list[str]
     root: type | None = None  # for cross-section key suggestions
+
+
+def flatten_keys(d: Mapping[str, Any], leaf: Callable[[Any], Any] = lambda v: v, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings as one level of dotted keys (``{"a": {"b": 1}}`` -> ``{"a.b": 1}``),
+    each leaf value passed through ``leaf``."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(flatten_keys(v, leaf, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = leaf(v)
+    return out
 
 
 def _help_suffix(meta: Mapping[str, Any]) -> str:

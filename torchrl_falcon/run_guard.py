@@ -34,7 +34,7 @@ from typing import Any, ClassVar
 import torch
 
 from torchrl_falcon.checkpoint import CheckpointError
-from torchrl_falcon.config import ConfigError, to_dict
+from torchrl_falcon.config import ConfigError, flatten_keys, to_dict
 
 __all__ = [
     "EXIT_CHECKPOINT",
@@ -207,21 +207,14 @@ def _first_line(exc: BaseException) -> str:
 # ============================================================================================
 
 
-def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            out.update(_flat(v, key + "."))
-        else:
-            out[key] = list(v) if isinstance(v, tuple) else v
-    return out
+def _resume_value(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v  # a saved config's tuples come back as lists
 
 
 def check_resume_config(saved: Mapping[str, Any], cfg: Any, path: str | os.PathLike[str]) -> None:
     """Raise :class:`CheckpointMismatchError` naming every key (outside
     :data:`RESUME_MUTABLE_KEYS`) whose value differs between the checkpoint and ``cfg``."""
-    a, b = _flat(saved), _flat(to_dict(cfg))
+    a, b = flatten_keys(saved, _resume_value), flatten_keys(to_dict(cfg), _resume_value)
     diff = [
         k
         for k in sorted(set(a) | set(b))
