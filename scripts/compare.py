@@ -317,6 +317,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from torchrl_falcon.config import ConfigError
+    from torchrl_falcon.run_guard import check_train_config
     from torchrl_falcon.trainer import load_train_config
 
     if args.run_one is not None:
@@ -332,7 +333,9 @@ def main(argv: list[str] | None = None) -> int:
         for config in args.configs:
             for seed in range(args.seeds):
                 overrides = [*common, f"run.seed={seed}"]
-                load_train_config(config, overrides)  # validate everything before running anything
+                # validate everything before running anything: keys, then cross-key combinations
+                # and bounds (as scripts/train.py and scripts/sweep.py do)
+                check_train_config(load_train_config(config, overrides))
                 spec.append((str(config), overrides))
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)

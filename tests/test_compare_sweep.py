@@ -67,6 +67,18 @@ def test_compare_writes_table_and_plots(tmp_path) -> None:
         assert (Path(r["run_dir"]) / "metrics.csv").is_file() and (Path(r["run_dir"]) / "summary.json").is_file()
 
 
+def test_compare_checks_cross_key_combinations_before_any_run(tmp_path, capsys) -> None:
+    f, _ = _configs(tmp_path)
+    logdir = tmp_path / "runs"
+    # the keys load; the combination is what check_train_config refuses
+    rc = compare.main(["--configs", str(f), "--seeds", "1", "--jobs", "0", "--out", str(tmp_path / "c.md"),
+                       "--logdir", str(logdir), "--set", "falcon.state_groups=[1,2]"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "falcon.state_groups [1, 2] sum to 3, but the observation" in err and "Traceback" not in err
+    assert not logdir.exists() and not (tmp_path / "c.md").exists()  # nothing ran, nothing written
+
+
 def test_summarize_success_points_and_first_90() -> None:
     rows = [{"trials": t, "success": s, "wall_s": t / 10, "env_steps": t * 20}
             for t, s in [(500, 0.5), (1000, 0.92), (1500, 0.8), (2000, 0.95)]]
