@@ -94,3 +94,25 @@ def test_bad_td_config():
         TDFalconConfig(td_rule="expected_sarsa")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"n_actions must be >= 2"):
         TDFalcon(3, 1)
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_update_dtypes_are_one_rule_on_both_backends(backend):
+    """A bool or complex reward and integer ``q_values`` are refused on either backend (the numba
+    path took them as numbers); an integer reward is an exact number on both."""
+    from torchrl_falcon import kernels
+
+    if backend == "numba" and not kernels.NUMBA_AVAILABLE:
+        pytest.skip("numba is not installed")
+    a = TDFalcon(3, 5, config=TDFalconConfig(backend=backend, state_complement=False))
+    s, act, term = torch.zeros(1, 3), torch.tensor([0]), torch.tensor([False])
+    for reward in (torch.tensor([True]), torch.tensor([0.5 + 0j])):
+        with pytest.raises(ValueError, match=rf"reward must be a real-valued tensor, got dtype {reward.dtype}"):
+            a.update(s, act, reward, s, term)
+    with pytest.raises(ValueError, match=r"q_values must be a floating-point tensor, got dtype torch.int64"):
+        a.update(s, act, torch.tensor([0.5]), s, term, q_values=torch.zeros(1, 5, dtype=torch.long))
+    assert a.num_nodes.tolist() == [0]  # nothing learned by the refused calls
+    b = TDFalcon(3, 5, config=TDFalconConfig(backend=backend, state_complement=False))
+    out = a.update(s, act, torch.tensor([1]), s, term)  # an integer reward: the same as r = 1.0
+    assert out.target.tolist() == b.update(s, act, torch.tensor([1.0]), s, term).target.tolist()
+    assert a.num_nodes.tolist() == [1]

@@ -1459,6 +1459,8 @@ class FusedTDFalcon:
         if reward.numel() != n or terminated.numel() != n:
             return None
         if reward.dtype is not tdt:
+            if reward.dtype is torch.bool or reward.is_complex():
+                return None  # the torch path raises (TDFalcon._check_update): one rule for both backends
             reward = reward.to(tdt)
         if terminated.dtype is not torch.bool:
             terminated = as_bool_flags("terminated", terminated)
@@ -1488,6 +1490,8 @@ class FusedTDFalcon:
             if q_values.numel() != n * a:
                 return None
             if q_values.dtype is not tdt:
+                if not q_values.is_floating_point():
+                    return None  # the torch path raises, as for the reward above
                 q_values = q_values.to(tdt)
             if not q_values.is_contiguous():
                 q_values = q_values.contiguous()
