@@ -816,20 +816,7 @@ class MinefieldDynamics:
         self.mines[idx] = mines.view(k, G, G)
         self.mine_cells[idx] = mine_cells
         self.mine_valid[idx] = valid
-        self.target[idx] = target
-        self.target_start[idx] = target
-        self.pos[idx] = pos
-        self.heading[idx] = heading
-        self.active[idx] = active
-        self.outcome[idx] = Outcome.RUNNING
-        self.steps[idx] = 0
-        self.start_dist[idx] = chebyshev(pos, target.unsqueeze(1))
-        self.terminated[idx] = False
-        self.truncated[idx] = False
-        self.t[idx] = 0
-        self.turn[idx] = 0
-        self.stats_valid[idx] = False
-        self.last_reward[idx] = 0.0
+        self._start_trials(idx, target, pos, heading)
         self.obs[idx] = self.compute_obs(pos, heading, target, mine_cells, valid, active)
         self.trail[idx] = pos.unsqueeze(1).expand(-1, self.trail.shape[1], -1, -1)
         self.target_trail[idx] = target.unsqueeze(1).expand(-1, self.trail.shape[1], -1)
@@ -849,6 +836,24 @@ class MinefieldDynamics:
         cells = self._rand(idx.size, G * G).topk(n + 1 + M, dim=1).indices
         self._fast.reset(self, idx, cells)
         self.turn[torch.from_numpy(idx)] = 0
+
+    def _start_trials(self, idx: torch.Tensor | int, target: torch.Tensor, pos: torch.Tensor, heading: torch.Tensor) -> None:
+        """The per-trial state a new trial starts from in the fields ``idx`` (a random
+        :meth:`reset` or :meth:`set_state`): placement, every agent active, counters cleared."""
+        self.target[idx] = target
+        self.target_start[idx] = target
+        self.pos[idx] = pos
+        self.heading[idx] = heading
+        self.active[idx] = True
+        self.outcome[idx] = Outcome.RUNNING
+        self.steps[idx] = 0
+        self.start_dist[idx] = chebyshev(pos, target.unsqueeze(-2))
+        self.terminated[idx] = False
+        self.truncated[idx] = False
+        self.t[idx] = 0
+        self.turn[idx] = 0
+        self.stats_valid[idx] = False
+        self.last_reward[idx] = 0.0
 
     def set_state(
         self,
@@ -887,20 +892,7 @@ class MinefieldDynamics:
         self.has_been_reset = True
         self._version += 1
         self.mines[field] = mines
-        self.target[field] = target
-        self.target_start[field] = target
-        self.pos[field] = pos
-        self.heading[field] = heading
-        self.active[field] = True
-        self.outcome[field] = Outcome.RUNNING
-        self.steps[field] = 0
-        self.start_dist[field] = chebyshev(pos, target)
-        self.terminated[field] = False
-        self.truncated[field] = False
-        self.t[field] = 0
-        self.turn[field] = 0
-        self.stats_valid[field] = False
-        self.last_reward[field] = 0.0
+        self._start_trials(field, target, pos, heading)
         cells_list = mines.view(-1).nonzero().squeeze(-1)
         count = int(cells_list.numel())
         if count > self.mine_cells.shape[1]:
