@@ -521,3 +521,16 @@ def test_yaml_round_trip_of_line_separator_characters() -> None:
     # Found by the round-trip property: NEL (U+0085) written raw came back as a space.
     for text in ("\x85", "a\u2028b", "caf\u00e9"):
         assert load_yaml(dump_yaml({"name": text}))["name"] == text
+
+
+def test_complement_parts_must_be_in_the_observation() -> None:
+    """A part ``env.obs_parts`` leaves out was skipped silently by ``complement_mask``."""
+    from torchrl_falcon.trainer import complement_mask, load_train_config
+
+    obs = "env.obs_parts=[mine_sonar,target_bearing]"
+    with pytest.raises(ConfigError) as err:
+        load_train_config(None, [obs, "agents.complement_parts=[mine_sonar,target_range]"])
+    assert "agents.complement_parts lists ['target_range'] but env.obs_parts=['mine_sonar', 'target_bearing'] leaves them out" in str(err.value)
+    assert "allowed parts here: ['mine_sonar', 'target_bearing']" in str(err.value)
+    cfg = load_train_config(None, [obs, "agents.complement_parts=[target_bearing]"])
+    assert complement_mask(cfg, cfg.env) == [False] * 5 + [True] * 8  # 5 mine sonars, 8 bearing bits

@@ -260,3 +260,9 @@ class TrainConfig:
                 f"(env.n_agents={self.env.n_agents}, env.agent_sonar={self.env.agent_sonar}); "
                 f"allowed parts here: {[p for p in OBS_PARTS if p != 'agent_sonar']}"
             )
+        missing = [p for p in parts or () if p not in self.env.included_parts]
+        if missing:  # complement_mask would skip them silently
+            raise ValueError(
+                f"agents.complement_parts lists {missing} but env.obs_parts={self.env.obs_parts} leaves them out of the "
+                f"observation; allowed parts here: {list(self.env.included_parts)}"
+            )
