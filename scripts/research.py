@@ -1,8 +1,9 @@
 """Fast parameter studies: many seeds of one training config in one process.
 
-Each seed is its own field with its own networks (torchrl_falcon.experiments), so
-``--seeds 5`` costs little more than one run. Prints one JSON line: success per block
-(mean and min over seeds), nodes, normalized step and the outcome shares of the last block.
+Each seed is its own field with its own networks: ``FalconTrainer`` with ``run.seeds``
+(``torchrl_falcon.trainer.train_seeds``, the path of ``scripts/train.py``), so ``--seeds 5``
+costs little more than one run. Prints one JSON line: success per block (mean and min over
+seeds), nodes, normalized step and the agents' outcome shares of the last block (mean over seeds).
 
     python scripts/research.py --config configs/navigation_1agents.yaml --seeds 4 --trials 500
     python scripts/research.py --config configs/tuned_navigation_2agents.yaml --set falcon.rho=[0.9,0.2,0.8]
@@ -19,9 +20,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from torchrl_falcon.envs.dynamics import Outcome
-from torchrl_falcon.experiments import run_seeds
-from torchrl_falcon.trainer import load_train_config
+from torchrl_falcon.trainer import load_train_config, train_seeds
 
 
 def main() -> None:
@@ -34,9 +33,11 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     cfg = load_train_config(a.config, a.overrides)
-    runs = run_seeds(cfg, a.seeds, trials=a.trials)
+    runs = train_seeds(cfg, a.seeds, trials=a.trials)
     succ = runs.block_means() * 100
-    last = [code for seed in runs.outcomes for trial in seed[-runs.block :] for code in trial]
+
+    def last(col: str) -> float:
+        return round(100 * float(runs.block_means(col)[:, -1].mean()), 1)
     print(
         json.dumps(
             {
@@ -45,8 +46,8 @@ def main() -> None:
                 "success": succ.nanmean(0).round().tolist(),
                 "success_min": succ.min(0).values.round().tolist(),
                 "nodes": [round(n) for n in runs.nodes],
-                "normalized_step_last": round(float(runs.block_means(runs.normalized_step)[:, -1].nanmean()), 3),
-                "last_block_outcomes": {o.name: round(100 * last.count(o.value) / max(1, len(last)), 1) for o in Outcome if o.value},
+                "normalized_step_last": round(float(runs.block_means("normalized_step")[:, -1].nanmean()), 3),
+                "last_block_outcomes": {"MINE": last("hit_mine"), "COLLISION": last("collision"), "TIMEOUT": last("timeout")},
                 "wall_s": round(runs.wall_s, 1),
                 "decisions_per_s": round(runs.decisions / runs.wall_s),
             }

@@ -248,6 +248,22 @@ class FalconLoss(LossModule):
         next_mask = None if next_mask is None else self._net(next_mask)
         next_action = None if next_action is None else self._net1(next_action)
 
+        if policy.per_env and policy.shared and active.shape[1] > 1 and int(active.sum(1).max()) <= 1:
+            # One network per field, at most one acting agent per field (sequential moves: the
+            # mover): each network's one transition, all networks in one update call, what
+            # update_sequence would learn (the other positions are inactive).
+            rows = torch.arange(active.shape[0], device=active.device)
+            pos = active.to(torch.uint8).argmax(1)
+
+            def mover(x: torch.Tensor | None) -> torch.Tensor | None:
+                return None if x is None else x[rows, pos]
+
+            out = self.falcon.update(
+                mover(state), mover(action).long(), mover(reward), mover(next_state), mover(terminal),
+                mover(next_mask), mover(next_action), mover(active),
+            )
+            self._last = (out, True)
+            return self._metrics(out)
         # Skip sequence positions where no network learns (dead agents, finished fields,
         # agents waiting for their turn under sequential moves).
         keep = active.any(0)

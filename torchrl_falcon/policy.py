@@ -16,7 +16,12 @@ list of networks):
 
 - independent (the paper): ``n_networks = n_agents``; agent ``i`` is network ``i`` and the
   env batch becomes the network's batch: ``[*B, n, d] -> [n, prod(B), d]``;
-- ``shared=True``: one network for every agent: ``[*B, n, d] -> [1, prod(B) * n, d]``.
+- ``shared=True``: one network for every agent: ``[*B, n, d] -> [1, prod(B) * n, d]``;
+- ``per_env=True`` (independent seeds batched as fields, ``run.seeds``): one network per
+  field and agent, or per field if ``shared``: ``n_networks = E * n`` (network ``e * n + i``
+  is agent ``i`` of field ``e``; ``[E, n, d] -> [E * n, 1, d]``) or ``E`` (``[E, n, d]``
+  as is). Nothing crosses fields: field ``e``'s networks act on and learn from field ``e``
+  only. ``epsilon`` is then one value per field (each seed's own schedule).
 
 Exploration follows TorchRL's convention: epsilon-greedy under
 ``set_exploration_type(ExplorationType.RANDOM)`` or when no type is set; greedy (epsilon
@@ -108,6 +113,9 @@ class FalconPolicy(TensorDictModuleBase):
         acting_key: query only the agents this ``[*B, n]`` bool entry marks (see the
             module doc); needs ``shared=True``. None: every agent is queried.
         agent_dim: False for a flat env (no agent dim; ``n_agents`` must be 1).
+        per_env: one network per env (field) and agent, or per env if ``shared``
+            (see the module doc); the env batch must be ``[num_envs]`` with
+            ``num_envs = falcon.n_networks / (1 if shared else n_agents)``.
         action_encoding: ``"categorical"`` writes the action index, ``"one_hot"`` a one-hot
             vector (what the env's action spec expects), as ``action_dtype``.
         mask_key, reward_key, terminated_key, truncated_key: the transition keys the loss
@@ -135,6 +143,7 @@ class FalconPolicy(TensorDictModuleBase):
         reward_key: NestedKey | None = None,
         terminated_key: NestedKey | None = None,
         truncated_key: NestedKey | None = None,
+        per_env: bool = False,
     ) -> None:
         super().__init__()
         if acting_key is not None and not shared:
@@ -143,10 +152,20 @@ class FalconPolicy(TensorDictModuleBase):
             raise ValueError(f"FalconPolicy: agent_dim=False (a flat, single-agent env) needs n_agents=1, got {n_agents}")
         if action_encoding not in ("categorical", "one_hot"):
             raise ValueError(f"FalconPolicy: action_encoding must be 'categorical' or 'one_hot', got {action_encoding!r}")
-        expected = 1 if shared else n_agents
-        if falcon.n_networks != expected:
+        per_field = 1 if shared else n_agents
+        if per_env:
+            if falcon.n_networks % per_field:
+                raise ValueError(
+                    f"FalconPolicy: per_env=True needs n_networks = num_envs * {per_field} "
+                    f"({'shared: one per env' if shared else f'{n_agents} agents per env'}), but the TDFalcon has {falcon.n_networks}"
+                )
+            self.num_envs = falcon.n_networks // per_field
+        elif falcon.n_networks != per_field:
             mode = "shared=True needs 1 network" if shared else f"independent agents need n_networks = n_agents = {n_agents}"
-            raise ValueError(f"FalconPolicy: {mode}, but the TDFalcon has {falcon.n_networks}")
+            raise ValueError(f"FalconPolicy: {mode} (or per_env=True for one per env), but the TDFalcon has {falcon.n_networks}")
+        else:
+            self.num_envs = None
+        self.per_env = bool(per_env)
         self.falcon = falcon
         self.n_agents = int(n_agents)
         self.shared = bool(shared)
@@ -170,7 +189,9 @@ class FalconPolicy(TensorDictModuleBase):
         if acting_key is not None:
             self.in_keys.append(acting_key)
         self.out_keys = [action_key, action_value_key]
-        self.register_buffer("_epsilon", torch.tensor(0.0, dtype=torch.float32, device=falcon.art.device))
+        eps_shape = (self.num_envs,) if self.per_env else ()
+        self.register_buffer("_epsilon", torch.zeros(eps_shape, dtype=torch.float32, device=falcon.art.device))
+        self._eps_scalar: float | None = None  # per_env: the common value when every env has the same epsilon
         self.epsilon = epsilon
 
     @classmethod
@@ -186,19 +207,27 @@ class FalconPolicy(TensorDictModuleBase):
         state_complement_mask: Sequence[bool] | None = None,
         seed: int | None = None,
         device: torch.device | str | None = None,
+        num_envs: int | None = None,
         **keys: Any,
     ) -> FalconPolicy:
-        """Build the TDFalcon (``n_agents`` networks, or one if ``shared``) and wrap it."""
+        """Build the TDFalcon (``n_agents`` networks, or one if ``shared``) and wrap it.
+
+        ``num_envs``: one set of networks per env (``per_env=True``, see the module doc):
+        ``num_envs * n_agents`` networks, or ``num_envs`` if ``shared``.
+        """
+        if num_envs is not None and (not isinstance(num_envs, int) or num_envs < 1):
+            raise ValueError(f"FalconPolicy.build: num_envs must be a positive int (networks per env) or None, got {num_envs!r}")
+        per_field = 1 if shared else n_agents
         falcon = TDFalcon(
             state_dim,
             n_actions,
             config,
-            n_networks=1 if shared else n_agents,
+            n_networks=per_field * (num_envs or 1),
             state_complement_mask=None if state_complement_mask is None else list(state_complement_mask),
             seed=seed,
             device=device,
         )
-        return cls(falcon, n_agents, shared=shared, epsilon=epsilon, **keys)
+        return cls(falcon, n_agents, shared=shared, epsilon=epsilon, per_env=num_envs is not None, **keys)
 
     @classmethod
     def from_env(
@@ -210,6 +239,7 @@ class FalconPolicy(TensorDictModuleBase):
         preset: str | None = None,
         epsilon: float = 0.0,
         seed: int | None = None,
+        networks_per_env: bool = False,
         **key_overrides: Any,
     ) -> FalconPolicy:
         """A policy for ``env``, with sizes and keys read from its specs (see :func:`env_layout`).
@@ -225,6 +255,8 @@ class FalconPolicy(TensorDictModuleBase):
                 :func:`torchrl_falcon.presets.falcon_preset` (instead of ``config``).
             epsilon: exploration rate in [0, 1].
             seed: seeds the networks' generator (exploration, tie-breaks).
+            networks_per_env: one set of networks per env of the batch (``per_env=True``;
+                the env's batch must be ``[num_envs]``): independent seeds as fields.
             **key_overrides: any of :data:`KEY_OPTIONS` to name an entry the specs do not
                 reveal or to pick another one.
 
@@ -244,6 +276,13 @@ class FalconPolicy(TensorDictModuleBase):
 
             config = falcon_preset(preset)
         layout = env_layout(env, **key_overrides)
+        num_envs = None
+        if networks_per_env:
+            if len(env.batch_size) != 1:
+                raise ValueError(
+                    f"FalconPolicy.from_env: networks_per_env=True needs an env batch [num_envs], got {list(env.batch_size)}"
+                )
+            num_envs = int(env.batch_size[0])
         return cls.build(
             layout.state_dim,
             layout.n_actions,
@@ -253,24 +292,59 @@ class FalconPolicy(TensorDictModuleBase):
             epsilon=epsilon,
             seed=seed,
             device=layout.device,
+            num_envs=num_envs,
             **layout.policy_kwargs(),
         )
 
     # ------------------------------------------------------------------ epsilon
     @property
     def epsilon(self) -> float:
-        return float(self._epsilon)
+        """The exploration rate; ``per_env``: the mean over envs (see :attr:`epsilons`)."""
+        return float(self._epsilon.mean()) if self.per_env else float(self._epsilon)
 
     @epsilon.setter
-    def epsilon(self, value: float) -> None:
-        value = float(value)
-        if not 0.0 <= value <= 1.0:
-            raise ValueError(f"epsilon must be in [0, 1], got {value}")
-        self._epsilon.fill_(value)
+    def epsilon(self, value: float | Sequence[float] | torch.Tensor) -> None:
+        """A float (every env), or ``per_env``: one value per env (``[num_envs]``)."""
+        if not self.per_env or (isinstance(value, (int, float)) and not isinstance(value, bool)):
+            values = [float(value)]  # a per-env list without per_env=True fails here (float of a list)
+        else:
+            values = [float(v) for v in (value.tolist() if isinstance(value, torch.Tensor) else value)]
+            if len(values) != self.num_envs:
+                raise ValueError(f"epsilon: expected {self.num_envs} values (one per env), got {len(values)}")
+        bad = [v for v in values if not 0.0 <= v <= 1.0]
+        if bad:
+            raise ValueError(f"epsilon must be in [0, 1], got {bad[0]}")
+        if len(values) == 1:
+            self._epsilon.fill_(values[0])
+        else:
+            self._epsilon.copy_(torch.tensor(values, dtype=torch.float32))
+        self._sync_epsilon()
+
+    @property
+    def epsilons(self) -> torch.Tensor:
+        """Epsilon per env ``[num_envs]`` (``per_env``) or the 0-d value."""
+        return self._epsilon.clone()
+
+    def _sync_epsilon(self) -> None:
+        """Cache the common value of a per-env epsilon (a float takes the fused one-query kernel path)."""
+        if self.per_env:
+            e = self._epsilon
+            self._eps_scalar = float(e[0]) if bool((e == e[0]).all()) else None
+
+    def _network_epsilon(self) -> float | torch.Tensor:
+        """Epsilon in the network layout: a float, or ``[N, 1]`` (independent) / ``[N, n]`` (shared) per env."""
+        if not self.per_env:
+            return self.epsilon
+        if self._eps_scalar is not None:
+            return self._eps_scalar
+        e = self._epsilon
+        if self.shared:
+            return e.reshape(-1, 1).expand(-1, self.n_agents)
+        return e.repeat_interleave(self.n_agents).reshape(-1, 1)
 
     @property
     def num_nodes(self) -> torch.Tensor:
-        """Committed nodes per network ``[N]`` (``N = n_agents``, or 1 if shared)."""
+        """Committed nodes per network ``[N]`` (``N = n_agents``, or 1 if shared; ``per_env``: times ``num_envs``)."""
         return self.falcon.num_nodes
 
     # ------------------------------------------------------------------ layout
@@ -281,6 +355,13 @@ class FalconPolicy(TensorDictModuleBase):
             # Per-agent tensors have the agent dim right before the feature dim.
             raise ValueError(f"expected a per-agent tensor [..., n_agents={n}, features], got shape {tuple(x.shape)}")
         feat = x.shape[-1:]
+        if self.per_env:
+            if x.shape[:-2].numel() != self.num_envs:
+                raise ValueError(
+                    f"FalconPolicy(per_env=True) has networks for {self.num_envs} envs, got a batch of "
+                    f"{list(x.shape[:-2])}: pass one step of the {self.num_envs}-env batch"
+                )
+            return x.reshape(self.num_envs, n, *feat) if self.shared else x.reshape(self.num_envs * n, 1, *feat)
         if self.shared:
             return x.reshape(1, -1, *feat)
         if x.dim() == 2 or x.shape[:-2].numel() == 1:  # one field: [1, n, d] -> [n, 1, d], no transpose needed
@@ -290,7 +371,7 @@ class FalconPolicy(TensorDictModuleBase):
     def from_networks(self, y: torch.Tensor, batch: torch.Size) -> torch.Tensor:
         """Inverse of :meth:`to_networks` for outputs ``[N, M, *tail]`` -> ``[*batch, n, *tail]``."""
         tail = y.shape[2:]
-        if self.shared or y.shape[1] == 1:  # shared, or one field per network: a plain reshape
+        if self.per_env or self.shared or y.shape[1] == 1:  # shared, or one field per network: a plain reshape
             return y.reshape(*batch, self.n_agents, *tail)
         return y.transpose(0, 1).reshape(*batch, self.n_agents, *tail)
 
@@ -319,7 +400,7 @@ class FalconPolicy(TensorDictModuleBase):
             obs = obs.unsqueeze(-2)
             mask = None if mask is None else mask.unsqueeze(-2)
             acting = None if acting is None else acting.unsqueeze(-1)
-        epsilon = self.epsilon if self.explores() else 0.0
+        epsilon = self._network_epsilon() if self.explores() else 0.0
         batch = obs.shape[:-2]
         dtype = falcon.art.weight.dtype
         state = self.to_networks(obs if obs.dtype is dtype else obs.to(dtype))
@@ -329,7 +410,7 @@ class FalconPolicy(TensorDictModuleBase):
             return self._write(tensordict, action.reshape(*batch, self.n_agents), q.reshape(*batch, self.n_agents, q.shape[-1]))
         action, q = falcon.act(state, epsilon, net_mask)
         # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
-        if self.shared or action.shape[1] == 1:
+        if self.per_env or self.shared or action.shape[1] == 1:
             action = action.reshape(*batch, self.n_agents)  # what from_networks does for these layouts
         else:
             action = self.from_networks(action.unsqueeze(-1), batch).squeeze(-1)
@@ -348,12 +429,15 @@ class FalconPolicy(TensorDictModuleBase):
         return tensordict
 
     def _act_acting(
-        self, state: torch.Tensor, net_mask: torch.Tensor | None, acting: torch.Tensor, epsilon: float
+        self, state: torch.Tensor, net_mask: torch.Tensor | None, acting: torch.Tensor, epsilon: float | torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Shared network, ``state`` ``[1, M, d]``: query the acting agents only (see the module doc).
 
         Returns ``action`` ``[M]`` and ``q`` ``[M, A]`` with the placeholders for the others.
+        ``per_env``: ``state`` ``[E, n, d]``, one network per field; see :meth:`_act_acting_per_env`.
         """
+        if self.per_env:
+            return self._act_acting_per_env(state, net_mask, acting, epsilon)
         falcon = self.falcon
         m = state.shape[1]
         flat = acting.reshape(m)
@@ -372,6 +456,39 @@ class FalconPolicy(TensorDictModuleBase):
             q[idx] = sub_q[0].to(q.dtype)
         return action, q
 
+    def _act_acting_per_env(
+        self, state: torch.Tensor, net_mask: torch.Tensor | None, acting: torch.Tensor, epsilon: float | torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``per_env`` and shared: ``state`` ``[E, n, d]``, network ``e`` for field ``e``.
+
+        Sequential moves give one mover per field: then each network answers one query (the
+        mover's), all fields in one call. Otherwise (another count of acting agents in some
+        field) every agent is queried and the non-acting ones get the placeholders.
+        """
+        falcon = self.falcon
+        e, n = state.shape[0], state.shape[1]
+        flat = acting.reshape(e, n)
+        if flat.dtype is not torch.bool:
+            flat = flat.bool()
+        if net_mask is None:
+            action = torch.zeros(e, n, dtype=torch.long, device=state.device)
+        else:
+            action = net_mask.to(torch.uint8).argmax(-1)
+        q = torch.zeros(e, n, falcon.n_actions, dtype=falcon.art.weight.dtype, device=state.device)
+        if bool((flat.sum(-1) == 1).all()):
+            rows = torch.arange(e, device=state.device)
+            mover = flat.to(torch.uint8).argmax(-1)
+            eps = epsilon if not isinstance(epsilon, torch.Tensor) else epsilon[:, :1]
+            sub_mask = None if net_mask is None else net_mask[rows, mover].unsqueeze(1)
+            sub_action, sub_q = falcon.act(state[rows, mover].unsqueeze(1), eps, sub_mask)
+            action[rows, mover] = sub_action[:, 0]
+            q[rows, mover] = sub_q[:, 0].to(q.dtype)
+        else:
+            full_action, full_q = falcon.act(state, epsilon, net_mask)
+            action = torch.where(flat, full_action, action)
+            q = torch.where(flat.unsqueeze(-1), full_q.to(q.dtype), q)
+        return action.reshape(-1), q.reshape(e * n, -1)
+
     # ------------------------------------------------------------------ persistence
     def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
         """Load weights of any node count; keep at least the configured preallocated capacity.
@@ -382,6 +499,7 @@ class FalconPolicy(TensorDictModuleBase):
         """
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         self.reserve_capacity()
+        self._sync_epsilon()
         return out
 
     def check_fixed_shape(self) -> None:

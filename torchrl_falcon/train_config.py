@@ -43,6 +43,14 @@ class RunConfig:
         default=None,
         metadata={"range": (1, None), "help": "env.kind gym: train this many env steps (null: run.trials episodes); the minefield counts run.trials"},
     )
+    seeds: int = field(
+        default=1,
+        metadata={
+            "range": (1, None),
+            "help": "independent seeds trained in one process: S fields (env.num_envs = S), each with its own networks and "
+            "epsilon; metrics.csv gets a seed column (docs/training.md, batched seeds)",
+        },
+    )
     device: str = field(default="cpu", metadata={"help": "torch device of the networks and the env"})
     threads: int = field(default=1, metadata={"range": (1, None), "help": "torch.set_num_threads"})
     logdir: str = field(default="runs", metadata={"help": "root of the run directories (--logdir overrides)"})
@@ -253,6 +261,8 @@ class TrainConfig:
             raise ValueError("agents.complement_parts names minefield observation parts; env.kind 'gym' has none (remove it)")
         if gym and self.collector.kind != "falcon":
             raise ValueError("collector.kind='torchrl' is for the minefield; env.kind 'gym' uses collector.kind: falcon")
+        if self.run.seeds > 1:
+            self._check_batched_seeds()
         parts = self.agents.complement_parts
         if parts is not None and "agent_sonar" in parts and not self.env.use_agent_sonar:
             raise ValueError(
@@ -260,3 +270,23 @@ class TrainConfig:
                 f"(env.n_agents={self.env.n_agents}, env.agent_sonar={self.env.agent_sonar}); "
                 f"allowed parts here: {[p for p in OBS_PARTS if p != 'agent_sonar']}"
             )
+
+    def _check_batched_seeds(self) -> None:
+        """``run.seeds > 1``: one minefield field per seed, FALCON networks per field."""
+        s = self.run.seeds
+        if self.algo != "falcon":
+            raise ValueError(f"run.seeds={s} needs algo: falcon (a DQN run trains one seed; set run.seeds: 1)")
+        if self.env.kind != "minefield":
+            raise ValueError(f"run.seeds={s} needs env.kind: minefield (set run.seeds: 1 for a gym env)")
+        if self.env.num_envs != 1:
+            raise ValueError(
+                f"run.seeds={s} with env.num_envs={self.env.num_envs}: each seed is one field (num_envs becomes run.seeds); "
+                "set env.num_envs: 1"
+            )
+        if self.eval.every:
+            raise ValueError(
+                f"run.seeds={s} with eval.every={self.eval.every}: evaluation is per run, not per seed; set eval.every: 0 "
+                "(or train the seeds one at a time)"
+            )
+        if self.collector.kind != "falcon":
+            raise ValueError(f"run.seeds={s} needs collector.kind: falcon")

@@ -48,6 +48,7 @@ __all__ = [
     "METRICS_COLUMNS",
     "BlockStats",
     "FalconTrainer",
+    "SeedBlocks",
     "TrainResult",
     "load_train_config",
     "make_collector",
@@ -57,6 +58,7 @@ __all__ = [
     "make_trainer",
     "new_run_dir",
     "seed_everything",
+    "train_seeds",
 ]
 
 CHECKPOINT_NAME = "checkpoints/checkpoint.pt"
@@ -85,6 +87,8 @@ GYM_METRICS_COLUMNS = (
     "env_steps",
     "decisions_per_s",
 )
+#: metrics.csv columns with ``run.seeds > 1``: one row per seed and block.
+SEEDS_METRICS_COLUMNS = ("seed", *METRICS_COLUMNS)
 EVAL_NAME = "eval.csv"
 #: Columns that depend on the machine's speed, not on the run's randomness.
 TIMING_COLUMNS = ("wall_s", "decisions_per_s")
@@ -122,6 +126,8 @@ def make_env(cfg: TrainConfig) -> MinefieldEnv:
     kwargs["device"] = cfg.run.device
     if kwargs["seed"] is None:
         kwargs["seed"] = cfg.run.seed
+    if cfg.run.seeds > 1:  # batched seeds: field k is seed k (its fields drawn from the env's one stream)
+        kwargs["num_envs"] = cfg.run.seeds
     return MinefieldEnv(**kwargs)
 
 
@@ -148,6 +154,9 @@ def make_policy(cfg: TrainConfig, env: MinefieldEnv) -> FalconPolicy:
     actions are ignored by the env and their transitions are not learned.
 
     ``env.kind: gym``: ``FalconPolicy.from_env`` (flat single-agent env).
+
+    ``run.seeds > 1``: one set of networks per field (``FalconPolicy(per_env=True)``), field
+    k being seed k; the mover-only query then runs per field.
     """
     if cfg.env.kind == "gym":
         if not hasattr(FalconPolicy, "from_env"):
@@ -166,6 +175,7 @@ def make_policy(cfg: TrainConfig, env: MinefieldEnv) -> FalconPolicy:
         seed=cfg.run.seed + 1,
         device=cfg.run.device,
         acting_key=("agents", "mask") if turn_only else None,
+        num_envs=cfg.run.seeds if cfg.run.seeds > 1 else None,
     )
 
 
@@ -237,13 +247,14 @@ class BlockStats:
         }
 
 
-def trial_records(next_td: TensorDictBase, pursuit: bool) -> list[dict[str, float]]:
+def trial_records(next_td: TensorDictBase, pursuit: bool, with_env: bool = False) -> list[dict[str, float]]:
     """One record per trial that ended at this step (env order): rates and normalized steps.
 
     Navigation: success = share of the team's agents that reached the target (paper 4.1).
     Pursuit: success = 1 if any predator captured the prey (paper 4.2). hit_mine, collision
     and timeout are shares of agents in both tasks. Normalized step = steps / shortest
-    distance, over the successful agents.
+    distance, over the successful agents. ``with_env``: each record also holds ``"env"``,
+    the index of its field (batched seeds: the seed).
     """
     stats = next_td.get("stats")
     valid = stats.get("valid").reshape(-1)
@@ -259,9 +270,11 @@ def trial_records(next_td: TensorDictBase, pursuit: bool) -> list[dict[str, floa
     mine, coll, tout = share(Outcome.MINE), share(Outcome.COLLISION), share(Outcome.TIMEOUT)
     nstep = torch.where(ok, steps / dist.clamp_min(1.0), 0.0)
     out = []
+    envs = idx.tolist() if with_env else None
     for i in range(idx.numel()):
         out.append(
             {
+                **({"env": envs[i]} if with_env else {}),
                 "success": float(success[i]),
                 "hit_mine": float(mine[i]),
                 "collision": float(coll[i]),
@@ -367,7 +380,8 @@ class FalconTrainer:
         self._build_learner()  # policy, loss, collector
         self.pursuit = cfg.env.task == "pursuit"
         self.gym = cfg.env.kind == "gym"
-        self.metrics_columns = GYM_METRICS_COLUMNS if self.gym else METRICS_COLUMNS
+        self.n_seeds = cfg.run.seeds
+        self.metrics_columns = GYM_METRICS_COLUMNS if self.gym else (SEEDS_METRICS_COLUMNS if self.n_seeds > 1 else METRICS_COLUMNS)
         self._action_key = "action" if self.gym else ("agents", "action")
         if self.gym:  # running sums of the episodes in flight
             n = int(self.env.batch_size.numel()) or 1
@@ -388,6 +402,9 @@ class FalconTrainer:
         self.next_image_trial = cfg.logger.image_every_trials or 0
         self.next_checkpoint_trial = cfg.checkpoint.every_trials or 0
         self.rows: list[dict[str, float]] = []
+        # run.seeds > 1: trials and the current block per seed (self.trials: the slowest seed's)
+        self.seed_trials = [0] * self.n_seeds
+        self.seed_blocks = [BlockStats() for _ in range(self.n_seeds)]
         self._image_due = False
         self.next_eval = cfg.eval.every  # trials/episodes or env steps (eval.unit)
         self.eval_rows: list[dict[str, float]] = []
@@ -422,10 +439,14 @@ class FalconTrainer:
                 now = time.perf_counter()
                 self.block.wall_s += now - t_last
                 self.wall_s += now - t_last
+                if self.n_seeds > 1:
+                    for b in self.seed_blocks:
+                        b.wall_s += now - t_last
+                    self._end_seed_blocks(total)  # rows per seed
                 t_last = now
-                if self.block.trials >= cfg.logger.block_trials or (
+                if self.n_seeds == 1 and (self.block.trials >= cfg.logger.block_trials or (
                     self._finished(total) and (self.block.trials or (self.gym and self.block.env_steps))
-                ):  # gym: a last row at the step budget even if no episode ended since the previous one
+                )):  # gym: a last row at the step budget even if no episode ended since the previous one
                     self._end_block()
                 if self._eval_due():
                     self.evaluate()
@@ -465,6 +486,11 @@ class FalconTrainer:
                 f"{100 * last.get('success', float('nan')):.1f}%; run dir {self.run_dir}"
             )
         return TrainResult(status, self.run_dir, self.trials, self.env_steps, self.checkpoint_path, list(self.rows))
+
+    @property
+    def trials_per_seed(self) -> list[int]:
+        """Completed (counted) trials of each seed: ``[trials]`` for one seed (``run.seeds``)."""
+        return list(self.seed_trials) if self.n_seeds > 1 else [self.trials]
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Stop at the next step boundary, with a checkpoint (what Ctrl-C does)."""
@@ -521,6 +547,8 @@ class FalconTrainer:
     # ------------------------------------------------------------------ per step
     def _account(self, batch: TensorDictBase, metrics: TensorDictBase, total: int) -> None:
         flat = flatten_transitions(batch)
+        if self.n_seeds > 1:
+            return self._account_seeds(flat, metrics, total)
         self.env_steps += 1
         active = flat.get(("agents", "mask"), None)
         n_dec = int(active.sum()) if active is not None else int(flat.get(self._action_key).numel())
@@ -546,6 +574,71 @@ class FalconTrainer:
             if self.next_image_trial and self.trials >= self.next_image_trial:
                 self._image_due = True
         self._set_exploration()
+
+    def _account_seeds(self, flat: TensorDictBase, metrics: TensorDictBase, total: int) -> None:
+        """``run.seeds > 1``: every seed (field) counts its own trials, up to ``run.trials`` each."""
+        self.env_steps += 1
+        per_seed = flat.get(("agents", "mask")).reshape(self.n_seeds, -1).sum(-1).tolist()
+        n_dec = sum(per_seed)
+        self.decisions += n_dec
+        self.block.decisions += n_dec
+        self.block.env_steps += 1
+        self._account_learner(metrics)  # learner sums over all seeds (TensorBoard falcon/*)
+        for b, d in zip(self.seed_blocks, per_seed, strict=True):
+            b.decisions += d
+            b.env_steps += 1
+        for rec in trial_records(flat.get("next"), self.pursuit, with_env=True):
+            k = rec["env"]
+            if self.seed_trials[k] >= total:
+                continue  # this seed is done; its field runs on until every seed is
+            self.seed_trials[k] += 1
+            b = self.seed_blocks[k]
+            b.trials += 1
+            b.success += rec["success"]
+            b.hit_mine += rec["hit_mine"]
+            b.collision += rec["collision"]
+            b.timeout += rec["timeout"]
+            b.nstep_sum += rec["nstep_sum"]
+            b.nstep_count += rec["nstep_count"]
+        self.trials = min(self.seed_trials)
+        if self.next_image_trial and self.trials >= self.next_image_trial:
+            self._image_due = True
+        self._set_exploration()
+
+    def _end_seed_blocks(self, total: int) -> None:
+        """``run.seeds > 1``: a metrics row for every seed whose block is full (or whose budget is done)."""
+        every = self.cfg.logger.block_trials
+        nodes = None
+        wrote = None
+        for k, b in enumerate(self.seed_blocks):
+            if not (b.trials >= every or (self.seed_trials[k] >= total and b.trials)):
+                continue
+            if nodes is None:
+                nodes = self.policy.num_nodes.to(torch.float64).reshape(self.n_seeds, -1).mean(-1).tolist()
+            row = {"seed": k, "trials": self.seed_trials[k], **b.rates()}
+            row.update(
+                nodes=nodes[k],
+                epsilon=self.cfg.epsilon.value(self.seed_trials[k]),
+                wall_s=self.wall_s,
+                env_steps=self.env_steps,
+                decisions_per_s=b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
+            )
+            self.rows.append(row)
+            self._write_row(row)
+            if self.logger is not None:
+                log, step = self.logger.log_scalar, row["trials"]
+                for key in ("success", "hit_mine", "collision", "timeout"):
+                    log(f"train/{key}_rate/seed_{k}", row[key], step)
+                if not math.isnan(row["normalized_step"]):
+                    log(f"train/normalized_step/seed_{k}", row["normalized_step"], step)
+                log(f"policy/epsilon/seed_{k}", row["epsilon"], step)
+            if self.quiet:
+                self._say(f"seed {k:>3d}  " + self._row_text(row))
+            self.seed_blocks[k] = BlockStats()
+            wrote = row
+        if wrote is not None and self.logger is not None:  # learner sums over all seeds since the last rows
+            self._log_learner(self.logger.log_scalar, self.trials, wrote)
+            self.block = BlockStats()
 
     def _episode_records(self, flat: TensorDictBase) -> list[dict[str, float]]:
         """Records of the trials (gym: episodes) that ended at this step."""
@@ -575,10 +668,18 @@ class FalconTrainer:
         b.q_clipped += int(metrics["q_clipped"])
 
     def _set_exploration(self) -> None:
-        """Bring epsilon up to date with the counters (after every step and after a load)."""
+        """Bring epsilon up to date with the counters (after every step and after a load).
+
+        ``run.seeds > 1``: each seed's epsilon from its own completed trials."""
+        if self.n_seeds > 1:
+            value = self.cfg.epsilon.value
+            self.policy.epsilon = [value(t) for t in self.seed_trials]
+            return
         self.policy.epsilon = self.cfg.epsilon.value(self.trials)
 
     def _epsilon(self) -> float:
+        if self.n_seeds > 1:
+            return sum(self.cfg.epsilon.value(t) for t in self.seed_trials) / self.n_seeds
         return self.cfg.epsilon.value(self.trials)
 
     def _model_size(self) -> float:
@@ -608,7 +709,7 @@ class FalconTrainer:
     @contextlib.contextmanager
     def _greedy_policy(self):
         """The policy without exploration, for evaluation (epsilon restored afterwards)."""
-        eps = self.policy.epsilon
+        eps = self.policy.epsilons
         self.policy.epsilon = 0.0
         try:
             yield self.policy
@@ -738,6 +839,11 @@ class FalconTrainer:
                 "rows": [dict(r) for r in self.rows],
                 "next_eval": self.next_eval,
                 "eval_rows": [dict(r) for r in self.eval_rows],
+                **(
+                    {"seed_trials": list(self.seed_trials), "seed_blocks": [dataclasses.asdict(b) for b in self.seed_blocks]}
+                    if self.n_seeds > 1
+                    else {}
+                ),
             },
             "policy": self.policy.state_dict(),
             "collector": self._collector_state(),
@@ -776,6 +882,9 @@ class FalconTrainer:
         self.rows = [dict(r) for r in t["rows"]]
         self.next_eval = int(t.get("next_eval", self.cfg.eval.every))
         self.eval_rows = [dict(r) for r in t.get("eval_rows", [])]
+        if self.n_seeds > 1:
+            self.seed_trials = [int(v) for v in t["seed_trials"]]
+            self.seed_blocks = [BlockStats(**b) for b in t["seed_blocks"]]
         if self.gym:
             self._say("note: a gym env's state cannot be checkpointed; the episode in flight restarts")
         elif isinstance(self.collector, FalconCollector):
@@ -953,3 +1062,97 @@ def _as_random_state(state: Any) -> tuple:
     """``random.setstate`` wants tuples; a checkpoint round trip keeps them, but be lenient."""
     version, internal, gauss = state
     return (version, tuple(internal), gauss)
+
+
+# ============================================================================================
+# Batched seeds (parameter studies, reproduction): the trainer with run.seeds
+# ============================================================================================
+
+
+@dataclasses.dataclass
+class SeedBlocks:
+    """Per-seed block metrics of a batched-seeds run (:func:`train_seeds`), from metrics.csv's rows.
+
+    ``values[column]`` is ``[seeds, blocks]`` (float64; nan where a block had no successful
+    agent, for ``normalized_step``) for every column of :data:`METRICS_COLUMNS` but
+    ``trials``; ``nodes`` the mean committed nodes per network of each seed at the end.
+    """
+
+    values: dict[str, torch.Tensor]
+    nodes: list[float]
+    trials: int
+    block: int
+    wall_s: float
+    decisions: int
+    env_steps: int
+
+    def block_means(self, column: str = "success") -> torch.Tensor:
+        """``[seeds, blocks]``: the column's value per seed and block of ``block`` trials."""
+        return self.values[column]
+
+
+def seed_blocks(rows: Sequence[dict[str, float]], seeds: int, block: int) -> dict[str, torch.Tensor]:
+    """Per-seed rows (``"seed"`` key; none for one seed) -> ``{column: [seeds, blocks]}`` in trial order."""
+    per: list[list[dict[str, float]]] = [[] for _ in range(seeds)]
+    for r in rows:
+        per[int(r.get("seed", 0))].append(r)
+    for p in per:
+        p.sort(key=lambda r: r["trials"])
+    blocks = min(len(p) for p in per)
+    return {
+        col: torch.tensor([[p[b][col] for b in range(blocks)] for p in per], dtype=torch.float64)
+        for col in METRICS_COLUMNS
+        if col != "trials"
+    }
+
+
+def train_seeds(
+    cfg: TrainConfig,
+    seeds: int,
+    *,
+    trials: int | None = None,
+    run_dir: str | os.PathLike[str] | None = None,
+    callbacks: Sequence[Callable[[FalconTrainer], None]] = (),
+    setup: Callable[[FalconTrainer], None] | None = None,
+    quiet: bool = True,
+    stream: Any = None,
+) -> SeedBlocks:
+    """Train ``seeds`` independent seeds of ``cfg`` in one :class:`FalconTrainer` (``run.seeds``).
+
+    The run is ``cfg`` with ``run.seeds = seeds`` (and ``run.trials = trials`` if given),
+    without TensorBoard, checkpoints, trail images and evaluation (a study's outputs are the
+    per-seed rows). ``run_dir``: keep the run directory there (default: a temporary one,
+    removed afterwards). ``setup(trainer)`` runs once before training (e.g. to chain a
+    collector ``pre_reset_hook``); ``callbacks`` are the trainer's (after every step).
+    """
+    import tempfile
+
+    if not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"train_seeds: seeds must be a positive int, got {seeds!r}")
+    run = dataclasses.replace(cfg.run, seeds=seeds, trials=cfg.run.trials if trials is None else int(trials))
+    env = dataclasses.replace(cfg.env, record_trails=False)
+    cfg = dataclasses.replace(
+        cfg,
+        run=run,
+        env=env,
+        eval=dataclasses.replace(cfg.eval, every=0),
+        logger=dataclasses.replace(cfg.logger, tensorboard=False, image_every_trials=0),
+        checkpoint=dataclasses.replace(cfg.checkpoint, enabled=False),
+    )
+    with contextlib.ExitStack() as stack:
+        if run_dir is None:
+            run_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="falcon-seeds-"))) / "run"
+        trainer = FalconTrainer(cfg, run_dir, quiet=quiet, callbacks=callbacks, handle_sigint=False, stream=stream)
+        if setup is not None:
+            setup(trainer)
+        trainer.train()
+        nodes = trainer.policy.num_nodes.to(torch.float64).reshape(seeds, -1).mean(-1).tolist()
+        return SeedBlocks(
+            values=seed_blocks(trainer.rows, seeds, cfg.logger.block_trials),
+            nodes=nodes,
+            trials=cfg.run.trials,
+            block=cfg.logger.block_trials,
+            wall_s=trainer.wall_s,
+            decisions=trainer.decisions,
+            env_steps=trainer.env_steps,
+        )
