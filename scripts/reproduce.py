@@ -143,7 +143,7 @@ def report(results: dict[str, tuple], figures: list[str], command: str, rel: str
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--configs", nargs="*", default=DEFAULT)
     p.add_argument("--seeds", type=int, default=5)
@@ -156,7 +156,7 @@ def main() -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], help="override applied to every config")
     p.add_argument("--out", default=str(ROOT / "docs"))
     p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args()
+    a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     out = Path(a.out)
     fig_dir = out / "reproduction"
@@ -177,7 +177,7 @@ def main() -> None:
         mean = " ".join(f"{v:.0f}" for v in (runs.block_means() * 100).nanmean(0).tolist())
         print(f"{label}: {mean}  ({runs.wall_s:.0f} s, nodes {sum(runs.nodes) / len(runs.nodes):.0f})", flush=True)
     figures = plot(results, fig_dir)
-    command = "python scripts/reproduce.py " + " ".join(sys.argv[1:])
+    command = "python scripts/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv)
     section = report(results, figures, command, "reproduction")
     results_md = out / "results.md"
     text = results_md.read_text() if results_md.exists() else "# Results\n"

@@ -23,14 +23,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from torchrl_falcon.trainer import load_train_config, train_seeds
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="configs/navigation_1agents.yaml")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--trials", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args()
+    a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg = load_train_config(a.config, a.overrides)
     runs = train_seeds(cfg, a.seeds, trials=a.trials)

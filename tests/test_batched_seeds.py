@@ -185,3 +185,29 @@ def test_diagnose_failures_counts_every_agent_of_the_window() -> None:
         counts.get(f"collision: {k}", 0) for k in ("an agent on the chosen ray", "agents seen, none on the chosen ray", "no agent on any ray")
     )
     assert on_rays == collisions
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_research_and_reproduce_scripts_run_through_the_trainer(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    sets: list[str] = []
+    for o in ["env.grid_size=8", "env.n_mines=3", "env.max_steps=10", "epsilon.decay=0.05", "logger.block_trials=5"]:
+        sets += ["--set", o]
+    _script("research").main(["--config", "configs/quick.yaml", "--seeds", "2", "--trials", "10", *sets])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert len(out["success"]) == 2 and len(out["nodes"]) == 2  # 2 blocks of 5 trials; nodes per seed
+    assert set(out["last_block_outcomes"]) == {"MINE", "COLLISION", "TIMEOUT"}
+    (tmp_path / "results.md").write_text("# Results\n\nkept\n<!-- reproduce:begin -->\nold\n<!-- reproduce:end -->\ntail\n")
+    _script("reproduce").main(["--configs", "configs/quick.yaml", "--seeds", "2", "--trials", "10", "--out", str(tmp_path), *sets])
+    text = (tmp_path / "results.md").read_text()
+    assert "old" not in text and text.startswith("# Results\n\nkept\n") and text.endswith("tail\n")
+    assert "| `quick` | 2 | 10 |" in text
+    rows = _read(tmp_path / "reproduction" / "quick.csv")
+    assert [(r["seed"], r["trials"]) for r in rows] == [("0", "5"), ("0", "10"), ("1", "5"), ("1", "10")]

@@ -481,9 +481,15 @@ class FalconTrainer:
         if status == "completed":
             last = self.rows[-1] if self.rows else {}
             unit = "episodes" if self.gym else "trials"
+            success = last.get("success", float("nan"))
+            seeds = ""
+            if self.n_seeds > 1 and self.rows:  # every seed's last row: the mean over seeds
+                final = {int(r["seed"]): r["success"] for r in self.rows}
+                success = sum(final.values()) / len(final)
+                seeds = f" (mean over {len(final)} seeds)"
             self._say(
                 f"done: {self.trials} {unit} in {self.wall_s:.1f} s; last block success "
-                f"{100 * last.get('success', float('nan')):.1f}%; run dir {self.run_dir}"
+                f"{100 * success:.1f}%{seeds}; run dir {self.run_dir}"
             )
         return TrainResult(status, self.run_dir, self.trials, self.env_steps, self.checkpoint_path, list(self.rows))
 
