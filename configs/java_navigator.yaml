@@ -1,9 +1,21 @@
-# The lab's Java minefield navigator (Minefield Simulator Pack, 2008), 1 agent, as far as
-# this library's options go (docs/minefield.md, "The Java navigator's options").
-# Not expressible yet (TD-FALCON options of the core module): the Java overwrites the
-# whole node on an exact state match, and labels a success with Q = 1 (see the report of
-# issue 15). Its curve to match (20 runs, success % per 100-trial block over 2,000 trials):
+# The public Java TD-FALCON minefield navigator (cschen1205/java-ann-falcon with
+# java-ai-minefield-navigator; the lab's Minefield Simulator Pack, 2008), 1 agent, delayed
+# reward, its terminal labels, without its one-step look-ahead oracle, unbounded Q (issue 15;
+# docs/results.md section 7, docs/minefield.md "The Java navigator's options").
+# Its curve (20 runs, success % per 100-trial block over 2,000 trials):
 #   17 43 59 69 74 80 84 87 91 93 94 94 94 95 95 96 95 95 95 95, ~570 nodes at the end.
+# The Java's rules and the keys that give them:
+#   sonar 1/d ........................................ env.sonar_coding: inverse
+#   last step of a timeout pays 0 ...................... env.timeout_reward: zero
+#   state = 5 complement-coded sonars + 8-way bearing .. env.obs_parts, agents.complement_parts
+#   after a move onto a mine Q = 0, onto the target 1 .. falcon.failure_target / success_target: reward
+#   choice over state and action, fuzzy AND, beta 1 ..... falcon.gamma, beta, reward_learning
+#   match tracking on the state (+0.001) .............. falcon.match_tracking
+#   greedy ties to the lowest action id ................ falcon.tie_break: index
+#   epsilon 0.5, -0.0005 per trial, floor 0.005 ........ epsilon
+# Not used: the Java also overwrites a node whose state matches exactly but that fails
+# another channel (falcon.state_overwrite); here that option excludes match tracking, and
+# match tracking is the rule that matters (docs/results.md section 7).
 algo: falcon
 run:
   name: java_navigator
@@ -33,13 +45,16 @@ falcon:
   state_complement: true         # per part: agents.complement_parts
   action_complement: false
   td_rule: q_learning            # eq. 7
-  td_alpha: 0.5
+  td_alpha: 0.5                  # the Java's QAlpha
   discount: 0.9
   initial_q: 0.5
   q_readout: lower
   reward_learning: fuzzy_and
   predict_vigilance: none
-  failure_target: td
+  failure_target: reward         # a mine: Q_new = r = 0
+  success_target: reward         # the target: Q_new = r = 1
+  success_threshold: null        # q_range's hi: r >= 1 is a success
+  state_overwrite: false         # see the header
   match_tracking: true           # on the state channel
   match_tracking_eps: 0.001
   action_selection: per_action
