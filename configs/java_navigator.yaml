@@ -13,9 +13,12 @@
 #   match tracking on the state (+0.001) .............. falcon.match_tracking
 #   greedy ties to the lowest action id ................ falcon.tie_break: index
 #   epsilon 0.5, -0.0005 per trial, floor 0.005 ........ epsilon
-# Not used: the Java also overwrites a node whose state matches exactly but that fails
-# another channel (falcon.state_overwrite); here that option excludes match tracking, and
-# match tracking is the rule that matters (docs/results.md section 7).
+#   a node whose state matches exactly (m = 1) but that fails another channel's
+#   vigilance is overwritten whole with (S, A, R) ..... falcon.state_overwrite
+# Two rules of the Java this library has no option for (docs/results.md section 7): its
+# greedy branch is taken with probability 1 - eps + eps/|feasible| and its random branch
+# draws any feasible action (so it explores eps (n - 1) / n), and its Q prediction lets
+# only committed nodes compete (initial_q only in an empty network).
 algo: falcon
 run:
   name: java_navigator
@@ -54,7 +57,7 @@ falcon:
   failure_target: reward         # a mine: Q_new = r = 0
   success_target: reward         # the target: Q_new = r = 1
   success_threshold: null        # q_range's hi: r >= 1 is a success
-  state_overwrite: false         # see the header
+  state_overwrite: true          # the Java's exact-state overwrite (with match tracking)
   match_tracking: true           # on the state channel
   match_tracking_eps: 0.001
   action_selection: per_action

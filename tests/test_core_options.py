@@ -272,8 +272,52 @@ def test_state_overwrite_replaces_the_exact_state_node(backend: str) -> None:
     # a node of another action for this state is overwritten with the current action too
     on.update(S, a(1), torch.tensor([0.5]), S2, YES)
     assert int(on.num_nodes) == 1 and on.art.weight[0, 0].tolist() == [1.0, 0.0, 0.0, 0.0, 1.0, 0.5, 0.5]
-    with pytest.raises(ValueError, match="state_overwrite is not available with match_tracking"):
-        TDFalconConfig(state_overwrite=True, match_tracking=True)
+
+
+@pytest.mark.parametrize("m_a", [0.9, 0.9995])
+def test_exact_overwrite_with_match_tracking_ends_the_search(m_a: float) -> None:
+    # State (4 dims, uncoded), one-hot action (2), reward (2); alpha .1, gamma (.5, .5, 0),
+    # rho (.5, .5, .8), match tracking +.001. Input x = (1, 0, 0, 0), a0, reward (0, 1).
+    # Node 0: state (m_a, 0, 0, 0), a0, (1, 0): T = .5 m_a / (.1 + m_a) + .5 / 1.1 (.9045 for m_a = .9)
+    # Node 1: state (1, 0, 0, 0), a1, (1, 0):  T = .5 / 1.1 = .4545, state match exactly 1
+    # uncommitted: T = .5 * 1 / 4.1 + .5 * 1 / 2.1 = .3600
+    # Order 0, 1, uncommitted. Node 0 fails the reward (match 0 < .8): reset, state vigilance
+    # raised to m_a + .001 (.901, or 1.0005 > 1). Node 1 fails the action (0 < .5), and for
+    # m_a = .9995 the raised state vigilance too; its state match is 1: overwritten whole, no new node.
+    def art(on: bool) -> FusionART:
+        f = FusionART([4, 2, 2], alpha=0.1, gamma=[0.5, 0.5, 0.0], rho=[0.5, 0.5, 0.8], complement=False,
+                      match_tracking=True, match_tracking_eps=0.001, exact_overwrite=[0] if on else [], tie_break="index")
+        f.insert_nodes([torch.tensor([[[m_a, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]]]), torch.tensor([[[1.0, 0.0], [0.0, 1.0]]]),
+                        torch.tensor([[[1.0, 0.0], [1.0, 0.0]]])])
+        return f
+
+    x = [torch.tensor([[1.0, 0.0, 0.0, 0.0]]), torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, 1.0]])]
+    on, off = art(True), art(False)
+    r = on.learn(x)
+    assert (int(r.winner), int(r.resets), bool(r.created)) == (1, 1, False) and int(on.num_nodes) == 2
+    assert on.weight[0, 1].tolist() == [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0]
+    assert on.weight[0, 0].tolist() == torch.tensor([m_a, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0]).tolist()  # node 0 untouched
+    r = off.learn(x)  # the paper's search: node 1 is reset too, a new node
+    assert (int(r.winner), int(r.resets), bool(r.created)) == (2, 2, True) and int(off.num_nodes) == 3
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_state_overwrite_with_match_tracking_on_both_backends(backend: str) -> None:
+    # test_state_overwrite_replaces_the_exact_state_node's steps with match tracking: node 0
+    # fails the reward, state match 1: overwritten (the raised vigilance 1.001 does not matter)
+    def run(on: bool) -> TDFalcon:
+        net = TDFalcon(3, 2, TDFalconConfig(state_complement=False, rho=(0.5, 0.5, 0.8), td_rule="q_learning", td_alpha=1.0,
+                                            match_tracking=True, tie_break="index", state_overwrite=on, backend=backend), seed=0)
+        net.update(S, a(0), torch.tensor([1.0]), S2, YES)
+        net.update(S, a(0), torch.tensor([0.0]), S2, YES)
+        return net
+
+    off, on = run(False), run(True)
+    assert int(off.num_nodes) == 2 and int(on.num_nodes) == 1
+    assert on.art.weight[0, 0].tolist() == [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0]
+    # the paper's search left the old node ahead of its duplicate: Q(S, a0) still reads 1
+    assert off.q_values(S.unsqueeze(0))[0, 0, 0].item() == 1.0
+    assert on.q_values(S.unsqueeze(0))[0, 0, 0].item() == 0.0
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -41,7 +41,7 @@ def test_the_config_sets_every_java_rule():
     assert f.gamma == (0.5, 0.5, 0.0) and f.rho == (0.2, 0.2, 0.5)
     assert (f.td_rule, f.td_alpha, f.discount, f.initial_q) == ("q_learning", 0.5, 0.9, 0.5)
     assert (f.failure_target, f.success_target, f.success_threshold) == ("reward", "reward", None)
-    assert f.match_tracking and f.match_tracking_eps == 0.001
+    assert f.match_tracking and f.match_tracking_eps == 0.001 and f.state_overwrite
     assert (f.reward_learning, f.q_readout, f.tie_break, f.predict_vigilance) == ("fuzzy_and", "lower", "index", "none")
     assert (eps.initial, eps.decay, eps.floor, eps.schedule) == (0.5, 0.0005, 0.005, "linear")
     assert [eps.value(t) for t in (0, 100, 990, 5000)] == pytest.approx([0.5, 0.45, 0.005, 0.005])

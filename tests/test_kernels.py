@@ -144,6 +144,10 @@ CONFIGS = {
                                 "success_target": "reward", "success_threshold": 0.5, "td_rule": "q_learning"},
     "state_overwrite_mean_groups": {"state_overwrite": True, "reward_learning": "mean", "state_groups": [5, 8, 1],
                                     "state_rho": [0.5, 0.9, 0.5], "rho": (0.6, 0.3, 0.7)},
+    # with match tracking (the Java navigator's falcon section, configs/java_navigator.yaml)
+    "state_overwrite_match_tracking": {"state_overwrite": True, "match_tracking": True, "alpha": (0.1, 0.1, 0.1),
+                                       "rho": (0.2, 0.2, 0.5), "td_rule": "q_learning", "initial_q": 0.5,
+                                       "failure_target": "reward", "success_target": "reward"},
     # the shipped tuned setting (docs/results.md): terminal failures learned as the reward itself
     "tuned_failure_target": {"alpha": (1.0, 1.0, 1.0), "rho": (0.9, 0.2, 0.8), "reward_learning": "overwrite",
                              "predict_vigilance": "action", "failure_target": "reward"},
@@ -162,7 +166,7 @@ def test_backends_agree_random_data(name: str) -> None:
     run_pair(a, b, 120, "random", eps=0.0)
 
 
-@pytest.mark.parametrize("name", ["paper", "match_tracking", "freeze", "q_learning", "tuned_failure_target"])
+@pytest.mark.parametrize("name", ["paper", "match_tracking", "freeze", "q_learning", "tuned_failure_target", "state_overwrite_match_tracking"])
 def test_backends_agree_several_networks(name: str) -> None:
     # unequal counts per network (inactive networks learn nothing), growth, freeze
     a, b = pair(n_networks=3, **CONFIGS[name])

@@ -150,8 +150,11 @@ class FusionART(nn.Module):
             paper).
         exact_overwrite: channels (e.g. the state's): in the learning search a node whose
             match is exactly 1 on all of them but that fails another channel's vigilance is
-            not reset but overwritten whole with the input (beyond the paper, issue 15; not
-            with match tracking). Empty (default): the paper's search.
+            not reset but overwritten whole with the input (beyond the paper, issue 15). With
+            match tracking such a node stops the search whatever the raised vigilance, and the
+            nodes reset before it raise the vigilance as usual (the Java navigator's order:
+            test resonance, else test the exact match, else reset and raise). Empty (default):
+            the paper's search.
         tie_break: ``"random"`` (default) or ``"index"`` (lowest node index).
         seed: seed of the module's generator (tie-breaking).
         validate: check every input is finite and in [0, 1] (raises ValueError).
@@ -249,8 +252,6 @@ class FusionART(nn.Module):
         self.exact_overwrite = sorted({int(c) for c in exact_overwrite})
         if any(not 0 <= c < k for c in self.exact_overwrite):
             raise ValueError(f"exact_overwrite channels must be in 0..{k - 1}, got {list(exact_overwrite)}")
-        if self.exact_overwrite and self.match_tracking:
-            raise ValueError("exact_overwrite is not available with match_tracking (turn one of them off)")
         self.tie_break = tie_break
         self.validate = validate
 
@@ -625,7 +626,7 @@ class FusionART(nn.Module):
         if not self.match_tracking:
             winner, resets = self._first_resonating(t, enc, overlaps, rho, j)
         else:
-            winner, resets = self._sorted_search(t, enc, overlaps, rho, j)
+            winner, resets, _ = self._sorted_search(t, enc, overlaps, rho, j)
         return winner, resets, j
 
     def _sorted_search(
@@ -635,12 +636,22 @@ class FusionART(nn.Module):
         overlaps: Sequence[torch.Tensor],
         rho: Sequence[float],
         j: int,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The search by sorting (any vigilance rule, match tracking included): ``(winner, resets)``."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The search by sorting (any vigilance rule, match tracking included): ``(winner, resets, over)``.
+
+        ``over [N, ...]``: with ``exact_overwrite`` channels, the winner is a node matching
+        them exactly (m = 1) that fails the (possibly raised) vigilance of a channel, to be
+        overwritten (None when the option is off). Such a node ends the search where it
+        stands in the order; the nodes ahead of it were reset (and raised the vigilance).
+        """
         order = self._search_order(t)  # [N, *batch, J+1]
         passes = torch.ones_like(t, dtype=torch.bool)
+        exact: torch.Tensor | None = None
         for k, ok in enumerate(overlaps):
             match = self._channel_match(enc[k], ok).gather(-1, order)
+            if k in self.exact_overwrite:
+                e = match >= 1.0
+                exact = e if exact is None else exact & e
             if self.match_tracking and k == self.match_tracking_channel:
                 raised = torch.cummax(match + self.match_tracking_eps, dim=-1).values
                 raised = torch.cat([torch.full_like(raised[..., :1], -1.0), raised[..., :-1]], dim=-1)
@@ -649,11 +660,16 @@ class FusionART(nn.Module):
             elif rho[k] > 0:
                 passes &= match >= rho[k]
         sorted_t = t.gather(-1, order)
-        passes &= sorted_t > float("-inf")  # not a node of this network
+        valid = sorted_t > float("-inf")  # a node of this network
+        passes &= valid
+        if exact is not None:
+            exact = exact & ~passes & valid & (order != j)
+            passes |= exact
         passes |= order == j  # the uncommitted node always resonates
         first = passes.to(torch.int8).argmax(-1)  # first True
         winner = order.gather(-1, first.unsqueeze(-1)).squeeze(-1)
-        return winner, first
+        over = None if exact is None else exact.gather(-1, first.unsqueeze(-1)).squeeze(-1)
+        return winner, first, over
 
     @staticmethod
     def _channel_match(xk: torch.Tensor, ok: torch.Tensor, norm_x: torch.Tensor | None = None) -> torch.Tensor:
@@ -819,11 +835,9 @@ class FusionART(nn.Module):
             overlaps = [self.channel_overlap(k, e, j) for k, e in enumerate(enc)]
         t = self.choice_from_overlaps(overlaps, n_cols=j)
         if self.match_tracking:
-            winner, resets = self._sorted_search(t, enc, overlaps, self.rho, j)
+            winner, resets, over = self._sorted_search(t, enc, overlaps, self.rho, j)
         else:
             winner, resets, over = self._first_resonating(t, enc, overlaps, self.rho, j, norms_positive, overwrite=True)
-        if self.match_tracking:
-            over = None
         self._last_row = None
         if n == 1:
             return self._commit_one(enc, winner, resets, j, None if all_active else active, over)

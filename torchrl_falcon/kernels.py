@@ -753,7 +753,8 @@ if NUMBA_AVAILABLE:
         Without match tracking: the best resonating node under (T descending, tie key),
         resets = nodes ranked ahead of it (FusionART._first_resonating). With match
         tracking: nodes in order of T, the state vigilance raised to m + eps after each
-        reset (FusionART._sorted_search).
+        reset (FusionART._sorted_search). state_overwrite: pb[winner] = 2 when the winner is
+        a node matching the state exactly that failed another channel (to be overwritten).
         """
         cnt_n = cnt[n]
         g = ci[_G]
@@ -881,6 +882,18 @@ if NUMBA_AVAILABLE:
             vig = raised if raised > rho0 else rho0
             if mtm[pick] >= vig and pb[pick] == 1:
                 return pick, pos
+            if ci[_XOVER] == 1:
+                # state_overwrite: a node matching every state group exactly (m = 1) that fails a
+                # (raised) vigilance ends the search, overwritten (pb = 2; FusionART._sorted_search)
+                ex = True
+                for gg in range(g):
+                    nx = snorm[n, s, gg]
+                    if nx > 0 and not (so[n, s, gg][pick] / max(nx, tiny) >= one):
+                        ex = False
+                        break
+                if ex:
+                    pb[pick] = 2
+                    return pick, pos
             r2 = mtm[pick] + eps
             if r2 > raised:
                 raised = r2

@@ -111,7 +111,8 @@ class TDFalconConfig:
         metadata={
             "help": "learning search: a node whose state match is exactly 1 but that fails another channel's vigilance "
             "(another action's or reward's node for this very state) is overwritten whole with the current state, "
-            "action and reward instead of being reset (beyond the paper, issue 15; not with match_tracking)"
+            "action and reward instead of being reset (beyond the paper, issue 15); with match_tracking the nodes reset "
+            "before it raise the state vigilance as usual"
         },
     )
     match_tracking: bool = field(default=False, metadata={"help": "raise state vigilance on reset (off in the paper)"})
@@ -170,8 +171,6 @@ class TDFalconConfig:
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"q_range must be finite [lo, hi] with lo < hi, got {[lo, hi]}")
         self.q_range = (lo, hi)
-        if self.state_overwrite and self.match_tracking:
-            raise ValueError("state_overwrite is not available with match_tracking; turn one of them off")
         if self.success_target not in ("td", "reward"):
             raise ValueError(f"success_target must be 'td' or 'reward', got {self.success_target!r}")
         if self.success_threshold is not None:
