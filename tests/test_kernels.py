@@ -410,3 +410,23 @@ def test_tensors_on_another_device_go_to_the_torch_path() -> None:
     assert fused.update(s, one, r.to("meta"), s, t, None, None, None, None) is None
     assert fused.update(s, one, r, s, t, meta, None, None, None) is None
     assert fused.update(s, one, r, s, t, None, None, None, torch.zeros(1, A)) is not None  # all on CPU: served
+
+
+def test_per_network_epsilon_runs_the_kernel_and_agrees() -> None:
+    """A tensor epsilon, one value per network (batched seeds with their own schedules), stays
+    on the fused path (no silent torch fallback) and takes the torch path's decisions."""
+    a, b = pair(4)
+    torch_calls = []
+    original = a._act_torch
+
+    def counted(*args, **kwargs):
+        torch_calls.append(1)
+        return original(*args, **kwargs)
+
+    a._act_torch = counted
+    eps = torch.tensor([[0.0], [0.5], [1.0], [0.25]])
+    run_pair(a, b, 300, eps=eps)
+    assert torch_calls == []
+    # A shape that does not lay out one value per query is the torch path's to judge.
+    with pytest.raises(ValueError, match="epsilon"):
+        a.act(torch.rand(4, 1, D), torch.tensor([[0.5], [1.5], [0.0], [0.0]]))

@@ -724,7 +724,7 @@ if NUMBA_AVAILABLE:
                     bestk = kk
                     idx = a
             act[n] = idx if idx >= 0 else 0
-            flags[n] = 1 if u[nn * na + n] < eps[0] else 0
+            flags[n] = 1 if u[nn * na + n] < eps[n] else 0  # eps: one value per network
             if flags[n] == 1:
                 explore = True
         return EXPLORE if explore else OK
@@ -1273,7 +1273,7 @@ class FusedTDFalcon:
         self.ci = ci
         self.rows = int(ci[_RQ]) + 1
         self.rs = np.zeros(1, dtype=np.uint64)
-        self.eps = np.zeros(1, dtype=np.float32)
+        self.eps = np.zeros(self.N, dtype=np.float32)  # per network (a float fills every entry)
         self.flags = np.zeros(self.N, dtype=np.int64)
         self.info = np.zeros(self.N + 1, dtype=np.int64)
         self.regs = np.zeros((5, _CHUNK), dtype=dt)
@@ -1372,14 +1372,26 @@ class FusedTDFalcon:
     # ------------------------------------------------------------------ calls
     def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
-        if not isinstance(epsilon, (float, int)) or isinstance(epsilon, bool):
-            return None  # a tensor epsilon (per network) goes to the torch path
-        if not 0.0 <= epsilon <= 1.0 or not self._query(state) or state.numel() != self.N * self.D:
+        if not self._query(state) or state.numel() != self.N * self.D:
+            return None
+        lead = state.shape[:-1]
+        if isinstance(epsilon, torch.Tensor):
+            # One value per network (batched seeds with their own schedules), laid out like
+            # the query; compared in float32 like epsilon_greedy's draws. Anything else
+            # (another shape, a value out of [0, 1]) is the torch path's to refuse.
+            if epsilon.numel() != self.N or not epsilon.is_cpu or torch.broadcast_shapes(lead, epsilon.shape) != lead:
+                return None
+            e = epsilon.detach().to(torch.float32).reshape(-1)
+            if bool(((e < 0) | (e > 1) | torch.isnan(e)).any()):
+                return None
+            eps_values: Any = e.numpy()
+        elif isinstance(epsilon, (float, int)) and not isinstance(epsilon, bool) and 0.0 <= epsilon <= 1.0:
+            eps_values = epsilon
+        else:
             return None
         x = state if state.dtype is self.tdt and state.is_contiguous() else self._state(state)
         if x is None:
             return None
-        lead = state.shape[:-1]
         qshape = (*lead, self.A)
         maddr = 0
         if action_mask is not None:
@@ -1395,7 +1407,7 @@ class FusedTDFalcon:
         random_ties = self.ci[_TIE_RANDOM] == 1
         # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
         u = self._draw(n * a + n + (2 if random_ties else 0))
-        self.eps[0] = epsilon
+        self.eps[:] = eps_values
         q = torch.empty(qshape, dtype=self.tdt)
         action = torch.empty(lead, dtype=torch.long)
         st = k_decide(x.data_ptr(), maddr, q.data_ptr(), action.data_ptr(), 1, u, self.eps, self.flags,
