@@ -69,7 +69,7 @@ def test_the_config_labels_terminal_moves_like_the_java():
 @pytest.mark.slow
 def test_the_java_config_learns_navigation_in_400_trials(tmp_path):
     # Through the training path (scripts/train.py's), seed 0: measured 11 40 50 61% per
-    # 100-trial block (~25 s); without the terminal labels the config stays near 10% (5-16%
+    # 100-trial block (~25-30 s); without the terminal labels the config stays near 10% (8-16%
     # per block over 1,000 trials, docs/results.md section 7).
     cfg = load_train_config(
         CONFIG,
