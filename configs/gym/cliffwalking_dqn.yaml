@@ -2,13 +2,13 @@
 # stepping into the cliff; the optimal return is -13. The env has no time limit: episodes
 # end after 200 steps (env.max_episode_steps). Same env, budget and eval as cliffwalking_falcon.yaml.
 algo: dqn
-run: {name: cliffwalking_dqn, seed: 0, env_steps: 10000}
+run: {name: cliffwalking_dqn, seed: 0, env_steps: 5000}
 env:
   kind: gym
   id: CliffWalking-v1
   max_episode_steps: 200
   success_return: -13.0
-eval: {every: 250, unit: env_steps, episodes: 10, seed: 12345}
+eval: {every: 500, unit: env_steps, episodes: 10, seed: 12345}
 dqn:
   hidden: [64]
   lr: 0.001

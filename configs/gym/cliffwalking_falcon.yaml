@@ -4,13 +4,13 @@
 # the range: an untried move looks best, which explores systematically). Same env, budget
 # and eval as cliffwalking_dqn.yaml.
 algo: falcon
-run: {name: cliffwalking_falcon, seed: 0, env_steps: 10000}
+run: {name: cliffwalking_falcon, seed: 0, env_steps: 5000}
 env:
   kind: gym
   id: CliffWalking-v1
   max_episode_steps: 200
   success_return: -13.0
-eval: {every: 250, unit: env_steps, episodes: 10, seed: 12345}
+eval: {every: 500, unit: env_steps, episodes: 10, seed: 12345}
 falcon:
   state_complement: false
   predict_vigilance: state_action

@@ -2,7 +2,7 @@
 # goal, 0 elsewhere; the optimal greedy return is 1.0 (6 steps). Same env, budget and eval as
 # frozenlake_falcon.yaml. Inputs: the cell one-hot (FalconInputs). docs/training.md, "Gym envs".
 algo: dqn
-run: {name: frozenlake_dqn, seed: 0, env_steps: 5000}
+run: {name: frozenlake_dqn, seed: 0, env_steps: 2000}
 env:
   kind: gym
   id: FrozenLake-v1

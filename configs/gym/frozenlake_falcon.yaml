@@ -4,7 +4,7 @@
 # prediction vigilance, Q-learning eq. 7, reward vigilance 0 with overwrite: a Q table).
 # Same env, budget and eval as frozenlake_dqn.yaml. docs/training.md, "Gym envs".
 algo: falcon
-run: {name: frozenlake_falcon, seed: 0, env_steps: 5000}
+run: {name: frozenlake_falcon, seed: 0, env_steps: 2000}
 env:
   kind: gym
   id: FrozenLake-v1
