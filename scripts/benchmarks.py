@@ -243,8 +243,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--steps", default="full", help="full (the configs' run.env_steps), small (1,000) or an integer; evaluation every quarter of a non-full budget")
     p.add_argument("--jobs", type=int, default=1, help="runs at once (default 1)")
     p.add_argument("--logdir", type=Path, default=ROOT / "runs" / "benchmarks", help="where the run directories go")
+    p.add_argument("--merge", type=Path, nargs="+", metavar="JSON",
+                   help="write the report from these runs' .json files (earlier invocations, e.g. one per group of envs) instead of running")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md", help="the report (and its .json)")
     return p.parse_args(argv)
+
+
+def merge(args: argparse.Namespace) -> int:
+    """``--merge``: one report from the per-run results of earlier invocations (their ``.json``)."""
+    results = [RunResult(**{**d, "evals": [tuple(e) for e in d["evals"]]}) for p in args.merge for d in json.loads(p.read_text())]
+    envs = [e for e in ENVS if any(r.env == e for r in results)]
+    budgets, evals = {}, {}
+    for env in envs:
+        budgets[env], evals[env] = check_same_budget(env)
+        ran = {r.env_steps for r in results if r.env == env}
+        if ran != {budgets[env]}:
+            raise SystemExit(f"{env}: the runs have env_steps {sorted(ran)}, the configs' budget is {budgets[env]}; merge runs of the current configs")
+    algos = list(ALGOS)
+    results.sort(key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
+    seeds = min(len({r.seed for r in results if r.env == e and r.algo == a}) for e in envs for a in algos)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_report(args.out, results, envs, budgets, evals, ["--merge", *(str(p) for p in args.merge)], seeds, full=seeds >= 5)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -256,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     if bad or args.seeds < 1 or args.jobs < 1:
         print(f"error: unknown env/algo {bad} (envs: {list(ENVS)}, algos: {list(ALGOS)}), or --seeds/--jobs < 1", file=sys.stderr)
         return 2
+    if args.merge:
+        return merge(args)
     steps = None if args.steps == "full" else SMALL_STEPS if args.steps == "small" else int(args.steps)
     budgets, evals = {}, {}
     for env in envs:
@@ -272,6 +295,10 @@ def main(argv: list[str] | None = None) -> int:
             thr = ENVS[r.env][1]
             print(f"{r.env:20s} {r.algo:6s} seed {r.seed}: final return {r.evals[-1][1]:.3f}, "
                   f"steps to {thr:g}: {r.steps_to(thr)}, {r.wall_s:.1f} s", file=sys.stderr, flush=True)
+            # The report so far after every run (marked as partial): a long run cut short keeps its results.
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            done = sorted(results, key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
+            write_report(args.out, done, [e for e in envs if any(r.env == e for r in done)], budgets, evals, argv, args.seeds, full=False)
     results.sort(key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_report(args.out, results, envs, budgets, evals, argv, args.seeds, full=steps is None and args.seeds >= 5)

@@ -1,20 +1,20 @@
 # TorchRL DQN on Taxi-v4: 500 states (one-hot), -1 per step, -10 for an illegal pick-up or
-# drop-off, +20 for a delivery; the threshold is a greedy mean return >= 7.0 over 100
+# drop-off, +20 for a delivery; the threshold is a greedy mean return >= 7.0 over 50
 # held-out episodes (random starts; the registered reward threshold is 8). Same env, budget
 # and eval as taxi_falcon.yaml.
 algo: dqn
-run: {name: taxi_dqn, seed: 0, env_steps: 40000}
+run: {name: taxi_dqn, seed: 0, env_steps: 5000}
 env:
   kind: gym
   id: Taxi-v4
   success_return: 7.0
-eval: {every: 2000, unit: env_steps, episodes: 100, seed: 12345}
+eval: {every: 1250, unit: env_steps, episodes: 50, seed: 12345}
 dqn:
   hidden: [128]
   lr: 0.001
   batch_size: 64
-  buffer_size: 40000
-  learning_starts: 1000
+  buffer_size: 5000
+  learning_starts: 500
   updates_per_step: 0.5
   gamma: 0.99
   loss: smooth_l1
@@ -23,7 +23,7 @@ dqn:
   tau: 0.01
   eps_init: 1.0
   eps_end: 0.05
-  eps_anneal: 20000
+  eps_anneal: 4000
   eps_unit: frames
 logger: {block_trials: 100, image_every_trials: 0}
 checkpoint: {every_trials: 1000}

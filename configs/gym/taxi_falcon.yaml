@@ -2,13 +2,14 @@
 # delivery): the tabular preset on the 500 one-hot states with Q in raw units, q_range
 # [-30, 20] (an illegal action's -10 plus the discounted value of the state), initial_q 0
 # (above every step's -1: untried actions are tried). Same env, budget and eval as taxi_dqn.yaml.
+# The 5k budget is what the 2-core benchmark machine allows; Taxi needs ~30-40k (untuned here).
 algo: falcon
-run: {name: taxi_falcon, seed: 0, env_steps: 40000}
+run: {name: taxi_falcon, seed: 0, env_steps: 5000}
 env:
   kind: gym
   id: Taxi-v4
   success_return: 7.0
-eval: {every: 2000, unit: env_steps, episodes: 100, seed: 12345}
+eval: {every: 1250, unit: env_steps, episodes: 50, seed: 12345}
 falcon:
   state_complement: false
   predict_vigilance: state_action
