@@ -204,6 +204,31 @@ def test_benchmark_script_one_seed_tiny_budget(tmp_path) -> None:
     assert out.with_suffix(".json").is_file()
 
 
+
+def test_benchmark_merge_of_saved_runs(tmp_path) -> None:
+    import json
+
+    budget, _ = benchmarks.check_same_budget("frozenlake")
+
+    def run(algo: str, seed: int, evals: list, steps: int = budget) -> dict:
+        return dict(env="frozenlake", algo=algo, seed=seed, run_dir="r", evals=evals, env_steps=steps, wall_s=2.0,
+                    size_kind="nodes" if algo == "falcon" else "parameters", size=10.0)
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps([run("falcon", 0, [[250, 0.0], [500, 1.0]]), run("falcon", 1, [[250, 1.0], [500, 1.0]])]))
+    b.write_text(json.dumps([run("dqn", 0, [[250, 0.0], [500, 0.0]])]))
+    out = tmp_path / "m.md"
+    assert benchmarks.main(["--merge", str(a), str(b), "--out", str(out)]) == 0
+    text = out.read_text()
+    # falcon: seeds reach 1.0 at 500 and 250 -> median 375 over 2/2; dqn never.
+    assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | falcon | 375 (250–500), 2/2 |" in text
+    assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | dqn | not reached, 0/1 |" in text
+    assert "Smoke run" in text  # fewer than 5 seeds
+    b.write_text(json.dumps([run("dqn", 0, [[250, 0.0]], steps=budget + 1)]))
+    with pytest.raises(SystemExit, match="merge runs of the current configs"):
+        benchmarks.main(["--merge", str(a), str(b), "--out", str(out)])
+
+
 @pytest.mark.slow
 def test_cliffwalking_falcon_reaches_the_optimal_return(tmp_path) -> None:
     from torchrl_falcon.td_falcon import TDFalconConfig
