@@ -134,7 +134,11 @@ def run_one(env: str, algo: str, seed: int, steps: int | None, logdir: Path) -> 
     m = re.search(r"run dir: (.+)", proc.stderr)
     if proc.returncode != 0 or m is None:
         raise RuntimeError(f"{env} {algo} seed {seed} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
-    run_dir = Path(m.group(1).strip())
+    return read_run(env, algo, seed, Path(m.group(1).strip()))
+
+
+def read_run(env: str, algo: str, seed: int, run_dir: Path) -> RunResult:
+    """A finished run's result from its directory (``eval.csv``, ``metrics.csv``, ``config.yaml``)."""
     with (run_dir / "eval.csv").open() as f:
         evals = [(int(r["env_steps"]), float(r["return"])) for r in csv.DictReader(f)]
     with (run_dir / "metrics.csv").open() as f:
@@ -245,13 +249,39 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--logdir", type=Path, default=ROOT / "runs" / "benchmarks", help="where the run directories go")
     p.add_argument("--merge", type=Path, nargs="+", metavar="JSON",
                    help="write the report from these runs' .json files (earlier invocations, e.g. one per group of envs) instead of running")
+    p.add_argument("--first-seed", type=int, default=0, help="seeds --first-seed .. --first-seed + --seeds - 1 (default 0)")
+    p.add_argument("--collect", type=Path, metavar="LOGDIR",
+                   help="write the report from the finished runs under LOGDIR (<env>_<algo>_s<seed>/<time>/, as this script names "
+                        "them; the latest finished one per seed) instead of running: invocations cut short or split over seeds")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md", help="the report (and its .json)")
     return p.parse_args(argv)
 
 
+def collect(logdir: Path) -> list[RunResult]:
+    """The finished runs under ``logdir``: per (env, algo, seed) the latest run directory whose
+    last metrics row is at the config's budget (an interrupted run is skipped)."""
+    found: dict[tuple[str, str, int], RunResult] = {}
+    for run_dir in sorted(logdir.glob("*_s*/*/")):
+        m = re.fullmatch(r"(.+)_(falcon|dqn)_s(\d+)", run_dir.parent.name)
+        if m is None or m.group(1) not in ENVS or not (run_dir / "metrics.csv").is_file():
+            continue
+        env, algo, seed = m.group(1), m.group(2), int(m.group(3))
+        try:
+            r = read_run(env, algo, seed, run_dir)
+        except (OSError, IndexError, KeyError, ValueError):
+            continue  # started but not finished
+        budget, _ = check_same_budget(env)
+        if r.env_steps == budget and r.evals and r.evals[-1][0] == budget:
+            found[(env, algo, seed)] = r  # sorted: a later directory replaces an earlier one
+    return list(found.values())
+
+
 def merge(args: argparse.Namespace) -> int:
     """``--merge``: one report from the per-run results of earlier invocations (their ``.json``)."""
-    results = [RunResult(**{**d, "evals": [tuple(e) for e in d["evals"]]}) for p in args.merge for d in json.loads(p.read_text())]
+    if args.collect:
+        results = collect(args.collect)
+    else:
+        results = [RunResult(**{**d, "evals": [tuple(e) for e in d["evals"]]}) for p in args.merge for d in json.loads(p.read_text())]
     envs = [e for e in ENVS if any(r.env == e for r in results)]
     budgets, evals = {}, {}
     for env in envs:
@@ -263,7 +293,8 @@ def merge(args: argparse.Namespace) -> int:
     results.sort(key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
     seeds = min(len({r.seed for r in results if r.env == e and r.algo == a}) for e in envs for a in algos)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_report(args.out, results, envs, budgets, evals, ["--merge", *(str(p) for p in args.merge)], seeds, full=seeds >= 5)
+    how = ["--collect", str(args.collect)] if args.collect else ["--merge", *(str(p) for p in args.merge)]
+    write_report(args.out, results, envs, budgets, evals, how, seeds, full=seeds >= 5)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
@@ -277,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad or args.seeds < 1 or args.jobs < 1:
         print(f"error: unknown env/algo {bad} (envs: {list(ENVS)}, algos: {list(ALGOS)}), or --seeds/--jobs < 1", file=sys.stderr)
         return 2
-    if args.merge:
+    if args.merge or args.collect:
         return merge(args)
     steps = None if args.steps == "full" else SMALL_STEPS if args.steps == "small" else int(args.steps)
     budgets, evals = {}, {}
@@ -285,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
         budget, ev = check_same_budget(env)
         budgets[env] = budget if steps is None else steps
         evals[env] = ev if steps is None else {**ev, "every": max(steps // 4, 1)}
-    jobs = [(e, a, s) for e in envs for a in algos for s in range(args.seeds)]
+    jobs = [(e, a, s) for e in envs for a in algos for s in range(args.first_seed, args.first_seed + args.seeds)]
     results: list[RunResult] = []
     with cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = {pool.submit(run_one, e, a, s, steps, args.logdir): (e, a, s) for e, a, s in jobs}
