@@ -7,7 +7,7 @@ CONFIG ?= configs/quick.yaml
 # Extras installed into .venv: CI adds "sweep" (Ray Tune, ~520 MB) so the cluster test runs.
 EXTRAS ?= dev
 
-.PHONY: run test lint bench clean-venv
+.PHONY: run test lint clean-venv
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)

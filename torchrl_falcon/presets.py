@@ -28,9 +28,14 @@ one-hot encoded). Why each setting:
   the rewards and returns, e.g. ``falcon_preset("tabular", q_range=(-100, 0))``; Q is then
   in raw reward units, 0 stays "no reward yet" (the shifted zero of the reward field), and
   with every reward <= 0 it is optimistic, so untried moves are tried first.
-- ``td_alpha=0.5``. Stochastic transitions (slippery FrozenLake): ``td_alpha=0.1`` and
-  ``reward_learning="mean"`` (the template is the running mean of the TD targets), so one
-  slip does not overwrite a (state, action) value.
+- ``td_alpha=0.5``. Stochastic transitions (slippery FrozenLake): average the outcomes,
+  either with a small TD step and the default template overwrite (``td_alpha=0.1``, or 0.05)
+  or with ``reward_learning="mean"`` (the template is the running mean of the TD targets,
+  floored by ``reward_lr``, e.g. 0.05) and a full TD step, ``td_alpha=1.0``. Not both: the
+  mean of targets that move Q by 0.1 of the TD error barely moves (measured through
+  ``scripts/train.py`` on slippery FrozenLake: ``mean`` with ``td_alpha=0.1`` stays at 0.02
+  greedy success over 8k steps; overwrite with ``td_alpha=0.1`` reaches 0.62-0.68 in 10k
+  steps, docs/benchmarks.md; 0.72 over 100k steps in a lean loop, 5 seeds).
 
 ``"continuous"``: a Box observation scaled into [0, 1] by its bounds (CartPole, MountainCar):
 
@@ -43,7 +48,9 @@ one-hot encoded). Why each setting:
   ``reward_learning="overwrite"``: as for ``"tabular"``, one Q value per (region, action).
 - ``td_alpha=0.1``: a region holds many states, so each update moves its Q a little.
 - Rewards: CartPole's +1 per step needs ``q_range=(0, 1 / (1 - discount))`` (= (0, 20)), else
-  every target is clipped at 1 and nothing is learned. Regions multiply with the dimensions:
+  every target is clipped at 1 and nothing is learned. With such a range put ``initial_q`` at
+  its top (optimistic, e.g. 20): at the preset's 0 every untried action looks worst, the
+  greedy policy pushes one way and the return stays ~11 (configs/gym/cartpole_falcon.yaml). Regions multiply with the dimensions:
   raise ``initial_capacity`` (e.g. 1024) to avoid re-allocations.
 - Measured (CartPole-v1, ``FalconInputs`` bounds x 2.4, v 3, angle 0.21, angular v 3.5 with
   ``clamp=True``, ``q_range=(0, 20)``, epsilon 0.1, seed 0): the greedy return over 5 episodes

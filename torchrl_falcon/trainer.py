@@ -37,7 +37,7 @@ from tensordict import TensorDictBase
 from torchrl_falcon import run_guard
 from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_falcon.collector import FalconCollector
-from torchrl_falcon.config import load_config, save_config, to_dict
+from torchrl_falcon.config import flatten_keys, load_config, save_config, to_dict
 from torchrl_falcon.envs import MinefieldConfig, MinefieldEnv, Outcome
 from torchrl_falcon.objectives import FalconLoss, flatten_transitions
 from torchrl_falcon.policy import FalconPolicy
@@ -949,7 +949,7 @@ class FalconTrainer:
         return _Logger(exp_name=self.run_dir.name, log_dir=str(self.run_dir.parent))
 
     def _log_hparams(self) -> None:
-        flat = _flatten_hparams(to_dict(self.cfg))
+        flat = flatten_keys(to_dict(self.cfg), _hparam_value)
         last = self.rows[-1] if self.rows else None
         metrics = {}
         if last is not None:
@@ -1068,17 +1068,9 @@ def _fmt_num(v: Any) -> str:
     return "nan" if math.isnan(v) else repr(v)
 
 
-def _flatten_hparams(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten_hparams(v, key + "."))
-        elif isinstance(v, (bool, int, float, str)):
-            out[key] = v
-        else:
-            out[key] = str(v)
-    return out
+def _hparam_value(v: Any) -> Any:
+    """TensorBoard hparams take bool/int/float/str; anything else (lists, None) as its text."""
+    return v if isinstance(v, (bool, int, float, str)) else str(v)
 
 
 def _as_random_state(state: Any) -> tuple:
