@@ -236,6 +236,20 @@ class BlockStats:
     return_sum: float = 0.0  # gym: episode returns and lengths
     length_sum: float = 0.0
 
+    def add_trial(self, rec: dict[str, float], episode: bool = False) -> None:
+        """Count one ended trial's record (``trial_records`` / ``episode_records``); ``episode``:
+        also its return and length (gym)."""
+        self.trials += 1
+        self.success += rec["success"]
+        self.hit_mine += rec["hit_mine"]
+        self.collision += rec["collision"]
+        self.timeout += rec["timeout"]
+        self.nstep_sum += rec["nstep_sum"]
+        self.nstep_count += rec["nstep_count"]
+        if episode:
+            self.return_sum += rec["return"]
+            self.length_sum += rec["length"]
+
     def rates(self) -> dict[str, float]:
         t = max(self.trials, 1)
         return {
@@ -567,16 +581,7 @@ class FalconTrainer:
             if self.trials >= total:
                 break  # several fields may finish in the last step: count only `total` trials
             self.trials += 1
-            b.trials += 1
-            b.success += rec["success"]
-            b.hit_mine += rec["hit_mine"]
-            b.collision += rec["collision"]
-            b.timeout += rec["timeout"]
-            b.nstep_sum += rec["nstep_sum"]
-            b.nstep_count += rec["nstep_count"]
-            if self.gym:
-                b.return_sum += rec["return"]
-                b.length_sum += rec["length"]
+            b.add_trial(rec, episode=self.gym)
             if self.next_image_trial and self.trials >= self.next_image_trial:
                 self._image_due = True
         self._set_exploration()
@@ -598,14 +603,7 @@ class FalconTrainer:
             if self.seed_trials[k] >= total:
                 continue  # this seed is done; its field runs on until every seed is
             self.seed_trials[k] += 1
-            b = self.seed_blocks[k]
-            b.trials += 1
-            b.success += rec["success"]
-            b.hit_mine += rec["hit_mine"]
-            b.collision += rec["collision"]
-            b.timeout += rec["timeout"]
-            b.nstep_sum += rec["nstep_sum"]
-            b.nstep_count += rec["nstep_count"]
+            self.seed_blocks[k].add_trial(rec)
         self.trials = min(self.seed_trials)
         if self.next_image_trial and self.trials >= self.next_image_trial:
             self._image_due = True
