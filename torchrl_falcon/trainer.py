@@ -609,6 +609,19 @@ class FalconTrainer:
             self._image_due = True
         self._set_exploration()
 
+    def _block_row(self, b: BlockStats, trials: int, nodes: float, epsilon: float, **lead: Any) -> dict[str, Any]:
+        """One metrics.csv row for block ``b`` (``lead``: columns before ``trials``, e.g. ``seed``)."""
+        return {
+            **lead,
+            "trials": trials,
+            **b.rates(),
+            "nodes": nodes,
+            "epsilon": epsilon,
+            "wall_s": self.wall_s,
+            "env_steps": self.env_steps,
+            "decisions_per_s": b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
+        }
+
     def _end_seed_blocks(self, total: int) -> None:
         """``run.seeds > 1``: a metrics row for every seed whose block is full (or whose budget is done)."""
         every = self.cfg.logger.block_trials
@@ -619,14 +632,7 @@ class FalconTrainer:
                 continue
             if nodes is None:
                 nodes = self.policy.num_nodes.to(torch.float64).reshape(self.n_seeds, -1).mean(-1).tolist()
-            row = {"seed": k, "trials": self.seed_trials[k], **b.rates()}
-            row.update(
-                nodes=nodes[k],
-                epsilon=self.cfg.epsilon.value(self.seed_trials[k]),
-                wall_s=self.wall_s,
-                env_steps=self.env_steps,
-                decisions_per_s=b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
-            )
+            row = self._block_row(b, self.seed_trials[k], nodes[k], self.cfg.epsilon.value(self.seed_trials[k]), seed=k)
             self.rows.append(row)
             self._write_row(row)
             if self.logger is not None:
@@ -768,14 +774,7 @@ class FalconTrainer:
         if self.gym:
             return self._end_block_gym()
         b = self.block
-        row = {"trials": self.trials, **b.rates()}
-        row.update(
-            nodes=self._model_size(),
-            epsilon=self._epsilon(),
-            wall_s=self.wall_s,
-            env_steps=self.env_steps,
-            decisions_per_s=b.decisions / b.wall_s if b.wall_s > 0 else math.nan,
-        )
+        row = self._block_row(b, self.trials, self._model_size(), self._epsilon())
         self.rows.append(row)
         self._write_row(row)
         if self.logger is not None:
