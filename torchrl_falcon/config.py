@@ -1,62 +1,44 @@
-"""Schema-driven YAML configs for nested dataclasses.
+"""YAML configs for nested dataclass schemas, on OmegaConf structured configs.
 
-A *schema* is a (nested) dataclass whose field annotations say what a config may contain::
+A *schema* is a (nested) dataclass: its annotations say what a config may contain, its field
+metadata what values are allowed::
 
     @dataclass
     class FalconConfig:
         rho: tuple[float, float, float] = field(
-            default=(0.5, 0.2, 0.5),
-            metadata={"range": (0.0, 1.0), "help": "vigilance per channel"},
+            default=(0.5, 0.2, 0.5), metadata={"range": (0.0, 1.0), "help": "vigilance per channel"}
         )
         td_rule: Literal["q_learning", "sarsa", "bounded_q"] = "bounded_q"
 
-    @dataclass
-    class TrainConfig:
-        seed: int = 0
-        falcon: FalconConfig = field(default_factory=FalconConfig)
-
     cfg = load_config(TrainConfig, "configs/quick.yaml", ["falcon.rho=[0.6, 0.2, 0.5]"])
 
-Everything is checked before any work starts: unknown keys (with a ``difflib`` suggestion),
-wrong types and out-of-range values. *All* problems are collected in one pass and raised
-together as one :class:`ConfigError`, each naming the dotted key (``falcon.rho[0]``), the
-offending value and what is allowed.
+The engine is OmegaConf: the schema becomes one ``OmegaConf.structured`` config per class
+(:func:`_template`, annotations OmegaConf lacks, like ``str | torch.device``, as ``Any``); the
+file and the ``--set`` overrides are merged into a copy with ``OmegaConf.update`` (converting
+``1`` to ``1.0`` and lists to tuples, checking ``Literal``, ``X | None``, tuple lengths, required
+keys) and read back with ``OmegaConf.to_container``. The thin layer here adds what it lacks:
 
-Supported annotations: ``bool``, ``int``, ``float`` (an int is accepted and converted; a bool
-never counts as a number), ``str``, ``Literal[...]``, ``X | None`` (and other unions, tried in
-order), ``tuple[X, Y, Z]``, ``tuple[X, ...]``, ``list[X]`` (YAML lists), ``dict[str, X]``
-(YAML mappings with free keys), ``typing.Any`` and nested dataclasses (YAML mappings).
+* every problem is collected (OmegaConf stops at the first), each naming the dotted key
+  (``falcon.rho[0]``), the value, what is allowed and a ``difflib`` did-you-mean;
+* strict scalars (OmegaConf reads ``1``/``"yes"`` as ``true``, ``12`` as ``"12"``, ``"7"`` as
+  ``7``): a bool must be a bool, an int an int (not a bool or a float), a str a str; a float
+  takes an int or a numeric string (``"1e-3"``);
+* the per-key checks of the field metadata, one pass (:func:`check_fields`); cross-key checks
+  are in ``__post_init__`` (reported as ``section 'falcon': ...``) and
+  :func:`torchrl_falcon.run_guard.check_train_config`;
+* YAML with anchors/aliases and duplicate keys refused and ``1e-3`` read as a float (YAML 1.2;
+  PyYAML implements 1.1); strings are never interpolated (a ``${`` in a value is refused).
 
-Field metadata understood (``dataclasses.field(metadata={...})``):
-
-``"range": (lo, hi)``
-    inclusive bounds; either may be ``None`` (open). On a tuple/list/dict field the range
-    applies to every element; a tuple of ranges (``((0, 1), (0, 1), (0, None))``) gives one
-    range per position of a fixed-length tuple.
-``"exclusive_low": True`` / ``"exclusive_high": True``
-    make the corresponding bound strict.
-``"choices": (...)``
-    allowed values for a non-``Literal`` field (e.g. ``int`` team sizes ``(1, 2, 4, 8)``);
-    applies per element on sequences.
-``"help": "..."``
-    shown in error messages and by :func:`describe`.
-``"allow_nonfinite": True``
-    accept ``inf``/``-inf``/``nan`` for a float field. Without it every float (also inside
-    tuples, lists and mappings) must be finite: ``.inf`` or ``.nan`` are config errors, since
-    they train silently into NaN weights or hang loops that count up to them.
-``"big_int": True``
-    accept ints beyond 64 bits (otherwise ``|value| <= 2**63 - 1``, :data:`INT_LIMIT`).
-
-A dataclass's own ``__post_init__`` raising ``ValueError``/``TypeError`` is reported as a
-config error naming the section.
-
-PyYAML implements YAML 1.1, where ``1e-3`` is a *string*. Files and overrides here are read
-with a loader that resolves such numbers as floats (YAML 1.2 behaviour), and float fields
-also accept numeric strings like ``"1e-3"`` from data loaded elsewhere.
+Field metadata: ``"range": (lo, hi)`` inclusive, ``None`` open, per element on containers, or a
+tuple of ranges, one per position; ``"exclusive_low"``/``"exclusive_high": True``; ``"choices":
+(...)`` for a non-``Literal`` field; ``"help"`` (messages, :func:`describe`); ``"allow_nonfinite":
+True`` (otherwise every float must be finite: ``.inf`` trains into NaN weights or hangs loops
+counting up to it); ``"big_int": True`` (otherwise ``|value| <= 2**63 - 1``, :data:`INT_LIMIT`).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import functools
@@ -68,13 +50,16 @@ import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal, TypeVar, Union
+from typing import Any, Literal, Optional, TypeVar, Union
 
 import yaml
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 __all__ = [
     "ConfigError",
     "apply_overrides",
+    "check_fields",
     "describe",
     "dump_yaml",
     "flatten_keys",
@@ -208,8 +193,11 @@ def dump_yaml(data: Any) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# Schema introspection
+# Schema introspection and messages
 # --------------------------------------------------------------------------------------------
+
+_NONE = type(None)
+_SCALARS = (bool, int, float, str)
 
 
 @functools.cache
@@ -229,33 +217,35 @@ def _is_union(tp: Any) -> bool:
     return typing.get_origin(tp) in (Union, types.UnionType)
 
 
+def _strip_none(tp: Any) -> Any:
+    """``X | None`` -> ``X`` (other types unchanged)."""
+    if _is_union(tp):
+        rest = [a for a in typing.get_args(tp) if a is not _NONE]
+        if len(rest) == 1:
+            return rest[0]
+    return tp
+
+
 def _section_types(tp: Any) -> list[Any]:
     """Types a dotted key can descend into: dataclasses, dict[str, X] (through ``| None``)."""
     if _is_union(tp):
-        out = []
-        for a in typing.get_args(tp):
-            out.extend(_section_types(a))
-        return out
-    if _is_dataclass_type(tp) or typing.get_origin(tp) is dict:
-        return [tp]
-    return []
+        return [s for a in typing.get_args(tp) for s in _section_types(a)]
+    return [tp] if _is_dataclass_type(tp) or typing.get_origin(tp) is dict else []
 
 
 def _all_keys(cls: type, prefix: str = "") -> list[str]:
     """Every dotted key of a schema (sections included), for suggestions."""
     out: list[str] = []
-    hints = _hints(cls)
     for f in _fields(cls):
-        key = f"{prefix}{f.name}"
-        out.append(key)
-        for sub in _section_types(hints[f.name]):
+        out.append(prefix + f.name)
+        for sub in _section_types(_hints(cls)[f.name]):
             if _is_dataclass_type(sub):
-                out.extend(_all_keys(sub, key + "."))
+                out.extend(_all_keys(sub, f"{prefix}{f.name}."))
     return out
 
 
 def _type_name(tp: Any) -> str:
-    if tp is type(None):
+    if tp is _NONE:
         return "null"
     if tp is Any:
         return "any value"
@@ -271,7 +261,7 @@ def _type_name(tp: Any) -> str:
             return f"a list of {_type_name(args[0])}"
         if not args:
             return "a list"
-        if len(set(args)) == 1 and args[0] in (bool, int, float, str):
+        if len(set(args)) == 1 and args[0] in _SCALARS:
             return f"a list of {len(args)} {args[0].__name__}s"
         return f"a list of {len(args)} values [{', '.join(_type_name(a) for a in args)}]"
     if origin is list:
@@ -282,7 +272,7 @@ def _type_name(tp: Any) -> str:
 
 
 def _fmt(value: Any) -> str:
-    """Show a value the way a user wrote it (YAML-ish), with its type when that helps."""
+    """Show a value the way a user wrote it (YAML-ish)."""
     if value is None:
         return "null"
     if isinstance(value, bool):
@@ -292,6 +282,10 @@ def _fmt(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return _short(repr(list(value)))
     return _short(repr(value))
+
+
+def _got(value: Any) -> str:
+    return "null" if value is None else f"{type(value).__name__} {_fmt(value)}"
 
 
 def _short(s: str, n: int = 80) -> str:
@@ -307,190 +301,19 @@ def _join(path: str, name: str) -> str:
     return f"{path}.{name}" if path else name
 
 
-# --------------------------------------------------------------------------------------------
-# Conversion / validation
-# --------------------------------------------------------------------------------------------
-
-
-class _Invalid:
-    """Marker for a value that failed validation (its errors are already recorded)."""
-
-    def __repr__(self) -> str:
-        return "<invalid>"
-
-
-_INVALID: Any = _Invalid()
-
-
-@dataclasses.dataclass
-class _Ctx:
-    errors: list[str]
-    root: type | None = None  # for cross-section key suggestions
-
-
-def flatten_keys(d: Mapping[str, Any], leaf: Callable[[Any], Any] = lambda v: v, prefix: str = "") -> dict[str, Any]:
-    """Nested mappings as one level of dotted keys (``{"a": {"b": 1}}`` -> ``{"a.b": 1}``),
-    each leaf value passed through ``leaf``."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, Mapping):
-            out.update(flatten_keys(v, leaf, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = leaf(v)
-    return out
-
-
 def _help_suffix(meta: Mapping[str, Any]) -> str:
     h = meta.get("help")
     return f" [{h}]" if h else ""
 
 
-def _convert(tp: Any, value: Any, key: str, ctx: _Ctx, meta: Mapping[str, Any]) -> Any:
-    """Convert ``value`` to ``tp``; on failure record an error and return ``_INVALID``."""
-    errors = ctx.errors
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-
-    def refuse(problem: str) -> Any:
-        errors.append(f"{key}: {problem}{_help_suffix(meta)}")
-        return _INVALID
-
-    def bad(expected: str | None = None) -> Any:
-        expected = expected or _type_name(tp)
-        got = "null" if value is None else f"{type(value).__name__} {_fmt(value)}"
-        return refuse(f"expected {expected}, got {got}")
-
-    if tp is Any:
-        return value
-    if _is_union(tp):
-        if value is None and type(None) in args:
-            return None
-        options = [a for a in args if a is not type(None)]
-        if len(options) == 1:  # X | None: report X's own, more precise, errors
-            return _convert(options[0], value, key, ctx, meta)
-        for opt in options:
-            trial = _Ctx([], ctx.root)
-            out = _convert(opt, value, key, trial, meta)
-            if not trial.errors:
-                return out
-        return bad()
-    if origin is Literal:
-        for a in args:
-            if value == a and type(value) is type(a):
-                return a
-        if isinstance(value, float) and any(type(a) is int and a == value for a in args):
-            return int(value)
-        return _invalid_choice(value, args, key, errors, meta)
-    if _is_dataclass_type(tp):
-        if isinstance(value, tp):
-            return value
-        if value is None:  # an empty YAML section ("falcon:" with every key commented out)
-            value = {}
-        if not isinstance(value, Mapping):
-            return bad()
-        return _build(tp, value, key, ctx)
-    if tp is bool:
-        return value if isinstance(value, bool) else bad("bool (true or false)")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            if abs(value) > INT_LIMIT and not meta.get("big_int"):
-                return refuse(f"value {_short(str(value), 40)} is too large; allowed: integers with "
-                              f"|value| <= {INT_LIMIT} (2**63 - 1)")
-            return _check_scalar(value, key, errors, meta)
-        return bad()
-    if tp is float:
-        if isinstance(value, bool):
-            return bad()
-        if isinstance(value, int):
-            try:
-                value = float(value)
-            except OverflowError:
-                value = math.inf if value > 0 else -math.inf
-        if isinstance(value, str) and _NUMERIC_STR_RE.match(value):
-            value = float(value)
-        if isinstance(value, float):
-            if not math.isfinite(value) and not meta.get("allow_nonfinite"):
-                return refuse(f"value {_fmt(value)} is not a finite number; allowed: finite floats")
-            return _check_scalar(value, key, errors, meta)
-        return bad()
-    if tp is str:
-        if isinstance(value, str):
-            return _check_scalar(value, key, errors, meta)
-        return bad("str (quote it if it looks like a number or a boolean)")
-    if origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            return bad()
-        variadic = origin is list or not args or (len(args) == 2 and args[1] is Ellipsis)
-        if variadic:
-            elem_types = [args[0] if args else Any] * len(value)
-        else:
-            if len(value) != len(args):
-                return refuse(f"expected {_type_name(tp)}, got {len(value)} value{'s' if len(value) != 1 else ''} {_fmt(value)}")
-            elem_types = list(args)
-        out = []
-        for i, (et, v) in enumerate(zip(elem_types, value, strict=True)):
-            out.append(_convert(et, v, f"{key}[{i}]", ctx, _element_meta(meta, i)))
-        if any(o is _INVALID for o in out):
-            return _INVALID
-        return tuple(out) if origin is tuple else out
-    if origin is dict:
-        if not isinstance(value, Mapping):
-            return bad()
-        kt, vt = args if args else (Any, Any)
-        result: dict[Any, Any] = {}
-        ok = True
-        for k, v in value.items():
-            if kt is str and not isinstance(k, str):
-                errors.append(f"{key}: keys must be strings, got {type(k).__name__} {_fmt(k)}")
-                ok = False
-                continue
-            out_v = _convert(vt, v, f"{key}.{k}", ctx, meta)
-            ok = ok and out_v is not _INVALID
-            result[k] = out_v
-        return result if ok else _INVALID
-    if isinstance(tp, type):  # any other plain class: accept instances as they are
-        return value if isinstance(value, tp) else bad()
-    raise TypeError(f"config schema: unsupported annotation {tp!r} for key {key!r}")
-
-
-def _element_meta(meta: Mapping[str, Any], i: int) -> Mapping[str, Any]:
-    rng = meta.get("range")
-    if rng is not None and len(rng) > 0 and isinstance(rng[0], (tuple, list)):
-        return {**meta, "range": rng[i] if i < len(rng) else None}
-    return meta
-
-
-def _invalid_choice(value: Any, allowed: Sequence[Any], key: str, errors: list[str], meta: Mapping[str, Any]) -> Any:
-    """Record "invalid value; allowed values: ..." (with a spelling suggestion) for a Literal or ``choices``."""
+def _choice_error(value: Any, allowed: Sequence[Any], key: str, meta: Mapping[str, Any]) -> str:
+    """``invalid value ...; allowed values: ...`` (with a spelling suggestion)."""
     msg = f"{key}: invalid value {_fmt(value)}; allowed values: {', '.join(repr(a) for a in allowed)}"
     if isinstance(value, str):
         hint = _suggest(value, [a for a in allowed if isinstance(a, str)])
         if hint is not None:
             msg += f" (did you mean {hint!r}?)"
-    errors.append(msg + _help_suffix(meta))
-    return _INVALID
-
-
-def _check_scalar(value: Any, key: str, errors: list[str], meta: Mapping[str, Any]) -> Any:
-    choices = meta.get("choices")
-    if choices is not None and value not in choices:
-        return _invalid_choice(value, choices, key, errors, meta)
-    rng = meta.get("range")
-    if rng is None or isinstance(value, str):
-        return value
-    lo, hi = rng
-    ex_lo, ex_hi = bool(meta.get("exclusive_low")), bool(meta.get("exclusive_high"))
-    ok = value == value  # NaN is never in range
-    if lo is not None:
-        ok = ok and (value > lo if ex_lo else value >= lo)
-    if hi is not None:
-        ok = ok and (value < hi if ex_hi else value <= hi)
-    if not ok:
-        errors.append(
-            f"{key}: value {_fmt(value)} is out of range; allowed: "
-            f"{_range_text(lo, hi, ex_lo, ex_hi)}{_help_suffix(meta)}"
-        )
-        return _INVALID
-    return value
+    return msg + _help_suffix(meta)
 
 
 def _range_text(lo: Any, hi: Any, ex_lo: bool, ex_hi: bool) -> str:
@@ -503,9 +326,7 @@ def _range_text(lo: Any, hi: Any, ex_lo: bool, ex_hi: bool) -> str:
     return "any value"
 
 
-def _unknown_key_message(
-    cls: type, path: str, name: Any, ctx: _Ctx, *, as_section: bool = False
-) -> str:
+def _unknown_key_message(cls: type, path: str, name: Any, root: type | None, *, as_section: bool = False) -> str:
     """``unknown key ...; did you mean ...? valid keys: ...``.
 
     ``as_section``: the unknown name is used as a section (``foo.bar=1``, ``foo: {bar: 1}``);
@@ -513,62 +334,263 @@ def _unknown_key_message(
     (``foo`` is not ``epsilon.floor``). A leaf name misplaced at the top level (``rho: 0.5``)
     gets the section it belongs to only on an exact match; deeper, close leaf names too.
     """
-    key = _join(path, str(name))
     valid = [f.name for f in _fields(cls)]
-    msg = f"unknown key {key!r}"
-    hint = _suggest(str(name), valid) if isinstance(name, str) else None
+    msg = f"unknown key {_join(path, str(name))!r}"
+    hint = _suggest(name, valid) if isinstance(name, str) else None
     if hint is not None:
         msg += f"; did you mean {_join(path, hint)!r}?"
-    elif isinstance(name, str) and ctx.root is not None and not as_section:
+    elif isinstance(name, str) and root is not None and not as_section:
         # Maybe it belongs to another section: compare with the last part of every dotted key.
-        elsewhere = [k for k in _all_keys(ctx.root) if k.rsplit(".", 1)[-1] == name]
+        elsewhere = [k for k in _all_keys(root) if k.rsplit(".", 1)[-1] == name]
         if not elsewhere and path:
-            leaves = {k.rsplit(".", 1)[-1]: k for k in _all_keys(ctx.root)}
+            leaves = {k.rsplit(".", 1)[-1]: k for k in _all_keys(root)}
             close = _suggest(name, list(leaves))
             elsewhere = [leaves[close]] if close else []
         if elsewhere:
             msg += f"; did you mean {elsewhere[0]!r}?"
     shown = valid if len(valid) <= _MAX_LISTED_KEYS else [*valid[:_MAX_LISTED_KEYS], "..."]
     section = f" in section {path!r}" if path else ""
-    sep = " " if msg.endswith("?") else "; "
-    return msg + f"{sep}valid keys{section}: {', '.join(shown)}"
+    return msg + f"{' ' if msg.endswith('?') else '; '}valid keys{section}: {', '.join(shown)}"
 
 
-def _build(cls: type, data: Mapping[str, Any], path: str, ctx: _Ctx) -> Any:
-    hints = _hints(cls)
+# --------------------------------------------------------------------------------------------
+# The OmegaConf schema of a dataclass
+# --------------------------------------------------------------------------------------------
+
+
+def _omega_type(tp: Any) -> Any:
+    """The annotation OmegaConf gets for ``tp``: itself where OmegaConf supports it, else ``Any``
+    (e.g. ``str | torch.device``), left to :func:`_strict_errors`."""
+    if _is_dataclass_type(tp):
+        return _omega_class(tp)
+    if tp is Any or tp in (*_SCALARS, _NONE):
+        return tp
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        return tp
+    if _is_union(tp):
+        if any(_is_dataclass_type(a) for a in args):
+            raise TypeError(f"config schema: optional sections are not supported ({tp!r}); give the section defaults")
+        mapped = [_omega_type(a) for a in args]
+        if all(m in (*_SCALARS, _NONE) or typing.get_origin(m) is Literal for m in mapped):
+            return Union[tuple(mapped)]  # noqa: UP007  (built at run time)
+        rest = [m for m in mapped if m is not _NONE]
+        return Optional[rest[0]] if len(rest) == 1 and rest[0] is not Any else Any  # noqa: UP045
+    if origin is list:
+        return list[_omega_type(args[0]) if args else Any]
+    if origin is tuple:
+        return tuple[tuple(a if a is Ellipsis else _omega_type(a) for a in args)] if args else tuple[Any, ...]
+    if origin is dict:
+        return dict[str, _omega_type(args[1]) if args else Any]
+    return Any
+
+
+@functools.cache
+def _omega_class(cls: type) -> type:
+    """A plain dataclass with ``cls``'s init fields, OmegaConf-compatible annotations and the
+    defaults as plain data."""
+    specs = []
+    for f in _fields(cls):
+        tp = _hints(cls)[f.name]
+        if _is_dataclass_type(tp):
+            if f.default_factory is not tp:
+                raise TypeError(f"config schema {cls.__name__}.{f.name}: a section's default must be field(default_factory={tp.__name__})")
+            spec = dataclasses.field(default_factory=_omega_class(tp))
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            spec = dataclasses.field(default=MISSING)
+        else:
+            spec = dataclasses.field(default_factory=lambda f=f: _plain(f.default if f.default is not dataclasses.MISSING else f.default_factory()))
+        specs.append((f.name, _omega_type(tp), spec))
+    return dataclasses.make_dataclass(f"{cls.__name__}Schema", specs)
+
+
+@functools.cache
+def _template(cls: type) -> DictConfig:
+    """``OmegaConf.structured`` of ``cls`` holding its defaults (deep-copied for each use)."""
+    return OmegaConf.structured(_omega_class(cls))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation: strict types, OmegaConf merge, metadata checks, construction
+# --------------------------------------------------------------------------------------------
+
+
+def _elements(tp: Any, value: Any, key: str, meta: Mapping[str, Any]) -> list[tuple[Any, Any, str, Mapping[str, Any]]]:
+    """``(type, value, key, metadata)`` of each element of a list, tuple or mapping ``value`` of
+    container type ``tp``; none for other values, or for a fixed-length tuple given another
+    number of values (OmegaConf refuses that)."""
+    tp = _strip_none(tp)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is dict and isinstance(value, Mapping):
+        return [(args[1] if args else Any, v, f"{key}.{k}", meta) for k, v in value.items()]
+    if origin not in (list, tuple) or not isinstance(value, (list, tuple)):
+        return []
+    if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+        if len(args) != len(value):
+            return []
+        types_ = list(args)
+    else:
+        types_ = [args[0] if args else Any] * len(value)
+    return [(t, v, f"{key}[{i}]", _element_meta(meta, i)) for i, (t, v) in enumerate(zip(types_, value, strict=True))]
+
+
+def _element_meta(meta: Mapping[str, Any], i: int) -> Mapping[str, Any]:
+    rng = meta.get("range")
+    if rng is not None and len(rng) > 0 and isinstance(rng[0], (tuple, list)):
+        return {**meta, "range": rng[i] if i < len(rng) else None}
+    return meta
+
+
+def _strict_errors(tp: Any, value: Any, key: str, meta: Mapping[str, Any]) -> list[str]:
+    """The type errors OmegaConf would let through by converting (``1`` to ``true``, ``12`` to
+    ``"12"``, ``"7"`` to ``7``) or cannot see (``Any`` annotations), per element of containers."""
+
+    def bad(expected: str | None = None) -> list[str]:
+        return [f"{key}: expected {expected or _type_name(tp)}, got {_got(value)}{_help_suffix(meta)}"]
+
+    if isinstance(value, str) and "${" in value:
+        return [f"{key}: value {_fmt(value)} contains '${{': interpolations are not supported in configs; "
+                f"write the value out{_help_suffix(meta)}"]
+    if value is None or tp is Any:
+        return []  # None for a non-optional key: OmegaConf refuses it (_omega_error)
+    if _is_union(tp) and _strip_none(tp) is tp:  # a union of several types: one must take it
+        return [] if any(not _strict_errors(a, value, key, meta) for a in typing.get_args(tp)) else bad()
+    tp = _strip_none(tp)
+    if tp is bool:
+        return [] if isinstance(value, bool) else bad("bool (true or false)")
+    if tp is int:
+        return [] if isinstance(value, int) and not isinstance(value, bool) else bad()
+    if tp is float:
+        numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+        return [] if numeric or (isinstance(value, str) and _NUMERIC_STR_RE.match(value)) else bad()
+    if tp is str:
+        return [] if isinstance(value, str) else bad("str (quote it if it looks like a number or a boolean)")
+    if isinstance(value, Mapping) and typing.get_origin(tp) is dict:
+        keys = [f"{key}: keys must be strings, got {_got(k)}" for k in value if not isinstance(k, str)]
+        if keys:
+            return keys
+    if isinstance(tp, type) and not _is_dataclass_type(tp) and typing.get_origin(tp) is None:
+        return [] if isinstance(value, tp) else bad()  # a plain class OmegaConf cannot hold
+    return [e for args in _elements(tp, value, key, meta) for e in _strict_errors(*args)]
+
+
+def _omega_error(tp: Any, value: Any, key: str, meta: Mapping[str, Any]) -> str:
+    """The message for a value OmegaConf refused (after :func:`_strict_errors` found nothing)."""
+    inner = _strip_none(tp) if value is not None else tp
+    args = typing.get_args(inner)
+    if typing.get_origin(inner) is Literal:
+        return _choice_error(value, args, key, meta)
+    expected, got = _type_name(tp), _got(value)
+    if typing.get_origin(inner) is tuple and isinstance(value, (list, tuple)) and args and args[-1] is not Ellipsis and len(value) != len(args):
+        expected, got = _type_name(inner), f"{len(value)} value{'s' if len(value) != 1 else ''} {_fmt(value)}"
+    return f"{key}: expected {expected}, got {got}{_help_suffix(meta)}"
+
+
+def _merge(node: DictConfig, cls: type, data: Mapping[str, Any], path: str, errors: list[str], root: type | None) -> None:
+    """Merge plain ``data`` into the structured config ``node`` (of schema ``cls``) key by key,
+    recording every problem instead of stopping at the first."""
     fields = {f.name: f for f in _fields(cls)}
+    for name, value in data.items():
+        key, f = _join(path, str(name)), fields.get(name)  # type: ignore[call-overload]
+        if f is None:
+            errors.append(_unknown_key_message(cls, path, name, root, as_section=isinstance(value, Mapping)))
+            continue
+        tp = _hints(cls)[name]
+        if _is_dataclass_type(tp):
+            value = to_dict(value) if isinstance(value, tp) else {} if value is None else value  # None: "falcon:" emptied
+            if isinstance(value, Mapping):
+                _merge(node[name], tp, value, key, errors, root)
+            else:
+                errors.append(f"{key}: expected {_type_name(tp)}, got {_got(value)}")
+            continue
+        problems = _strict_errors(tp, value, key, f.metadata)
+        if problems:
+            errors.extend(problems)
+            continue
+        try:
+            OmegaConf.update(node, name, value, merge=False)
+        except (OmegaConfBaseException, ValueError, TypeError, OverflowError):
+            errors.append(_omega_error(tp, value, key, f.metadata))
+
+
+def _check_value(tp: Any, value: Any, key: str, meta: Mapping[str, Any], errors: list[str]) -> None:
+    """The per-key checks of one (converted) value: finite floats, int64, choices, range."""
+    elements = _elements(tp, value, key, meta)
+    if elements or isinstance(value, (list, tuple, Mapping)):
+        for args in elements:
+            _check_value(*args, errors)
+        return
+    inner = _strip_none(tp)
+    ok_int = not isinstance(value, int) or isinstance(value, bool) or abs(value) <= INT_LIMIT or meta.get("big_int")
+    if value is None:
+        return
+    if typing.get_origin(inner) is Literal and value not in typing.get_args(inner):
+        errors.append(_choice_error(value, typing.get_args(inner), key, meta))
+    elif isinstance(value, float) and not math.isfinite(value) and not meta.get("allow_nonfinite"):
+        errors.append(f"{key}: value {_fmt(value)} is not a finite number; allowed: finite floats{_help_suffix(meta)}")
+    elif not ok_int:
+        errors.append(f"{key}: value {_short(str(value), 40)} is too large; allowed: integers with "
+                      f"|value| <= {INT_LIMIT} (2**63 - 1){_help_suffix(meta)}")
+    elif meta.get("choices") is not None and value not in meta["choices"]:
+        errors.append(_choice_error(value, meta["choices"], key, meta))
+    elif meta.get("range") is not None and not isinstance(value, (str, bool)):
+        lo, hi = meta["range"]
+        ex_lo, ex_hi = bool(meta.get("exclusive_low")), bool(meta.get("exclusive_high"))
+        ok = value == value  # NaN is never in range
+        if lo is not None:
+            ok = ok and (value > lo if ex_lo else value >= lo)
+        if hi is not None:
+            ok = ok and (value < hi if ex_hi else value <= hi)
+        if not ok:
+            errors.append(f"{key}: value {_fmt(value)} is out of range; allowed: "
+                          f"{_range_text(lo, hi, ex_lo, ex_hi)}{_help_suffix(meta)}")
+
+
+def _check_all(cls: type, data: Mapping[str, Any], path: str, errors: list[str]) -> None:
+    for f in _fields(cls):
+        if f.name not in data:
+            continue
+        tp, value, key = _hints(cls)[f.name], data[f.name], _join(path, f.name)
+        if _is_dataclass_type(tp) and isinstance(value, Mapping):
+            _check_all(tp, value, key, errors)
+        elif not (isinstance(value, str) and value == MISSING):
+            _check_value(tp, value, key, f.metadata, errors)
+
+
+def check_fields(instance: Any, *, path: str = "") -> None:
+    """The per-key checks of the field metadata (ranges, choices, finite floats, int64 and
+    ``Literal`` values) of a dataclass instance and its sections, e.g. one built in code.
+
+    The single implementation of these checks: :func:`from_dict` runs it on every config it
+    builds. Raises :class:`ConfigError` listing every problem.
+    """
+    errors: list[str] = []
+    _check_all(type(instance), to_dict(instance), path, errors)
+    if errors:
+        raise ConfigError(errors)
+
+
+def _instantiate(cls: type, data: Mapping[str, Any], path: str, errors: list[str]) -> Any:
+    """Build ``cls`` (and its sections) from checked plain data; ``__post_init__`` errors are
+    reported naming the section. Returns None after recording an error."""
     kwargs: dict[str, Any] = {}
     ok = True
-    for name, value in data.items():
-        if name not in fields:
-            ctx.errors.append(
-                _unknown_key_message(cls, path, name, ctx, as_section=isinstance(value, Mapping))
-            )
+    for f in _fields(cls):
+        tp, value, key = _hints(cls)[f.name], data[f.name], _join(path, f.name)
+        if _is_dataclass_type(tp):
+            value = _instantiate(tp, value, key, errors)
+            ok = ok and value is not None
+        elif isinstance(value, str) and value == MISSING:
+            errors.append(f"missing required key {key!r} (expected {_type_name(tp)}){_help_suffix(f.metadata)}")
             ok = False
-            continue
-        f = fields[name]
-        out = _convert(hints[name], value, _join(path, name), ctx, f.metadata)
-        if out is _INVALID:
-            ok = False
-        else:
-            kwargs[name] = out
-    for name, f in fields.items():
-        if name in data:
-            continue
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            ctx.errors.append(
-                f"missing required key {_join(path, name)!r} "
-                f"(expected {_type_name(hints[name])}){_help_suffix(f.metadata)}"
-            )
-            ok = False
+        kwargs[f.name] = value
     if not ok:
-        return _INVALID
+        return None
     try:
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:
-        where = f"section {path!r}" if path else f"config ({cls.__name__})"
-        ctx.errors.append(f"{where}: {exc}")
-        return _INVALID
+        errors.append(f"{f'section {path!r}' if path else f'config ({cls.__name__})'}: {exc}")
+        return None
 
 
 def from_dict(schema_cls: type[T], data: Mapping[str, Any], *, path: str = "") -> T:
@@ -582,14 +604,16 @@ def from_dict(schema_cls: type[T], data: Mapping[str, Any], *, path: str = "") -
         raise TypeError(f"schema_cls must be a dataclass type, got {schema_cls!r}")
     if not isinstance(data, Mapping):
         where = f"section {path!r}" if path else "config"
-        raise ConfigError(
-            f"{where}: expected a mapping (key: value), got {type(data).__name__} {_fmt(data)}"
-        )
-    ctx = _Ctx([], root=schema_cls if not path else None)
-    out = _build(schema_cls, data, path, ctx)
-    if ctx.errors:
-        raise ConfigError(ctx.errors)
-    return out
+        raise ConfigError(f"{where}: expected a mapping (key: value), got {type(data).__name__} {_fmt(data)}")
+    cfg = copy.deepcopy(_template(schema_cls))
+    errors: list[str] = []
+    _merge(cfg, schema_cls, data, path, errors, schema_cls if not path else None)
+    plain = typing.cast(dict, OmegaConf.to_container(cfg, resolve=False))
+    _check_all(schema_cls, plain, path, errors)  # a value OmegaConf refused kept its (valid) default
+    out = None if errors else _instantiate(schema_cls, plain, path, errors)
+    if errors:
+        raise ConfigError(errors)
+    return typing.cast(T, out)
 
 
 def to_dict(instance: Any) -> dict[str, Any]:
@@ -614,6 +638,18 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def flatten_keys(d: Mapping[str, Any], leaf: Callable[[Any], Any] = lambda v: v, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings as one level of dotted keys (``{"a": {"b": 1}}`` -> ``{"a.b": 1}``),
+    each leaf value passed through ``leaf``."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(flatten_keys(v, leaf, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = leaf(v)
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Files and overrides
 # --------------------------------------------------------------------------------------------
@@ -628,77 +664,41 @@ def parse_override(s: str) -> tuple[list[str], Any]:
     an empty value means ``null``.
     """
     if "=" not in s:
-        raise ConfigError(
-            f"override {s!r} has no '='; expected KEY=VALUE, e.g. falcon.rho=[0.5,0.2,0.5]"
-        )
+        raise ConfigError(f"override {s!r} has no '='; expected KEY=VALUE, e.g. falcon.rho=[0.5,0.2,0.5]")
     raw_key, raw_value = s.split("=", 1)
-    raw_key = raw_key.strip()
-    keys = raw_key.split(".")
-    if not raw_key or not all(_KEY_PART_RE.match(k) for k in keys):
-        raise ConfigError(
-            f"override {s!r}: invalid key {raw_key!r}; expected dotted names like falcon.rho"
-        )
+    keys = raw_key.strip().split(".")
+    if not raw_key.strip() or not all(_KEY_PART_RE.match(k) for k in keys):
+        raise ConfigError(f"override {s!r}: invalid key {raw_key.strip()!r}; expected dotted names like falcon.rho")
     try:
-        value = load_yaml(raw_value) if raw_value.strip() else None
+        return keys, (load_yaml(raw_value) if raw_value.strip() else None)
     except yaml.YAMLError as exc:
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(
-            f"override {s!r}: value {raw_value!r} is not valid YAML ({problem}); "
-            "quote strings and write lists as [a, b, c]"
+            f"override {s!r}: value {raw_value!r} is not valid YAML ({problem}); quote strings and write lists as [a, b, c]"
         ) from None
-    return keys, value
 
 
 def _check_override_key(schema_cls: type, keys: list[str], text: str) -> str | None:
     """Return an error message if ``keys`` does not name a settable key of the schema."""
     cls: Any = schema_cls
     for depth, name in enumerate(keys):
-        prefix = ".".join(keys[:depth])
         if typing.get_origin(cls) is dict:  # free-form mapping: any key below it is fine
             return None
-        fields = {f.name: f for f in _fields(cls)}
-        if name not in fields:
-            msg = _unknown_key_message(
-                cls, prefix, name, _Ctx([], schema_cls), as_section=depth < len(keys) - 1
-            )
+        if name not in {f.name for f in _fields(cls)}:
+            msg = _unknown_key_message(cls, ".".join(keys[:depth]), name, schema_cls, as_section=depth < len(keys) - 1)
             return f"override {text!r}: {msg}"
-        if depth == len(keys) - 1:
-            return None
         sections = _section_types(_hints(cls)[name])
-        if not sections:
+        if depth < len(keys) - 1 and not sections:
             key = ".".join(keys[: depth + 1])
-            return (
-                f"override {text!r}: {key!r} is a value of type "
-                f"{_type_name(_hints(cls)[name])}, not a section; set it as {key}=VALUE"
-            )
-        cls = sections[0]
+            return (f"override {text!r}: {key!r} is a value of type {_type_name(_hints(cls)[name])}, "
+                    f"not a section; set it as {key}=VALUE")
+        cls = sections[0] if sections else None
     return None
 
 
-def _apply_override(data: dict[str, Any], keys: list[str], value: Any) -> None:
-    node = data
-    for k in keys[:-1]:
-        child = node.get(k)
-        if not isinstance(child, dict):
-            child = {} if not isinstance(child, Mapping) else dict(child)
-            node[k] = child
-        node = child
-    node[keys[-1]] = value
-
-
-def _copy_tree(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {k: _copy_tree(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_copy_tree(v) for v in value]
-    return value
-
-
-def apply_overrides(
-    schema_cls: type, data: Mapping[str, Any], overrides: Sequence[str]
-) -> tuple[dict[str, Any], list[str]]:
+def apply_overrides(schema_cls: type, data: Mapping[str, Any], overrides: Sequence[str]) -> tuple[dict[str, Any], list[str]]:
     """Apply ``--set`` overrides to a copy of ``data``; return ``(new_data, errors)``."""
-    out = _copy_tree(data)
+    out = copy.deepcopy(dict(data))
     errors: list[str] = []
     for text in overrides:
         try:
@@ -710,54 +710,45 @@ def apply_overrides(
         if err is not None:
             errors.append(err)
             continue
-        _apply_override(out, keys, value)
+        node = out
+        for k in keys[:-1]:  # a missing or null section becomes a mapping
+            node[k] = dict(node[k]) if isinstance(node.get(k), Mapping) else {}
+            node = node[k]
+        node[keys[-1]] = value
     return out, errors
 
 
 def _read_mapping(path: Path) -> dict[str, Any]:
     try:
-        text = path.read_text(encoding="utf-8")
+        data = load_yaml(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"cannot read config file {path}: {exc}") from None
-    try:
-        data = load_yaml(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
     if data is None:
-        raise ConfigError(
-            f"config file {path} is empty; expected a mapping of keys to values "
-            "(write '{}' to use every default)"
-        )
+        raise ConfigError(f"config file {path} is empty; expected a mapping of keys to values (write '{{}}' to use every default)")
     if not isinstance(data, dict):
-        raise ConfigError(
-            f"config file {path} must contain a mapping (key: value) at the top level, "
-            f"got {type(data).__name__} {_fmt(data)}"
-        )
+        raise ConfigError(f"config file {path} must contain a mapping (key: value) at the top level, got {_got(data)}")
     return data
 
 
-def load_config(
-    schema_cls: type[T], path: str | os.PathLike[str] | None, overrides: Sequence[str] = ()
-) -> T:
+def load_config(schema_cls: type[T], path: str | os.PathLike[str] | None, overrides: Sequence[str] = ()) -> T:
     """Load a YAML config file, apply ``--set``-style overrides and validate it against a schema.
 
     ``path=None`` starts from the schema's defaults. Overrides are applied in order, later ones
     winning. Problems in the file and in the overrides are reported together in one
     :class:`ConfigError`; nothing is returned unless the whole config is valid.
     """
-    source = str(path) if path is not None else None
-    data = _read_mapping(Path(path)) if path is not None else {}
-    data, errors = apply_overrides(schema_cls, data, overrides)
+    data, errors = apply_overrides(schema_cls, _read_mapping(Path(path)) if path is not None else {}, overrides)
     try:
         result = from_dict(schema_cls, data)
     except ConfigError as exc:
         errors.extend(exc.errors)
-        result = None
     if errors:
-        raise ConfigError(errors, source=source)
-    return typing.cast(T, result)
+        raise ConfigError(errors, source=str(path) if path is not None else None)
+    return result
 
 
 def save_config(instance: Any, path: str | os.PathLike[str]) -> Path:
@@ -781,13 +772,10 @@ def save_config(instance: Any, path: str | os.PathLike[str]) -> Path:
 def describe(schema_cls: type, prefix: str = "") -> str:
     """One line per key: dotted name, type, default, range and help (for ``--help``-style output)."""
     lines: list[str] = []
-    hints = _hints(schema_cls)
     for f in _fields(schema_cls):
-        key = f"{prefix}{f.name}"
-        tp = hints[f.name]
+        key, tp, meta = prefix + f.name, _hints(schema_cls)[f.name], f.metadata
         if _is_dataclass_type(tp):
-            lines.append(f"{key}:  section {tp.__name__}")
-            lines.append(describe(tp, key + "."))
+            lines += [f"{key}:  section {tp.__name__}", describe(tp, key + ".")]
             continue
         if f.default is not dataclasses.MISSING:
             default = f"default {_fmt(_plain(f.default))}"
@@ -796,25 +784,14 @@ def describe(schema_cls: type, prefix: str = "") -> str:
         else:
             default = "required"
         parts = [f"{key}: {_type_name(tp)}", default]
-        rng = f.metadata.get("range")
-        if rng is not None:
-            if len(rng) > 0 and isinstance(rng[0], (tuple, list)):
-                parts.append(
-                    "ranges " + "; ".join(_range_text(lo, hi, False, False) for lo, hi in rng)
-                )
-            else:
-                lo, hi = rng
-                parts.append(
-                    _range_text(
-                        lo,
-                        hi,
-                        bool(f.metadata.get("exclusive_low")),
-                        bool(f.metadata.get("exclusive_high")),
-                    )
-                )
-        if "choices" in f.metadata:
-            parts.append("choices " + ", ".join(repr(c) for c in f.metadata["choices"]))
-        if f.metadata.get("help"):
-            parts.append(str(f.metadata["help"]))
+        rng = meta.get("range")
+        if rng is not None and len(rng) > 0 and isinstance(rng[0], (tuple, list)):
+            parts.append("ranges " + "; ".join(_range_text(lo, hi, False, False) for lo, hi in rng))
+        elif rng is not None:
+            parts.append(_range_text(*rng, bool(meta.get("exclusive_low")), bool(meta.get("exclusive_high"))))
+        if "choices" in meta:
+            parts.append("choices " + ", ".join(repr(c) for c in meta["choices"]))
+        if meta.get("help"):
+            parts.append(str(meta["help"]))
         lines.append(",  ".join(parts))
     return "\n".join(line for line in lines if line)

@@ -35,6 +35,7 @@ import torch
 
 from torchrl_falcon.checkpoint import CheckpointError
 from torchrl_falcon.config import ConfigError, flatten_keys, to_dict
+from torchrl_falcon.train_config import MAX_SEED, MAX_THREADS
 
 __all__ = [
     "EXIT_CHECKPOINT",
@@ -73,11 +74,6 @@ EXIT_LOCKED = 5  # another process is running this run directory
 EXIT_INTERRUPTED = 130  # stopped by SIGINT/SIGTERM after saving a checkpoint (128 + SIGINT)
 
 LOCK_NAME = ".lock"
-#: Largest ``run.seed``: numpy's global seed takes 32 bits (larger seeds alias), and the
-#: networks use ``seed + 1``.
-MAX_SEED = 2**32 - 2
-#: Largest ``run.threads`` (``torch.set_num_threads``; beyond the cores it only slows down).
-MAX_THREADS = 1024
 #: Largest ``env.num_envs`` and ``env.num_envs * env.grid_size**2`` (the env's tables are
 #: per cell and field: beyond this a run cannot fit in memory on any machine we target).
 MAX_NUM_ENVS = 2**20
@@ -114,8 +110,9 @@ def check_train_config(cfg: Any) -> Any:
     """Check cross-key combinations and bounds of a ``TrainConfig``; return it unchanged.
 
     Raises :class:`~torchrl_falcon.config.ConfigError` listing every problem: a device torch
-    cannot parse or that is not available, seeds/threads/fields beyond the bounds above,
-    SARSA with ``collector.kind='torchrl'``, ``falcon.state_groups`` not summing to the
+    cannot parse or that is not available, fields beyond the bounds above (the per-key bounds,
+    ``run.seed <= MAX_SEED`` and ``run.threads <= MAX_THREADS`` among them, are field metadata
+    ranges, checked when the config is built), SARSA with ``collector.kind='torchrl'``, ``falcon.state_groups`` not summing to the
     observation width, and anything else the env, the networks or the collector refuse when
     built (built once with one field, on the CPU objects only, nothing written).
     """
@@ -144,13 +141,6 @@ def check_train_config(cfg: Any) -> Any:
                 f"run.device: {cfg.run.device!r} does not exist (this machine has "
                 f"{torch.cuda.device_count()} CUDA devices)"
             )
-    if cfg.run.seed > MAX_SEED:
-        errors.append(f"run.seed: value {cfg.run.seed} is too large; allowed: 0 <= value <= {MAX_SEED}")
-    if cfg.run.threads > MAX_THREADS:
-        errors.append(
-            f"run.threads: value {cfg.run.threads} is too large; allowed: 1 <= value <= {MAX_THREADS} "
-            f"(this machine has {os.cpu_count()} cores)"
-        )
     env = cfg.env
     if env.num_envs > MAX_NUM_ENVS:
         errors.append(f"env.num_envs: value {env.num_envs} is too large; allowed: 1 <= value <= {MAX_NUM_ENVS}")

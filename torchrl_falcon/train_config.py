@@ -17,6 +17,8 @@ from torchrl_falcon.exploration import EpsilonConfig
 from torchrl_falcon.td_falcon import TDFalconConfig
 
 __all__ = [
+    "MAX_SEED",
+    "MAX_THREADS",
     "OBS_PARTS",
     "AgentsConfig",
     "CheckpointConfig",
@@ -31,6 +33,12 @@ __all__ = [
     "TrainConfig",
 ]
 
+#: Largest ``run.seed``: numpy's global seed takes 32 bits (larger seeds alias), and the
+#: networks use ``seed + 1``.
+MAX_SEED = 2**32 - 2
+#: Largest ``run.threads`` (``torch.set_num_threads``; beyond the cores it only slows down).
+MAX_THREADS = 1024
+
 #: Names of the observation parts (``MinefieldConfig.observation_parts``).
 OBS_PARTS = ("mine_sonar", "agent_sonar", "target_bearing", "target_range")
 
@@ -38,7 +46,7 @@ OBS_PARTS = ("mine_sonar", "agent_sonar", "target_bearing", "target_range")
 @dataclass
 class RunConfig:
     name: str = field(default="run", metadata={"help": "run name: output goes to <logdir>/<name>/<timestamp>/"})
-    seed: int = field(default=0, metadata={"range": (0, None), "help": "seeds the env, the networks and every RNG"})
+    seed: int = field(default=0, metadata={"range": (0, MAX_SEED), "help": "seeds the env, the networks and every RNG"})
     trials: int = field(default=2000, metadata={"range": (1, None), "help": "trials (one field's episode) to train; gym: episodes, used when run.env_steps is null"})
     env_steps: int | None = field(
         default=None,
@@ -53,7 +61,9 @@ class RunConfig:
         },
     )
     device: str = field(default="cpu", metadata={"help": "torch device of the networks and the env"})
-    threads: int = field(default=1, metadata={"range": (1, None), "help": "torch.set_num_threads"})
+    threads: int = field(
+        default=1, metadata={"range": (1, MAX_THREADS), "help": "torch.set_num_threads (beyond the machine's cores it only slows down)"}
+    )
     logdir: str = field(default="runs", metadata={"help": "root of the run directories (--logdir overrides)"})
 
     def __post_init__(self) -> None:
