@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_falcon.config import ConfigError
-from torchrl_falcon.evaluation import EVAL_COLUMNS, Evaluator
+from torchrl_falcon.evaluation import EVAL_COLUMNS, SEEDS_EVAL_COLUMNS, Evaluator
 from torchrl_falcon.trainer import TIMING_COLUMNS, load_train_config, make_trainer
 
 TINY = tiny_minefield("logger.tensorboard=false", "epsilon.decay=0.02", "eval.episodes=20", image_every=0)
@@ -133,6 +133,7 @@ def test_resume_keeps_the_evaluations(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_same_seed_same_evaluations(tmp_path) -> None:
+    """The evaluation protocol gives the same numbers twice for the same seed (DQN, FALCON, batched seeds)."""
     for name in ("a", "b"):
         run(tmp_path, name, *DQN, "eval.every=10", "run.trials=40")
     for name in ("c", "d"):
@@ -142,6 +143,17 @@ def test_same_seed_same_evaluations(tmp_path) -> None:
     assert len(rows(tmp_path / "a" / "eval.csv")) == 4
     with (tmp_path / "a" / "eval.csv").open() as f:
         assert tuple(next(csv.reader(f))) == EVAL_COLUMNS
+    for name in ("e", "f"):  # batched seeds, random tie breaks: the same numbers again for run.seed 0
+        run(tmp_path, name, "env.num_envs=1", "run.seeds=3", "eval.every=10", "run.trials=40")
+    assert rows(tmp_path / "e" / "eval.csv") == rows(tmp_path / "f" / "eval.csv")
+    assert len(rows(tmp_path / "e" / "eval.csv")) == 12
+    # and a fresh Evaluator gives the final networks the same numbers as the run's last evaluation
+    tr = make_trainer(load_train_config(None, [*TINY, "env.num_envs=1", "run.seeds=3", "eval.every=10", "run.trials=40"]),
+                      tmp_path / "e", resume=True, quiet=True, stream=sys.stdout)
+    again = tr.evaluate()
+    last = tr.eval_rows[-6:-3]
+    for a, b in zip(again, last, strict=True):
+        assert {k: v for k, v in a.items() if k != "eval_wall_s"} == {k: v for k, v in b.items() if k != "eval_wall_s"}
 
 
 # --------------------------------------------------------------------------- gym, hand-checked
@@ -175,3 +187,110 @@ def test_gym_evaluation_hand_checked() -> None:
 def test_eval_config_errors(overrides, expect) -> None:
     with pytest.raises(ConfigError, match=expect.replace("(", r"\(").replace(")", r"\)")):
         load_train_config(None, overrides)
+
+
+# --------------------------------------------------------------------------- batched seeds (run.seeds)
+SEEDS = ["env.num_envs=1", "run.seeds=3", "eval.every=10"]
+
+
+@pytest.mark.parametrize("extra", [[], ["env.n_agents=3", "agents.shared=true", "env.move_order=sequential"]],
+                         ids=["independent", "shared-sequential"])
+def test_batched_seeds_evaluation_does_not_change_training(tmp_path, extra) -> None:
+    on, _ = run(tmp_path, "on", *SEEDS, *extra)
+    off, _ = run(tmp_path, "off", *[o for o in SEEDS if not o.startswith("eval.")], "eval.every=0", *extra)
+    assert rows(tmp_path / "on" / "metrics.csv") == rows(tmp_path / "off" / "metrics.csv")
+    assert torch.equal(on.policy.num_nodes, off.policy.num_nodes)
+    n = int(on.policy.num_nodes.max())
+    assert torch.equal(on.policy.falcon.art.weight[:, :n], off.policy.falcon.art.weight[:, :n])
+    ev = rows(tmp_path / "on" / "eval.csv")
+    # one row per seed and evaluation point (10, 20, 30 trials of the slowest seed)
+    assert [(int(r["trials"]), int(r["seed"])) for r in ev] == [(t, k) for t in (10, 20, 30) for k in range(3)]
+    assert all(int(r["seed_trials"]) >= int(r["trials"]) for r in ev)  # a seed may be a few trials ahead
+    assert all(int(r["episodes"]) == 20 for r in ev)
+    with (tmp_path / "on" / "eval.csv").open() as f:
+        assert tuple(next(csv.reader(f))) == SEEDS_EVAL_COLUMNS
+
+
+@pytest.mark.parametrize("extra", [[], ["env.n_agents=3", "agents.shared=true", "env.move_order=sequential"]],
+                         ids=["independent", "shared-sequential"])
+def test_batched_seed_evaluation_equals_a_lone_network_evaluation(tmp_path, extra) -> None:
+    """tie_break: index (greedy actions without RNG): seed k's evaluation in the batched pass is
+    exactly a single-run Evaluator's evaluation of a lone policy holding seed k's networks."""
+    from torchrl_falcon.objectives import FalconLoss
+    from torchrl_falcon.trainer import make_env, make_policy
+
+    cfg = load_train_config(None, [*TINY, *SEEDS, "falcon.tie_break=index", "eval.every=1000", *extra])
+    tr = make_trainer(cfg, tmp_path / "b", quiet=True, stream=sys.stdout, handle_sigint=False)
+    steps = []
+    hook = tr.collector.pre_reset_hook
+
+    def record(env, td):
+        hook(env, td)
+        steps.append(td.clone())
+
+    tr.collector.pre_reset_hook = record
+    tr.train()  # a completed run ends with an evaluation: the final networks
+    batched = tr.eval_rows
+    assert [r["seed"] for r in batched] == [0, 1, 2]
+    single_cfg = load_train_config(None, [*TINY, "env.num_envs=1", "falcon.tie_break=index", *extra])
+    results = set()
+    for k in range(3):
+        lone = make_policy(single_cfg, make_env(single_cfg))
+        loss = FalconLoss(lone)
+        for td in steps:  # field k's transitions: seed k's networks exactly (test_batched_seeds.py)
+            loss(td[k : k + 1])
+        lone.epsilon = 0.0
+        alone = Evaluator(single_cfg).evaluate(lone)
+        got = {key: batched[k][key] for key in alone if key != "eval_wall_s"}
+        assert got == {key: v for key, v in alone.items() if key != "eval_wall_s"}
+        results.add(got["return"])
+    assert len(results) > 1  # the seeds' networks differ: the rows are not one evaluation copied
+
+
+def test_batched_seeds_tensorboard_and_resume(tmp_path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = [*SEEDS, "logger.tensorboard=true"]
+    run(tmp_path, "full", *cfg)
+    ea = EventAccumulator(str(tmp_path / "full"))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    assert {f"eval/success_rate/seed_{k}" for k in range(3)} <= tags and "eval/success_rate" not in tags
+    assert [e.step for e in ea.Scalars("eval/success_rate/seed_1")] == [10, 20, 30]
+    ev = [r for r in rows(tmp_path / "full" / "eval.csv") if r["seed"] == "2"]
+    assert [round(e.value, 6) for e in ea.Scalars("eval/success_rate/seed_2")] == [round(float(r["success_rate"]), 6) for r in ev]
+
+    def stop(tr) -> None:
+        if tr.trials == 15:
+            tr.request_stop("test stop")
+
+    part, res = run(tmp_path, "part", *cfg, callbacks=[stop])
+    assert res.status == "interrupted" and len(part.eval_rows) == 3
+    resumed = make_trainer(load_train_config(None, [*TINY, *cfg]), tmp_path / "part", resume=True, quiet=True, stream=sys.stdout)
+    assert resumed.train().status == "completed"
+    assert rows(tmp_path / "part" / "eval.csv") == rows(tmp_path / "full" / "eval.csv")
+
+
+def test_evaluator_seeds_errors() -> None:
+    cfg = load_train_config(None, TINY)
+    with pytest.raises(ValueError, match="seeds must be a positive int"):
+        Evaluator(cfg, seeds=0)
+    with pytest.raises(ValueError, match="call evaluate_seeds"):
+        Evaluator(cfg, seeds=2).evaluate(FirstAllowed())
+    with pytest.raises(ValueError, match=r"needs env\.kind: minefield"):
+        Evaluator(load_train_config(None, GYM), seeds=2)
+
+
+def test_evaluate_seeds_gives_each_copy_the_same_fields() -> None:
+    # A policy without randomness acts the same on every copy: every seed gets the single-run numbers.
+    cfg = load_train_config(None, TINY)
+
+    def first_allowed(td):
+        td.set(("agents", "action"), td.get(("agents", "action_mask")).to(torch.uint8).argmax(-1))
+        return td
+
+    one = Evaluator(cfg).evaluate(FirstAllowed())
+    many = Evaluator(cfg, seeds=3).evaluate_seeds(first_allowed)
+    for r in (one, *many):
+        r.pop("eval_wall_s")
+    assert many == [one, one, one]

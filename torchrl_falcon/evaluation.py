@@ -20,6 +20,21 @@ Evaluation does not disturb training: the torch, Python and numpy global RNG sta
 the learner's own generators are saved before and restored after (a run with evaluation
 makes the same training decisions as one without; ``tests/test_evaluation.py``), and the
 policy's epsilon is restored. The same policy and seed give the same numbers.
+
+Batched seeds (``run.seeds = S > 1``, minefield): ``Evaluator(cfg, seeds=S)`` holds S
+copies of the held-out env, each built and re-seeded exactly as a single run's, and
+:meth:`Evaluator.evaluate_seeds` steps them together with **one batched greedy policy over a
+seed dim**: it reads a TensorDict of batch ``[S, W]`` (``W`` = ``eval.num_envs`` fields of a
+wave; index ``k`` is seed k's copy) and writes ``("agents", "action")`` ``[S, W, n_agents]``
+from seed k's networks (FALCON: :meth:`FalconTrainer._greedy_policy`; a DQN with one
+parameter set per seed: its Q network over the seed dim). Results: one dict per seed. Seed
+k's numbers are exactly what :meth:`Evaluator.evaluate` gives for a policy that acts as seed
+k's networks do (each copy's fields, resets and prey moves depend only on its own actions),
+whenever those actions do not depend on the RNG (``falcon.tie_break: index``, DQN's argmax);
+with random tie breaks the draws come from one generator in another order, so they are equal
+in distribution, not numerically. A learner without a batched policy can call
+:meth:`Evaluator.evaluate` once per seed instead (a policy of batch ``[W]``), on the same
+fields.
 """
 
 from __future__ import annotations
@@ -38,12 +53,17 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_falcon.train_config import TrainConfig
 
-__all__ = ["EVAL_COLUMNS", "Evaluator", "rng_guard"]
+__all__ = ["EVAL_COLUMNS", "SEEDS_EVAL_COLUMNS", "Evaluator", "rng_guard"]
 
 #: ``eval.csv`` columns: the training point (trials or episodes done, env steps), then the
 #: held-out means; ``normalized_step`` is nan for gym envs and ``success_rate`` nan without
 #: ``env.success_return``.
 EVAL_COLUMNS = ("trials", "env_steps", "episodes", "success_rate", "normalized_step", "return", "length", "eval_wall_s")
+#: ``eval.csv`` columns with ``run.seeds > 1``: one row per seed and evaluation. ``trials`` is the
+#: evaluation point (the slowest seed's completed trials, as the trainer counts a batched run);
+#: ``seed_trials`` that seed's own completed trials at that moment (>= ``trials``: the seeds'
+#: fields run in lockstep, so a seed with shorter trials is a few trials ahead).
+SEEDS_EVAL_COLUMNS = ("seed", "trials", "seed_trials", *EVAL_COLUMNS[1:])
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
@@ -73,10 +93,17 @@ class Evaluator:
         transform: gym only: the training env's observation transform (a TorchRL
             ``Transform`` reading and writing ``"observation"``), applied to the raw
             gymnasium observations; None for raw observations.
+        seeds: minefield only: copies of the held-out env for :meth:`evaluate_seeds` (one
+            per batched seed, ``run.seeds``); 1 for a single run.
     """
 
-    def __init__(self, cfg: TrainConfig, transform: Any = None) -> None:
+    def __init__(self, cfg: TrainConfig, transform: Any = None, seeds: int = 1) -> None:
+        if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1:
+            raise ValueError(f"Evaluator: seeds must be a positive int (one held-out env copy per batched seed), got {seeds!r}")
+        if seeds > 1 and cfg.env.kind == "gym":
+            raise ValueError(f"Evaluator: seeds={seeds} needs env.kind: minefield (gym evaluation is per run; use seeds=1)")
         self.cfg = cfg
+        self.seeds = seeds
         self.gym = cfg.env.kind == "gym"
         self.episodes = int(cfg.eval.episodes)
         self.seed = int(cfg.eval.seed)
@@ -99,7 +126,10 @@ class Evaluator:
         self.wave = int(cfg.eval.num_envs or self.episodes)
         kwargs = {**dataclasses.asdict(cfg.env.minefield()), "num_envs": self.wave, "seed": self.seed, "record_trails": False}
         kwargs["device"] = cfg.run.device
-        self.env = MinefieldEnv(**kwargs)
+        # One copy per batched seed: every copy is built and re-seeded as a single run's env,
+        # so seed k's fields, resets and prey moves depend on seed k's actions only.
+        self.envs = [MinefieldEnv(**kwargs) for _ in range(self.seeds)]
+        self.env = self.envs[0]
         self.pursuit = cfg.env.task == "pursuit"
         # A trial ends within max_steps rounds (a round is n_agents env steps under sequential
         # moves); the cap only guards against an env that never ends a trial.
@@ -115,53 +145,80 @@ class Evaluator:
         """
         t0 = time.perf_counter()
         with rng_guard(generators), torch.no_grad():
-            out = self._gym(policy) if self.gym else self._minefield(policy)
+            out = self._gym(policy) if self.gym else self._minefield(policy, batched=False)[0]
         out["eval_wall_s"] = time.perf_counter() - t0
         return out
 
+    def evaluate_seeds(self, policy: Policy, generators: Sequence[torch.Generator] = ()) -> list[dict[str, float]]:
+        """Batched seeds: one greedy ``policy`` over a seed dim on every seed's held-out fields.
+
+        ``policy`` reads a TensorDict of batch ``[seeds, W]`` (index k: seed k's copy of the
+        wave's W fields) and writes ``("agents", "action")`` ``[seeds, W, n_agents]`` (see the
+        module doc). Returns one dict per seed with the keys of :meth:`evaluate`
+        (``eval_wall_s``: the whole batched evaluation's time, the same in every dict).
+        """
+        if self.gym:
+            raise ValueError("Evaluator.evaluate_seeds: batched seeds are minefield only; call evaluate() for a gym env")
+        t0 = time.perf_counter()
+        with rng_guard(generators), torch.no_grad():
+            out = self._minefield(policy, batched=True)
+        wall = time.perf_counter() - t0
+        for o in out:
+            o["eval_wall_s"] = wall
+        return out
+
     # ------------------------------------------------------------------ minefield
-    def _minefield(self, policy: Policy) -> dict[str, float]:
+    def _minefield(self, policy: Policy, batched: bool) -> list[dict[str, float]]:
+        """One results dict per env copy; ``batched``: ``policy`` sees the copies stacked ``[S, W]``."""
         from torchrl_falcon.trainer import trial_records  # the training statistics' definitions
 
-        env, B = self.env, self.wave
+        envs, B, S = self.envs, self.wave, self.seeds
+        if not batched and S != 1:
+            raise ValueError(f"Evaluator.evaluate: this evaluator holds {S} seeds' envs; call evaluate_seeds()")
         n_agents = self.cfg.env.n_agents
-        recs: list[dict[str, float]] = []
-        returns, lengths = [], []
+        key = ("agents", "action")
+        recs: list[list[dict[str, float]]] = [[] for _ in range(S)]
+        returns: list[list[float]] = [[] for _ in range(S)]
+        lengths: list[list[float]] = [[] for _ in range(S)]
+        dev = self.env.device
         for w in range(self.episodes // B):
-            env.set_seed(self.seed + w)
-            td = env.reset()
-            finished = torch.zeros(B, dtype=torch.bool, device=env.device)
-            ret = torch.zeros(B, dtype=torch.float64, device=env.device)
-            length = torch.zeros(B, dtype=torch.float64, device=env.device)
+            tds = []
+            for env in envs:
+                env.set_seed(self.seed + w)
+                tds.append(env.reset())
+            finished = torch.zeros(S, B, dtype=torch.bool, device=dev)
+            ret = torch.zeros(S, B, dtype=torch.float64, device=dev)
+            length = torch.zeros(S, B, dtype=torch.float64, device=dev)
             for _ in range(self.max_steps):
-                td = policy(td)
-                td, nxt = env.step_and_maybe_reset(td)
-                running = ~finished
-                reward = td.get(("next", "agents", "reward")).reshape(B, n_agents).to(torch.float64)
-                ret += torch.where(running, reward.mean(-1), 0.0)  # mean over agents of each one's sum
-                length += running.to(torch.float64)
-                stats = td.get(("next", "stats"))
-                ended = stats.get("valid").reshape(B) & running
-                if bool(ended.any()):
-                    first = stats.clone()
-                    first.set("valid", ended.reshape(stats.get("valid").shape))
-                    recs.extend(trial_records(TensorDict({"stats": first}, batch_size=td.batch_size), self.pursuit))
-                    returns.extend(ret[ended].tolist())
-                    lengths.extend(length[ended].tolist())
-                    finished |= ended
+                if batched:  # one policy call for every seed: [S, W]
+                    action = policy(_stack_agents(tds)).get(key)
+                    for k in range(S):
+                        tds[k].set(key, action[k])
+                else:
+                    tds[0] = policy(tds[0])
+                for k, env in enumerate(envs):
+                    if bool(finished[k].all()):
+                        continue  # this seed's first trials are all counted; its env rests
+                    td, nxt = env.step_and_maybe_reset(tds[k])
+                    running = ~finished[k]
+                    reward = td.get(("next", "agents", "reward")).reshape(B, n_agents).to(torch.float64)
+                    ret[k] += torch.where(running, reward.mean(-1), 0.0)  # mean over agents of each one's sum
+                    length[k] += running.to(torch.float64)
+                    stats = td.get(("next", "stats"))
+                    ended = stats.get("valid").reshape(B) & running
+                    if bool(ended.any()):
+                        first = stats.clone()
+                        first.set("valid", ended.reshape(stats.get("valid").shape))
+                        recs[k].extend(trial_records(TensorDict({"stats": first}, batch_size=td.batch_size), self.pursuit))
+                        returns[k].extend(ret[k][ended].tolist())
+                        lengths[k].extend(length[k][ended].tolist())
+                        finished[k] |= ended
+                    tds[k] = nxt
                 if bool(finished.all()):
                     break
-                td = nxt
             else:
                 raise RuntimeError(f"evaluation: {int((~finished).sum())} held-out fields did not end a trial in {self.max_steps} steps")
-        ok = sum(r["nstep_count"] for r in recs)
-        return {
-            "episodes": len(recs),
-            "success_rate": sum(r["success"] for r in recs) / len(recs),
-            "normalized_step": sum(r["nstep_sum"] for r in recs) / ok if ok else math.nan,
-            "return": sum(returns) / len(returns),
-            "length": sum(lengths) / len(lengths),
-        }
+        return [_means(recs[k], returns[k], lengths[k]) for k in range(S)]
 
     # ------------------------------------------------------------------ gym
     def _gym(self, policy: Policy) -> dict[str, float]:
@@ -199,3 +256,28 @@ class Evaluator:
             "return": sum(ret) / n,
             "length": sum(length) / n,
         }
+
+
+def _means(recs: list[dict[str, float]], returns: list[float], lengths: list[float]) -> dict[str, float]:
+    """The held-out means of one policy's first trials (the training statistics' definitions)."""
+    ok = sum(r["nstep_count"] for r in recs)
+    return {
+        "episodes": len(recs),
+        "success_rate": sum(r["success"] for r in recs) / len(recs),
+        "normalized_step": sum(r["nstep_sum"] for r in recs) / ok if ok else math.nan,
+        "return": sum(returns) / len(returns),
+        "length": sum(lengths) / len(lengths),
+    }
+
+
+def _stack_agents(tds: Sequence[TensorDictBase]) -> TensorDictBase:
+    """The copies' ``"agents"`` entries (observations, masks: what a policy reads) stacked ``[S, W]``.
+
+    Only the keys every copy has (a copy that just reset some fields may carry extra flags).
+    """
+    sub = [td.select("agents") for td in tds]
+    keys = set(sub[0].keys(True, True))
+    if any(set(t.keys(True, True)) != keys for t in sub[1:]):
+        common = keys.intersection(*(set(t.keys(True, True)) for t in sub[1:]))
+        sub = [t.select(*common) for t in sub]
+    return torch.stack(sub)

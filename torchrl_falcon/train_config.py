@@ -330,10 +330,5 @@ class TrainConfig:
                 f"run.seeds={s} with env.num_envs={self.env.num_envs}: each seed is one field (num_envs becomes run.seeds); "
                 "set env.num_envs: 1"
             )
-        if self.eval.every:
-            raise ValueError(
-                f"run.seeds={s} with eval.every={self.eval.every}: evaluation is per run, not per seed; set eval.every: 0 "
-                "(or train the seeds one at a time)"
-            )
         if self.collector.kind != "falcon":
             raise ValueError(f"run.seeds={s} needs collector.kind: falcon")

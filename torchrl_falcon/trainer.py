@@ -48,6 +48,7 @@ __all__ = [
     "METRICS_COLUMNS",
     "BlockStats",
     "FalconTrainer",
+    "SeedBatchedGreedy",
     "SeedBlocks",
     "TrainResult",
     "load_train_config",
@@ -405,7 +406,8 @@ class FalconTrainer:
         if cfg.eval.every:
             from torchrl_falcon.evaluation import Evaluator
 
-            self.evaluator = Evaluator(cfg, transform=getattr(self.env, "transform", None))
+            # run.seeds > 1: one copy of the held-out fields per seed (Evaluator.evaluate_seeds)
+            self.evaluator = Evaluator(cfg, transform=getattr(self.env, "transform", None), seeds=self.n_seeds)
 
         # counters (all in the checkpoint)
         self.trials = 0
@@ -535,30 +537,54 @@ class FalconTrainer:
             self.next_eval += self.cfg.eval.every
         return True
 
-    def evaluate(self) -> dict[str, float]:
-        """Greedy evaluation on the held-out episodes now (``evaluation.Evaluator``); logged and returned."""
+    def evaluate(self) -> dict[str, float] | list[dict[str, float]]:
+        """Greedy evaluation on the held-out episodes now (``evaluation.Evaluator``); logged and returned.
+
+        ``run.seeds > 1``: every seed's networks on the same held-out fields, in one batched
+        pass (:meth:`Evaluator.evaluate_seeds` with :meth:`_greedy_policy`); one row per seed
+        (``seed``, ``trials`` = the evaluation point, ``seed_trials`` = that seed's own trials),
+        returned as a list; TensorBoard ``eval/<name>/seed_<k>``.
+        """
         if self.evaluator is None:
             raise RuntimeError("evaluation is off (eval.every: 0)")
         with self._greedy_policy() as policy:
-            res = self.evaluator.evaluate(policy, self._eval_generators())
-        row = {"trials": self.trials, "env_steps": self.env_steps, **res}
-        self.eval_rows.append(row)
+            if self.n_seeds > 1:
+                results = self.evaluator.evaluate_seeds(policy, self._eval_generators())
+            else:
+                results = [self.evaluator.evaluate(policy, self._eval_generators())]
+        rows = []
+        for k, res in enumerate(results):
+            lead = {"seed": k, "trials": self.trials, "seed_trials": self.seed_trials[k]} if self.n_seeds > 1 else {"trials": self.trials}
+            rows.append({**lead, "env_steps": self.env_steps, **res})
+        cols = self._eval_columns()
+        self.eval_rows.extend(rows)
         with self.eval_path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=_eval_columns()).writerow({k: _fmt_num(row[k]) for k in _eval_columns()})
-        if self.logger is not None:
-            step = self._tb_step()
-            for key, tag in (("success_rate", "eval/success_rate"), ("normalized_step", "eval/normalized_step"),
-                             ("return", "eval/return"), ("length", "eval/length")):
-                if not math.isnan(row[key]):
-                    self.logger.log_scalar(tag, row[key], step)
-        if self.quiet:
-            ns, sr = row["normalized_step"], row["success_rate"]
-            self._say(
-                f"eval at {self.trials} {'episodes' if self.gym else 'trials'} / {self.env_steps} steps: "
-                f"success {'n/a' if math.isnan(sr) else f'{100 * sr:.1f}%'}  return {row['return']:.3f}  "
-                f"length {row['length']:.1f}" + ("" if math.isnan(ns) else f"  norm_step {ns:.3f}")
-            )
-        return row
+            w = csv.DictWriter(f, fieldnames=cols)
+            for row in rows:
+                w.writerow({k: _fmt_num(row[k]) for k in cols})
+        for row in rows:
+            suffix = f"/seed_{row['seed']}" if self.n_seeds > 1 else ""
+            if self.logger is not None:
+                step = self._tb_step()
+                for key, tag in (("success_rate", "eval/success_rate"), ("normalized_step", "eval/normalized_step"),
+                                 ("return", "eval/return"), ("length", "eval/length")):
+                    if not math.isnan(row[key]):
+                        self.logger.log_scalar(tag + suffix, row[key], step)
+            if self.quiet:
+                ns, sr = row["normalized_step"], row["success_rate"]
+                self._say(
+                    (f"seed {row['seed']:>3d}  " if self.n_seeds > 1 else "")
+                    + f"eval at {self.trials} {'episodes' if self.gym else 'trials'} / {self.env_steps} steps: "
+                    f"success {'n/a' if math.isnan(sr) else f'{100 * sr:.1f}%'}  return {row['return']:.3f}  "
+                    f"length {row['length']:.1f}" + ("" if math.isnan(ns) else f"  norm_step {ns:.3f}")
+                )
+        return rows if self.n_seeds > 1 else rows[0]
+
+    def _eval_columns(self) -> tuple[str, ...]:
+        """``eval.csv``'s columns: ``EVAL_COLUMNS``, or ``SEEDS_EVAL_COLUMNS`` with ``run.seeds > 1``."""
+        from torchrl_falcon.evaluation import EVAL_COLUMNS, SEEDS_EVAL_COLUMNS
+
+        return SEEDS_EVAL_COLUMNS if self.n_seeds > 1 else EVAL_COLUMNS
 
     def _tb_step(self) -> int:
         """TensorBoard x-axis: trials (minefield) or env steps (gym)."""
@@ -725,11 +751,18 @@ class FalconTrainer:
 
     @contextlib.contextmanager
     def _greedy_policy(self):
-        """The policy without exploration, for evaluation (epsilon restored afterwards)."""
+        """The policy without exploration, for evaluation (epsilon restored afterwards).
+
+        The evaluation hook of every learner. ``run.seeds = 1``: a policy of the held-out
+        batch ``[W]``. ``run.seeds = S > 1``: a batched greedy policy over a seed dim, reading
+        ``[S, W]`` (row k: seed k's copy of the fields) and writing ``("agents", "action")``
+        ``[S, W, n]`` from seed k's networks (FALCON: :class:`SeedBatchedGreedy`; see
+        ``evaluation.py``'s module doc for the contract).
+        """
         eps = self.policy.epsilons
         self.policy.epsilon = 0.0
         try:
-            yield self.policy
+            yield SeedBatchedGreedy(self.policy) if self.n_seeds > 1 else self.policy
         finally:
             self.policy.epsilon = eps
 
@@ -975,10 +1008,10 @@ class FalconTrainer:
         if self.evaluator is not None:
             tmp = self.eval_path.with_name(".eval.csv.tmp")
             with tmp.open("w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=_eval_columns())
+                w = csv.DictWriter(f, fieldnames=self._eval_columns())
                 w.writeheader()
                 for r in self.eval_rows:
-                    w.writerow({k: _fmt_num(r[k]) for k in _eval_columns()})
+                    w.writerow({k: _fmt_num(r[k]) for k in self._eval_columns()})
             os.replace(tmp, self.eval_path)
 
     def _write_row(self, row: dict[str, float]) -> None:
@@ -1052,12 +1085,6 @@ class FalconTrainer:
 # ============================================================================================
 
 
-def _eval_columns() -> tuple[str, ...]:
-    from torchrl_falcon.evaluation import EVAL_COLUMNS
-
-    return EVAL_COLUMNS
-
-
 def _fmt_num(v: Any) -> str:
     if isinstance(v, (bool, int)):
         return str(v)
@@ -1079,6 +1106,49 @@ def _as_random_state(state: Any) -> tuple:
 # ============================================================================================
 # Batched seeds (parameter studies, reproduction): the trainer with run.seeds
 # ============================================================================================
+
+
+class SeedBatchedGreedy:
+    """Greedy actions of a ``per_env`` :class:`FalconPolicy` (``run.seeds``) for a ``[S, W]`` batch.
+
+    Row k of the batch (W fields: seed k's copy of the held-out fields) is answered by seed k's
+    networks (network ``k * n + i`` for agent i, or ``k`` if shared), all seeds in one
+    :meth:`TDFalcon.act` call with epsilon 0 (greedy Q, eqs. 1-4, per action). Every agent is
+    queried (the env applies the movers' actions only). Reads the policy's observation and
+    action-mask keys ``[S, W, n, d]`` / ``[S, W, n, A]``; writes its action key ``[S, W, n]``.
+    """
+
+    def __init__(self, policy: FalconPolicy) -> None:
+        if not policy.per_env:
+            raise ValueError("SeedBatchedGreedy needs a FalconPolicy with per_env=True (one set of networks per seed)")
+        self.policy = policy
+
+    @torch.no_grad()
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        pol = self.policy
+        obs = td.get(pol.observation_key)
+        if obs.dim() != 4 or obs.shape[0] != pol.num_envs or obs.shape[2] != pol.n_agents:
+            raise ValueError(
+                f"SeedBatchedGreedy: expected observations [seeds={pol.num_envs}, fields, n_agents={pol.n_agents}, d], "
+                f"got {list(obs.shape)}"
+            )
+        s, w, n, d = obs.shape
+        mask = None if pol.action_mask_key is None else td.get(pol.action_mask_key, None)
+        x = obs.to(pol.falcon.art.weight.dtype)
+        if mask is not None and mask.dtype is not torch.bool:
+            mask = mask.bool()
+        if pol.shared:  # network k answers all W * n agents of its seed
+            state, m = x.reshape(s, w * n, d), None if mask is None else mask.reshape(s, w * n, -1)
+        else:  # network k * n + i answers agent i of the W fields
+            state = x.permute(0, 2, 1, 3).reshape(s * n, w, d)
+            m = None if mask is None else mask.permute(0, 2, 1, 3).reshape(s * n, w, -1)
+        action, _ = pol.falcon.act(state, 0.0, m)
+        action = action.reshape(s, w, n) if pol.shared else action.reshape(s, n, w).permute(0, 2, 1)
+        if pol.action_encoding == "one_hot":
+            action = torch.nn.functional.one_hot(action, pol.falcon.n_actions)
+        td.set(pol.action_key, action.to(pol.action_dtype))
+        return td
+
 
 
 @dataclasses.dataclass
