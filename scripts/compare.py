@@ -1,162 +1,373 @@
 #!/usr/bin/env python
-"""Run configs side by side on the same seeds and write a comparison (table + learning curves).
+"""Compare configs on greedy evaluation: IQM over seeds with 95% stratified-bootstrap CIs.
 
-    python scripts/compare.py --configs configs/navigation_1agents.yaml configs/navigation_1agents_dqn.yaml
-                              --seeds 3 [--trials T] [--jobs J] [--out docs/comparison.md]
-                              [--logdir runs/compare] [--set key=value ...]
+    # launch and report: every config on seeds 0..N-1, batched in one process per config
+    # (run.seeds = N) where the config allows it, else one run per seed
+    python scripts/compare.py --configs configs/tuned_navigation_1agents.yaml configs/navigation_1agents_dqn.yaml \\
+        --seeds 10 [--trials T] [--jobs J] [--no-batch] [--set key=value ...] [--logdir runs/compare] \\
+        [--out docs/comparison.md]
+    # report on existing run dirs (scripts/train.py or compare.py runs, batched or single)
+    python scripts/compare.py --runs runs/compare/*/* [--out docs/comparison.md] [--allow-mixed-commits]
 
-Every (config, seed) is one normal training run (``run.seed = seed``, output in
-``<logdir>/<run.name>/<timestamp>/`` with its ``metrics.csv``, events and checkpoints, plus a
-``summary.json``). Runs go in ``--jobs`` subprocesses (default 1; ``--jobs 0`` runs them in
-this process). The markdown table holds, per config: success after 500/1000/2000 trials (the
-100-trial block ending there; mean ± std over seeds, [min, max]), trials to first reach 90%
-success in a block, wall seconds per 1000 trials, env steps, and model size (FALCON: mean
-nodes per network; DQN: parameters); one PNG per task overlays the configs' mean curves
-(shaded: min-max over seeds). ``--run-one`` runs a single (config, seed) and prints its
-summary as JSON (what the subprocesses and ``scripts/sweep.py`` call).
+Every run evaluates its policy greedily on the held-out fields of ``eval`` (the same fields for
+every run and algorithm; ``torchrl_falcon/evaluation.py``) every ``eval.every`` trials; this
+script reads each run dir's ``eval.csv`` (one row per evaluation, or per seed and evaluation
+for a batched run) and aggregates, per config and evaluation point, over the seeds:
+
+- the **interquartile mean** (IQM: the mean of the middle 50% of the seeds' values,
+  ``rliable.metrics.aggregate_iqm``) of eval success and eval normalized step, with **95%
+  stratified-bootstrap confidence intervals** (percentile method, runs resampled with
+  replacement; ``rliable.library.get_interval_estimates``; where rliable's bootstrap module
+  cannot be imported, the same method written out here: :func:`bootstrap_ci`, and the report
+  says so);
+- **trials to 90% eval success**: per seed the first evaluation point with success >= 90%
+  (a seed that never gets there counts as ``budget + eval.every``, reported as ``> budget``),
+  IQM with its CI;
+- sample-efficiency curves (IQM, CI band) as one PNG per task and team size.
+
+The report (``--out``, default ``docs/comparison.md``, plus a ``.json`` with every number) holds
+the git commit of the runs (``compare_run.json`` in each run dir this script launched; with
+``--runs``, mixed commits are refused unless ``--allow-mixed-commits``) and the command.
+rliable is the ``stats`` extra: ``pip install -c constraints.txt -e ".[stats]"``.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import os
+import re
 import shlex
-import statistics
 import subprocess
 import sys
 import time
-import traceback
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-CHECKPOINTS = (500, 1000, 2000)
 TARGET = 0.9
-SUMMARY_NAME = "summary.json"
+RUN_INFO = "compare_run.json"
+INSTALL_HINT = 'pip install -c constraints.txt -e ".[stats]"'
+MIN_SEEDS = 10  # the issue's protocol: >= 10 seeds per config
 
 
 # ============================================================================================
-# One run
+# Statistics: IQM and stratified-bootstrap CIs
 # ============================================================================================
 
 
-def run_one(config: str | os.PathLike[str], overrides: Sequence[str] = (), logdir: str | os.PathLike[str] = "runs/compare") -> dict[str, Any]:
-    """Train one config (with ``overrides``) in a new run dir; returns (and saves) its summary."""
-    import torch
+def _rliable_metrics():
+    try:
+        from rliable import metrics
+    except ImportError as exc:
+        raise SystemExit(f"scripts/compare.py needs rliable (the 'stats' extra): {INSTALL_HINT} ({exc})") from exc
+    return metrics
 
-    from torchrl_falcon.trainer import load_train_config, make_trainer, new_run_dir
 
-    cfg = load_train_config(config, list(overrides))
-    torch.set_num_threads(cfg.run.threads)
-    run_dir = new_run_dir(logdir, cfg.run.name)
-    trainer = make_trainer(cfg, run_dir, quiet=True, handle_sigint=False, stream=open(os.devnull, "w"))  # noqa: SIM115
-    result = trainer.train()
-    summary = summarize(
-        result.rows,
-        config=str(config),
-        overrides=list(overrides),
-        algo=cfg.algo,
-        task=cfg.env.task,
-        n_agents=cfg.env.n_agents,
-        seed=cfg.run.seed,
-        status=result.status,
-        run_dir=str(run_dir),
-        model=trainer.model_size(),
-        block_trials=cfg.logger.block_trials,
+def _rliable_library():
+    """rliable's bootstrap (``library``), or None where it cannot be imported (its ``arch``
+    dependency fails on some pandas versions); then :func:`bootstrap_ci` is used."""
+    try:
+        from rliable import library
+    except Exception:  # a broken transitive import (arch vs pandas 3 raises TypeError): fall back, said in the report
+        return None
+    return library
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean of all values (``rliable.metrics.aggregate_iqm``: 25% trimmed mean)."""
+    return float(_rliable_metrics().aggregate_iqm(np.asarray(scores, dtype=np.float64)))
+
+
+def bootstrap_ci(scores: np.ndarray, reps: int, size: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Stratified bootstrap percentile CI of the IQM of ``scores`` ``[runs, tasks]``.
+
+    Each replicate resamples the runs with replacement within every task (the strata), as
+    rliable's ``StratifiedBootstrap``, and takes the IQM of all its values; returns the
+    ``(lower, upper)`` percentiles of the ``size`` interval. Vectorized over replicates.
+    """
+    from scipy.stats import trim_mean
+
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"bootstrap_ci: scores must be [runs, tasks], got shape {x.shape}")
+    runs, tasks = x.shape
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, runs, size=(reps, runs, tasks))
+    samples = x[idx, np.arange(tasks)].reshape(reps, runs * tasks)
+    stats = trim_mean(samples, 0.25, axis=1)  # rliable.metrics.aggregate_iqm per replicate
+    alpha = 100 * (1 - size) / 2
+    return float(np.percentile(stats, alpha)), float(np.percentile(stats, 100 - alpha))
+
+
+def interval_estimates(scores: np.ndarray, reps: int = 10000, seed: int = 0) -> dict[str, Any]:
+    """IQM and 95% CI per column of ``scores`` ``[runs, points]`` (nan entries are left out).
+
+    Returns ``{"iqm": [P], "lo": [P], "hi": [P], "n": [P], "method": str}``.
+    """
+    metrics, library = _rliable_metrics(), _rliable_library()
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"interval_estimates: scores must be [runs, points], got shape {x.shape}")
+    points = x.shape[1]
+    out = {"iqm": np.full(points, np.nan), "lo": np.full(points, np.nan), "hi": np.full(points, np.nan),
+           "n": np.zeros(points, dtype=int)}
+    method = "rliable.library.get_interval_estimates (stratified bootstrap, percentile)" if library is not None else (
+        "stratified bootstrap, percentile (compare.bootstrap_ci; rliable's bootstrap module did not import)"
     )
-    (run_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))
-    return summary
+    one = lambda s: np.array([metrics.aggregate_iqm(s)])  # noqa: E731
+    for p in range(points):
+        col = x[:, p]
+        col = col[np.isfinite(col)]
+        out["n"][p] = col.size
+        if col.size == 0:
+            continue
+        s = col.reshape(-1, 1)  # [runs, 1 task]
+        out["iqm"][p] = float(metrics.aggregate_iqm(s))
+        if col.size == 1:
+            out["lo"][p] = out["hi"][p] = out["iqm"][p]
+            continue
+        if library is not None:
+            _, ci = library.get_interval_estimates({"a": s}, one, reps=reps, random_state=np.random.RandomState(seed))
+            lo, hi = ci["a"][0], ci["a"][1]
+        else:
+            lo, hi = bootstrap_ci(s, reps, seed=seed)
+        out["lo"][p], out["hi"][p] = float(np.ravel(lo)[0]), float(np.ravel(hi)[0])
+    out["method"] = method
+    return out
 
 
-def summarize(rows: list[dict[str, float]], **info: Any) -> dict[str, Any]:
-    """Per-run numbers from the metrics rows (one per block)."""
-    by_trials = {int(r["trials"]): r for r in rows}
-    success_at = {str(t): (by_trials[t]["success"] if t in by_trials else None) for t in CHECKPOINTS}
-    first_90 = next((int(r["trials"]) for r in rows if r["success"] >= TARGET), None)
-    last = rows[-1] if rows else {}
-    trials = int(last.get("trials", 0))
-    wall = float(last.get("wall_s", math.nan))
+# ============================================================================================
+# Run directories
+# ============================================================================================
+
+
+def git_commit(root: Path = ROOT) -> str:
+    """``HEAD``'s hash, ``+dirty`` if tracked files differ from it; ``unknown`` outside git."""
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _num(v: str) -> float:
+    return float(v) if v not in ("", "nan", None) else math.nan
+
+
+def load_run(run_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The seeds of one run dir: one dict per seed with its evaluations and final training numbers.
+
+    Keys: ``label`` (the config's ``run.name``), ``algo``, ``task``, ``n_agents``, ``seed``,
+    ``batched`` (seeds in the run), ``run_dir``, ``commit``, ``eval`` (``{point: row}``, row
+    with ``success_rate`` and ``normalized_step``), ``eval_every``, ``trials``, ``train_ns``
+    (the last block's training normalized step), ``model`` (nodes per network, nan for DQN),
+    ``wall_s`` (training time of the whole run: all its seeds together).
+    """
+    import yaml
+
+    run_dir = Path(run_dir)
+    cfg_path, eval_path = run_dir / "config.yaml", run_dir / "eval.csv"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"{run_dir}: no config.yaml (not a run directory of scripts/train.py)")
+    if not eval_path.is_file():
+        raise FileNotFoundError(f"{run_dir}: no eval.csv (the run had eval.every: 0); rerun it with evaluation on")
+    cfg = yaml.safe_load(cfg_path.read_text()) or {}
+    run, env, ev = cfg.get("run", {}), cfg.get("env", {}), cfg.get("eval", {})
+    seeds = int(run.get("seeds", 1))
+    info_path = run_dir / RUN_INFO
+    info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    label = info.get("label") or run.get("name") or run_dir.parent.name
+    per: dict[int, dict[int, dict[str, float]]] = {}
+    for r in _read_csv(eval_path):
+        k = int(r["seed"]) if "seed" in r else 0
+        per.setdefault(k, {})[int(r["trials"])] = {"success_rate": _num(r["success_rate"]),
+                                                   "normalized_step": _num(r["normalized_step"])}
+    metrics_rows = _read_csv(run_dir / "metrics.csv") if (run_dir / "metrics.csv").is_file() else []
+    last: dict[int, dict[str, str]] = {}
+    for r in metrics_rows:
+        last[int(r["seed"]) if "seed" in r else 0] = r
+    wall = max((_num(r.get("wall_s", "nan")) for r in metrics_rows), default=math.nan)
+    out = []
+    for k in range(seeds):
+        m = last.get(k, {})
+        out.append({
+            "label": label,
+            "algo": cfg.get("algo", "falcon"),
+            "task": env.get("task", "navigation"),
+            "n_agents": int(env.get("n_agents", 1)),
+            "seed": f"{run.get('seed', 0)}:{k}" if seeds > 1 else str(run.get("seed", 0)),
+            "batched": seeds,
+            "run_dir": str(run_dir),
+            "commit": info.get("commit", "unknown"),
+            "eval": per.get(k, {}),
+            "eval_every": int(ev.get("every", 100)),
+            "trials": int(m["trials"]) if m else int(run.get("trials", 0)),
+            "train_ns": _num(m.get("normalized_step", "nan")) if m else math.nan,
+            "model": _num(m.get("nodes", "nan")) if m else math.nan,
+            "wall_s": wall,
+        })
+    return out
+
+
+def first_reach(points: Sequence[int], success: Sequence[float], target: float = TARGET) -> int | None:
+    """The first evaluation point with success >= ``target`` (None: never)."""
+    return next((p for p, s in zip(points, success, strict=True) if s >= target), None)
+
+
+def aggregate(seeds: list[dict[str, Any]], reps: int = 10000, seed: int = 0, target: float = TARGET) -> dict[str, Any]:
+    """One config's numbers over its seeds (see the module doc): curves, final, trials to 90%."""
+    common = sorted(set.intersection(*(set(s["eval"]) for s in seeds)))
+    if not common:
+        raise ValueError(f"{seeds[0]['label']}: its seeds share no evaluation point (eval.every differs?)")
+    succ = np.array([[s["eval"][p]["success_rate"] for p in common] for s in seeds])
+    nstep = np.array([[s["eval"][p]["normalized_step"] for p in common] for s in seeds])
+    budget = common[-1]
+    every = seeds[0]["eval_every"] or (common[1] - common[0] if len(common) > 1 else budget)
+    reached = [first_reach(common, row, target) for row in succ]
+    censored = budget + every  # "never": one evaluation interval past the budget
+    to90 = np.array([[r if r is not None else censored] for r in reached], dtype=np.float64)
+    s_est = interval_estimates(succ, reps, seed)
+    n_est = interval_estimates(nstep, reps, seed)
+    t_est = interval_estimates(to90, reps, seed)
+    first = seeds[0]
+    commits = sorted({s["commit"] for s in seeds})
     return {
-        **info,
-        "trials": trials,
-        "env_steps": int(last.get("env_steps", 0)),
-        "wall_s": wall,
-        "wall_s_per_1000_trials": 1000 * wall / trials if trials else math.nan,
-        "success_at": success_at,
-        "final_success": float(last.get("success", math.nan)),
-        "trials_to_90": first_90,
-        "curve": [[int(r["trials"]), float(r["success"])] for r in rows],
+        "label": first["label"], "algo": first["algo"], "task": first["task"], "n_agents": first["n_agents"],
+        "seeds": len(seeds), "batched": sorted({s["batched"] for s in seeds}), "commits": commits,
+        "points": common,
+        "success": {k: np.asarray(v).tolist() for k, v in s_est.items() if k != "method"},
+        "normalized_step": {k: np.asarray(v).tolist() for k, v in n_est.items() if k != "method"},
+        "trials_to_target": {"iqm": float(t_est["iqm"][0]), "lo": float(t_est["lo"][0]), "hi": float(t_est["hi"][0]),
+                             "reached": sum(r is not None for r in reached), "censored_at": censored, "budget": budget,
+                             "per_seed": reached, "target": target},
+        "per_seed_success": succ.tolist(),
+        "train_normalized_step_last_block": _finite_mean([s["train_ns"] for s in seeds]),
+        "model": _finite_mean([s["model"] for s in seeds]),
+        "wall_s_per_1000_trials_per_run": _finite_mean([1000 * s["wall_s"] / s["trials"] for s in seeds if s["trials"]]),
+        "method": s_est["method"],
+        "run_dirs": sorted({s["run_dir"] for s in seeds}),
     }
 
 
+def _finite_mean(vals: Sequence[float]) -> float:
+    v = [x for x in vals if x is not None and math.isfinite(x)]
+    return float(np.mean(v)) if v else math.nan
+
+
+def group(seeds: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for s in seeds:
+        groups.setdefault(s["label"], []).append(s)
+    return groups
+
+
 # ============================================================================================
-# Many runs
+# Launching runs (scripts/train.py, batched seeds)
 # ============================================================================================
 
 
-def _run_cmd(config: str, overrides: Sequence[str], logdir: str) -> list[str]:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--run-one", str(config), "--logdir", str(logdir)]
+def plan(configs: Sequence[Path], seeds: int, overrides: Sequence[str], batch: bool = True) -> list[tuple[str, list[str], str]]:
+    """``(config, overrides, label)`` per run: one batched run (``run.seeds = seeds``) per config
+    where its config allows it, else ``seeds`` runs with ``run.seed = 0..seeds-1``.
+
+    Everything is validated first (``check_train_config``), so a bad key fails before any run.
+    """
+    from torchrl_falcon.config import ConfigError
+    from torchrl_falcon.run_guard import check_train_config
+    from torchrl_falcon.trainer import load_train_config
+
+    jobs = []
+    for config in configs:
+        label = Path(config).stem
+        batched = None
+        if batch and seeds > 1:
+            ov = [*overrides, f"run.seeds={seeds}", "run.seed=0"]
+            try:
+                check_train_config(load_train_config(config, ov))
+                batched = ov
+            except (ConfigError, ValueError) as exc:
+                if "run.seeds" not in str(exc):
+                    raise
+        if batched is not None:
+            jobs.append((str(config), batched, label))
+            continue
+        for k in range(seeds):
+            ov = [*overrides, f"run.seed={k}"]
+            check_train_config(load_train_config(config, ov))
+            jobs.append((str(config), ov, label))
+    return jobs
+
+
+def _train_cmd(config: str, overrides: Sequence[str], logdir: str) -> list[str]:
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "--config", str(config), "--quiet", "--logdir", str(logdir)]
     for o in overrides:
         cmd += ["--set", o]
     return cmd
 
 
-def run_many(jobs_spec: list[tuple[str, list[str]]], logdir: str, jobs: int = 1, say=print) -> list[dict[str, Any]]:
-    """Run (config, overrides) pairs; a failed run is reported with its error, the others kept."""
-    results: list[dict[str, Any] | None] = [None] * len(jobs_spec)
-    if jobs <= 0:
-        for i, (config, overrides) in enumerate(jobs_spec):
-            t0 = time.perf_counter()
-            try:
-                results[i] = run_one(config, overrides, logdir)
-            except Exception as exc:  # reported; the others go on
-                results[i] = _failure(config, overrides, f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}")
-            say(_progress_line(results[i], time.perf_counter() - t0))
-        return results  # type: ignore[return-value]
-    pending = list(enumerate(jobs_spec))
-    running: list[tuple[int, subprocess.Popen, float]] = []
+def _record(run_dir: Path, config: str, overrides: Sequence[str], label: str, commit: str) -> None:
+    info = {"label": label, "config": config, "overrides": list(overrides), "commit": commit,
+            "command": shlex.join(_train_cmd(config, overrides, str(run_dir.parent.parent)))}
+    (run_dir / RUN_INFO).write_text(json.dumps(info, indent=1))
+
+
+def launch(jobs: list[tuple[str, list[str], str]], logdir: str, parallel: int = 1, say=print) -> list[Path]:
+    """Run every job through scripts/train.py (``parallel`` subprocesses; 0: in this process
+    through the trainer); returns the run dirs (each gets a ``compare_run.json`` with the commit)."""
+    commit = git_commit()
+    dirs: list[Path] = []
+    if parallel <= 0:
+        from torchrl_falcon.trainer import load_train_config, make_trainer, new_run_dir
+
+        for config, overrides, label in jobs:
+            cfg = load_train_config(config, overrides)
+            run_dir = new_run_dir(logdir, cfg.run.name)
+            with open(os.devnull, "w") as null:
+                res = make_trainer(cfg, run_dir, quiet=True, handle_sigint=False, stream=null).train()
+            if res.status != "completed":
+                raise RuntimeError(f"{config} {overrides}: the run ended {res.status}")
+            _record(run_dir, config, overrides, label, commit)
+            say(f"done {label} {' '.join(overrides)}: {run_dir}")
+            dirs.append(run_dir)
+        return dirs
+    pending = list(jobs)
+    running: list[tuple[tuple[str, list[str], str], subprocess.Popen]] = []
     while pending or running:
-        while pending and len(running) < jobs:
-            i, (config, overrides) = pending.pop(0)
-            proc = subprocess.Popen(_run_cmd(config, overrides, logdir), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            running.append((i, proc, time.perf_counter()))
-        time.sleep(0.2)
+        while pending and len(running) < parallel:
+            job = pending.pop(0)
+            running.append((job, subprocess.Popen(_train_cmd(job[0], job[1], logdir), stdout=subprocess.PIPE,
+                                                  stderr=subprocess.STDOUT, text=True)))
+        time.sleep(0.5)
         for item in list(running):
-            i, proc, t0 = item
+            job, proc = item
             if proc.poll() is None:
                 continue
             running.remove(item)
-            out, err = proc.communicate()
-            config, overrides = jobs_spec[i]
-            results[i] = _parse_result(out, err, proc.returncode, config, overrides)
-            say(_progress_line(results[i], time.perf_counter() - t0))
-    return results  # type: ignore[return-value]
-
-
-def _parse_result(out: str, err: str, rc: int, config: str, overrides: Sequence[str]) -> dict[str, Any]:
-    if rc == 0:
-        for line in reversed(out.strip().splitlines()):
-            if line.startswith("{"):
-                return json.loads(line)
-    tail = "\n".join(err.strip().splitlines()[-8:])
-    return _failure(config, overrides, f"exit status {rc}: {tail}")
-
-
-def _failure(config: str, overrides: Sequence[str], error: str) -> dict[str, Any]:
-    seed = next((o.split("=", 1)[1] for o in overrides if o.startswith("run.seed=")), None)
-    return {"config": str(config), "overrides": list(overrides), "seed": seed, "status": "failed", "error": error}
-
-
-def _progress_line(r: dict[str, Any], dt: float) -> str:
-    name = f"{Path(r['config']).name} seed {r.get('seed')}"
-    if r.get("status") == "failed":
-        return f"FAILED {name}: {r['error'].splitlines()[0] if r['error'] else ''}"
-    return f"done {name}: {r['trials']} trials, final block success {100 * r['final_success']:.1f}%, {dt:.0f} s ({r['run_dir']})"
+            out = proc.communicate()[0]
+            match = re.findall(r"run dir:? (\S+)\s*$", out, flags=re.M)
+            if proc.returncode != 0 or not match:
+                tail = "\n".join(out.strip().splitlines()[-8:])
+                raise RuntimeError(f"{job[0]} {job[1]}: scripts/train.py exited {proc.returncode}:\n{tail}")
+            run_dir = Path(match[-1])
+            _record(run_dir, *job, commit)
+            say(f"done {job[2]} {' '.join(job[1])}: {run_dir}")
+            dirs.append(run_dir)
+    return dirs
 
 
 # ============================================================================================
@@ -164,88 +375,79 @@ def _progress_line(r: dict[str, Any], dt: float) -> str:
 # ============================================================================================
 
 
-def _stats(values: list[float]) -> str:
-    vals = [v for v in values if v is not None and not math.isnan(v)]
-    if not vals:
-        return "-"
-    mean = statistics.fmean(vals)
-    sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
-    return f"{100 * mean:.1f} ± {100 * sd:.1f} [{100 * min(vals):.0f}, {100 * max(vals):.0f}]"
+def _pct(v: float) -> str:
+    return "-" if not math.isfinite(v) else f"{100 * v:.1f}"
 
 
-def _model_text(runs: list[dict[str, Any]]) -> str:
-    models = [r["model"] for r in runs]
-    kind = models[0]["kind"]
-    vals = [m["value"] for m in models]
-    if kind == "nodes":
-        floats = statistics.fmean(m["floats"] for m in models)
-        return f"{statistics.fmean(vals):.0f} nodes/net ({floats:,.0f} floats)"
-    return f"{vals[0]:,.0f} parameters"
+def _ci(est: dict[str, Any], i: int, pct: bool = True, digits: int = 3) -> str:
+    f = _pct if pct else (lambda v: "-" if not math.isfinite(v) else f"{v:.{digits}f}")
+    return f"{f(est['iqm'][i])} [{f(est['lo'][i])}, {f(est['hi'][i])}]"
 
 
-def group_runs(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    groups: dict[str, list[dict[str, Any]]] = {}
-    for r in results:
-        groups.setdefault(r["config"], []).append(r)
-    return groups
+def _trials_text(t: dict[str, Any], seeds: int) -> str:
+    cens, budget = t["censored_at"], t["budget"]
+    fmt = lambda v: f"> {budget}" if v >= cens else f"{v:.0f}"  # noqa: E731
+    return f"{fmt(t['iqm'])} [{fmt(t['lo'])}, {fmt(t['hi'])}] ({t['reached']}/{seeds} seeds)"
 
 
-def table(results: list[dict[str, Any]]) -> str:
-    head = (
-        "| config | algo | task | agents | seeds | success @500 | success @1000 | success @2000 | trials to 90% "
-        "| wall s / 1000 trials | env steps | model size |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
-    )
+def table(aggs: list[dict[str, Any]]) -> str:
+    head = ("| config | algo | task | agents | seeds | eval success % at the last point | trials to 90% eval success "
+            "| eval normalized step at the last point | train normalized step (last block) | model | train s / 1000 trials |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
-    for config, runs in group_runs(results).items():
-        ok = [r for r in runs if r.get("status") != "failed"]
-        if not ok:
-            lines.append(f"| `{Path(config).name}` | | | | 0/{len(runs)} (all failed) | | | | | | | |")
-            continue
-        first = ok[0]
-        reached = [r["trials_to_90"] for r in ok if r["trials_to_90"] is not None]
-        to90 = f"{statistics.fmean(reached):.0f} ({len(reached)}/{len(ok)} seeds)" if reached else f"never (0/{len(ok)})"
+    for a in aggs:
+        last = len(a["points"]) - 1
+        batched = [b for b in a["batched"] if b > 1]
+        model = "-" if not math.isfinite(a["model"]) else f"{a['model']:.0f} nodes/net"
         cells = [
-            f"`{Path(config).name}`",
-            first["algo"],
-            first["task"],
-            str(first["n_agents"]),
-            f"{len(ok)}" + (f" (+{len(runs) - len(ok)} failed)" if len(ok) < len(runs) else ""),
-            *[_stats([r["success_at"][str(t)] for r in ok]) for t in CHECKPOINTS],
-            to90,
-            f"{statistics.fmean(r['wall_s_per_1000_trials'] for r in ok):.0f}",
-            f"{statistics.fmean(r['env_steps'] for r in ok):,.0f}",
-            _model_text(ok),
+            f"`{a['label']}`", a["algo"], a["task"], str(a["n_agents"]),
+            f"{a['seeds']}" + (f" (batched {batched[0]})" if batched else ""),
+            f"{_ci(a['success'], last)} @ {a['points'][last]}",
+            _trials_text(a["trials_to_target"], a["seeds"]),
+            _ci(a["normalized_step"], last, pct=False),
+            "-" if not math.isfinite(a["train_normalized_step_last_block"]) else f"{a['train_normalized_step_last_block']:.3f}",
+            model,
+            "-" if not math.isfinite(a["wall_s_per_1000_trials_per_run"]) else f"{a['wall_s_per_1000_trials_per_run']:.0f}"
+            + (" (all seeds)" if batched else ""),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def plot(results: list[dict[str, Any]], out_dir: Path, stem: str) -> list[Path]:
-    """One PNG per (task, n_agents): mean success per block over seeds, shaded min-max."""
+def points_table(a: dict[str, Any]) -> str:
+    lines = [f"`{a['label']}` ({a['algo']}, {a['seeds']} seeds)", "",
+             "| trials | eval success % IQM [95% CI] | eval normalized step IQM [95% CI] |", "|---|---|---|"]
+    for i, p in enumerate(a["points"]):
+        lines.append(f"| {p} | {_ci(a['success'], i)} | {_ci(a['normalized_step'], i, pct=False)} |")
+    return "\n".join(lines)
+
+
+def plot(aggs: list[dict[str, Any]], out_dir: Path, stem: str) -> list[Path]:
+    """One PNG per (task, n_agents): IQM eval success and normalized step with 95% CI bands."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    ok = [r for r in results if r.get("status") != "failed"]
-    tasks = sorted({(r["task"], r["n_agents"]) for r in ok})
     paths = []
-    for task, n in tasks:
-        fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
-        for config, runs in group_runs([r for r in ok if (r["task"], r["n_agents"]) == (task, n)]).items():
-            length = min(len(r["curve"]) for r in runs)
-            x = np.array([p[0] for p in runs[0]["curve"][:length]])
-            y = np.array([[p[1] for p in r["curve"][:length]] for r in runs]) * 100
-            line = ax.plot(x, y.mean(0), label=f"{Path(config).stem} ({runs[0]['algo']}, {len(runs)} seeds)")[0]
-            ax.fill_between(x, y.min(0), y.max(0), color=line.get_color(), alpha=0.2)
+    for task, n in sorted({(a["task"], a["n_agents"]) for a in aggs}):
+        fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110)
+        for a in [a for a in aggs if (a["task"], a["n_agents"]) == (task, n)]:
+            x = np.array(a["points"])
+            s = {k: 100 * np.array(v, dtype=float) for k, v in a["success"].items() if k != "n"}
+            line = ax.plot(x, s["iqm"], label=f"{a['label']} ({a['algo']}, {a['seeds']} seeds)")[0]
+            ax.fill_between(x, s["lo"], s["hi"], color=line.get_color(), alpha=0.2)
+            ns = {k: np.array(v, dtype=float) for k, v in a["normalized_step"].items() if k != "n"}
+            bx.plot(x, ns["iqm"], color=line.get_color())
+            bx.fill_between(x, ns["lo"], ns["hi"], color=line.get_color(), alpha=0.2)
         ax.axhline(100 * TARGET, color="grey", lw=0.8, ls="--")
-        ax.set_xlabel("trials")
-        ax.set_ylabel("success per 100-trial block (%)")
-        ax.set_ylim(0, 100)
-        ax.set_title(f"{task}, {n} agent{'s' if n > 1 else ''}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
+        ax.set(xlabel="training trials", ylabel="greedy eval success (%), IQM", ylim=(0, 100))
+        bx.set(xlabel="training trials", ylabel="eval normalized step, IQM")
+        title = f"{task}, {n} agent{'s' if n > 1 else ''}: IQM over seeds, 95% stratified-bootstrap CI"
+        fig.suptitle(title, fontsize=10)
+        for a_ in (ax, bx):
+            a_.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
         fig.tight_layout()
         path = out_dir / f"{stem}_{task}_{n}agents.png"
         fig.savefig(path)
@@ -254,42 +456,46 @@ def plot(results: list[dict[str, Any]], out_dir: Path, stem: str) -> list[Path]:
     return paths
 
 
-def write_report(results: list[dict[str, Any]], out: Path, command: str, notes: str = "") -> Path:
+def write_report(aggs: list[dict[str, Any]], out: Path, command: str, commit: str, notes: str = "") -> Path:
+    """``out`` (markdown), its PNGs next to it and ``out.with_suffix('.json')`` (every number)."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    pngs = plot(results, out.parent, out.stem)
-    failed = [r for r in results if r.get("status") == "failed"]
+    pngs = plot(aggs, out.parent, out.stem)
+    few = [a["label"] for a in aggs if a["seeds"] < MIN_SEEDS]
     parts = [
-        "# FALCON vs DQN: side-by-side comparison",
+        "# FALCON vs DQN: greedy evaluation, IQM over seeds with 95% CIs",
         "",
-        f"Produced by `scripts/compare.py` ({time.strftime('%Y-%m-%d %H:%M')}):",
+        f"Generated by `scripts/compare.py` from runs at commit `{commit}` ({time.strftime('%Y-%m-%d %H:%M')}):",
         "",
         f"```\n{command}\n```",
         "",
-        "Success: navigation = share of the team's agents that reach the target, pursuit = capture "
-        "(docs/training.md), per 100-trial block; `@N` = the block ending at trial N, mean ± std over "
-        "seeds [min, max] (%). Trials to 90%: end of the first block with success >= 90% (mean over "
-        "the seeds that got there). Wall s / 1000 trials: this machine, at the time (timings depend on "
-        "the load). Model size: FALCON committed nodes per network (and the floats they hold, all "
-        "networks); DQN trainable parameters.",
-        "",
-        table(results),
+        "Protocol: every run is evaluated greedily (no exploration, no learning) on the same "
+        "held-out fields (`eval.episodes` fields drawn from `eval.seed`, the same for every run "
+        "and algorithm) every `eval.every` training trials; batched seeds (`run.seeds`) evaluate "
+        "every seed's networks on their own copy of those fields. Per evaluation point the "
+        "interquartile mean (IQM) over the seeds, with a 95% stratified-bootstrap confidence "
+        f"interval ({aggs[0]['method'] if aggs else ''}). Trials to 90%: per seed the first "
+        "evaluation point with eval success >= 90% (never: one interval past the budget, shown "
+        "as `> budget`), IQM [95% CI] over seeds. Normalized step: steps / shortest distance over "
+        "the successful agents (1 is optimal). Train s / 1000 trials: training time of one run "
+        "(of all its batched seeds together), on this machine at the time.",
         "",
     ]
+    if few:
+        parts += [f"**Fewer than {MIN_SEEDS} seeds** (not the protocol's minimum): {', '.join(f'`{x}`' for x in few)}.", ""]
+    parts += [table(aggs), ""]
     if notes:
         parts += [notes, ""]
     for p in pngs:
         parts += [f"![{p.stem}]({p.name})", ""]
-    if failed:
-        parts += ["## Failed runs", ""]
-        for r in failed:
-            parts += [f"- `{Path(r['config']).name}` seed {r.get('seed')}: `{r['error'].splitlines()[0]}`"]
-        parts.append("")
-    parts += ["Run directories:", ""]
-    for r in results:
-        if r.get("status") != "failed":
-            parts.append(f"- `{Path(r['config']).name}` seed {r['seed']}: `{r['run_dir']}`")
+    parts += ["## Per evaluation point", ""]
+    for a in aggs:
+        parts += [points_table(a), ""]
+    parts += ["## Runs", ""]
+    for a in aggs:
+        for d in a["run_dirs"]:
+            parts.append(f"- `{a['label']}`: `{d}`")
     out.write_text("\n".join(parts) + "\n")
-    (out.with_suffix(".json")).write_text(json.dumps(results, indent=1))
+    out.with_suffix(".json").write_text(json.dumps({"commit": commit, "command": command, "configs": aggs}, indent=1))
     return out
 
 
@@ -300,61 +506,62 @@ def write_report(results: list[dict[str, Any]], out: Path, command: str, notes: 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--configs", nargs="+", type=Path, help="YAML configs to compare")
-    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 for every config (default 3)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--configs", nargs="+", type=Path, help="YAML configs to train and compare")
+    src.add_argument("--runs", nargs="+", type=Path, help="existing run directories to aggregate (no training)")
+    p.add_argument("--seeds", type=int, default=MIN_SEEDS, help=f"seeds per config (default {MIN_SEEDS})")
     p.add_argument("--trials", type=int, help="override run.trials of every config")
-    p.add_argument("--jobs", type=int, default=1, help="runs at once, each in a subprocess (0: in this process)")
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "comparison.md", help="markdown report (PNGs next to it)")
-    p.add_argument("--logdir", default="runs/compare", help="root of the run directories")
+    p.add_argument("--no-batch", action="store_true", help="one process per seed even where run.seeds could batch them")
+    p.add_argument("--jobs", type=int, default=1, help="training processes at once (0: in this process)")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "comparison.md", help="markdown report (PNGs and .json next to it)")
+    p.add_argument("--logdir", default="runs/compare", help="root of the run directories (--configs)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override for every config")
+    p.add_argument("--reps", type=int, default=10000, help="bootstrap replications (default 10000)")
+    p.add_argument("--target", type=float, default=TARGET, help="success level of 'trials to' (default 0.9)")
+    p.add_argument("--allow-mixed-commits", action="store_true", help="--runs: accept runs from different commits")
     p.add_argument("--notes", default="", help="text added under the table")
-    p.add_argument("--reuse", type=Path, metavar="JSON",
-                   help="take the completed runs of the same (config, overrides) from a previous report's .json instead of rerunning them")
-    p.add_argument("--run-one", type=Path, metavar="CONFIG", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from torchrl_falcon.config import ConfigError
-    from torchrl_falcon.run_guard import check_train_config
-    from torchrl_falcon.trainer import load_train_config
 
-    if args.run_one is not None:
-        summary = run_one(args.run_one, args.overrides, args.logdir)
-        print(json.dumps(summary))
-        return 0
-    if not args.configs:
-        print("error: pass --configs A.yaml B.yaml ...", file=sys.stderr)
+    _rliable_metrics()  # fail before any training if the stats extra is missing
+    say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    if args.seeds < 1:
+        print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
         return 2
-    common = [*(["logger.image_every_trials=0"]), *([f"run.trials={args.trials}"] if args.trials else []), *args.overrides]
-    spec = []
+    if args.configs:
+        common = ["logger.image_every_trials=0", *([f"run.trials={args.trials}"] if args.trials else []), *args.overrides]
+        try:
+            jobs = plan(args.configs, args.seeds, common, batch=not args.no_batch)
+        except (ConfigError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        say(f"{len(jobs)} runs for {len(args.configs)} configs x {args.seeds} seeds "
+            f"({sum('run.seeds=' in ' '.join(j[1]) for j in jobs)} batched), {max(args.jobs, 1)} at a time")
+        dirs = launch(jobs, args.logdir, args.jobs, say=say)
+    elif args.runs:
+        dirs = args.runs
+    else:
+        print("error: pass --configs A.yaml B.yaml ... (train and compare) or --runs DIR ... (aggregate)", file=sys.stderr)
+        return 2
     try:
-        for config in args.configs:
-            for seed in range(args.seeds):
-                overrides = [*common, f"run.seed={seed}"]
-                # validate everything before running anything: keys, then cross-key combinations
-                # and bounds (as scripts/train.py and scripts/sweep.py do)
-                check_train_config(load_train_config(config, overrides))
-                spec.append((str(config), overrides))
-    except ConfigError as exc:
+        seeds = [s for d in dirs for s in load_run(d)]
+    except FileNotFoundError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    reused: dict[tuple[str, tuple[str, ...]], dict[str, Any]] = {}
-    if args.reuse is not None:
-        for r in json.loads(args.reuse.read_text()):
-            if r.get("status") == "completed":
-                reused[(r["config"], tuple(r["overrides"]))] = r
-    todo = [s for s in spec if (s[0], tuple(s[1])) not in reused]
-    print(f"{len(spec)} runs ({len(args.configs)} configs x {args.seeds} seeds), {len(spec) - len(todo)} reused from "
-          f"{args.reuse}, {max(args.jobs, 1)} at a time", file=sys.stderr)
-    fresh = iter(run_many(todo, args.logdir, args.jobs, say=say))
-    results = [reused[key] if (key := (s[0], tuple(s[1]))) in reused else next(fresh) for s in spec]
-    command = "python scripts/compare.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    out = write_report(results, args.out, command, args.notes)
-    print(f"wrote {out}", file=sys.stderr)
-    return 0 if all(r.get("status") != "failed" for r in results) else 1
+    commits = sorted({s["commit"] for s in seeds})
+    if len(commits) > 1 and not args.allow_mixed_commits:
+        print(f"error: the runs come from {len(commits)} commits ({', '.join(commits)}); compare runs of one commit "
+              "(or pass --allow-mixed-commits)", file=sys.stderr)
+        return 2
+    aggs = [aggregate(g, reps=args.reps, target=args.target) for g in group(seeds).values()]
+    command = "python scripts/compare.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+    out = write_report(aggs, args.out, command, ", ".join(commits), args.notes)
+    say(f"wrote {out}")
+    return 0
 
 
 if __name__ == "__main__":

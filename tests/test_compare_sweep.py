@@ -1,12 +1,14 @@
-"""scripts/compare.py (table, curves, failed runs) and scripts/sweep.py (Ray; skipped without ray)."""
+"""scripts/compare.py (IQM, bootstrap CIs, trials to 90%, the report from batched-seed runs) and scripts/sweep.py (Ray; skipped without ray)."""
 
 from __future__ import annotations
 
 import csv
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,57 +49,123 @@ def _configs(tmp_path: Path) -> tuple[Path, Path]:
     return f, d
 
 
-def test_compare_writes_table_and_plots(tmp_path) -> None:
+TINY_EVAL = ["eval.every=10", "eval.episodes=20", "env.num_envs=1"]
+
+
+def _fake_seed(label: str, success: list[float], every: int = 100, ns: float = 1.2) -> dict:
+    points = [every * (i + 1) for i in range(len(success))]
+    return {"label": label, "algo": "falcon", "task": "navigation", "n_agents": 1, "seed": "0", "batched": 1,
+            "run_dir": "x", "commit": "abc", "eval_every": every, "trials": points[-1], "train_ns": ns, "model": 10.0,
+            "wall_s": 5.0, "eval": {p: {"success_rate": s, "normalized_step": ns} for p, s in zip(points, success, strict=True)}}
+
+
+def test_iqm_of_known_arrays() -> None:
+    assert compare.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # middle four of 1..8: 3, 4, 5, 6
+    assert compare.iqm(np.array([0, 0, 1, 2, 3, 4, 100, 100])) == pytest.approx(2.5)  # outliers trimmed: 1, 2, 3, 4
+    assert compare.iqm(np.arange(10)) == pytest.approx(4.5)  # 10 values: 2 cut at each end, mean of 2..7
+    est = compare.interval_estimates(np.array([[0.0, 1.0], [0.0, 1.0], [1.0, 1.0], [1.0, np.nan]]), reps=200)
+    assert est["iqm"][0] == pytest.approx(0.5) and list(est["n"]) == [4, 3]  # nan left out
+    assert est["iqm"][1] == est["lo"][1] == est["hi"][1] == 1.0  # every seed at 1: a point interval
+
+
+def test_ci_brackets_the_iqm() -> None:
+    rng = np.random.default_rng(3)
+    scores = rng.uniform(0.5, 1.0, size=(10, 4))
+    scores[:, 3] = 0.8
+    est = compare.interval_estimates(scores, reps=2000)
+    for p in range(4):
+        assert est["lo"][p] <= est["iqm"][p] <= est["hi"][p]
+        assert est["iqm"][p] == pytest.approx(compare.iqm(scores[:, p]))
+    assert all(est["hi"][p] - est["lo"][p] > 0.02 for p in range(3)) and est["lo"][3] == est["hi"][3] == pytest.approx(0.8)
+    # the written-out stratified bootstrap: the IQM of resampled runs, bounded by the data
+    lo, hi = compare.bootstrap_ci(scores[:, :1], reps=4000, seed=1)
+    assert scores[:, 0].min() <= lo < compare.iqm(scores[:, 0]) < hi <= scores[:, 0].max()
+    assert compare.bootstrap_ci(scores[:, :1], reps=500, seed=1) == compare.bootstrap_ci(scores[:, :1], reps=500, seed=1)
+    with pytest.raises(ValueError, match="runs, points"):
+        compare.interval_estimates(scores[:, 0])
+
+
+def test_bootstrap_matches_rliable_where_it_imports() -> None:
+    library = compare._rliable_library()
+    if library is None:
+        pytest.skip("rliable.library does not import here (arch vs pandas); compare.py uses bootstrap_ci")
+    from rliable import metrics
+
+    scores = np.random.default_rng(0).uniform(size=(10, 1))
+    _, ci = library.get_interval_estimates({"a": scores}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=20000,
+                                           random_state=np.random.RandomState(0))
+    lo, hi = compare.bootstrap_ci(scores, reps=20000)
+    assert lo == pytest.approx(float(ci["a"][0][0]), abs=0.02) and hi == pytest.approx(float(ci["a"][1][0]), abs=0.02)
+
+
+def test_trials_to_target_per_seed_and_censored() -> None:
+    assert compare.first_reach([100, 200, 300], [0.5, 0.91, 0.8]) == 200
+    assert compare.first_reach([100, 200], [0.5, 0.89]) is None
+    seeds = [_fake_seed("a", s) for s in ([0.5, 0.9, 0.95], [0.95, 0.9, 0.9], [0.2, 0.5, 0.92], [0.1, 0.2, 0.3])]
+    a = compare.aggregate(seeds, reps=500)
+    t = a["trials_to_target"]
+    assert t["per_seed"] == [200, 100, 300, None] and t["reached"] == 3 and t["censored_at"] == 400
+    assert t["iqm"] == pytest.approx(250.0)  # IQM of 100, 200, 300, 400 (never = one interval past the budget)
+    assert t["lo"] <= t["iqm"] <= t["hi"]
+    assert a["points"] == [100, 200, 300] and a["success"]["iqm"][1] == pytest.approx(0.7)  # 0.2, [0.5, 0.9], 0.9
+    assert compare._trials_text({**t, "iqm": 400.0, "lo": 300.0, "hi": 400.0}, 4) == "> 300 [300, > 300] (3/4 seeds)"
+
+
+def test_compare_launches_batched_seeds_and_regenerates_the_doc(tmp_path) -> None:
     f, d = _configs(tmp_path)
     out = tmp_path / "docs" / "comparison.md"
-    rc = compare.main(["--configs", str(f), str(d), "--seeds", "2", "--trials", "10", "--jobs", "0", "--out", str(out),
-                       "--logdir", str(tmp_path / "runs")])
+    logdir = tmp_path / "runs"
+    args = ["--seeds", "3", "--trials", "20", "--jobs", "0", "--reps", "300", *[a for o in TINY_EVAL for a in ("--set", o)]]
+    rc = compare.main(["--configs", str(f), str(d), *args, "--out", str(out), "--logdir", str(logdir)])
     assert rc == 0
     text = out.read_text()
-    assert "| config | algo |" in text and "success @500" in text and "trials to 90%" in text
-    assert "`f.yaml` | falcon | navigation | 1 | 2 |" in text
-    assert "`d.yaml` | dqn | navigation | 1 | 2 |" in text
-    assert "parameters" in text and "nodes/net" in text
-    assert "python scripts/compare.py --configs" in text  # the command that produced it
+    commit = compare.git_commit()
+    assert f"from runs at commit `{commit}`" in text and "python scripts/compare.py --configs" in text
+    assert "| `f` | falcon | navigation | 1 | 3 (batched 3) |" in text  # FALCON: one process, run.seeds=3
+    assert "| `d` | dqn | navigation | 1 | 3 |" in text  # DQN refuses run.seeds: one run per seed
+    assert "Fewer than 10 seeds" in text and "trials to 90% eval success" in text and "## Per evaluation point" in text
     assert (out.parent / "comparison_navigation_1agents.png").stat().st_size > 1000
-    results = json.loads(out.with_suffix(".json").read_text())
-    assert sorted((r["algo"], r["seed"]) for r in results) == [("dqn", 0), ("dqn", 1), ("falcon", 0), ("falcon", 1)]
-    for r in results:
-        assert r["trials"] == 10 and r["env_steps"] > 0 and len(r["curve"]) == 1
-        assert (Path(r["run_dir"]) / "metrics.csv").is_file() and (Path(r["run_dir"]) / "summary.json").is_file()
+    data = json.loads(out.with_suffix(".json").read_text())
+    by = {a["label"]: a for a in data["configs"]}
+    assert by["f"]["points"] == [10, 20] and by["f"]["seeds"] == 3 and by["f"]["batched"] == [3]
+    assert len(by["f"]["run_dirs"]) == 1 and len(by["d"]["run_dirs"]) == 3
+    for a in by.values():
+        for k in range(2):
+            assert a["success"]["lo"][k] <= a["success"]["iqm"][k] <= a["success"]["hi"][k]
+            assert a["success"]["iqm"][k] == pytest.approx(compare.iqm(np.array(a["per_seed_success"])[:, k]))
+    # the same report again from the run dirs alone (no training)
+    dirs = [str(p) for a in by.values() for p in a["run_dirs"]]
+    again = tmp_path / "again.md"
+    assert compare.main(["--runs", *dirs, "--out", str(again), "--reps", "300"]) == 0
+    regenerated = json.loads(again.with_suffix(".json").read_text())["configs"]
+    assert json.dumps(regenerated) == json.dumps(data["configs"])  # as text: nan (no success yet) equals itself
+    tables = lambda t: t.split("Protocol:")[1].split("![")[0] + t.split("## Per evaluation point")[1].split("## Runs")[0]  # noqa: E731
+    assert tables(text) == tables(again.read_text())
+    # runs of another commit are refused unless allowed
+    info = Path(dirs[0]) / compare.RUN_INFO
+    info.write_text(json.dumps({**json.loads(info.read_text()), "commit": "0" * 40}))
+    assert compare.main(["--runs", *dirs, "--out", str(again), "--reps", "300"]) == 2
+    assert compare.main(["--runs", *dirs, "--out", str(again), "--reps", "300", "--allow-mixed-commits"]) == 0
 
 
-def test_compare_checks_cross_key_combinations_before_any_run(tmp_path, capsys) -> None:
+def test_compare_errors(tmp_path, capsys, monkeypatch) -> None:
     f, _ = _configs(tmp_path)
     logdir = tmp_path / "runs"
-    # the keys load; the combination is what check_train_config refuses
+    # the keys load; the combination is what check_train_config refuses: nothing runs
     rc = compare.main(["--configs", str(f), "--seeds", "1", "--jobs", "0", "--out", str(tmp_path / "c.md"),
                        "--logdir", str(logdir), "--set", "falcon.state_groups=[1,2]"])
     assert rc == 2
     err = capsys.readouterr().err
     assert "falcon.state_groups [1, 2] sum to 3, but the observation" in err and "Traceback" not in err
-    assert not logdir.exists() and not (tmp_path / "c.md").exists()  # nothing ran, nothing written
-
-
-def test_summarize_success_points_and_first_90() -> None:
-    rows = [{"trials": t, "success": s, "wall_s": t / 10, "env_steps": t * 20}
-            for t, s in [(500, 0.5), (1000, 0.92), (1500, 0.8), (2000, 0.95)]]
-    s = compare.summarize(rows, algo="dqn")
-    assert s["success_at"] == {"500": 0.5, "1000": 0.92, "2000": 0.95}
-    assert s["trials_to_90"] == 1000 and s["wall_s_per_1000_trials"] == pytest.approx(100.0)
-
-
-def test_compare_reports_a_failed_run_and_keeps_the_others(tmp_path) -> None:
-    f, _ = _configs(tmp_path)
-    out = tmp_path / "c.md"
-    # run.device is validated only when the env is built: this run fails at run time
-    results = compare.run_many([(str(f), ["run.seed=0"]), (str(f), ["run.seed=1", "run.device=bogus"])],
-                               str(tmp_path / "runs"), jobs=0, say=lambda s: None)
-    assert [r["status"] for r in results] == ["completed", "failed"]
-    assert "device" in results[1]["error"]
-    compare.write_report(results, out, "cmd")
-    text = out.read_text()
-    assert "(+1 failed)" in text and "## Failed runs" in text
+    assert not logdir.exists() and not (tmp_path / "c.md").exists()
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "config.yaml").write_text("run: {name: x}\n")
+    assert compare.main(["--runs", str(run), "--out", str(tmp_path / "c.md")]) == 2
+    assert "no eval.csv (the run had eval.every: 0)" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "rliable", None)  # the stats extra missing
+    with pytest.raises(SystemExit, match=r'pip install -c constraints.txt -e "\.\[stats\]"'):
+        compare.main(["--runs", str(run)])
 
 
 def test_sweep_grid_parsing_and_plan() -> None:
