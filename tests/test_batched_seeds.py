@@ -41,7 +41,7 @@ def _cfg(*extra: str):
 
 @pytest.mark.parametrize(
     ("override", "fix"),
-    [("algo=dqn", "algo: falcon"), ("env.num_envs=2", "env.num_envs: 1"), ("eval.every=10", "eval.every: 0")],
+    [("env.num_envs=2", "env.num_envs: 1"), ("eval.every=10", "eval.every: 0")],
 )
 def test_config_guards(override: str, fix: str) -> None:
     with pytest.raises(ConfigError, match=fix):

@@ -319,10 +319,8 @@ class TrainConfig:
             )
 
     def _check_batched_seeds(self) -> None:
-        """``run.seeds > 1``: one minefield field per seed, FALCON networks per field."""
+        """``run.seeds > 1``: one minefield field per seed, FALCON networks (DQN: parameters, replay) per field."""
         s = self.run.seeds
-        if self.algo != "falcon":
-            raise ValueError(f"run.seeds={s} needs algo: falcon (a DQN run trains one seed; set run.seeds: 1)")
         if self.env.kind != "minefield":
             raise ValueError(f"run.seeds={s} needs env.kind: minefield (set run.seeds: 1 for a gym env)")
         if self.env.num_envs != 1:

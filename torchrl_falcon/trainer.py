@@ -631,8 +631,8 @@ class FalconTrainer:
             if not (b.trials >= every or (self.seed_trials[k] >= total and b.trials)):
                 continue
             if nodes is None:
-                nodes = self.policy.num_nodes.to(torch.float64).reshape(self.n_seeds, -1).mean(-1).tolist()
-            row = self._block_row(b, self.seed_trials[k], nodes[k], self.cfg.epsilon.value(self.seed_trials[k]), seed=k)
+                nodes = self._seed_model_sizes()
+            row = self._block_row(b, self.seed_trials[k], nodes[k], self._seed_epsilon(k), seed=k)
             self.rows.append(row)
             self._write_row(row)
             if self.logger is not None:
@@ -698,6 +698,14 @@ class FalconTrainer:
         if self.n_seeds > 1:
             return sum(self.cfg.epsilon.value(t) for t in self.seed_trials) / self.n_seeds
         return self.cfg.epsilon.value(self.trials)
+
+    def _seed_epsilon(self, k: int) -> float:
+        """``run.seeds > 1``: seed ``k``'s epsilon (its metrics rows' ``epsilon`` column)."""
+        return self.cfg.epsilon.value(self.seed_trials[k])
+
+    def _seed_model_sizes(self) -> list[float]:
+        """``run.seeds > 1``: each seed's ``nodes`` column (mean committed nodes per network)."""
+        return self.policy.num_nodes.to(torch.float64).reshape(self.n_seeds, -1).mean(-1).tolist()
 
     def _model_size(self) -> float:
         """The ``nodes`` column: mean committed nodes per network (nan for a learner without nodes)."""
@@ -1154,11 +1162,11 @@ def train_seeds(
     with contextlib.ExitStack() as stack:
         if run_dir is None:
             run_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="falcon-seeds-"))) / "run"
-        trainer = FalconTrainer(cfg, run_dir, quiet=quiet, callbacks=callbacks, handle_sigint=False, stream=stream)
+        trainer = make_trainer(cfg, run_dir, quiet=quiet, callbacks=callbacks, handle_sigint=False, stream=stream)
         if setup is not None:
             setup(trainer)
         trainer.train()
-        nodes = trainer.policy.num_nodes.to(torch.float64).reshape(seeds, -1).mean(-1).tolist()
+        nodes = trainer._seed_model_sizes() if seeds > 1 else [trainer._model_size()]
         return SeedBlocks(
             values=seed_blocks(trainer.rows, seeds, cfg.logger.block_trials),
             nodes=nodes,
