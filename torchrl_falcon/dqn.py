@@ -353,8 +353,8 @@ def clip_grad_norm_per_seed_(params: list[torch.Tensor], seeds: int, max_norm: f
     norm = torch.stack([g.reshape(seeds, -1).pow(2).sum(-1) for g in grads]).sum(0).sqrt()
     if max_norm > 0:
         coef = (max_norm / (norm + 1e-6)).clamp(max=1.0)
-        for g in grads:
-            g.mul_(coef.reshape(seeds, *([1] * (g.ndim - 1))).to(g.dtype))
+        for g in grads:  # leading dim S or S * n (seed-major): scale seed k's slice
+            g.view(seeds, -1).mul_(coef.unsqueeze(-1).to(g.dtype))
     return norm
 
 
