@@ -64,6 +64,7 @@ class RunResult:
     wall_s: float
     size_kind: str
     size: float
+    load: float | None = None  # the machine's 5-minute load average, mean of the run's start and end (None: not recorded)
 
     def steps_to(self, threshold: float) -> int | None:
         return steps_to_threshold(self.evals, threshold)
@@ -130,11 +131,14 @@ def run_one(env: str, algo: str, seed: int, steps: int | None, logdir: Path) -> 
            "--logdir", str(logdir), "--quiet"]
     for s in sets:
         cmd += ["--set", s]
+    load0 = os.getloadavg()[1]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
     m = re.search(r"run dir: (.+)", proc.stderr)
     if proc.returncode != 0 or m is None:
         raise RuntimeError(f"{env} {algo} seed {seed} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
-    return read_run(env, algo, seed, Path(m.group(1).strip()))
+    r = read_run(env, algo, seed, Path(m.group(1).strip()))
+    r.load = (load0 + os.getloadavg()[1]) / 2
+    return r
 
 
 def read_run(env: str, algo: str, seed: int, run_dir: Path) -> RunResult:
@@ -168,8 +172,8 @@ def _num(x: float) -> str:
 
 def table(results: list[RunResult], envs: list[str], budgets: dict[str, int]) -> str:
     lines = [
-        "| env | budget (steps) | algo | steps to threshold: median (range), reached | final greedy return: IQM (range) | nodes / parameters | wall s per 1,000 steps |",
-        "|---|---|---|---|---|---|---|",
+        "| env | budget (steps) | algo | steps to threshold: median (range), reached | final greedy return: IQM (range) | nodes / parameters | wall s per 1,000 steps | load |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for env in envs:
         title, thr = ENVS[env]
@@ -187,7 +191,9 @@ def table(results: list[RunResult], envs: list[str], budgets: dict[str, int]) ->
             sizes = [r.size for r in rs]
             size = f"{sum(sizes) / len(sizes):,.0f} {rs[0].size_kind}"
             wall = median([1000 * r.wall_s / max(r.env_steps, 1) for r in rs])
-            lines.append(f"| {title} (>= {thr:g}) | {budgets[env]:,} | {algo} | {hit} | {final} | {size} | {wall:.1f} |")
+            loads = [r.load for r in rs if r.load is not None]
+            load = f"{median(loads):.1f}" if loads else "n/a"
+            lines.append(f"| {title} (>= {thr:g}) | {budgets[env]:,} | {algo} | {hit} | {final} | {size} | {wall:.1f} | {load} |")
     return "\n".join(lines)
 
 
@@ -201,7 +207,7 @@ def commit() -> str:
 
 
 def write_report(path: Path, results: list[RunResult], envs: list[str], budgets: dict[str, int], evals: dict[str, dict],
-                 argv: list[str], seeds: int, full: bool = True) -> None:
+                 argv: list[str], seeds: int, full: bool = True, notes: Path | None = None) -> None:
     cpus = os.cpu_count()
     eval_lines = "\n".join(
         f"- {ENVS[e][0]}: every {evals[e]['every']:,} env steps, {evals[e]['episodes']} held-out episodes (seed {evals[e]['seed']})"
@@ -229,12 +235,16 @@ return reaches the threshold (median and range over the seeds that reached it; "
 how many seeds did); final greedy return = the last evaluation (at the budget), IQM over
 seeds (mean of the middle half) and range; FALCON's committed nodes or DQN's parameters
 (mean over seeds); wall seconds per 1,000 training env steps (evaluation excluded; median
-over seeds; the machine may be shared, so compare within a row of one run of this script).
+over seeds; the machine may be shared, so compare within a row of one run of this script);
+load = the machine's 5-minute load average during the runs (median over seeds; with {cpus} cores,
+a load above {cpus} means the runs shared the CPUs and their wall times are inflated).
 
 {table(results, envs, budgets)}
 
 Raw numbers (every evaluation of every run): `{path.with_suffix('.json').name}`.
 """
+    if notes is not None:  # the author's reading of the table (--notes), appended verbatim
+        text += "\n" + notes.read_text()
     path.write_text(text)
     path.with_suffix(".json").write_text(json.dumps([r.__dict__ for r in results], indent=1))
 
@@ -254,6 +264,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="write the report from the finished runs under LOGDIR (<env>_<algo>_s<seed>/<time>/, as this script names "
                         "them; the latest finished one per seed) instead of running: invocations cut short or split over seeds")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md", help="the report (and its .json)")
+    p.add_argument("--notes", type=Path, metavar="MD", help="a markdown file appended to the report (e.g. the reading of the table)")
     return p.parse_args(argv)
 
 
@@ -294,7 +305,9 @@ def merge(args: argparse.Namespace) -> int:
     seeds = min(len({r.seed for r in results if r.env == e and r.algo == a}) for e in envs for a in algos)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     how = ["--collect", str(args.collect)] if args.collect else ["--merge", *(str(p) for p in args.merge)]
-    write_report(args.out, results, envs, budgets, evals, how, seeds, full=seeds >= 5)
+    if args.notes is not None:
+        how += ["--notes", str(args.notes)]
+    write_report(args.out, results, envs, budgets, evals, how, seeds, full=seeds >= 5, notes=args.notes)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
@@ -317,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
         budgets[env] = budget if steps is None else steps
         evals[env] = ev if steps is None else {**ev, "every": max(steps // 4, 1)}
     jobs = [(e, a, s) for e in envs for a in algos for s in range(args.first_seed, args.first_seed + args.seeds)]
+    # Longest budgets first: with --jobs > 1 the short runs fill the gaps at the end.
+    jobs.sort(key=lambda j: -budgets[j[0]])
     results: list[RunResult] = []
     with cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = {pool.submit(run_one, e, a, s, steps, args.logdir): (e, a, s) for e, a, s in jobs}
@@ -332,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
             write_report(args.out, done, [e for e in envs if any(r.env == e for r in done)], budgets, evals, argv, args.seeds, full=False)
     results.sort(key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_report(args.out, results, envs, budgets, evals, argv, args.seeds, full=steps is None and args.seeds >= 5)
+    write_report(args.out, results, envs, budgets, evals, argv, args.seeds, full=steps is None and args.seeds >= 5, notes=args.notes)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -196,20 +196,27 @@ def test_benchmark_merge_of_saved_runs(tmp_path) -> None:
 
     budget, _ = benchmarks.check_same_budget("frozenlake")
 
-    def run(algo: str, seed: int, evals: list, steps: int = budget) -> dict:
-        return dict(env="frozenlake", algo=algo, seed=seed, run_dir="r", evals=evals, env_steps=steps, wall_s=2.0,
-                    size_kind="nodes" if algo == "falcon" else "parameters", size=10.0)
+    def run(algo: str, seed: int, evals: list, steps: int = budget, load: float | None = None) -> dict:
+        d = dict(env="frozenlake", algo=algo, seed=seed, run_dir="r", evals=evals, env_steps=steps, wall_s=2.0,
+                 size_kind="nodes" if algo == "falcon" else "parameters", size=10.0)
+        if load is not None:  # older .json files have no load
+            d["load"] = load
+        return d
 
     a, b = tmp_path / "a.json", tmp_path / "b.json"
-    a.write_text(json.dumps([run("falcon", 0, [[250, 0.0], [500, 1.0]]), run("falcon", 1, [[250, 1.0], [500, 1.0]])]))
+    a.write_text(json.dumps([run("falcon", 0, [[250, 0.0], [500, 1.0]], load=3.0),
+                             run("falcon", 1, [[250, 1.0], [500, 1.0]], load=5.0)]))
     b.write_text(json.dumps([run("dqn", 0, [[250, 0.0], [500, 0.0]])]))
-    out = tmp_path / "m.md"
-    assert benchmarks.main(["--merge", str(a), str(b), "--out", str(out)]) == 0
+    out, notes = tmp_path / "m.md", tmp_path / "notes.md"
+    notes.write_text("## Reading the table\n\nDQN wins nowhere here.\n")
+    assert benchmarks.main(["--merge", str(a), str(b), "--out", str(out), "--notes", str(notes)]) == 0
     text = out.read_text()
-    # falcon: seeds reach 1.0 at 500 and 250 -> median 375 over 2/2; dqn never.
-    assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | falcon | 375 (250–500), 2/2 |" in text
-    assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | dqn | not reached, 0/1 |" in text
+    # falcon: seeds reach 1.0 at 500 and 250 -> median 375 over 2/2; wall 1000 * 2 s / budget; load median of 3, 5.
+    wall = f"{1000 * 2.0 / budget:.1f}"
+    assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | falcon | 375 (250–500), 2/2 | 1.00 (1.00 – 1.00) | 10 nodes | {wall} | 4.0 |" in text
+    assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | dqn | not reached, 0/1 | 0.00 (0.00 – 0.00) | 10 parameters | {wall} | n/a |" in text
     assert "Smoke run" in text  # fewer than 5 seeds
+    assert text.endswith("## Reading the table\n\nDQN wins nowhere here.\n") and f"--notes {notes}" in text
     b.write_text(json.dumps([run("dqn", 0, [[250, 0.0]], steps=budget + 1)]))
     with pytest.raises(SystemExit, match="merge runs of the current configs"):
         benchmarks.main(["--merge", str(a), str(b), "--out", str(out)])
