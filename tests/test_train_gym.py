@@ -186,7 +186,7 @@ def test_benchmark_script_one_seed_tiny_budget(tmp_path) -> None:
     text = out.read_text()
     assert "| FrozenLake-v1 (deterministic) (>= 1) | 200 | falcon |" in text
     assert "| FrozenLake-v1 (deterministic) (>= 1) | 200 | dqn |" in text
-    assert "at commit `" in text and "parameters" in text and "nodes" in text and "Smoke run" in text
+    assert "from runs at commit `" in text and "parameters" in text and "nodes" in text and "Smoke run" in text
     assert out.with_suffix(".json").is_file()
 
 
