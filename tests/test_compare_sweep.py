@@ -25,6 +25,7 @@ algo: dqn
 run: {name: cmpd, trials: 20}
 env: {num_envs: 2, n_agents: 1, grid_size: 8, n_mines: 3, max_steps: 8}
 agents: {shared: true}
+collector: {kind: torchrl}
 logger: {block_trials: 10, tensorboard: false}
 checkpoint: {enabled: false}
 dqn: {hidden: [8], batch_size: 8, buffer_size: 200, learning_starts: 16, eps_anneal: 10}
@@ -122,7 +123,7 @@ def test_compare_launches_batched_seeds_and_regenerates_the_doc(tmp_path) -> Non
     commit = compare.git_commit()
     assert f"from runs at commit `{commit}`" in text and "python scripts/compare.py --configs" in text
     assert "| `f` | falcon | navigation | 1 | 3 (batched 3) |" in text  # FALCON: one process, run.seeds=3
-    assert "| `d` | dqn | navigation | 1 | 3 |" in text  # DQN refuses run.seeds: one run per seed
+    assert "| `d` | dqn | navigation | 1 | 3 |" in text  # collector.kind torchrl refuses run.seeds: one run per seed
     assert "Fewer than 10 seeds" in text and "trials to 90% eval success" in text and "## Per evaluation point" in text
     assert (out.parent / "comparison_navigation_1agents.png").stat().st_size > 1000
     data = json.loads(out.with_suffix(".json").read_text())

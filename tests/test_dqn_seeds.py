@@ -2,7 +2,7 @@
 
 What is checked: seed k starts from a single run's weights (run.seed + k) exactly; one update
 of seed k on its sample equals a single run's update on the same sample (to float rounding:
-the seeds' MLPs run under torch.vmap); changing seed k's data leaves every other seed's
+the seeds' MLPs run as batched matrix products); changing seed k's data leaves every other seed's
 parameters bitwise unchanged; each seed replays only its own transitions; per-seed epsilon,
 metrics rows and exact resume; and (slow) per-seed training statistics match single runs.
 """
@@ -231,7 +231,10 @@ def test_batched_seeds_give_the_statistics_of_single_runs(tmp_path) -> None:
     FALCON's run.seeds) and their exploration and replay draws from the one torch RNG, so
     seed k does not see single run k's fields; the distributions must agree.
     """
+    # The shipped DQN configs' reward (delayed: 1 at the target) and discount; with the utility paid
+    # every step DQN learns to hover until the timeout (docs/baselines.md, tuning log) and neither learns.
     extra = ["env.n_agents=1", "env.n_mines=3", "env.max_steps=10", "run.trials=160", "logger.block_trials=40",
+             "env.reward_mode=delayed", "dqn.gamma=0.9", "dqn.eps_unit=trials",
              "dqn.eps_anneal=60", "dqn.hidden=[32]", "dqn.batch_size=16", "dqn.learning_starts=64", "dqn.lr=0.003"]
     seeds = 6
     batched = train_seeds(cfg_of(*extra), seeds).block_means()  # [seeds, 4 blocks]

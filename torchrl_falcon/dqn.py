@@ -140,8 +140,8 @@ class SeedMLP(torch.nn.Module):
 
     One ``MultiAgentMLP(share_params=False)`` whose "agents" are the seeds (``agents.shared``:
     ``S`` nets, each applied to its seed's ``n`` agents) or the seeds' agents (``S * n`` nets,
-    network ``k * n + i`` is agent ``i`` of seed ``k``); TorchRL evaluates them with
-    ``torch.vmap``, so nothing mixes across seeds. Every parameter has the seed-major leading
+    network ``k * n + i`` is agent ``i`` of seed ``k``); :meth:`forward` evaluates them as one
+    batched matrix product per layer over the net dim, so nothing mixes across seeds. Every parameter has the seed-major leading
     dim ``S`` or ``S * n`` (:meth:`per_seed` reshapes a gradient to ``[S, ...]``).
 
     Seed ``k`` starts from the very weights a single run with ``run.seed = cfg.run.seed + k``
@@ -154,6 +154,7 @@ class SeedMLP(torch.nn.Module):
         nets = self.seeds if self.shared else self.seeds * self.n_agents
         one = dataclasses.replace(cfg, agents=dataclasses.replace(cfg.agents, shared=False))
         self.mlp = _agent_mlp(one, obs_dim, n_actions, nets)
+        self.activation = _ACTIVATIONS[cfg.dqn.activation]()
         with torch.no_grad():
             for k in range(self.seeds):  # construction only: the single runs' initial weights
                 with torch.random.fork_rng(devices=[]):
@@ -167,10 +168,24 @@ class SeedMLP(torch.nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.shape[0] != self.seeds or obs.shape[-2] != self.n_agents:
             raise ValueError(f"SeedMLP: expected observations [seeds={self.seeds}, *batch, n_agents={self.n_agents}, D], got {tuple(obs.shape)}")
-        if self.shared:  # [S, *B, n, D] -> [*B, n, S, D]: MultiAgentMLP's "agent" dim is the seed
-            return self.mlp(obs.movedim(0, -2)).movedim(-2, 0)
-        x = obs.movedim(0, -3).flatten(-3, -2)  # [*B, S * n, D], seed-major
-        return self.mlp(x).unflatten(-2, (self.seeds, self.n_agents)).movedim(-3, 0)
+        # The MLPs as batched matrix products over the net dim (one GEMM per net and layer), on
+        # MultiAgentMLP's own parameters (``self.mlp.params``, the ones DQNLoss swaps for the
+        # target's). Same maths as MultiAgentMLP's torch.vmap forward, ~10x cheaper per call at
+        # these widths (vmap re-wraps every parameter on each call).
+        batch = obs.shape[1:-2]
+        if self.shared:  # net k = seed k, applied to its [*B, n] rows
+            x = obs.reshape(self.seeds, -1, obs.shape[-1])
+        else:  # net k * n + i = agent i of seed k, applied to its [*B] rows
+            x = obs.movedim(-2, 1).reshape(self.seeds * self.n_agents, -1, obs.shape[-1])
+        params = self.mlp.params
+        layers = sorted(params.keys(), key=int)
+        for i, name in enumerate(layers):
+            x = torch.baddbmm(params[name, "bias"].unsqueeze(1), x, params[name, "weight"].transpose(1, 2))
+            if i < len(layers) - 1:
+                x = self.activation(x)
+        if self.shared:
+            return x.reshape(self.seeds, *batch, self.n_agents, -1)
+        return x.reshape(self.seeds, self.n_agents, *batch, -1).movedim(1, -2)
 
     def per_seed(self, t: torch.Tensor) -> torch.Tensor:
         """A parameter-shaped tensor as ``[S, -1]`` (the seed-major leading dim split off)."""
