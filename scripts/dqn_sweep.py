@@ -7,18 +7,16 @@
     python scripts/dqn_sweep.py --table runs/dqn_sweep/results.jsonl     # the markdown table
 
 Each ``--point NAME:KEY=V,KEY=V`` is one run of the config with ``run.seeds = --seeds``
-(``algo: dqn`` batched seeds, ``DQNTrainer``), values parsed as YAML. Every ``--eval-every``
-trials of each seed, that seed's greedy Q network (``DQNTrainer.seed_qnet``) is evaluated on
-the held-out fields of ``evaluation.Evaluator`` (``eval.episodes``, ``eval.seed``: the same
-fields for every seed, setting and algorithm; the RNGs are restored, so training is not
-disturbed). One JSON line per setting goes to ``<out>/results.jsonl``: per seed the training
+(batched seeds through ``make_trainer``, the path of ``scripts/train.py``), values parsed as
+YAML. Every ``--eval-every`` trials the trainer evaluates every seed's greedy policy on the
+held-out fields (``eval.episodes``, ``eval.seed``: the same fields for every seed, setting
+and algorithm; the run dir's ``eval.csv``). One JSON line per setting goes to ``<out>/results.jsonl``: per seed the training
 success of every block, the evaluation curve, trials to 90% evaluation success, and the wall time.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import statistics
@@ -29,7 +27,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchrl_falcon.evaluation import Evaluator  # noqa: E402
 from torchrl_falcon.trainer import load_train_config, make_trainer  # noqa: E402
 
 
@@ -61,33 +58,22 @@ def _split(sets: str) -> list[str]:
 
 def run_point(args: argparse.Namespace, name: str, overrides: list[str]) -> dict:
     sets = [
-        *args.set, *overrides, f"run.seeds={args.seeds}", f"run.trials={args.trials}", "eval.every=0",
+        *args.set, *overrides, f"run.seeds={args.seeds}", f"run.trials={args.trials}", f"eval.every={args.eval_every}",
         "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.enabled=false", f"run.name={name}",
     ]
     cfg = load_train_config(args.config, sets)
-    one = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seeds=1))
-    evaluator = Evaluator(one)
-    curves: list[list[tuple[int, float, float]]] = [[] for _ in range(args.seeds)]
-    due = [args.eval_every] * args.seeds
-
-    def evaluate(trainer) -> None:
-        for k, t in enumerate(trainer.trials_per_seed):
-            if args.eval_every and t >= due[k]:
-                res = evaluator.evaluate(trainer.seed_qnet(k))
-                curves[k].append((t, res["success_rate"], res["normalized_step"]))
-                due[k] += args.eval_every
-
     run_dir = Path(args.out) / name
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     with (run_dir.parent / f"{name}.log").open("w") as log:
-        trainer = make_trainer(cfg, run_dir, quiet=True, handle_sigint=False, callbacks=[evaluate], stream=log)
+        trainer = make_trainer(cfg, run_dir, quiet=True, handle_sigint=False, stream=log)
         t0 = time.perf_counter()
         trainer.train()
         wall = time.perf_counter() - t0
     per_seed = []
     for k in range(args.seeds):
         rows = sorted((r for r in trainer.rows if int(r["seed"]) == k), key=lambda r: r["trials"])
-        ev = curves[k]
+        # the trainer's own greedy evaluations (eval.csv; the point = the slowest seed's trials)
+        ev = [(int(r["trials"]), float(r["success_rate"]), float(r["normalized_step"])) for r in trainer.eval_rows if int(r["seed"]) == k]
         to90 = next((t for t, s, _ in ev if s >= 0.9), None)
         per_seed.append({
             "seed": k,
