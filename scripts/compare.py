@@ -281,9 +281,12 @@ def group(seeds: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
 # ============================================================================================
 
 
-def plan(configs: Sequence[Path], seeds: int, overrides: Sequence[str], batch: bool = True) -> list[tuple[str, list[str], str]]:
+def plan(
+    configs: Sequence[Path], seeds: int, overrides: Sequence[str], batch: bool = True, suffix: str = ""
+) -> list[tuple[str, list[str], str]]:
     """``(config, overrides, label)`` per run: one batched run (``run.seeds = seeds``) per config
-    where its config allows it, else ``seeds`` runs with ``run.seed = 0..seeds-1``.
+    where its config allows it, else ``seeds`` runs with ``run.seed = 0..seeds-1``. The label is
+    the config's file stem plus ``suffix`` (a variant of a config, e.g. ``--set`` an option on).
 
     Everything is validated first (``check_train_config``), so a bad key fails before any run.
     """
@@ -293,7 +296,7 @@ def plan(configs: Sequence[Path], seeds: int, overrides: Sequence[str], batch: b
 
     jobs = []
     for config in configs:
-        label = Path(config).stem
+        label = Path(config).stem + suffix
         batched = None
         if batch and seeds > 1:
             ov = [*overrides, f"run.seeds={seeds}", "run.seed=0"]
@@ -512,6 +515,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, default=MIN_SEEDS, help=f"seeds per config (default {MIN_SEEDS})")
     p.add_argument("--trials", type=int, help="override run.trials of every config")
     p.add_argument("--no-batch", action="store_true", help="one process per seed even where run.seeds could batch them")
+    p.add_argument("--label-suffix", default="", help="appended to each config's label (a variant: e.g. +br with --set propagation.backward_replay=true)")
     p.add_argument("--jobs", type=int, default=1, help="training processes at once (0: in this process)")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "comparison.md", help="markdown report (PNGs and .json next to it)")
     p.add_argument("--logdir", default="runs/compare", help="root of the run directories (--configs)")
@@ -535,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.configs:
         common = ["logger.image_every_trials=0", *([f"run.trials={args.trials}"] if args.trials else []), *args.overrides]
         try:
-            jobs = plan(args.configs, args.seeds, common, batch=not args.no_batch)
+            jobs = plan(args.configs, args.seeds, common, batch=not args.no_batch, suffix=args.label_suffix)
         except (ConfigError, ValueError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

@@ -261,3 +261,10 @@ def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) 
         assert sorted(r["run_dir"] for r in again) == sorted(r["run_dir"] for r in rows)
     finally:
         cluster.shutdown()
+
+
+def test_compare_plan_batches_and_labels_variants(tmp_path) -> None:
+    f, d = _configs(tmp_path)
+    jobs = compare.plan([f, d], 3, ["run.trials=20", "env.num_envs=1"], suffix="+br")
+    assert [(Path(c).stem, label) for c, _, label in jobs] == [("f", "f+br")] + [("d", "d+br")] * 3  # d: torchrl collector, one run per seed
+    assert "run.seeds=3" in jobs[0][1] and [o for o in jobs[1][1] if o.startswith("run.seed=")] == ["run.seed=0"]
