@@ -18,10 +18,12 @@ Prints, in one run, medians over repeated calls on one thread (``torch.set_num_t
    next to this machine's measured peak for a fused min-sum over the same bytes (a small
    C++ loop compiled with ``torch.utils.cpp_extension`` when a compiler is there, else
    ``torch.cdist(p=1)``, the closest fused kernel in torch), as a fraction of that peak.
-3. ``navigation``: a full 1-agent minefield navigation run of 2,000 trials with the paper's
-   parameters (``MinefieldDynamics`` + ``TDFalcon`` in a lean loop): wall seconds,
-   decisions per second, final node count; with ``--trainer`` also
-   ``scripts/train.py --config configs/navigation_1agents.yaml --quiet`` (wall, whole process).
+3. ``navigation``: a full 1-agent minefield navigation run of 2,000 trials on
+   ``configs/navigation_1agents.yaml`` (the paper's parameters; ``MinefieldDynamics`` +
+   ``TDFalcon`` in a lean loop): wall seconds, decisions per second, final node count; with
+   ``--trainer`` also ``scripts/train.py`` on the same config, trials, seeds and backends
+   (``--backends``' first for TD-FALCON, ``--dynamics`` for the minefield), and the ratio of
+   the two per-decision costs (target <= 1.5). Both make the same decisions.
 4. ``memory``: bytes per node (buffers and caches) and peak RSS of a process holding a
    network of 10,000 and 100,000 nodes that has made decisions.
 
@@ -55,7 +57,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchrl_falcon import TDFalcon, TDFalconConfig  # noqa: E402
-from torchrl_falcon.envs.dynamics import MinefieldConfig, MinefieldDynamics, Outcome  # noqa: E402
+from torchrl_falcon.envs.dynamics import MinefieldDynamics, Outcome  # noqa: E402
 
 STATE_DIM, N_ACTIONS = 14, 5  # 1-agent minefield observation; 5 moves
 
@@ -406,18 +408,39 @@ def bench_batched_cuda(node_counts: list[int], batches: list[int]) -> list[dict]
 
 
 # ---------------------------------------------------------------------------- 3. navigation
-def bench_navigation(trials: int, seed: int = 0, backend: str = "auto") -> dict:
-    env = MinefieldConfig(num_envs=1, n_agents=1, task="navigation", grid_size=16, n_mines=10, max_steps=30,
-                          reward_mode="immediate", seed=seed, record_trails=False)
+NAV_CONFIG = ROOT / "configs/navigation_1agents.yaml"
+
+
+def navigation_overrides(trials: int, backend: str, dynamics: str) -> list[str]:
+    """The ``--set`` overrides both sides of the navigation comparison run with."""
+    return [f"run.trials={trials}", "eval.every=0", f"falcon.backend={backend}", f"env.backend={dynamics}"]
+
+
+def bench_navigation(trials: int, backend: str = "auto", dynamics: str = "numba") -> dict:
+    """The lean loop: ``MinefieldDynamics`` + ``TDFalcon`` on ``configs/navigation_1agents.yaml``.
+
+    The config's env, TD-FALCON parameters, epsilon schedule, seeds (env ``run.seed``,
+    networks ``run.seed + 1``, as the trainer) and threads, with the falcon backend
+    ``backend`` and the dynamics backend ``dynamics``: what ``scripts/train.py`` runs on the
+    same config, minus the TorchRL pieces, so :func:`bench_trainer` makes the same decisions.
+    """
+    from torchrl_falcon.trainer import load_train_config
+
+    cfg = load_train_config(NAV_CONFIG, navigation_overrides(trials, backend, dynamics))
+    env = cfg.env.minefield()
+    env.seed = cfg.run.seed if env.seed is None else env.seed
+    if env.num_envs != 1 or env.n_agents != 1:
+        raise ValueError(f"{NAV_CONFIG} must be one field with one agent for the lean loop, got {env.num_envs} x {env.n_agents}")
+    torch.set_num_threads(cfg.run.threads)
     dyn = MinefieldDynamics(env)
     dyn.reset()
-    net = TDFalcon(env.obs_dim, 5, TDFalconConfig(backend=backend), seed=seed)  # the paper's parameters
+    net = TDFalcon(env.obs_dim, 5, cfg.falcon, seed=cfg.run.seed + 1)
     d = env.obs_dim
     trials_done, decisions, successes = 0, 0, 0
     t0 = time.perf_counter()
     while trials_done < trials:
         obs = dyn.obs.reshape(1, 1, d)
-        eps = max(0.0, 0.6 - 0.002 * trials_done)
+        eps = cfg.epsilon.value(trials_done)
         active = dyn.active.reshape(1).clone()
         action, q = net.act(obs, eps, dyn.action_mask().reshape(1, 1, 5))
         reward = dyn.step(action.reshape(1, 1))
@@ -430,16 +453,42 @@ def bench_navigation(trials: int, seed: int = 0, backend: str = "auto") -> dict:
             trials_done += 1
             dyn.reset(dyn.stats_valid.clone())
     wall = time.perf_counter() - t0
-    return {"backend": backend, "trials": trials, "wall_s": round(wall, 2), "decisions": decisions, "decisions_per_s": round(decisions / wall),
+    return {"backend": backend, "dynamics": dyn.backend, "trials": trials, "wall_s": round(wall, 2), "decisions": decisions,
+            "decisions_per_s": round(decisions / wall), "us_per_decision": round(1e6 * wall / decisions, 1),
             "final_nodes": int(net.num_nodes[0]), "success_rate_all_trials": round(successes / trials, 3)}
 
 
-def bench_trainer() -> dict:
+def bench_trainer(trials: int, backend: str = "auto", dynamics: str = "numba") -> dict:
+    """``scripts/train.py --config configs/navigation_1agents.yaml --quiet`` with :func:`navigation_overrides`.
+
+    The per-decision cost is the trainer's own training wall time (``wall_s``: every step's
+    policy, env, loss, accounting, TensorBoard, images and checkpoints; not the process
+    start, the imports nor evaluation) over its decisions, both read from its checkpoint.
+    """
+    import tempfile
+
+    logdir = Path(tempfile.mkdtemp(prefix="bench_trainer_"))
+    cmd = [sys.executable, str(ROOT / "scripts/train.py"), "--config", str(NAV_CONFIG), "--quiet", "--logdir", str(logdir)]
+    for o in navigation_overrides(trials, backend, dynamics):
+        cmd += ["--set", o]
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts/train.py"), "--config", str(ROOT / "configs/navigation_1agents.yaml"), "--quiet"],
-                          cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    return {"wall_s": round(wall, 1), "returncode": proc.returncode, "tail": (proc.stdout + proc.stderr)[-400:]}
+    out = {"backend": backend, "dynamics": dynamics, "trials": trials, "process_wall_s": round(wall, 1), "returncode": proc.returncode}
+    ckpts = sorted(logdir.rglob("checkpoint.pt"))
+    if proc.returncode != 0 or not ckpts:
+        out["tail"] = (proc.stdout + proc.stderr)[-600:]
+        shutil.rmtree(logdir, ignore_errors=True)
+        return out
+    state = torch.load(ckpts[-1], map_location="cpu", weights_only=False)["trainer"]
+    rows = state["rows"]
+    out.update({"wall_s": round(state["wall_s"], 2), "decisions": int(state["decisions"]),
+                "decisions_per_s": round(state["decisions"] / state["wall_s"]),
+                "us_per_decision": round(1e6 * state["wall_s"] / state["decisions"], 1),
+                "final_nodes": rows[-1]["nodes"] if rows else None,
+                "fast_path_warning": "fast path is off" in proc.stderr})
+    shutil.rmtree(logdir, ignore_errors=True)
+    return out
 
 
 # ---------------------------------------------------------------------------- 4. memory
@@ -532,7 +581,11 @@ def main() -> None:
     p.add_argument("--batches", nargs="*", type=int, default=[64, 1024, 8192])
     p.add_argument("--max-elems", type=float, default=4e9, help="skip batched cases with more queries*nodes*dims")
     p.add_argument("--trials", type=int, default=2000)
-    p.add_argument("--trainer", action="store_true", help="also time scripts/train.py on configs/navigation_1agents.yaml")
+    p.add_argument("--trainer", action="store_true",
+                   help="navigation: also time scripts/train.py on configs/navigation_1agents.yaml (same overrides) and print "
+                        "both per-decision costs and their ratio")
+    p.add_argument("--dynamics", default="numba", choices=["numba", "torch", "auto"],
+                   help="navigation: the minefield dynamics backend of both the lean loop and the trainer")
     p.add_argument("--memory-nodes", nargs="*", type=int, default=[10000, 100000])
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-compile-time", action="store_true", help="skip the numba compile-time subprocesses (35 s)")
@@ -572,11 +625,18 @@ def main() -> None:
         res["peak_kernel"], res["batched"] = bench_batched(a.batch_nodes, a.batches, a.max_elems, a.backends)
         res["batched_cuda"] = bench_batched_cuda(a.batch_nodes, a.batches)
     if "navigation" in a.only:
-        res["navigation"] = bench_navigation(a.trials, backend=a.backends[0])
-        print(f"navigation: {res['navigation']}", flush=True)
+        res["navigation"] = nav = bench_navigation(a.trials, backend=a.backends[0], dynamics=a.dynamics)
+        print(f"navigation (lean loop): {nav}", flush=True)
         if a.trainer:
-            res["trainer"] = bench_trainer()
-            print(f"trainer: {res['trainer']}", flush=True)
+            res["trainer"] = tr = bench_trainer(a.trials, backend=a.backends[0], dynamics=a.dynamics)
+            print(f"trainer (scripts/train.py): {tr}", flush=True)
+            if "us_per_decision" in tr:
+                ratio = tr["us_per_decision"] / nav["us_per_decision"]
+                res["trainer_ratio"] = round(ratio, 2)
+                same = "same decisions" if tr["decisions"] == nav["decisions"] else f"decisions differ ({tr['decisions']} vs {nav['decisions']})"
+                print(f"per decision, 1-agent navigation, {a.trials} trials, falcon backend {a.backends[0]}, dynamics backend "
+                      f"{nav['dynamics']}: lean loop {nav['us_per_decision']} us, train.py {tr['us_per_decision']} us, "
+                      f"ratio {ratio:.2f} (target <= 1.5); {same}; load {os.getloadavg()[0]:.1f}", flush=True)
     if "memory" in a.only:
         res["memory"] = bench_memory(a.memory_nodes)
     res["load_after"] = os.getloadavg()

@@ -19,10 +19,25 @@ policy and loss also work with; see ``docs/training.md`` for the numbers):
 
 Iterating yields TensorDicts of batch ``[num_envs]`` (root: s, a; ``"next"``: r, s', done
 flags, trial stats), the same content ``Collector`` yields without its time dim.
+
+**Fast path** (``fast=True``; what ``scripts/train.py`` uses on the minefield): when the env
+offers the tensor-level protocol (``step_tensors``, ``reset_fields``, ``snapshot``,
+``as_tensordict``: :class:`~torchrl_falcon.envs.MinefieldEnv`) and the policy is a
+:class:`~torchrl_falcon.policy.FalconPolicy` (``act`` on tensors), a step is
+``policy.act -> env.step_tensors -> env.snapshot`` (+ ``env.reset_fields`` where a trial
+ended), with no TensorDict, no ``step_mdp`` and no ``maybe_reset``. It yields a
+:class:`Transition`: ``get(key)`` returns the entries of the TensorDict the generic path
+yields (the same tensors, the same values, the same random draws: tested bit for bit), and
+the TensorDict itself is built only for a key outside the snapshot or any other use
+(:meth:`Transition.to_tensordict`). :meth:`FalconLoss.learn
+<torchrl_falcon.objectives.FalconLoss.learn>` reads it directly. If the fast path is asked
+for and cannot be used, the collector says why once (a ``RuntimeWarning``) and runs the
+generic path; :attr:`FalconCollector.fast` says which path runs. See ``docs/performance.md``.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -35,7 +50,7 @@ from torchrl.envs import EnvBase
 from torchrl_falcon.envs import MinefieldEnv
 from torchrl_falcon.envs.dynamics import STATE_FORMAT, STATE_TENSORS
 
-__all__ = ["FalconCollector", "env_state", "load_env_state"]
+__all__ = ["FalconCollector", "Transition", "env_state", "load_env_state"]
 
 _SEP = "\x1f"
 
@@ -104,6 +119,120 @@ def load_env_state(env: EnvBase, state: dict[str, Any]) -> None:
     base.load_state_dict(state)
 
 
+# ---------------------------------------------------------------------- the fast path's batch
+NestedKey = str | tuple[str, ...]
+_MISSING = object()
+#: The methods an env offers for the fast path (looked up on its class, so that a wrapper that
+#: forwards attributes to the env it wraps, e.g. ``TransformedEnv``, does not pass for it).
+FAST_ENV_METHODS = ("step_tensors", "reset_fields", "snapshot", "as_tensordict")
+
+
+def _norm(key: NestedKey) -> NestedKey:
+    """``("a",)`` -> ``"a"``; other keys as they are (the snapshot's key convention)."""
+    if isinstance(key, tuple) and len(key) == 1:
+        return key[0]
+    return key
+
+
+class _Entries:
+    """Entries of one TensorDict level as a ``{key: tensor}`` dict (a snapshot, plus extras such
+    as the action), with the TensorDict built on first need."""
+
+    __slots__ = ("_td", "entries", "env", "extra")
+
+    def __init__(self, env: Any, entries: dict, extra: dict | None = None) -> None:
+        self.env = env
+        self.entries = entries
+        self.extra = {} if extra is None else extra
+        self._td: TensorDictBase | None = None
+
+    def lookup(self, key: NestedKey) -> Any:
+        key = _norm(key)
+        value = self.extra.get(key, _MISSING)
+        if value is _MISSING:
+            value = self.entries.get(key, _MISSING)
+        return value
+
+    def tensordict(self) -> TensorDictBase:
+        if self._td is None:
+            td = self.env.as_tensordict(self.entries)
+            for key, value in self.extra.items():
+                td.set(key, value)
+            self._td = td
+        return self._td
+
+    @classmethod
+    def from_tensordict(cls, env: Any, td: TensorDictBase) -> _Entries:
+        """The entries of ``td`` (a carried state from a checkpoint): snapshot keys vs extras."""
+        parts = {("agents", name) for name in getattr(env, "observation_parts", {})}
+        snap_keys = set(env.snapshot().keys())  # the env's own entries (values unused)
+        entries, extra = {}, {}
+        for key, value in td.items(include_nested=True, leaves_only=True):
+            key = _norm(key)
+            if key in parts:
+                continue  # views of the observation, rebuilt by as_tensordict
+            (entries if key in snap_keys else extra)[key] = value
+        return cls(env, entries, extra)
+
+
+class Transition:
+    """One step of every env (``FalconCollector(fast=True)``): tensors, the TensorDict on demand.
+
+    ``get(key)`` / ``batch[key]`` return what the generic path's TensorDict holds at ``key``:
+    root keys are the state the action was chosen in and the policy's outputs
+    (``("agents", "action")``, ``("agents", "action_value")``), ``("next", ...)`` the step's
+    result (reward, s', done flags, ``("next", "stats", ...)``). The env's snapshot entries
+    and the policy's outputs are served as they are, with no TensorDict; any other key (e.g.
+    the named observation parts, or a group such as ``"next"``) and any other attribute
+    (``select``, ``exclude``, ``keys``, ...) use :meth:`to_tensordict`, built once.
+    """
+
+    __slots__ = ("_next", "_root", "_td", "batch_size")
+
+    def __init__(self, root: _Entries, nxt: _Entries, batch_size: torch.Size) -> None:
+        self._root = root
+        self._next = nxt
+        self._td: TensorDictBase | None = None
+        self.batch_size = batch_size
+
+    @property
+    def ndim(self) -> int:
+        return len(self.batch_size)
+
+    def numel(self) -> int:
+        return self.batch_size.numel()
+
+    def get(self, key: NestedKey, default: Any = _MISSING) -> Any:
+        """The entry at ``key`` (a tensor, or a TensorDict for a group), like ``TensorDict.get``."""
+        if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
+            value = self._next.lookup(key[1:])
+        else:
+            value = self._root.lookup(key)
+        if value is not _MISSING:
+            return value
+        td = self.to_tensordict()
+        return td.get(key) if default is _MISSING else td.get(key, default)
+
+    def __getitem__(self, key: NestedKey) -> Any:
+        return self.get(key)
+
+    def to_tensordict(self) -> TensorDictBase:
+        """The TensorDict the generic path yields for this step (built once; shares the tensors)."""
+        if self._td is None:
+            td = self._root.tensordict()  # this step's own (the carried state + the policy's outputs)
+            td.set("next", self._next.tensordict())
+            self._td = td
+        return self._td
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.to_tensordict(), name)
+
+    def __repr__(self) -> str:
+        return f"Transition(batch_size={list(self.batch_size)}, keys={[*self._root.entries, *self._root.extra]} + next)"
+
+
 class FalconCollector(BaseCollector):
     """Single-process collector yielding one step of every env per batch.
 
@@ -114,7 +243,10 @@ class FalconCollector(BaseCollector):
         total_frames: stop after this many frames (env steps x num_envs); -1 = never.
         next_action: choose the next action before learning (SARSA; see module doc).
         pre_reset_hook: ``hook(env, step_td)`` called after each step, before done
-            fields are reset.
+            fields are reset (on the fast path ``step_td`` is the :class:`Transition`).
+        fast: use the tensor-level fast path (see the module doc) when the env and the
+            policy offer it; if they do not, a one-time ``RuntimeWarning`` says why and the
+            generic path runs. False (default): the generic path, which yields TensorDicts.
     """
 
     def __init__(
@@ -126,6 +258,7 @@ class FalconCollector(BaseCollector):
         next_action: bool = False,
         action_key: str | tuple[str, ...] = ("agents", "action"),
         pre_reset_hook: Callable[[EnvBase, TensorDictBase], None] | None = None,
+        fast: bool = False,
     ) -> None:
         super().__init__()
         self.env = env
@@ -142,17 +275,53 @@ class FalconCollector(BaseCollector):
         self._frames = 0
         self._iter = 0
         self._iterator = None
+        self._state: _Entries | None = None  # fast path: the carried state (the carrier's entries)
+        #: Why the fast path is off although it was asked for (None: it runs, or was not asked for).
+        self.fast_refusal: str | None = self._fast_refusal() if fast else None
+        #: Whether :meth:`step` runs the tensor-level fast path.
+        self.fast = bool(fast) and self.fast_refusal is None
+        if self.fast_refusal is not None:
+            warnings.warn(
+                f"FalconCollector: the fast path is off ({self.fast_refusal}); using the generic TorchRL path "
+                "(TensorDicts, step_mdp, maybe_reset): same results, slower. Pass fast=False to choose it explicitly.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+
+    def _fast_refusal(self) -> str | None:
+        """Why the fast path cannot run with this env and policy (None: it can)."""
+        from torchrl_falcon.policy import FalconPolicy
+
+        env, policy = self.env, self.policy
+        missing = [m for m in FAST_ENV_METHODS if not callable(getattr(type(env), m, None))]
+        if missing:
+            return (
+                f"the env, a {type(env).__name__}, has no tensor-level protocol ({', '.join(missing)}; "
+                "MinefieldEnv has it, a TransformedEnv or another env does not)"
+            )
+        if not isinstance(policy, FalconPolicy):
+            return f"the policy is a {type(policy).__name__}, not a FalconPolicy (which has act(observation, action_mask, acting))"
+        env_action = _norm(tuple(env.action_key) if isinstance(env.action_key, tuple) else env.action_key)
+        if _norm(policy.action_key) != env_action:
+            return f"the policy writes its action at {policy.action_key!r} but the env reads {env.action_key!r}"
+        if self.next_action and _norm(self.action_key) != env_action:
+            return f"next_action=True with action_key={self.action_key!r}, but the env's action is at {env.action_key!r}"
+        return None
 
     # ------------------------------------------------------------------ stepping
     @property
     def carrier(self) -> TensorDictBase:
         """The current observation TensorDict (reset on first use)."""
         if self._carrier is None:
+            if self._state is not None:  # fast path: the carried entries' TensorDict
+                return self._state.tensordict()
             self._carrier = self.env.reset()
         return self._carrier
 
     def step(self) -> TensorDictBase:
-        """Act in every env once; return the transition TensorDict ``[num_envs]``."""
+        """Act in every env once; return the transition TensorDict ``[num_envs]`` (fast path: a :class:`Transition`)."""
+        if self.fast:
+            return self._step_fast()
         env = self.env
         td = self.carrier
         if self._pending is None:
@@ -181,6 +350,70 @@ class FalconCollector(BaseCollector):
         self._iter += 1
         return out
 
+    def _step_fast(self) -> Transition:
+        """:meth:`step` on the env's and the policy's tensor-level methods (see the module doc).
+
+        The same calls in the same order as the generic path (policy, env step, hook, SARSA's
+        next action, reset of the ended fields), so the same random draws and the same values.
+        """
+        env, policy = self.env, self.policy
+        state = self._state
+        if state is None:
+            if self._carrier is not None:  # a carried TensorDict (load_state_dict, or the carrier property)
+                state = _Entries.from_tensordict(env, self._carrier)
+            else:
+                env.reset_fields(None)
+                state = _Entries(env, env.snapshot())
+        action, q = policy.act(*self._policy_inputs(state))
+        if self._pending is not None:
+            chosen = state.lookup(self.action_key)
+            if bool(self._pending.any()):
+                keep = self._pending.reshape(*self._pending.shape, *([1] * (chosen.dim() - self._pending.dim())))
+                action = torch.where(keep, chosen, action)
+        akey, qkey = _norm(policy.action_key), _norm(policy.action_value_key)
+        root = _Entries(env, state.entries, {**state.extra, akey: action, qkey: q})
+        reward = env.step_tensors(action)
+        nxt = _Entries(env, env.snapshot(reward))
+        out = Transition(root, nxt, env.batch_size)
+        if self.pre_reset_hook is not None:
+            self.pre_reset_hook(env, out)
+        done = nxt.entries["done"].reshape(env.batch_size)
+        extra = {}
+        if self.next_action:
+            chosen, _ = policy.act(*self._policy_inputs(nxt))
+            nxt.extra[akey] = chosen
+            extra[akey] = chosen.clone()
+            self._pending = ~done
+        if bool(done.any()):
+            env.reset_fields(done)
+            self._state = _Entries(env, env.snapshot(), extra)
+        else:
+            entries = dict(nxt.entries)
+            del entries["agents", "reward"]  # step_mdp drops the reward
+            self._state = _Entries(env, entries, extra)
+        self._carrier = None
+        self._frames += self.frames_per_batch
+        self._iter += 1
+        return out
+
+    def _policy_inputs(self, state: _Entries) -> tuple[Any, Any, Any]:
+        """``(observation, action_mask, acting)`` for ``policy.act``, as its ``forward`` reads them."""
+        policy = self.policy
+        look = state.lookup
+        obs = look(policy.observation_key)
+        mask = None if policy.action_mask_key is None else look(policy.action_mask_key)
+        acting = None if policy.acting_key is None else look(policy.acting_key)
+        if obs is _MISSING or mask is _MISSING or acting is _MISSING:  # a key outside the snapshot
+            td = state.tensordict()
+            obs = td.get(policy.observation_key, None)
+            if obs is None:
+                from torchrl_falcon.policy import missing_key_error
+
+                raise missing_key_error(td, policy.observation_key, "observation", "observation_key", "FalconPolicy")
+            mask = None if policy.action_mask_key is None else td.get(policy.action_mask_key, None)
+            acting = None if policy.acting_key is None else td.get(policy.acting_key, None)
+        return obs, mask, acting
+
     def iterator(self) -> Iterator[TensorDictBase]:
         while self._frames < self.total_frames:
             yield self.step()
@@ -199,6 +432,7 @@ class FalconCollector(BaseCollector):
     def reset(self) -> None:
         """Start new trials in every env (drops the carried state)."""
         self._carrier = None
+        self._state = None
         self._pending = None
 
     def state_dict(self) -> OrderedDict:
@@ -220,6 +454,7 @@ class FalconCollector(BaseCollector):
         for k, v in state_dict["carrier"].items():
             template.set(_split_key(k), v.clone())
         self._carrier = template
+        self._state = None  # the fast path reads the entries of the loaded carrier on its next step
         self._pending = state_dict.get("pending")
         self._frames = int(state_dict["frames"])
         self._iter = int(state_dict["iter"])

@@ -126,7 +126,7 @@ class FalconLoss(LossModule):
         self.default_keys = functools.partial(self._AcceptedKeys, **policy_keys)
         self._tensor_keys = self.default_keys()
         # (update, single): single = the update is [N] (one transition per network), unsqueezed on access.
-        self._last: tuple[TDUpdate | None, bool] = (None, False)
+        self._set_last(None, False)
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -167,8 +167,13 @@ class FalconLoss(LossModule):
                     resets=learn.resets.unsqueeze(1),
                 ),
             )
-            self._last = (out, False)
+            self._set_last(out, False)
         return out
+
+    def _set_last(self, out: TDUpdate | None, single: bool) -> None:
+        # Not through LossModule.__setattr__ (its key bookkeeping costs more than a whole
+        # kernel call, once per step): a plain attribute, never a parameter or buffer.
+        self.__dict__["_last"] = (out, single)
 
     def _forward_value_estimator_keys(self, **kwargs: object) -> None:  # no value estimator
         return None
@@ -199,15 +204,27 @@ class FalconLoss(LossModule):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Learn from ``tensordict``'s transitions (in place); return the metrics (see :meth:`metrics`)."""
+        return self.metrics(self.learn(tensordict))
+
+    @torch.no_grad()
+    def learn(self, batch: TensorDictBase) -> TDUpdate | None:
+        """:meth:`forward` without the metrics: learn, return the raw update (None: nothing learned).
+
+        ``batch``: a TensorDict of transitions, or anything with its ``get(key, default)`` and
+        ``ndim`` (``FalconCollector(fast=True)``'s :class:`~torchrl_falcon.collector.Transition`).
+        The update is ``[N]`` (one transition per network) or ``[N, S]``; :attr:`last_update`
+        gives it as ``[N, S]``, :meth:`summary` as numbers, :meth:`metrics` as a TensorDict.
+        """
         keys = self.tensor_keys
         policy = self.policy
-        flat = flatten_transitions(tensordict)
+        flat = flatten_transitions(batch)
         need = self._need
         obs = need(flat, keys.observation, "observation", "observation")
         next_obs = need(flat, _next(keys.observation), "next observation", "observation")
-        action = policy.action_index(need(flat, keys.action, "action", "action"))
+        action = need(flat, keys.action, "action", "action")
         reward = need(flat, _next(keys.reward), "reward", "reward")
-        terminal = need(flat, _next(keys.terminated), "terminated flag", "terminated")
+        terminated = need(flat, _next(keys.terminated), "terminated flag", "terminated")
         truncated = None if keys.truncated is None else flat.get(_next(keys.truncated), None)
         active = None if keys.mask is None else flat.get(keys.mask, None)
         next_mask = None if keys.action_mask is None else flat.get(_next(keys.action_mask), None)
@@ -219,6 +236,38 @@ class FalconLoss(LossModule):
                     f"td_rule={self.falcon.config.td_rule!r} needs the next action at {_next(keys.action)}; "
                     f"collect with FalconCollector(env, policy, next_action=True, action_key={keys.action!r})"
                 )
+        return self.update(
+            obs, action, reward, next_obs, terminated,
+            truncated=truncated, active=active, next_action_mask=next_mask, next_action=next_action,
+        )
+
+    @torch.no_grad()
+    def update(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminated: torch.Tensor,
+        *,
+        truncated: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+        next_action_mask: torch.Tensor | None = None,
+        next_action: torch.Tensor | None = None,
+    ) -> TDUpdate | None:
+        """:meth:`learn` on tensors: ``[M]`` transitions in the batch's layout, in learning order.
+
+        The entries :meth:`learn` reads, as the env and the policy write them: ``obs`` /
+        ``next_obs`` ``[M, n, d]`` (flat env ``[M, d]``), ``action`` and ``next_action``
+        (SARSA) in the policy's encoding, ``reward`` / ``terminated`` / ``truncated`` per
+        agent ``[M, n]`` / ``[M, n, 1]`` or per env ``[M]`` / ``[M, 1]``, ``active`` (the
+        policy's ``mask_key`` entry; None: every agent), ``next_action_mask`` ``[M, n, A]``.
+        """
+        keys = self.tensor_keys
+        policy = self.policy
+        action = policy.action_index(action)
+        next_mask = next_action_mask
+        if next_action is not None:
             next_action = policy.action_index(next_action)
         if not policy.agent_dim:  # flat env: one agent without the agent dim, added here
             obs, next_obs, action = obs.unsqueeze(1), next_obs.unsqueeze(1), action.unsqueeze(1)
@@ -231,7 +280,7 @@ class FalconLoss(LossModule):
         next_obs = _cast(next_obs, dtype)
         # Per-agent scalars [M, n] (a root/team entry [M, 1] applies to every agent).
         reward = _cast(_per_agent(reward, m, n, keys.reward), dtype)
-        terminal = _cast(_per_agent(terminal, m, n, keys.terminated), torch.bool)
+        terminal = _cast(_per_agent(terminated, m, n, keys.terminated), torch.bool)
         if truncated is not None and not self.bootstrap_on_truncation:
             terminal = terminal | _per_agent(truncated, m, n, keys.truncated).bool()
         active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else _cast(_per_agent(active, m, n, keys.mask), torch.bool)
@@ -262,15 +311,15 @@ class FalconLoss(LossModule):
                 mover(state), mover(action).long(), mover(reward), mover(next_state), mover(terminal),
                 mover(next_mask), mover(next_action), mover(active),
             )
-            self._last = (out, True)
-            return self._metrics(out)
+            self._set_last(out, True)
+            return out
         # Skip sequence positions where no network learns (dead agents, finished fields,
         # agents waiting for their turn under sequential moves).
         keep = active.any(0)
         n_keep = int(keep.sum())
         if n_keep == 0:
-            self._last = (None, False)
-            return self._metrics(None)
+            self._set_last(None, False)
+            return None
         if n_keep == 1:
             # One transition (sequential moves, shared network: the mover's): the call
             # update_sequence would make on it, on views, without stacking [N] into [N, 1].
@@ -282,8 +331,8 @@ class FalconLoss(LossModule):
             out = self.falcon.update(
                 at(state), at(action).long(), at(reward), at(next_state), at(terminal), at(next_mask), at(next_action), at(active),
             )
-            self._last = (out, True)
-            return self._metrics(out)
+            self._set_last(out, True)
+            return out
         if n_keep < keep.numel():
             idx = keep.nonzero().squeeze(-1)
 
@@ -296,10 +345,10 @@ class FalconLoss(LossModule):
         out = self.falcon.update_sequence(
             state, action.long(), reward, next_state, terminal, next_mask, next_action, active
         )
-        self._last = (out, False)
-        return self._metrics(out)
+        self._set_last(out, False)
+        return out
 
-    def _update_one(self, n: int, obs, next_obs, action, reward, terminal, active, next_mask, next_action) -> TensorDictBase:
+    def _update_one(self, n: int, obs, next_obs, action, reward, terminal, active, next_mask, next_action) -> TDUpdate | None:
         """One transition per network (one env step, independent networks or one agent).
 
         The network layout ``[N, 1, ...]`` is the agent layout ``[1, n, ...]`` with the unit
@@ -308,19 +357,25 @@ class FalconLoss(LossModule):
         """
         active = active.reshape(n)
         if not bool(active.any()):
-            self._last = (None, False)
-            return self._metrics(None)
+            self._set_last(None, False)
+            return None
         out = self.policy.falcon.update(
             obs.reshape(n, -1), _cast(action.reshape(n), torch.long), reward.reshape(n), next_obs.reshape(n, -1), terminal.reshape(n),
             None if next_mask is None else next_mask.reshape(n, -1),
             None if next_action is None else next_action.reshape(n), active,
         )
-        self._last = (out, True)
-        return self._metrics(out)
+        self._set_last(out, True)
+        return out
 
     _MEAN_KEYS = ("td_error", "td_error_abs", "q", "target", "resets")
 
-    def _metrics(self, out: TDUpdate | None) -> TensorDictBase:
+    def metrics(self, out: TDUpdate | None) -> TensorDictBase:
+        """The metrics TensorDict of an update (:meth:`learn`'s result): :attr:`out_keys`.
+
+        Means over the transitions that learned (``td_error``, ``td_error_abs``, ``q``,
+        ``target``, ``resets``), counts (``nodes_created``, ``q_clipped``, ``num_updates``)
+        and the committed nodes per network (``num_nodes``) and their mean.
+        """
         falcon = self.policy.falcon
         dev = falcon.art.device
         nodes = _f32(falcon.num_nodes)
@@ -347,6 +402,35 @@ class FalconLoss(LossModule):
         vals["num_nodes_mean"] = nodes.mean()
         # Every value is a tensor on `dev`, made here: no validation needed.
         return TensorDict._new_unsafe(vals, batch_size=torch.Size([]), device=dev)
+
+    @staticmethod
+    def summary(out: TDUpdate | None) -> dict[str, float | int]:
+        """The sums a training loop accumulates from an update, as Python numbers.
+
+        ``td_error_abs_sum`` (sum of ``|td_error|`` over the transitions that learned, in
+        float64), ``num_updates``, ``nodes_created``, ``q_clipped``: what :meth:`metrics`
+        reports as means and counts, without building a TensorDict (the trainer's per-step
+        accounting).
+        """
+        if out is None:
+            return {"td_error_abs_sum": 0.0, "num_updates": 0, "nodes_created": 0, "q_clipped": 0}
+        learned = out.learn.learned.reshape(-1)
+        if learned.numel() == 1:  # one network, one transition (the paper's cycle): Python numbers, no reductions
+            count = int(learned)
+            return {
+                "td_error_abs_sum": abs(float(out.td_error)) if count else 0.0,
+                "num_updates": count,
+                "nodes_created": int(out.learn.created),
+                "q_clipped": int(out.clipped),
+            }
+        count = int(learned.sum())
+        abs_sum = float(torch.where(learned, out.td_error.reshape(-1).abs(), 0.0).sum(dtype=torch.float64)) if count else 0.0
+        return {
+            "td_error_abs_sum": abs_sum,
+            "num_updates": count,
+            "nodes_created": int(out.learn.created.sum()),
+            "q_clipped": int(out.clipped.sum()),
+        }
 
 
 def _per_agent(x: torch.Tensor, m: int, n: int, key: NestedKey) -> torch.Tensor:

@@ -390,13 +390,36 @@ class FalconPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        falcon = self.falcon
         obs = tensordict.get(self.observation_key, None)
         if obs is None:
             raise missing_key_error(tensordict, self.observation_key, "observation", "observation_key", "FalconPolicy")
         mask = None if self.action_mask_key is None else tensordict.get(self.action_mask_key, None)
         acting = None if self.acting_key is None else tensordict.get(self.acting_key, None)
-        if not self.agent_dim:  # a flat env is one agent without the agent dim: add it here, drop it in _write
+        action, q = self.act(obs, mask, acting)
+        tensordict.set(self.action_key, action)
+        tensordict.set(self.action_value_key, q)
+        return tensordict
+
+    @torch.no_grad()
+    def act(
+        self,
+        observation: torch.Tensor,
+        action_mask: torch.Tensor | None = None,
+        acting: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` on tensors: ``(action, action_value)`` in the env's layout and encoding.
+
+        ``observation`` ``[*B, n, d]`` (flat env: ``[*B, d]``), ``action_mask`` ``[*B, n, A]``
+        (or None), ``acting`` ``[*B, n]`` (read only with ``acting_key`` set; see the module
+        doc). Returns what :meth:`forward` writes at ``action_key`` and ``action_value_key``,
+        with the same random draws (it is the same code): the tensor-level entry point of
+        ``FalconCollector(fast=True)``.
+        """
+        falcon = self.falcon
+        obs, mask = observation, action_mask
+        if self.acting_key is None:
+            acting = None
+        if not self.agent_dim:  # a flat env is one agent without the agent dim: add it here, drop it in _encode
             obs = obs.unsqueeze(-2)
             mask = None if mask is None else mask.unsqueeze(-2)
             acting = None if acting is None else acting.unsqueeze(-1)
@@ -407,26 +430,24 @@ class FalconPolicy(TensorDictModuleBase):
         net_mask = None if mask is None else self.to_networks(mask if mask.dtype is torch.bool else mask.bool())
         if acting is not None:
             action, q = self._act_acting(state, net_mask, acting, epsilon)
-            return self._write(tensordict, action.reshape(*batch, self.n_agents), q.reshape(*batch, self.n_agents, q.shape[-1]))
+            return self._encode(action.reshape(*batch, self.n_agents), q.reshape(*batch, self.n_agents, q.shape[-1]))
         action, q = falcon.act(state, epsilon, net_mask)
         # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
         if self.per_env or self.shared or action.shape[1] == 1:
             action = action.reshape(*batch, self.n_agents)  # what from_networks does for these layouts
         else:
             action = self.from_networks(action.unsqueeze(-1), batch).squeeze(-1)
-        return self._write(tensordict, action, self.from_networks(q, batch))
+        return self._encode(action, self.from_networks(q, batch))
 
-    def _write(self, tensordict: TensorDictBase, action: torch.Tensor, q: torch.Tensor) -> TensorDictBase:
-        """Write ``action`` ``[*B, n]`` and ``q`` ``[*B, n, A]`` in the env's layout and encoding."""
+    def _encode(self, action: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``action`` ``[*B, n]`` and ``q`` ``[*B, n, A]`` in the env's layout and encoding."""
         if not self.agent_dim:
             action, q = action.squeeze(-1), q.squeeze(-2)
         if self.action_encoding == "one_hot":
             action = torch.nn.functional.one_hot(action, self.falcon.n_actions).to(self.action_dtype)
         elif action.dtype is not self.action_dtype:
             action = action.to(self.action_dtype)
-        tensordict.set(self.action_key, action)
-        tensordict.set(self.action_value_key, q)
-        return tensordict
+        return action, q
 
     def _act_acting(
         self, state: torch.Tensor, net_mask: torch.Tensor | None, acting: torch.Tensor, epsilon: float | torch.Tensor

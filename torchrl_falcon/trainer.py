@@ -190,12 +190,17 @@ def make_collector(
     policy: FalconPolicy,
     pre_reset_hook: Callable[[Any, TensorDictBase], None] | None = None,
 ):
-    """``FalconCollector`` (default) or ``torchrl.collectors.Collector``, one env step per batch."""
+    """``FalconCollector`` (default) or ``torchrl.collectors.Collector``, one env step per batch.
+
+    FALCON on the minefield asks for the collector's tensor-level fast path (``fast=True``:
+    no TensorDict per step, same results; it warns once if it cannot run). Gym envs and DQN
+    run the generic path (their env or policy has no tensor-level protocol).
+    """
     sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
     if cfg.env.kind == "gym":  # flat keys; no trail images
         return FalconCollector(env, policy, next_action=sarsa, action_key="action")
     if cfg.collector.kind == "falcon":
-        return FalconCollector(env, policy, next_action=sarsa, pre_reset_hook=pre_reset_hook)
+        return FalconCollector(env, policy, next_action=sarsa, pre_reset_hook=pre_reset_hook, fast=cfg.algo == "falcon")
     if sarsa:
         raise ValueError("collector.kind='torchrl' cannot provide the next action SARSA needs; use collector.kind='falcon'")
     from torchrl.collectors import Collector
@@ -624,7 +629,8 @@ class FalconTrainer:
         for b, d in zip(self.seed_blocks, per_seed, strict=True):
             b.decisions += d
             b.env_steps += 1
-        for rec in trial_records(flat.get("next"), self.pursuit, with_env=True):
+        ended = bool(flat.get(("next", "stats", "valid")).any())
+        for rec in trial_records(flat.get("next"), self.pursuit, with_env=True) if ended else ():
             k = rec["env"]
             if self.seed_trials[k] >= total:
                 continue  # this seed is done; its field runs on until every seed is
@@ -679,6 +685,8 @@ class FalconTrainer:
     def _episode_records(self, flat: TensorDictBase) -> list[dict[str, float]]:
         """Records of the trials (gym: episodes) that ended at this step."""
         if not self.gym:
+            if not bool(flat.get(("next", "stats", "valid")).any()):
+                return []  # the usual step (no trial ended): no "next" group read (the fast path builds none)
             return trial_records(flat.get("next"), self.pursuit)
         nxt = flat.get("next")
         self._ep_return += nxt.get("reward").reshape(-1).to(torch.float64).cpu()
@@ -698,17 +706,27 @@ class FalconTrainer:
             self.propagation = ValuePropagation(self.loss, self.cfg.propagation, seed=self.cfg.run.seed + 3)
 
     def _learn(self, batch: TensorDictBase) -> Any:
-        """Learn from one collector batch; returns the learner's metrics."""
+        """Learn from one collector batch; returns the learner's sums (:meth:`FalconLoss.summary`).
+
+        ``FalconLoss.learn`` reads the collector's batch, a TensorDict or the fast path's
+        ``Transition``, and no metrics TensorDict is built per step.
+        """
         if self.propagation is not None:
-            return self.propagation(batch)
-        return self.loss(batch)
+            m = self.propagation(batch)
+            return {
+                "td_error_abs_sum": float(m["td_error_abs"] * m["num_updates"]),
+                "num_updates": int(m["num_updates"]),
+                "nodes_created": int(m["nodes_created"]),
+                "q_clipped": int(m["q_clipped"]),
+            }
+        return self.loss.summary(self.loss.learn(batch))
 
     def _account_learner(self, metrics: Any) -> None:
         b = self.block
-        b.abs_td_error += float(metrics["td_error_abs"] * metrics["num_updates"])
-        b.updates += int(metrics["num_updates"])
-        b.nodes_created += int(metrics["nodes_created"])
-        b.q_clipped += int(metrics["q_clipped"])
+        b.abs_td_error += metrics["td_error_abs_sum"]
+        b.updates += metrics["num_updates"]
+        b.nodes_created += metrics["nodes_created"]
+        b.q_clipped += metrics["q_clipped"]
 
     def _set_exploration(self) -> None:
         """Bring epsilon up to date with the counters (after every step and after a load).
@@ -718,7 +736,15 @@ class FalconTrainer:
             value = self.cfg.epsilon.value
             self.policy.epsilon = [value(t) for t in self.seed_trials]
             return
-        self.policy.epsilon = self.cfg.epsilon.value(self.trials)
+        eps = self.cfg.epsilon.value(self.trials)
+        # It changes at most once per trial: skip the setter (an nn.Module attribute, the
+        # largest per-step cost of the accounting) while both the wanted value and the policy's
+        # (float32) value are what they were after the last set.
+        last = getattr(self, "_eps_set", None)
+        if last is not None and last[0] == eps and last[1] == self.policy.epsilon:
+            return
+        self.policy.epsilon = eps
+        self._eps_set = (eps, self.policy.epsilon)
 
     def _epsilon(self) -> float:
         if self.n_seeds > 1:

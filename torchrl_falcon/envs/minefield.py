@@ -149,54 +149,98 @@ class MinefieldEnv(EnvBase):
             device=dev,
         )
 
+    # ------------------------------------------------------------------ tensor-level protocol
+    # The TensorDict-free interface FalconCollector(fast=True) drives (docs/performance.md):
+    # step_tensors / reset_fields / snapshot hold every rule of _step / _reset, and
+    # as_tensordict turns a snapshot into exactly what _step / _reset return.
+    def step_tensors(self, action: torch.Tensor) -> torch.Tensor:
+        """Apply ``action`` (``[B, n]`` int64) to every field; return the rewards ``[B, n]`` (fresh).
+
+        What :meth:`_step` does before it builds its TensorDict (same checks, same random
+        draws); read the new state with :meth:`snapshot`.
+        """
+        return self.dynamics.step(action)
+
+    def reset_fields(self, mask: torch.Tensor | None = None) -> None:
+        """Start new trials in the fields where ``mask`` (``[B]`` bool; None: all) is True.
+
+        What :meth:`_reset` does with a ``"_reset"`` entry: the very first reset places
+        every field whatever ``mask`` says.
+        """
+        if mask is not None:
+            mask = mask.reshape(self.batch_size)
+        if not self.dynamics.has_been_reset:
+            mask = None
+        self.dynamics.reset(mask)
+
+    def snapshot(self, reward: torch.Tensor | None = None) -> dict[str | tuple[str, ...], torch.Tensor]:
+        """The current state's entries as fresh tensors, keyed as in the specs.
+
+        ``("agents", "observation" | "action_mask" | "mask" | "terminated" | "truncated" |
+        "done")``, ``("agents", "reward")`` (``reward`` ``[B, n]`` given), the root
+        ``"done" | "terminated" | "truncated"`` and ``("stats", ...)``; the named observation
+        parts are left to :meth:`as_tensordict` (views of the observation). No tensor is
+        shared with the dynamics: a later step or reset does not change them.
+        """
+        d = self.dynamics
+        terminated = d.terminated.unsqueeze(-1).clone()
+        truncated = d.truncated.unsqueeze(-1).clone()
+        # d.field_truncated / d.field_terminated / d.field_done, with each reduction done once.
+        field_done = ~d.active.any(-1, keepdim=True)
+        timed_out = d.truncated.any(-1, keepdim=True)
+        out: dict[str | tuple[str, ...], torch.Tensor] = {
+            ("agents", "observation"): d.obs.clone(),
+            ("agents", "action_mask"): d.action_mask(),
+            ("agents", "mask"): d.acting(),  # sequential mode: only the agent whose turn it is
+            ("agents", "terminated"): terminated,
+            ("agents", "truncated"): truncated,
+            ("agents", "done"): terminated | truncated,
+        }
+        if reward is not None:
+            out["agents", "reward"] = reward.unsqueeze(-1)
+        out["done"] = field_done  # = field_truncated | field_terminated
+        out["terminated"] = field_done & ~timed_out
+        out["truncated"] = field_done & timed_out
+        out["stats", "valid"] = d.stats_valid.unsqueeze(-1).clone()
+        out["stats", "outcome"] = d.outcome.clone()
+        out["stats", "steps"] = d.steps.clone()
+        out["stats", "start_dist"] = d.start_dist.clone()
+        return out
+
+    def as_tensordict(self, entries: dict[str | tuple[str, ...], torch.Tensor]) -> TensorDictBase:
+        """The TensorDict of a :meth:`snapshot` (what :meth:`_step` / :meth:`_reset` return).
+
+        Adds the named observation parts as views of the observation. Every key of the specs
+        is present with its spec's shape and dtype, so it is built without re-validating its
+        entries. The tensors are used as they are (not copied).
+        """
+        B, dev = self.batch_size, self.device
+        agents: dict[str, torch.Tensor] = {}
+        stats: dict[str, torch.Tensor] = {}
+        out: dict[str, Any] = {"agents": agents}
+        for key, value in entries.items():
+            if isinstance(key, str):
+                out[key] = value
+            elif key[0] == "agents":
+                agents[key[1]] = value
+                if key[1] == "observation":
+                    for name, start, width in self._obs_parts:
+                        # Views of the fresh observation copy (obs[..., start:start + width]).
+                        agents[name] = value.narrow(-1, start, width)
+            else:
+                stats[key[1]] = value
+        out["agents"] = TensorDict._new_unsafe(agents, batch_size=self._agents_batch, device=dev)
+        out["stats"] = TensorDict._new_unsafe(stats, batch_size=B, device=dev)
+        return TensorDict._new_unsafe(out, batch_size=B, device=dev)
+
     # ------------------------------------------------------------------ TorchRL hooks
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             self.dynamics.seed(seed)
 
     def _output(self, reward: torch.Tensor | None) -> TensorDictBase:
-        """A fresh TensorDict of the current state (no tensor is shared with the dynamics).
-
-        Every key of the specs is present with its spec's shape and dtype (the step output
-        needs no completion, see :meth:`_step_proc_data`), so the TensorDicts are built
-        without re-validating their entries.
-        """
-        d = self.dynamics
-        B, dev = self.batch_size, self.device
-        obs = d.obs.clone()
-        agents: dict[str, torch.Tensor] = {"observation": obs}
-        for name, start, width in self._obs_parts:
-            # Views of the fresh `obs` copy (obs[..., start:start + width]): no later step writes into it.
-            agents[name] = obs.narrow(-1, start, width)
-        agents["action_mask"] = d.action_mask()
-        agents["mask"] = d.acting()  # sequential mode: only the agent whose turn it is
-        terminated = d.terminated.unsqueeze(-1)
-        truncated = d.truncated.unsqueeze(-1)
-        agents["terminated"] = terminated.clone()
-        agents["truncated"] = truncated.clone()
-        agents["done"] = terminated | truncated
-        if reward is None:
-            reward = torch.zeros_like(d.last_reward)
-        agents["reward"] = reward.unsqueeze(-1)
-        # d.field_truncated / d.field_terminated / d.field_done, with each reduction done once.
-        field_done = ~d.active.any(-1, keepdim=True)
-        timed_out = d.truncated.any(-1, keepdim=True)
-        field_truncated = field_done & timed_out
-        field_terminated = field_done & ~timed_out
-        stats = {
-            "valid": d.stats_valid.unsqueeze(-1).clone(),
-            "outcome": d.outcome.clone(),
-            "steps": d.steps.clone(),
-            "start_dist": d.start_dist.clone(),
-        }
-        out = {
-            "agents": TensorDict._new_unsafe(agents, batch_size=self._agents_batch, device=dev),
-            "done": field_done,  # = field_truncated | field_terminated
-            "terminated": field_terminated,
-            "truncated": field_truncated,
-            "stats": TensorDict._new_unsafe(stats, batch_size=B, device=dev),
-        }
-        return TensorDict._new_unsafe(out, batch_size=B, device=dev)
+        """A fresh TensorDict of the current state (no tensor is shared with the dynamics)."""
+        return self.as_tensordict(self.snapshot(reward))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         mask = None
@@ -213,14 +257,10 @@ class MinefieldEnv(EnvBase):
         if not self.dynamics.has_been_reset:
             mask = None  # the very first reset places every field
         self.dynamics.reset(mask)
-        td = self._output(reward=None)
-        td.exclude(("agents", "reward"), inplace=True)
-        return td
+        return self._output(reward=None)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(("agents", "action"))
-        reward = self.dynamics.step(action)
-        return self._output(reward)
+        return self._output(self.step_tensors(tensordict.get(("agents", "action"))))
 
     def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         """:meth:`_step` output is complete: every reward and done key of the specs, shaped.
