@@ -433,11 +433,11 @@ def bench_navigation(trials: int, backend: str = "auto", dynamics: str = "numba"
         raise ValueError(f"{NAV_CONFIG} must be one field with one agent for the lean loop, got {env.num_envs} x {env.n_agents}")
     torch.set_num_threads(cfg.run.threads)
     dyn = MinefieldDynamics(env)
-    dyn.reset()
     net = TDFalcon(env.obs_dim, 5, cfg.falcon, seed=cfg.run.seed + 1)
     d = env.obs_dim
     trials_done, decisions, successes = 0, 0, 0
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # from the first reset, as the trainer's wall_s (numba cache loads on both sides)
+    dyn.reset()
     while trials_done < trials:
         obs = dyn.obs.reshape(1, 1, d)
         eps = cfg.epsilon.value(trials_done)
@@ -480,7 +480,9 @@ def bench_trainer(trials: int, backend: str = "auto", dynamics: str = "numba") -
         out["tail"] = (proc.stdout + proc.stderr)[-600:]
         shutil.rmtree(logdir, ignore_errors=True)
         return out
-    state = torch.load(ckpts[-1], map_location="cpu", weights_only=False)["trainer"]
+    from torchrl_falcon.checkpoint import load_checkpoint
+
+    state = load_checkpoint(ckpts[-1], map_location="cpu")["trainer"]
     rows = state["rows"]
     out.update({"wall_s": round(state["wall_s"], 2), "decisions": int(state["decisions"]),
                 "decisions_per_s": round(state["decisions"] / state["wall_s"]),

@@ -49,7 +49,7 @@ def _collect(fast: bool, steps: int, env_kw: dict, shared: bool = False, td_rule
     sarsa = td_rule.endswith("sarsa")
     col = FalconCollector(env, policy, next_action=sarsa, fast=fast)
     assert col.fast is fast and col.fast_refusal is None
-    batches, metrics = [], []
+    batches, metrics, raw = [], [], []
     for _ in range(steps):
         b = col.step()
         assert isinstance(b, Transition) is fast
@@ -59,6 +59,9 @@ def _collect(fast: bool, steps: int, env_kw: dict, shared: bool = False, td_rule
         td = b.to_tensordict() if fast else b
         assert torch.equal(td.get(("agents", "action")), act)
         batches.append(td.clone())
+        raw.append(td)  # not copied: later steps and resets must leave it as it is
+    for i, (a, b) in enumerate(zip(raw, batches, strict=True)):
+        _assert_same_td(a, b, f"step {i}, read after the run (a later step or reset wrote into it)")
     return batches, metrics, policy
 
 
@@ -67,6 +70,7 @@ ENVS = {
     "navigation_3x2": {"num_envs": 3, "n_agents": 2, "grid_size": 8, "n_mines": 3, "max_steps": 8},
     "pursuit_sequential": {"num_envs": 2, "n_agents": 3, "task": "pursuit", "move_order": "sequential", "max_steps": 10},
     "torch_dynamics": {"num_envs": 2, "n_agents": 1, "grid_size": 8, "n_mines": 3, "max_steps": 8, "backend": "torch"},
+    "torch_sequential": {"num_envs": 2, "n_agents": 2, "task": "pursuit", "move_order": "sequential", "max_steps": 8, "backend": "torch"},
 }
 
 

@@ -127,6 +127,11 @@ _MISSING = object()
 FAST_ENV_METHODS = ("step_tensors", "reset_fields", "snapshot", "as_tensordict")
 
 
+def any_true(x: torch.Tensor) -> bool:
+    """``bool(x.any())``, without the reduction for a one-element tensor (the usual per-step check)."""
+    return bool(x) if x.numel() == 1 else bool(x.any())
+
+
 def _norm(key: NestedKey) -> NestedKey:
     """``("a",)`` -> ``"a"``; other keys as they are (the snapshot's key convention)."""
     if isinstance(key, tuple) and len(key) == 1:
@@ -280,6 +285,8 @@ class FalconCollector(BaseCollector):
         self.fast_refusal: str | None = self._fast_refusal() if fast else None
         #: Whether :meth:`step` runs the tensor-level fast path.
         self.fast = bool(fast) and self.fast_refusal is None
+        if self.fast:  # (action key, action value key, batch size), looked up once
+            self._fast_keys = (_norm(policy.action_key), _norm(policy.action_value_key), torch.Size(env.batch_size))
         if self.fast_refusal is not None:
             warnings.warn(
                 f"FalconCollector: the fast path is off ({self.fast_refusal}); using the generic TorchRL path "
@@ -370,21 +377,21 @@ class FalconCollector(BaseCollector):
             if bool(self._pending.any()):
                 keep = self._pending.reshape(*self._pending.shape, *([1] * (chosen.dim() - self._pending.dim())))
                 action = torch.where(keep, chosen, action)
-        akey, qkey = _norm(policy.action_key), _norm(policy.action_value_key)
+        akey, qkey, batch = self._fast_keys
         root = _Entries(env, state.entries, {**state.extra, akey: action, qkey: q})
         reward = env.step_tensors(action)
         nxt = _Entries(env, env.snapshot(reward))
-        out = Transition(root, nxt, env.batch_size)
+        out = Transition(root, nxt, batch)
         if self.pre_reset_hook is not None:
             self.pre_reset_hook(env, out)
-        done = nxt.entries["done"].reshape(env.batch_size)
+        done = nxt.entries["done"].reshape(batch)
         extra = {}
         if self.next_action:
             chosen, _ = policy.act(*self._policy_inputs(nxt))
             nxt.extra[akey] = chosen
             extra[akey] = chosen.clone()
             self._pending = ~done
-        if bool(done.any()):
+        if any_true(done):
             env.reset_fields(done)
             self._state = _Entries(env, env.snapshot(), extra)
         else:

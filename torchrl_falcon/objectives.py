@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -236,10 +237,7 @@ class FalconLoss(LossModule):
                     f"td_rule={self.falcon.config.td_rule!r} needs the next action at {_next(keys.action)}; "
                     f"collect with FalconCollector(env, policy, next_action=True, action_key={keys.action!r})"
                 )
-        return self.update(
-            obs, action, reward, next_obs, terminated,
-            truncated=truncated, active=active, next_action_mask=next_mask, next_action=next_action,
-        )
+        return self._update(obs, action, reward, next_obs, terminated, truncated, active, next_mask, next_action)
 
     @torch.no_grad()
     def update(
@@ -263,10 +261,13 @@ class FalconLoss(LossModule):
         agent ``[M, n]`` / ``[M, n, 1]`` or per env ``[M]`` / ``[M, 1]``, ``active`` (the
         policy's ``mask_key`` entry; None: every agent), ``next_action_mask`` ``[M, n, A]``.
         """
+        return self._update(obs, action, reward, next_obs, terminated, truncated, active, next_action_mask, next_action)
+
+    def _update(self, obs, action, reward, next_obs, terminated, truncated, active, next_mask, next_action) -> TDUpdate | None:
+        """:meth:`update` (positional, no second ``no_grad``: :meth:`learn` and :meth:`update` hold one)."""
         keys = self.tensor_keys
         policy = self.policy
         action = policy.action_index(action)
-        next_mask = next_action_mask
         if next_action is not None:
             next_action = policy.action_index(next_action)
         if not policy.agent_dim:  # flat env: one agent without the agent dim, added here
@@ -275,7 +276,7 @@ class FalconLoss(LossModule):
             next_action = None if next_action is None else next_action.unsqueeze(1)
         m, n = obs.shape[0], obs.shape[1]
         falcon = policy.falcon
-        dtype = falcon.art.weight.dtype
+        dtype = policy.state_dtype
         obs = _cast(obs, dtype)
         next_obs = _cast(next_obs, dtype)
         # Per-agent scalars [M, n] (a root/team entry [M, 1] applies to every agent).
@@ -285,8 +286,8 @@ class FalconLoss(LossModule):
             terminal = terminal | _per_agent(truncated, m, n, keys.truncated).bool()
         active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else _cast(_per_agent(active, m, n, keys.mask), torch.bool)
         next_mask = None if next_mask is None else _cast(next_mask, torch.bool)
-        if m == 1 and (n == 1 or not self.policy.shared):
-            return self._update_one(n, obs, next_obs, action, reward, terminal, active, next_mask, next_action)
+        if m == 1 and (n == 1 or not policy.shared):
+            return self._update_one(falcon, n, obs, next_obs, action, reward, terminal, active, next_mask, next_action)
 
         state = self._net(obs)
         next_state = self._net(next_obs)
@@ -348,7 +349,7 @@ class FalconLoss(LossModule):
         self._set_last(out, False)
         return out
 
-    def _update_one(self, n: int, obs, next_obs, action, reward, terminal, active, next_mask, next_action) -> TDUpdate | None:
+    def _update_one(self, falcon: Any, n: int, obs, next_obs, action, reward, terminal, active, next_mask, next_action) -> TDUpdate | None:
         """One transition per network (one env step, independent networks or one agent).
 
         The network layout ``[N, 1, ...]`` is the agent layout ``[1, n, ...]`` with the unit
@@ -359,7 +360,7 @@ class FalconLoss(LossModule):
         if not bool(active.any()):
             self._set_last(None, False)
             return None
-        out = self.policy.falcon.update(
+        out = falcon.update(
             obs.reshape(n, -1), _cast(action.reshape(n), torch.long), reward.reshape(n), next_obs.reshape(n, -1), terminal.reshape(n),
             None if next_mask is None else next_mask.reshape(n, -1),
             None if next_action is None else next_action.reshape(n), active,

@@ -193,6 +193,22 @@ class FalconPolicy(TensorDictModuleBase):
         self.register_buffer("_epsilon", torch.zeros(eps_shape, dtype=torch.float32, device=falcon.art.device))
         self._eps_scalar: float | None = None  # per_env: the common value when every env has the same epsilon
         self.epsilon = epsilon
+        self._sync_dtype()
+
+    @property
+    def state_dtype(self) -> torch.dtype:
+        """The dtype the networks read states in (their templates'; observations are cast to it)."""
+        return self.__dict__["_state_dtype"]
+
+    def _sync_dtype(self) -> None:
+        # Cached (a plain attribute, no nn.Module lookup per step); refreshed by .to()/.double()
+        # (_apply) and load_state_dict, the only ways the templates' dtype changes.
+        self.__dict__["_state_dtype"] = self.falcon.art.weight.dtype
+
+    def _apply(self, fn: Any, recurse: bool = True) -> Any:  # type: ignore[override]
+        out = super()._apply(fn, recurse)
+        self._sync_dtype()
+        return out
 
     @classmethod
     def build(
@@ -425,7 +441,7 @@ class FalconPolicy(TensorDictModuleBase):
             acting = None if acting is None else acting.unsqueeze(-1)
         epsilon = self._network_epsilon() if self.explores() else 0.0
         batch = obs.shape[:-2]
-        dtype = falcon.art.weight.dtype
+        dtype = self.state_dtype
         state = self.to_networks(obs if obs.dtype is dtype else obs.to(dtype))
         net_mask = None if mask is None else self.to_networks(mask if mask.dtype is torch.bool else mask.bool())
         if acting is not None:
@@ -521,6 +537,7 @@ class FalconPolicy(TensorDictModuleBase):
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         self.reserve_capacity()
         self._sync_epsilon()
+        self._sync_dtype()
         return out
 
     def check_fixed_shape(self) -> None:

@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 
 from torchrl_falcon import run_guard
 from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from torchrl_falcon.collector import FalconCollector
+from torchrl_falcon.collector import FalconCollector, any_true
 from torchrl_falcon.config import flatten_keys, load_config, save_config, to_dict
 from torchrl_falcon.envs import MinefieldConfig, MinefieldEnv, Outcome
 from torchrl_falcon.objectives import FalconLoss, flatten_transitions
@@ -602,7 +602,10 @@ class FalconTrainer:
             return self._account_seeds(flat, metrics, total)
         self.env_steps += 1
         active = flat.get(("agents", "mask"), None)
-        n_dec = int(active.sum()) if active is not None else int(flat.get(self._action_key).numel())
+        if active is None:
+            n_dec = int(flat.get(self._action_key).numel())
+        else:
+            n_dec = int(active) if active.numel() == 1 else int(active.sum())
         self.decisions += n_dec
         b = self.block
         b.decisions += n_dec
@@ -629,7 +632,7 @@ class FalconTrainer:
         for b, d in zip(self.seed_blocks, per_seed, strict=True):
             b.decisions += d
             b.env_steps += 1
-        ended = bool(flat.get(("next", "stats", "valid")).any())
+        ended = any_true(flat.get(("next", "stats", "valid")))
         for rec in trial_records(flat.get("next"), self.pursuit, with_env=True) if ended else ():
             k = rec["env"]
             if self.seed_trials[k] >= total:
@@ -685,7 +688,7 @@ class FalconTrainer:
     def _episode_records(self, flat: TensorDictBase) -> list[dict[str, float]]:
         """Records of the trials (gym: episodes) that ended at this step."""
         if not self.gym:
-            if not bool(flat.get(("next", "stats", "valid")).any()):
+            if not any_true(flat.get(("next", "stats", "valid"))):
                 return []  # the usual step (no trial ended): no "next" group read (the fast path builds none)
             return trial_records(flat.get("next"), self.pursuit)
         nxt = flat.get("next")

@@ -786,6 +786,7 @@ class MinefieldDynamics:
         ordered sample without replacement); each agent starts facing the target,
         snapped to the nearest of the 8 headings.
         """
+        self._detach_outputs()
         if self._fast is not None:
             self._reset_fast(mask)
             return
@@ -836,6 +837,17 @@ class MinefieldDynamics:
         cells = self._rand(idx.size, G * G).topk(n + 1 + M, dim=1).indices
         self._fast.reset(self, idx, cells)
         self.turn[torch.from_numpy(idx)] = 0
+
+    #: The state tensors ``MinefieldEnv.snapshot`` hands out as they are (no copy): a step
+    #: rebinds them to new tensors, never writes into them; a reset or ``set_state`` writes into
+    #: them in place, so it first rebinds them to copies (:meth:`_detach_outputs`).
+    OUTPUT_TENSORS: tuple[str, ...] = ("obs", "terminated", "truncated", "stats_valid", "outcome", "steps", "start_dist")
+
+    def _detach_outputs(self) -> None:
+        """Rebind :attr:`OUTPUT_TENSORS` to copies before an in-place write (reset, ``set_state``),
+        so that tensors handed out earlier (observations, done flags, trial stats) keep their values."""
+        for name in self.OUTPUT_TENSORS:
+            setattr(self, name, getattr(self, name).clone())
 
     def _start_trials(self, idx: torch.Tensor | int, target: torch.Tensor, pos: torch.Tensor, heading: torch.Tensor) -> None:
         """The per-trial state a new trial starts from in the fields ``idx`` (a random
@@ -891,6 +903,7 @@ class MinefieldDynamics:
         heading = torch.as_tensor(heading, dtype=torch.long, device=dev).reshape(n) % 8
         self.has_been_reset = True
         self._version += 1
+        self._detach_outputs()
         self.mines[field] = mines
         self._start_trials(field, target, pos, heading)
         cells_list = mines.view(-1).nonzero().squeeze(-1)

@@ -174,22 +174,24 @@ class MinefieldEnv(EnvBase):
         self.dynamics.reset(mask)
 
     def snapshot(self, reward: torch.Tensor | None = None) -> dict[str | tuple[str, ...], torch.Tensor]:
-        """The current state's entries as fresh tensors, keyed as in the specs.
+        """The current state's entries, keyed as in the specs; a later step or reset leaves them as they are.
 
         ``("agents", "observation" | "action_mask" | "mask" | "terminated" | "truncated" |
         "done")``, ``("agents", "reward")`` (``reward`` ``[B, n]`` given), the root
         ``"done" | "terminated" | "truncated"`` and ``("stats", ...)``; the named observation
-        parts are left to :meth:`as_tensordict` (views of the observation). No tensor is
-        shared with the dynamics: a later step or reset does not change them.
+        parts are left to :meth:`as_tensordict` (views of the observation). The state tensors
+        are handed out without a copy: a step rebinds the dynamics to new tensors, and a reset
+        (or ``set_state``) rebinds them to copies before it writes
+        (``MinefieldDynamics.OUTPUT_TENSORS``).
         """
         d = self.dynamics
-        terminated = d.terminated.unsqueeze(-1).clone()
-        truncated = d.truncated.unsqueeze(-1).clone()
+        terminated = d.terminated.unsqueeze(-1)
+        truncated = d.truncated.unsqueeze(-1)
         # d.field_truncated / d.field_terminated / d.field_done, with each reduction done once.
         field_done = ~d.active.any(-1, keepdim=True)
         timed_out = d.truncated.any(-1, keepdim=True)
         out: dict[str | tuple[str, ...], torch.Tensor] = {
-            ("agents", "observation"): d.obs.clone(),
+            ("agents", "observation"): d.obs,
             ("agents", "action_mask"): d.action_mask(),
             ("agents", "mask"): d.acting(),  # sequential mode: only the agent whose turn it is
             ("agents", "terminated"): terminated,
@@ -201,10 +203,10 @@ class MinefieldEnv(EnvBase):
         out["done"] = field_done  # = field_truncated | field_terminated
         out["terminated"] = field_done & ~timed_out
         out["truncated"] = field_done & timed_out
-        out["stats", "valid"] = d.stats_valid.unsqueeze(-1).clone()
-        out["stats", "outcome"] = d.outcome.clone()
-        out["stats", "steps"] = d.steps.clone()
-        out["stats", "start_dist"] = d.start_dist.clone()
+        out["stats", "valid"] = d.stats_valid.unsqueeze(-1)
+        out["stats", "outcome"] = d.outcome
+        out["stats", "steps"] = d.steps
+        out["stats", "start_dist"] = d.start_dist
         return out
 
     def as_tensordict(self, entries: dict[str | tuple[str, ...], torch.Tensor]) -> TensorDictBase:
@@ -239,7 +241,7 @@ class MinefieldEnv(EnvBase):
             self.dynamics.seed(seed)
 
     def _output(self, reward: torch.Tensor | None) -> TensorDictBase:
-        """A fresh TensorDict of the current state (no tensor is shared with the dynamics)."""
+        """A TensorDict of the current state (:meth:`snapshot`: a later step or reset leaves it as it is)."""
         return self.as_tensordict(self.snapshot(reward))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
