@@ -357,7 +357,7 @@ class FalconLoss(LossModule):
         :meth:`TDFalcon.update_sequence` would do for a sequence of one, without the stacking.
         """
         active = active.reshape(n)
-        if not bool(active.any()):
+        if not (bool(active) if n == 1 else bool(active.any())):
             self._set_last(None, False)
             return None
         out = falcon.update(
