@@ -7,7 +7,7 @@ CONFIG ?= configs/quick.yaml
 # Extras installed into .venv: CI adds "sweep" (Ray Tune, ~520 MB) so the cluster test runs.
 EXTRAS ?= dev
 
-.PHONY: run test lint clean-venv
+.PHONY: run test test-slow test-all lint clean-venv
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -17,7 +17,15 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 run: $(VENV)/.installed
 	$(PY) scripts/train.py --config $(CONFIG)
 
+# The fast set (a few minutes on 2 cores; it keeps real learning checks, e.g. the README snippet
+# reaching CliffWalking's optimum); test-slow: the tests marked slow; test-all: both.
 test: $(VENV)/.installed
+	$(PY) -m pytest -q -m "not slow"
+
+test-slow: $(VENV)/.installed
+	$(PY) -m pytest -q -m slow
+
+test-all: $(VENV)/.installed
 	$(PY) -m pytest -q
 
 lint: $(VENV)/.installed

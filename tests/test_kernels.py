@@ -173,6 +173,7 @@ def test_backends_agree_several_networks(name: str) -> None:
     run_pair(a, b, 100, "minefield", active_p=0.7)
 
 
+@pytest.mark.slow  # ~40 s idle: long random-play streams (the float32 stream tests above stay in the fast set)
 def test_backends_agree_epsilon_one_float64_and_partial_complement() -> None:
     a, b = pair(dtype=torch.float64, mask=[True] * 5 + [False] * 8 + [True], rho=(0.7, 0.2, 0.5))
     run_pair(a, b, 150, "minefield", eps=1.0)

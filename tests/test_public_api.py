@@ -371,7 +371,7 @@ def _readme_snippet() -> str:
     return section.split("```python\n", 1)[1].split("```", 1)[0]
 
 
-@pytest.mark.slow
+# Not slow on purpose: `make test` (CI's fast set) keeps this real learning check (-13, the optimum).
 def test_readme_snippet_trains_cliffwalking(capsys: pytest.CaptureFixture[str]) -> None:
     """The README's "FALCON in your own TorchRL loop" snippet, run as is: the greedy path is optimal."""
     if "q_range" not in TDFalconConfig.__dataclass_fields__:
