@@ -348,20 +348,26 @@ def launch(jobs: list[tuple[str, list[str], str]], logdir: str, parallel: int = 
             say(f"done {label} {' '.join(overrides)}: {run_dir}")
             dirs.append(run_dir)
         return dirs
-    pending = list(jobs)
-    running: list[tuple[tuple[str, list[str], str], subprocess.Popen]] = []
+    # Each subprocess writes into its own log file, read when it ends: a pipe that is only read at
+    # the end blocks the run once its output passes the pipe buffer (64 KB: a 10-seed run's lines).
+    logs = Path(logdir) / "compare-logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    pending = list(enumerate(jobs))
+    running: list[tuple[tuple[str, list[str], str], subprocess.Popen, Path]] = []
     while pending or running:
         while pending and len(running) < parallel:
-            job = pending.pop(0)
-            running.append((job, subprocess.Popen(_train_cmd(job[0], job[1], logdir), stdout=subprocess.PIPE,
-                                                  stderr=subprocess.STDOUT, text=True)))
+            i, job = pending.pop(0)
+            log = logs / f"{time.strftime('%Y%m%d-%H%M%S')}-{i}-{job[2]}.log"
+            with log.open("w") as f:
+                proc = subprocess.Popen(_train_cmd(job[0], job[1], logdir), stdout=f, stderr=subprocess.STDOUT, text=True)
+            running.append((job, proc, log))
         time.sleep(0.5)
         for item in list(running):
-            job, proc = item
+            job, proc, log = item
             if proc.poll() is None:
                 continue
             running.remove(item)
-            out = proc.communicate()[0]
+            out = log.read_text()
             match = re.findall(r"run dir:? (\S+)\s*$", out, flags=re.M)
             if proc.returncode != 0 or not match:
                 tail = "\n".join(out.strip().splitlines()[-8:])

@@ -268,3 +268,16 @@ def test_compare_plan_batches_and_labels_variants(tmp_path) -> None:
     jobs = compare.plan([f, d], 3, ["run.trials=20", "env.num_envs=1"], suffix="+br")
     assert [(Path(c).stem, label) for c, _, label in jobs] == [("f", "f+br")] + [("d", "d+br")] * 3  # d: torchrl collector, one run per seed
     assert "run.seeds=3" in jobs[0][1] and [o for o in jobs[1][1] if o.startswith("run.seed=")] == ["run.seed=0"]
+
+
+def test_launch_survives_more_output_than_a_pipe_holds(tmp_path, monkeypatch) -> None:
+    """A 10-seed run prints > 64 KB; launch() must not block it (its output goes to a log file)."""
+    run_dir = tmp_path / "runs" / "r" / "t0"
+    run_dir.mkdir(parents=True)
+    script = f"import sys\nfor i in range(3000): print('x' * 100)\nprint('done: run dir {run_dir}')\n"
+    monkeypatch.setattr(compare, "_train_cmd", lambda config, overrides, logdir: [sys.executable, "-c", script])
+    said: list[str] = []
+    dirs = compare.launch([("c.yaml", ["run.seeds=10"], "c")], str(tmp_path / "runs"), parallel=1, say=said.append)
+    assert dirs == [run_dir] and said and json.loads((run_dir / compare.RUN_INFO).read_text())["label"] == "c"
+    (log,) = (tmp_path / "runs" / "compare-logs").iterdir()
+    assert log.stat().st_size > 300_000  # every line kept, none lost
