@@ -26,7 +26,7 @@ def tabular(backend: str, **kw) -> TDFalcon:
     cfg.update(kw)
     net = TDFalcon(3, 2, TDFalconConfig(**cfg), seed=0)
     if backend == "numba":
-        assert net._kernel() is not None
+        assert net.fast_backend() is not None
     return net
 
 
@@ -224,7 +224,7 @@ def test_numba_without_calibration_runs_in_its_own_order_and_warns_once(monkeypa
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         fused = [TDFalcon(D, A, TDFalconConfig(backend="numba", tie_break="index"), seed=3) for _ in range(2)]
-        assert all(f._kernel() is not None for f in fused)  # still the fast backend
+        assert all(f.fast_backend() is not None for f in fused)  # still the fast backend
     order = [w for w in caught if "summation order" in str(w.message)]
     assert len(order) == 1 and "may differ from the torch path" in str(order[0].message)
     net, ref = fused[0], TDFalcon(D, A, TDFalconConfig(backend="torch", tie_break="index"), seed=3)

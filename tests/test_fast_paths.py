@@ -99,7 +99,7 @@ class PlainFusionART(FusionART):
         create = uncommitted & active & ~full
         learned = active & ~blocked
         if bool(create.any()):
-            self._ensure_capacity(int((counts + create.long()).max()))
+            self.ensure_capacity(int((counts + create.long()).max()))
         row = torch.where(uncommitted, counts, winner)
         ar = torch.arange(n)
         x = torch.cat(enc, dim=-1)

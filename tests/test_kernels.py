@@ -18,6 +18,7 @@ import torch
 
 from torchrl_falcon import TDFalcon, TDFalconConfig
 from torchrl_falcon import kernels as K
+from torchrl_falcon.backend import Transition
 from torchrl_falcon.config import ConfigError, from_dict
 from torchrl_falcon.fusion_art import CapacityError
 from torchrl_falcon.td_falcon import TDUpdate
@@ -46,7 +47,7 @@ def pair(n_networks: int = 1, dtype: torch.dtype = torch.float32, mask=None, **c
         TDFalcon(D, A, TDFalconConfig(backend=b, **cfg), n_networks=n_networks, seed=3, dtype=dtype, state_complement_mask=mask)
         for b in ("numba", "torch")
     )
-    assert nets[0]._kernel() is not None and nets[1]._kernel() is None
+    assert nets[0].fast_backend() is not None and nets[1].fast_backend() is None
     return nets
 
 
@@ -199,7 +200,7 @@ def test_interleaving_kernel_and_torch_calls_stays_consistent() -> None:
     s = minefield_states(3, gen)
     for net in (a, b):
         net.art.learn([s[:1], torch.eye(A)[[2]], torch.tensor([[0.7, 0.3]])])
-        net._update_torch(s[:1], torch.tensor([1]), torch.tensor([1.0]), s[1:2], torch.tensor([False]))
+        net.update_torch(Transition(s[:1], torch.tensor([1]), torch.tensor([1.0]), s[1:2], torch.tensor([False])))
     assert_same_nodes(a, b)
     run_pair(a, b, 40, "minefield", seed=1)
     # rule insertion grows the buffer (the kernel's views and tables must follow)
@@ -224,8 +225,8 @@ def test_interleaving_kernel_and_torch_calls_stays_consistent() -> None:
     run_pair(a, b, 40, "minefield", seed=4)
     # the torch path after the kernel learned sees the kernel's nodes
     x = minefield_states(50, gen).unsqueeze(0)
-    torch.testing.assert_close(a._q_values_torch(x), b.q_values(x), rtol=0, atol=0)
-    torch.testing.assert_close(a._q_values_torch(x[:, :1]), b._q_values_torch(x[:, :1]), rtol=0, atol=0)
+    torch.testing.assert_close(a.q_values_torch(x), b.q_values(x), rtol=0, atol=0)
+    torch.testing.assert_close(a.q_values_torch(x[:, :1]), b.q_values_torch(x[:, :1]), rtol=0, atol=0)
 
 
 def test_update_inside_keyed_torch_call() -> None:
@@ -322,7 +323,7 @@ def test_numba_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None
     with pytest.raises(ImportError, match=r"backend='numba' needs the numba package.*pip install numba"):
         TDFalcon(D, A, TDFalconConfig(backend="numba"))
     net = TDFalcon(D, A, TDFalconConfig(backend="auto"))
-    assert net._kernel() is None  # auto: the torch path
+    assert net.fast_backend() is None  # auto: the torch path
     net.act(torch.rand(1, 1, D))
 
 
@@ -334,12 +335,12 @@ def test_fallbacks_to_the_torch_path(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(td_falcon, "_FALLBACK_WARNED", set())
     with pytest.warns(RuntimeWarning, match=r"do not implement this configuration \(action_complement=True\)"):
         net = TDFalcon(D, A, TDFalconConfig(backend="numba", action_complement=True))
-        assert net._kernel() is None and "action_complement" in net._fused_reason
+        assert net.fast_backend() is None and "action_complement" in net.fast_backend_reason
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # once: a second module of that configuration is quiet
-        assert TDFalcon(D, A, TDFalconConfig(backend="auto", action_complement=True))._kernel() is None
+        assert TDFalcon(D, A, TDFalconConfig(backend="auto", action_complement=True)).fast_backend() is None
     net.update(torch.rand(1, D), torch.tensor([1]), torch.tensor([0.5]), torch.rand(1, D), torch.tensor([False]))
-    assert TDFalcon(D, A, TDFalconConfig(backend="torch"))._kernel() is None
+    assert TDFalcon(D, A, TDFalconConfig(backend="torch")).fast_backend() is None
     # direct_access acts on the torch path (its update runs the kernel): same decisions
     a, b = pair(action_selection="direct_access")
     run_pair(a, b, 60, "minefield")
@@ -403,7 +404,7 @@ def test_tensors_on_another_device_go_to_the_torch_path() -> None:
     a, _ = pair()
     s = torch.rand(1, D)
     meta = torch.empty(1, A, dtype=torch.bool, device="meta")
-    fused = a._kernel()
+    fused = a.fast_backend()
     assert fused.act(s.to("meta").unsqueeze(1), 0.1, None) is None
     assert fused.act(s.unsqueeze(1), 0.1, meta.unsqueeze(1)) is None
     one, r, t = torch.tensor([1]), torch.tensor([0.5]), torch.tensor([False])
@@ -417,13 +418,13 @@ def test_per_network_epsilon_runs_the_kernel_and_agrees() -> None:
     on the fused path (no silent torch fallback) and takes the torch path's decisions."""
     a, b = pair(4)
     torch_calls = []
-    original = a._act_torch
+    original = a.act_torch
 
     def counted(*args, **kwargs):
         torch_calls.append(1)
         return original(*args, **kwargs)
 
-    a._act_torch = counted
+    a.act_torch = counted
     eps = torch.tensor([[0.0], [0.5], [1.0], [0.25]])
     run_pair(a, b, 300, eps=eps)
     assert torch_calls == []

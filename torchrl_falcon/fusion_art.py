@@ -48,22 +48,21 @@ LearningRule = Literal["fuzzy_and", "average", "mean"]
 
 
 def keyed(fn: Callable) -> Callable:
-    """Compute the FusionART buffer key once for a whole public call (see the cache notes).
+    """Compute the FusionART cache key once for a whole public call (see the cache notes).
 
     ``self`` is a FusionART or has one in ``.art``. Nested keyed calls reuse the outer key;
-    this module's own learning replaces it (``_stamp``).
+    this module's own learning, and :meth:`FusionART.mark_changed`, replace it.
     """
 
     @functools.wraps(fn)
     def wrapper(self: Any, *args: Any, **kwargs: Any) -> Any:
         art = self if isinstance(self, FusionART) else self.art
-        if art._key_now is not None:
+        if not art.pin_cache_key():
             return fn(self, *args, **kwargs)
-        art._key_now = art._buffers_key()
         try:
             return fn(self, *args, **kwargs)
         finally:
-            art._key_now = None
+            art.unpin_cache_key()
 
     return wrapper
 
@@ -287,19 +286,20 @@ class FusionART(nn.Module):
         self._invalidate_caches()
         self._new_token()
 
-    # ------------------------------------------------------------------ derived caches
-    # Kept between calls, rebuilt from the buffers whenever they may be stale:
-    # * ``_counts``/``_jmax``/``_uniform``: Python mirror of ``num_nodes`` (no host sync
-    #   per call for the committed count);
-    # * ``_den`` ``[N, capacity + 1, K]``: alpha_k + |w_jk| per node and channel, rows past a
-    #   network's count (and the extra last row) holding the uncommitted node's
-    #   alpha_k + width_k.
-    # A cache is valid while the buffers are the same tensors at the same version counters
-    # and the token holds the same value: an in-place change (load_state_dict, a manual
-    # edit) bumps a counter, _resize/_apply replace the tensors, this module's learning
-    # replaces the token, and a whole-module copy (weight sync, also across processes
-    # through shared memory) copies the token. Not detected: writing node buffers through
-    # ``.data`` alone, without the token.
+    # ------------------------------------------------------------------ the cache key
+    # One mechanism for every cache derived from the node buffers, owned here: this
+    # module's ``_counts``/``_jmax``/``_uniform`` (Python mirror of ``num_nodes``, no host
+    # sync per call) and ``_den`` (``[N, capacity + 1, K]`` choice denominators), the torch
+    # path's state scans (``TDFalcon``) and the numba backend's node tables
+    # (``kernels.NumbaBackend``) each store the :meth:`cache_key` they were built at and
+    # rebuild when it differs. The key holds the identity and version counter of each node
+    # buffer and the value of a random token: an in-place change (``load_state_dict``, a
+    # manual edit) bumps a counter, ``_resize``/``_apply`` replace the tensors, this
+    # module's learning and every other writer (:meth:`mark_changed`: the numba backend's
+    # learning) replace the token, and a whole-module copy (TorchRL weight sync writes
+    # through ``.data``, also across processes through shared memory) copies the token
+    # along. A write through ``.data`` of one buffer alone bumps no counter: call
+    # :meth:`mark_changed` after it.
     def _invalidate_caches(self) -> None:
         self._counts_key: tuple | None = None
         self._counts: list[int] = [0] * self.n_networks
@@ -309,30 +309,73 @@ class FusionART(nn.Module):
         self._den_key: tuple | None = None
         self._arange_n: torch.Tensor | None = None
         self._key_now: tuple | None = None
-        self._last_row: int | None = None  # row the last one-network commit wrote (host int)
+        self._tok_view: tuple | None = None  # (token tensor, its numpy view): the token's value without a torch op
+        self.last_row: int | None = None  # row the last one-network commit wrote (host int)
 
     def _apply(self, fn: Any, recurse: bool = True) -> FusionART:
         self._invalidate_caches()
         return super()._apply(fn, recurse)
 
+    def __getstate__(self) -> dict[str, Any]:
+        # A copy's token is another tensor: the numpy view is re-taken from it.
+        state = dict(super().__getstate__())
+        state["_tok_view"] = None
+        return state
+
+    def _token_view(self) -> Any:
+        tok = self._buffers["_token"]
+        view = self._tok_view
+        if view is None or view[0] is not tok:
+            view = self._tok_view = (tok, tok.detach().numpy() if tok.device.type == "cpu" else None)
+        return view[1]
+
     def _new_token(self) -> None:
-        self._token.fill_(int.from_bytes(os.urandom(7), "little"))
+        value = int.from_bytes(os.urandom(7), "little")
+        view = self._token_view()
+        if view is not None:
+            view[()] = value  # no torch op (a few us per decision on the numba path); the value is the key
+        else:
+            self._buffers["_token"].fill_(value)
 
     def _buffers_key(self) -> tuple | None:
         """Token value, identity and version of the node buffers (None: do not cache)."""
-        w, wn, c, tok = self.weight, self.weight_norm, self.num_nodes, self._token
+        b = self._buffers  # this module's own buffer dict (nn.Module attribute lookups cost ~0.3 us each)
+        w, wn, c, tok = b["weight"], b["weight_norm"], b["num_nodes"], b["_token"]
+        view = self._token_view()
         try:
-            return (int(tok), id(tok), tok._version, id(w), w._version, id(wn), wn._version, id(c), c._version)
+            return (int(view[()]) if view is not None else int(tok), id(tok), tok._version, id(w), w._version,
+                    id(wn), wn._version, id(c), c._version)
         except RuntimeError:  # inference tensors have no version counter
             return None
 
-    def _key(self) -> tuple | None:
-        """The buffer key: computed once per keyed public call, else now."""
+    def cache_key(self) -> tuple | None:
+        """The key of every cache derived from the node buffers (see the notes above; None: do
+        not cache). Computed once per keyed public call, else now."""
         return self._key_now if self._key_now is not None else self._buffers_key()
 
-    def _sync_counts(self) -> int:
+    def mark_changed(self) -> tuple | None:
+        """Declare that the node buffers were changed by another writer (the numba backend's
+        learning, a write through ``.data``): every derived cache misses at its next use.
+        Returns the new :meth:`cache_key`."""
+        self._new_token()
+        key = self._buffers_key()
+        if self._key_now is not None:  # inside a keyed call: its key follows
+            self._key_now = key
+        return key
+
+    def pin_cache_key(self) -> bool:
+        """Compute the cache key once for a whole call (:func:`keyed`); False if already pinned."""
+        if self._key_now is not None:
+            return False
+        self._key_now = self._buffers_key()
+        return True
+
+    def unpin_cache_key(self) -> None:
+        self._key_now = None
+
+    def sync_counts(self) -> int:
         """Largest committed count (refreshing the Python mirror of ``num_nodes`` if stale)."""
-        key = self._key()
+        key = self.cache_key()
         if key is None or key != self._counts_key:
             self._set_counts(self.num_nodes.tolist())
             self._counts_key = key
@@ -354,7 +397,7 @@ class FusionART(nn.Module):
 
     def _den_table(self) -> torch.Tensor:
         """``[N, capacity + 1, K]`` choice denominators alpha_k + |w_jk| (see the cache notes)."""
-        key = self._key()
+        key = self.cache_key()
         if key is None or key != self._den_key or self._den is None:
             n, cap, k = self.weight_norm.shape
             rows = torch.arange(cap + 1, device=self.device)
@@ -367,7 +410,7 @@ class FusionART(nn.Module):
             self._den_key = key
         return self._den
 
-    def _ar(self) -> torch.Tensor:
+    def network_index(self) -> torch.Tensor:
         if self._arange_n is None or self._arange_n.device != self.device:
             self._arange_n = torch.arange(self.n_networks, device=self.device)
         return self._arange_n
@@ -403,9 +446,9 @@ class FusionART(nn.Module):
             )
         if self.validate:
             check_unit_tensor(name, x)
-        return self._complement(k, x)
+        return self.complement(k, x)
 
-    def _complement(self, k: int, x: torch.Tensor) -> torch.Tensor:
+    def complement(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Complement-code channel ``k``'s raw input (no checks: :meth:`encode` without validation)."""
         w = self.weight
         if x.dtype != w.dtype or x.device != w.device:
@@ -441,7 +484,7 @@ class FusionART(nn.Module):
         ``xk`` is an encoded input ``[N, *batch, width_k]``; ``J = n_cols`` (default: the
         largest committed count) committed columns are scanned.
         """
-        jmax = self._sync_counts()
+        jmax = self.sync_counts()
         j = jmax if n_cols is None else n_cols
         n, *batch, w = xk.shape
         flat = xk.reshape(n, -1, w)
@@ -450,12 +493,12 @@ class FusionART(nn.Module):
         # uncommitted column |x ^ 1| = |x| bitwise as flat.sum(-1) does, without a cat.
         spare = j == jmax and j < self.capacity
         rows = j + 1 if spare else j
-        overlap = self._min_sum(flat, self.weight[:, :rows, self.slices[k]])  # [N, B, rows]
+        overlap = self.min_sum(flat, self.weight[:, :rows, self.slices[k]])  # [N, B, rows]
         if not spare:
             overlap = torch.cat([overlap, flat.sum(-1, keepdim=True)], dim=-1)
         return overlap.reshape(n, *batch, j + 1)
 
-    def _min_sum(self, flat: torch.Tensor, wk: torch.Tensor) -> torch.Tensor:
+    def min_sum(self, flat: torch.Tensor, wk: torch.Tensor) -> torch.Tensor:
         """``sum(min(x, w))`` of queries ``[N, B, w]`` against nodes ``[N, J, w]``: ``[N, B, J]``.
 
         The plain broadcast ``minimum(x[:, :, None], w[:, None]).sum(-1)``, run in chunks of
@@ -484,30 +527,30 @@ class FusionART(nn.Module):
 
     def node_norms(self, n_cols: int | None = None) -> torch.Tensor:
         """|w_jk| for every node, uncommitted (norm = width) last: ``[N, J + 1, K]``."""
-        j = self._sync_counts() if n_cols is None else n_cols
+        j = self.sync_counts() if n_cols is None else n_cols
         unc = torch.tensor(self.widths, dtype=self.weight.dtype, device=self.device).expand(self.n_networks, 1, -1)
         return torch.cat([self.weight_norm[:, :j], unc], dim=1)
 
-    def _denominators(self, j: int) -> torch.Tensor:
+    def denominators(self, j: int) -> torch.Tensor:
         """``[N, J + 1, K]`` alpha_k + |w_jk|, uncommitted (alpha_k + width_k) in column J.
 
         Read from the cached table when ``J`` is the largest count (its row J is the
         uncommitted node's); otherwise built like the plain formula.
         """
-        if j == self._sync_counts():
+        if j == self.sync_counts():
             return self._den_table()[:, : j + 1]
         norms = self.node_norms(j)
         return torch.stack([self.alpha[c] + norms[..., c] for c in range(self.num_channels)], dim=-1)
 
     def valid_columns(self, n_cols: int | None = None) -> torch.Tensor:
         """``[N, J + 1]`` bool: committed nodes of each network, and the uncommitted one."""
-        j = self._sync_counts() if n_cols is None else n_cols
+        j = self.sync_counts() if n_cols is None else n_cols
         cols = torch.arange(j + 1, device=self.device)
         return (cols < self.num_nodes.unsqueeze(1)) | (cols == j)
 
     def _all_columns_valid(self, j: int) -> bool:
         """Every column 0..J is a node of every network (all counts equal J)."""
-        return self._uniform and j == self._sync_counts()
+        return self._uniform and j == self.sync_counts()
 
     def choice_from_overlaps(
         self,
@@ -520,8 +563,8 @@ class FusionART(nn.Module):
         Columns that are not committed nodes of a network get ``-inf``.
         """
         gamma = self.gamma if gamma is None else gamma
-        j = self._sync_counts() if n_cols is None else n_cols
-        den = self._denominators(j)  # [N, J+1, K]
+        j = self.sync_counts() if n_cols is None else n_cols
+        den = self.denominators(j)  # [N, J+1, K]
         t: torch.Tensor | None = None
         for k, ok in enumerate(overlaps):
             if gamma[k] == 0.0:
@@ -531,9 +574,9 @@ class FusionART(nn.Module):
             t = term if t is None else t + term
         if t is None:
             raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
-        return self._mask_invalid(t, j)
+        return self.mask_invalid(t, j)
 
-    def _mask_invalid(self, t: torch.Tensor, j: int) -> torch.Tensor:
+    def mask_invalid(self, t: torch.Tensor, j: int) -> torch.Tensor:
         """``-inf`` in the columns of ``t [N, ..., J + 1]`` that are not nodes of a network."""
         if self._all_columns_valid(j):
             return t
@@ -544,7 +587,7 @@ class FusionART(nn.Module):
     def choice(self, inputs: Sequence[torch.Tensor | None]) -> torch.Tensor:
         """Eq. (1): choice values ``[N, *batch, J + 1]`` of raw inputs (None = all ones)."""
         enc = self.encode_all(inputs)
-        j = self._sync_counts()
+        j = self.sync_counts()
         return self.choice_from_overlaps([self.channel_overlap(k, e, j) for k, e in enumerate(enc)], n_cols=j)
 
     # ------------------------------------------------------------------ eq. (2)
@@ -580,7 +623,7 @@ class FusionART(nn.Module):
         the uncommitted node compete.
         """
         enc = self.encode_all(inputs)
-        j = self._sync_counts()
+        j = self.sync_counts()
         t = self.choice_from_overlaps([self.channel_overlap(k, e, j) for k, e in enumerate(enc)], n_cols=j)
         winner = self.argmax_ties(t)
         rows = self.gather_nodes(winner, j)
@@ -620,7 +663,7 @@ class FusionART(nn.Module):
         earlier node was reset, so an exclusive cumulative max gives it.
         """
         rho = self.rho if rho is None else rho
-        j = self._sync_counts()
+        j = self.sync_counts()
         overlaps = [self.channel_overlap(k, e, j) for k, e in enumerate(enc)]  # each [N, *batch, J+1]
         t = self.choice_from_overlaps(overlaps, n_cols=j)
         if not self.match_tracking:
@@ -758,7 +801,7 @@ class FusionART(nn.Module):
         over = None if exact is None else exact.gather(-1, winner.unsqueeze(-1)).squeeze(-1)
         return winner, ahead.sum(-1), over
 
-    def _ensure_capacity(self, needed: int) -> None:
+    def ensure_capacity(self, needed: int) -> None:
         """Grow the category buffer (doubling) so every network can hold ``needed`` nodes."""
         cap = self.capacity
         if needed <= cap:
@@ -814,9 +857,9 @@ class FusionART(nn.Module):
                 f"learn takes one presentation per network, inputs [n_networks, dim]; got leading shape "
                 f"{tuple(enc[0].shape[:-1])} (use learn_sequence for several)"
             )
-        return self._learn_encoded(enc, active)
+        return self.learn_encoded(enc, active)
 
-    def _learn_encoded(
+    def learn_encoded(
         self,
         enc: Sequence[torch.Tensor],
         active: torch.Tensor | None = None,
@@ -830,7 +873,7 @@ class FusionART(nn.Module):
             active = torch.ones(n, dtype=torch.bool, device=self.device)
         else:
             active = as_bool_flags("active", active).to(self.device).reshape(n)
-        j = self._sync_counts()
+        j = self.sync_counts()
         if overlaps is None:
             overlaps = [self.channel_overlap(k, e, j) for k, e in enumerate(enc)]
         t = self.choice_from_overlaps(overlaps, n_cols=j)
@@ -838,7 +881,7 @@ class FusionART(nn.Module):
             winner, resets, over = self._sorted_search(t, enc, overlaps, self.rho, j)
         else:
             winner, resets, over = self._first_resonating(t, enc, overlaps, self.rho, j, norms_positive, overwrite=True)
-        self._last_row = None
+        self.last_row = None
         if n == 1:
             return self._commit_one(enc, winner, resets, j, None if all_active else active, over)
         uncommitted = winner == j
@@ -862,10 +905,10 @@ class FusionART(nn.Module):
                 )
         new_counts = (counts + create.long()).tolist() if any_create else None
         if new_counts is not None:
-            self._ensure_capacity(max(new_counts))
+            self.ensure_capacity(max(new_counts))
         row = torch.where(uncommitted, counts, winner)  # a new node goes to index num_nodes
         rowc = row.clamp_max(self.capacity - 1)
-        ar = self._ar()
+        ar = self.network_index()
         x = torch.cat(list(enc), dim=-1)  # [N, W]
         cur = self.weight[ar, rowc]
         old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(cur), cur)
@@ -932,14 +975,14 @@ class FusionART(nn.Module):
                     "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
                 )
             self._stamp()
-            self._last_row = -1
+            self.last_row = -1
             no = torch.zeros_like(winner, dtype=torch.bool)
             return LearnResult(winner=torch.full_like(winner, -1), created=no, learned=no.clone(), resets=torch.zeros_like(resets))
         x = torch.cat(list(enc), dim=-1)[0]  # [W]
         if created or (over is not None and bool(over[0])):  # a new node, or exact_overwrite: the input whole
             row = self._counts[0] if created else w
             if created:
-                self._ensure_capacity(row + 1)
+                self.ensure_capacity(row + 1)
             new = x
             n_new = 1
         else:
@@ -964,7 +1007,7 @@ class FusionART(nn.Module):
             self.num_nodes += 1
             self._set_counts([row + 1])
         self._stamp()
-        self._last_row = row
+        self.last_row = row
         # With one network the new node's index is the count J, the uncommitted index: the
         # winner tensor is the row either way.
         return LearnResult(winner=winner, created=winner == j, learned=torch.ones_like(winner, dtype=torch.bool), resets=resets)
@@ -1002,10 +1045,10 @@ class FusionART(nn.Module):
             raise ValueError(f"insert_nodes takes inputs [n_networks, M, dim]; got leading shape {tuple(enc[0].shape[:-1])}")
         m = enc[0].shape[1]
         start = self.num_nodes.clone()
-        needed = self._sync_counts() + m
+        needed = self.sync_counts() + m
         if self.max_nodes is not None and needed > self.max_nodes:
             raise CapacityError(f"inserting {m} nodes needs {needed} > max_nodes={self.max_nodes}")
-        self._ensure_capacity(needed)
+        self.ensure_capacity(needed)
         x = torch.cat(enc, dim=-1)
         rows = start.unsqueeze(1) + torch.arange(m, device=self.device)
         ar = torch.arange(self.n_networks, device=self.device).unsqueeze(1).expand_as(rows)

@@ -50,9 +50,8 @@ writes a fresh token into the module so every torch-side cache sees the change.
 
 from __future__ import annotations
 
-import random
 import warnings
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -72,8 +71,8 @@ except ImportError as _exc:  # the torch path works without numba
     NUMBA_AVAILABLE = False
     NUMBA_IMPORT_ERROR = str(_exc)
 
-if TYPE_CHECKING:
-    from torchrl_falcon.td_falcon import TDFalcon
+from torchrl_falcon.backend import FalconSpec, Transition
+from torchrl_falcon.fusion_art import CapacityError, FusionART
 
 NUMBA_MISSING = (
     "backend='numba' needs the numba package, which is not importable here ({err}); install it "
@@ -94,6 +93,12 @@ _CI_LEN = 30
 _ONE, _ZERO, _HALF, _NEGINF, _TINY, _INITQ, _DISC, _TDA, _MTEPS, _ANORM, _QLO, _QHI, _QSCALE, _QINV, _SUCT = range(15)
 # Per-dim template learning codes (``fuzzy``): eq. (5)'s fuzzy AND, "average", "mean".
 _L_AVG, _L_FUZZY, _L_MEAN = 0, 1, 2
+# Packed-buffer header (``_Packed``): array ids (5 slots each: offset, dims), then the node buffers' addresses and shapes.
+(_P_TAB, _P_CHAN, _P_SC, _P_SX, _P_SXE, _P_SNORM, _P_SO, _P_TMP, _P_BMX, _P_REGS, _P_REGS1, _P_QBUF, _P_XF, _P_BETA,
+ _P_CI, _P_OPS, _P_PO, _P_OFF, _P_SRC, _P_COMP, _P_FUZZY, _P_META, _P_FLAGS, _P_INFO, _P_IBUF, _P_PB, _P_RS) = range(27)
+_P_FLOAT = range(_P_TAB, _P_CI)  # arrays in F (and T); the rest are in I
+_P_ADDR = 5 * 27  # weight, weight_norm, num_nodes, node_count addresses; N, capacity, W, K; node_count's shape
+_HDR = _P_ADDR + 10
 
 
 def torch_sum_plan(n: int, lanes: int) -> list[tuple[int, int, int]]:
@@ -1068,7 +1073,7 @@ if NUMBA_AVAILABLE:
                     b = beta[e]
                     if f == _L_MEAN:
                         b = max(step, b)  # "mean": max(1 / n_j, floor)
-                    # eq. (5) as w + beta (target - w) (FusionART._learn_encoded)
+                    # eq. (5) as w + beta (target - w) (FusionART.learn_encoded)
                     wr[e] = tg if b == one else old + b * (tg - old)
             for k in range(ci[_K]):
                 wn[n, row, k] = _plan_row(ops, po[k], po[k + 1], wr, off[k], wr, off[k], regs1)
@@ -1148,53 +1153,149 @@ if NUMBA_AVAILABLE:
         return OK
 
 
+    # ---------------------------------------------------------------- packed entry points
+    # A numba call unboxes every array argument (~0.1 us each): k_decide takes 28 and
+    # k_update 45. The backend keeps them all as views of three buffers (F: the weights'
+    # dtype; T: F's bits as an integer array, for the argmax; I: int64, with the node
+    # buffers' addresses), and these entry points take those three and re-make the views
+    # (a few ns each, in compiled code). Layout: I[:_HDR] holds, per array, its offset in
+    # its buffer and up to four dims (``_P_*`` slots, written by ``_Packed``).
+    @_jit
+    def _v1(buf, hd, i):
+        o = hd[5 * i]
+        return buf[o : o + hd[5 * i + 1]]
+
+    @_jit
+    def _v2(buf, hd, i):
+        o = hd[5 * i]
+        return buf[o : o + hd[5 * i + 1] * hd[5 * i + 2]].reshape((hd[5 * i + 1], hd[5 * i + 2]))
+
+    @_jit
+    def _v3(buf, hd, i):
+        o = hd[5 * i]
+        d0, d1, d2 = hd[5 * i + 1], hd[5 * i + 2], hd[5 * i + 3]
+        return buf[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
+
+    @_jit
+    def _v4(buf, hd, i):
+        o = hd[5 * i]
+        d0, d1, d2, d3 = hd[5 * i + 1], hd[5 * i + 2], hd[5 * i + 3], hd[5 * i + 4]
+        return buf[o : o + d0 * d1 * d2 * d3].reshape((d0, d1, d2, d3))
+
+    @_jit
+    def _nodes(F, ib):
+        """The module's node buffers, from the addresses in the int64 buffer (``_Packed.point``)."""
+        hd = ib
+        n, cap, wd, k = hd[_P_ADDR + 4], hd[_P_ADDR + 5], hd[_P_ADDR + 6], hd[_P_ADDR + 7]
+        w = numba.carray(_voidptr(hd[_P_ADDR]), (n, cap, wd), F.dtype)
+        wn = numba.carray(_voidptr(hd[_P_ADDR + 1]), (n, cap, k), F.dtype)
+        cnt = numba.carray(_voidptr(hd[_P_ADDR + 2]), (n,), np.int64)
+        nc = numba.carray(_voidptr(hd[_P_ADDR + 3]), (hd[_P_ADDR + 8], hd[_P_ADDR + 9]), np.int64)
+        return w, wn, cnt, nc
+
+    @_jit
+    def k_act(x_addr, mask_addr, q_addr, a_addr, mode, u, eps, F, T, ib):
+        """:func:`k_decide` on the packed buffers."""
+        w, wn, cnt, _ = _nodes(F, ib)
+        return k_decide(x_addr, mask_addr, q_addr, a_addr, mode, u, eps, _v1(ib, ib, _P_FLAGS),
+                        w, wn, cnt, _v3(F, ib, _P_TAB), _v1(ib, ib, _P_CI), _v2(F, ib, _P_CHAN), _v1(F, ib, _P_SC),
+                        _v2(ib, ib, _P_OPS), _v1(ib, ib, _P_PO), _v1(ib, ib, _P_OFF), _v1(ib, ib, _P_SRC), _v1(ib, ib, _P_COMP),
+                        _v3(F, ib, _P_SX), _v3(F, ib, _P_SXE), _v3(F, ib, _P_SNORM), _v4(F, ib, _P_SO), _v1(ib, ib, _P_META),
+                        _v2(F, ib, _P_TMP), _v2(T, ib, _P_TMP), _v1(T, ib, _P_BMX), _v1(ib, ib, _P_PB).view(np.uint8),
+                        _v2(F, ib, _P_REGS), _v1(F, ib, _P_REGS1), _v1(ib, ib, _P_RS).view(np.uint64))
+
+    @_jit
+    def k_learn(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, na_addr, act_addr, qv_addr, u, fo, io, F, T, ib):
+        """:func:`k_update` on the packed buffers."""
+        w, wn, cnt, nc = _nodes(F, ib)
+        return k_update(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, na_addr, act_addr, qv_addr, u, fo, io,
+                        _v1(ib, ib, _P_INFO), w, wn, cnt, _v3(F, ib, _P_TAB), _v1(ib, ib, _P_CI), _v2(F, ib, _P_CHAN),
+                        _v1(F, ib, _P_SC), _v2(ib, ib, _P_OPS), _v1(ib, ib, _P_PO), _v1(ib, ib, _P_OFF), _v1(ib, ib, _P_SRC),
+                        _v1(ib, ib, _P_COMP), _v1(F, ib, _P_BETA), nc, _v1(ib, ib, _P_FUZZY), _v3(F, ib, _P_SX),
+                        _v3(F, ib, _P_SXE), _v3(F, ib, _P_SNORM), _v4(F, ib, _P_SO), _v1(ib, ib, _P_META), _v2(F, ib, _P_TMP),
+                        _v2(T, ib, _P_TMP), _v1(T, ib, _P_BMX), _v1(ib, ib, _P_PB).view(np.uint8), _v1(ib, ib, _P_IBUF),
+                        _v2(F, ib, _P_REGS), _v1(F, ib, _P_REGS1), _v1(ib, ib, _P_RS).view(np.uint64), _v3(F, ib, _P_QBUF),
+                        _v1(F, ib, _P_XF))
+
+
 # ============================================================================ the backend object
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 _CHUNK = 512  # nodes per vectorised chunk of a scan (the [5, 512] register block stays in L1)
 
 
-def unsupported_reason(falcon: TDFalcon) -> str | None:
-    """Why the fused kernels cannot serve this module (None: they can), from its configuration.
+def unsupported_reason(spec: FalconSpec, dtype: torch.dtype) -> str | None:
+    """Why the fused kernels cannot serve a module of this spec and dtype (None: they can).
 
     Per-call conditions (CPU tensors, batch shape) are checked at each call.
     """
-    art = falcon.art
     if not NUMBA_AVAILABLE:
         return NUMBA_MISSING.format(err=NUMBA_IMPORT_ERROR)
-    if art.weight.dtype not in _NP_DTYPES:
-        return f"dtype {art.weight.dtype} (the kernels take float32 and float64)"
-    if falcon._action_complemented:
+    if dtype not in _NP_DTYPES:
+        return f"dtype {dtype} (the kernels take float32 and float64)"
+    if spec.action_complemented:
         # The kernels read |e_a ^ w_j| as w_ja, exact only for a plain one-hot action.
         return "action_complement=True"
-    if any(art.complement_masks[falcon.reward_channel]) or art.widths[falcon.reward_channel] != 2:
+    kr = spec.reward_channel
+    if any(spec.complement_masks[kr]) or spec.widths[kr] != 2:
         return "a complement-coded reward channel"
-    lanes = calibrate_lanes(art.weight.dtype) or FALLBACK_LANES
-    if max(art.widths) >= 64 * lanes:
+    lanes = calibrate_lanes(dtype) or FALLBACK_LANES
+    if max(spec.widths) >= 64 * lanes:
         return f"a channel wider than {64 * lanes - 1} (torch's multi-level cascade sum is not reproduced)"
     return None
 
 
-class FusedTDFalcon:
-    """The numba backend of one :class:`~torchrl_falcon.td_falcon.TDFalcon` (see the module doc).
+class _Packed:
+    """Every array of the kernels' calls in three buffers (see the packed entry points).
 
-    ``act``/``update``/``q_values`` return ``None`` where the call is not one the kernels
-    take (the caller then runs the torch path, which also raises the precise error for bad
-    input the kernels detect; the epsilon-greedy draws of such a failed act are spent).
-
-    The configuration (FusionART's alpha/beta/gamma/rho, tie-breaking, match tracking,
-    max_nodes, the TDFalconConfig rules) is read once, when the backend is built: at the
-    first call, and again after ``load_state_dict``, ``.to()``/``_apply`` or a copy (all of
-    which drop it). Changing those attributes in place afterwards needs
-    ``falcon._drop_caches()``. Not thread-safe (scratch buffers are shared), like the
-    torch path's generator.
+    ``F`` (the weights' dtype) and its integer view ``T``, and ``I`` (int64, header first).
+    The arrays are numpy views into them, so the Python side reads and writes the same
+    memory the kernels see.
     """
 
-    def __init__(self, falcon: TDFalcon) -> None:
-        art, cfg = falcon.art, falcon.config
-        self.falcon = falcon
-        # Plain references (nn.Module attribute lookups cost ~0.4 us each, at 45 us a decision).
-        self.art = art
-        self.bufs = art._buffers
+    def __init__(self, floats: dict[int, tuple], ints: dict[int, tuple], dt: Any) -> None:
+        size = lambda shape: int(np.prod(shape))  # noqa: E731
+        nf = sum(size(sh) for sh in floats.values())
+        ni = _HDR + sum(size(sh) for sh in ints.values())
+        self.F = np.zeros(nf, dtype=dt)
+        self.T = self.F.view(np.int32 if dt is np.float32 else np.int64)
+        self.I = np.zeros(ni, dtype=np.int64)
+        self.views: dict[int, np.ndarray] = {}
+        for buf, arrays, o in ((self.F, floats, 0), (self.I, ints, _HDR)):
+            for i, shape in arrays.items():
+                n = size(shape)
+                self.I[5 * i] = o
+                self.I[5 * i + 1 : 5 * i + 1 + len(shape)] = shape
+                self.views[i] = buf[o : o + n].reshape(shape)
+                o += n
+
+    def point(self, w: torch.Tensor, wn: torch.Tensor, cnt: torch.Tensor, nc: Any) -> None:
+        """The node buffers' addresses and shapes (the kernels read and write them in place)."""
+        hd = self.I
+        hd[_P_ADDR : _P_ADDR + 4] = [w.data_ptr(), wn.data_ptr(), cnt.data_ptr(),
+                                     nc.data_ptr() if isinstance(nc, torch.Tensor) else nc.ctypes.data]
+        hd[_P_ADDR + 4 : _P_ADDR + 10] = [w.shape[0], w.shape[1], w.shape[2], wn.shape[2], nc.shape[0], nc.shape[1]]
+
+
+class NumbaBackend:
+    """The numba backend of one :class:`~torchrl_falcon.td_falcon.TDFalcon` (see the module doc).
+
+    Built from the module's :class:`~torchrl_falcon.backend.FalconSpec` (parameters, widths,
+    masks: fixed, as the config is frozen) and its FusionART's public node buffers
+    (``weight``, ``weight_norm``, ``num_nodes``, ``node_count``, read and written in place),
+    ``generator``, ``ensure_capacity``, ``cache_key`` and ``mark_changed``.
+
+    ``act``/``update``/``q_values`` return ``None`` where the call is not one the kernels
+    take (the caller then runs the torch backend, which also raises the precise error for
+    bad input the kernels detect; the epsilon-greedy draws of such a failed act are spent).
+    The node tables are rebuilt when FusionART's :meth:`cache_key` differs from the one
+    they were built at. Not thread-safe (scratch buffers are shared), like the torch path's
+    generator.
+    """
+
+    name = "numba"
+
+    def __init__(self, spec: FalconSpec, art: FusionART) -> None:
+        self.spec, self.art = spec, art
         self.tdt = art.weight.dtype
         dt = _NP_DTYPES[self.tdt]
         self.dt = dt
@@ -1205,61 +1306,59 @@ class FusedTDFalcon:
             if self.tdt not in _ORDER_WARNED:
                 _ORDER_WARNED.add(self.tdt)
                 warnings.warn(ORDER_WARNING.format(dtype=self.tdt), RuntimeWarning, stacklevel=4)
-        k = art.num_channels
-        g = len(falcon.state_groups)
-        na = falcon.n_actions
-        self.N, self.A, self.D = art.n_networks, na, falcon.state_dim
-        off = [s.start for s in art.slices] + [art.total_width]
+        k = spec.n_channels
+        g = len(spec.state_groups)
+        na = spec.n_actions
+        self.N, self.A, self.D = spec.n_networks, na, spec.state_dim
+        self.per_action = spec.action_selection == "per_action"
+        self.has_mean = "mean" in spec.learning
+        off = list(spec.offsets)
         ws = off[g]
         src, comp = [], []
         raw = 0
-        for gi, dg in enumerate(falcon.state_groups):
-            mask = art.complement_masks[gi]
+        for gi, dg in enumerate(spec.state_groups):
+            mask = spec.complement_masks[gi]
             src += [raw + i for i in range(dg)] + [raw + i for i, m in enumerate(mask) if m]
             comp += [0] * dg + [1] * sum(mask)
             raw += dg
         ops: list[list[int]] = []
         po = [0]
         for kk in range(k):
-            plan = torch_sum_plan(art.widths[kk], lanes)
+            plan = torch_sum_plan(spec.widths[kk], lanes)
             if kk == k - 1:
                 # The kernels add the 2-wide reward channel as x0 + x1: check that is torch's order.
                 assert plan == [(_SET_MIN, 1, 0), (_ADD_MIN, 1, 1), (_SET_REG, 0, 1)]
             ops += macro_plan(plan)
             po.append(len(ops))
-        self.ops = np.asarray(ops, dtype=np.int64).reshape(-1, 7)
-        self.po = np.asarray(po, dtype=np.int64)
-        self.off = np.asarray(off, dtype=np.int64)
-        self.src = np.asarray(src, dtype=np.int64)
-        self.comp = np.asarray(comp, dtype=np.int64)
         # Python floats become tensor-dtype values first, as torch casts scalars.
-        self.chan = np.array([art.alpha, art.gamma, art.rho, [float(w) for w in art.widths]], dtype=dt)
+        chan = np.array([spec.alpha, spec.gamma, spec.rho, [float(w) for w in spec.widths]], dtype=dt)
         sc = np.zeros(15, dtype=dt)
         sc[_ONE], sc[_ZERO], sc[_HALF], sc[_NEGINF] = 1.0, 0.0, 0.5, -np.inf
         sc[_TINY] = torch.finfo(self.tdt).tiny
-        sc[_INITQ], sc[_DISC], sc[_TDA], sc[_MTEPS] = cfg.initial_q, cfg.discount, cfg.td_alpha, art.match_tracking_eps
-        sc[_ANORM] = falcon._action_norm
-        sc[_QLO], sc[_QHI], sc[_QSCALE], sc[_QINV] = falcon._q_lo, falcon._q_hi, falcon._q_scale, falcon._q_inv
-        sc[_SUCT] = falcon.success_threshold
-        self.sc = sc
-        self.beta = art._beta_vec.cpu().numpy().astype(dt)
-        self.fuzzy = (art._fuzzy_vec.cpu().numpy().astype(np.int64) * _L_FUZZY
-                      + art._mean_vec.cpu().numpy().astype(np.int64) * _L_MEAN)
+        sc[_INITQ], sc[_DISC], sc[_TDA], sc[_MTEPS] = spec.initial_q, spec.discount, spec.td_alpha, spec.match_tracking_eps
+        sc[_ANORM] = spec.action_norm
+        lo, hi = spec.q_range
+        sc[_QLO], sc[_QHI], sc[_QSCALE], sc[_QINV] = lo, hi, spec.q_scale, 1.0 / spec.q_scale
+        sc[_SUCT] = spec.success_threshold
+        # per-dim learning rate and rule, laid out like the encoded input (FusionART's own vectors)
+        beta = np.concatenate([np.full(w, b, dtype=dt) for w, b in zip(spec.widths, spec.beta, strict=True)])
+        fuzzy = np.concatenate([np.full(w, _L_FUZZY if r == "fuzzy_and" else _L_MEAN if r == "mean" else _L_AVG, dtype=np.int64)
+                                for w, r in zip(spec.widths, spec.learning, strict=True)])
         ci = np.zeros(_CI_LEN, dtype=np.int64)
-        ci[_K], ci[_G], ci[_A], ci[_W], ci[_WS], ci[_D] = k, g, na, art.total_width, ws, falcon.state_dim
-        ci[_TIE_RANDOM] = art.tie_break == "random"
-        ci[_MT] = art.match_tracking
-        ci[_PV] = {"none": 0, "action": 1, "state_action": 2}[cfg.predict_vigilance]
-        ci[_QMID] = cfg.q_readout == "midpoint"
-        ci[_BOUNDED] = cfg.td_rule.startswith("bounded")
-        ci[_SARSA] = cfg.td_rule.endswith("sarsa")
-        ci[_FAILR] = cfg.failure_target == "reward"
-        ci[_QSCALED] = falcon._q_scaled
-        ci[_MEAN] = art.has_mean
-        ci[_SUCR] = cfg.success_target == "reward"
-        ci[_XOVER] = bool(art.exact_overwrite)
-        ci[_MAXN] = -1 if art.max_nodes is None else art.max_nodes
-        ci[_FREEZE] = art.capacity_policy == "freeze"
+        ci[_K], ci[_G], ci[_A], ci[_W], ci[_WS], ci[_D] = k, g, na, spec.total_width, ws, spec.state_dim
+        ci[_TIE_RANDOM] = spec.tie_break == "random"
+        ci[_MT] = spec.match_tracking
+        ci[_PV] = {"none": 0, "action": 1, "state_action": 2}[spec.predict_vigilance]
+        ci[_QMID] = spec.q_readout == "midpoint"
+        ci[_BOUNDED] = spec.td_rule.startswith("bounded")
+        ci[_SARSA] = spec.sarsa
+        ci[_FAILR] = spec.failure_target == "reward"
+        ci[_QSCALED] = spec.q_scaled
+        ci[_MEAN] = self.has_mean
+        ci[_SUCR] = spec.success_target == "reward"
+        ci[_XOVER] = spec.exact_overwrite
+        ci[_MAXN] = -1 if spec.max_nodes is None else spec.max_nodes
+        ci[_FREEZE] = spec.capacity_policy == "freeze"
         ci[_OFF_A], ci[_OFF_R] = off[g], off[g + 1]
         ci[_N] = self.N
         ci[_RA] = ws
@@ -1270,81 +1369,67 @@ class FusedTDFalcon:
         ci[_RQ] = ws + na + 2 + k + na + 1
         ci[_NS] = 2
         ci[_NOPS] = len(ops)
-        self.ci = ci
         self.rows = int(ci[_RQ]) + 1
-        self.rs = np.zeros(1, dtype=np.uint64)
-        self.eps = np.zeros(self.N, dtype=np.float32)  # per network (a float fills every entry)
-        self.flags = np.zeros(self.N, dtype=np.int64)
-        self.info = np.zeros(self.N + 1, dtype=np.int64)
-        self.regs = np.zeros((5, _CHUNK), dtype=dt)
-        self.regs1 = np.zeros(5, dtype=dt)
-        self.xf = np.zeros(art.total_width, dtype=dt)
-        self.qbuf = np.zeros((2, self.N, na), dtype=dt)
+        self._static = {_P_CHAN: chan, _P_SC: sc, _P_BETA: beta, _P_CI: ci, _P_OPS: np.asarray(ops, dtype=np.int64).reshape(-1, 7),
+                        _P_PO: np.asarray(po, dtype=np.int64), _P_OFF: np.asarray(off, dtype=np.int64),
+                        _P_SRC: np.asarray(src, dtype=np.int64), _P_COMP: np.asarray(comp, dtype=np.int64), _P_FUZZY: fuzzy}
+        self.ci, self.sc = ci, sc
+        self.random_ties = spec.tie_break == "random"
+        self.sarsa = spec.sarsa
+        self.nc_dummy = np.zeros((1, 1), dtype=np.int64)  # "mean" learning's per-node counts, when there are none
         self._draws: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
-        self._bufs: tuple | None = None
+        self.eps = np.zeros(self.N, dtype=np.float32)  # per network (a float fills every entry)
+        self._key: Any = None  # the FusionART cache key the node tables were built at
+        self._bufs: tuple = ()
         self._cap = -1
-        self.invalidate()
+        self.n_act = self.N * na + self.N + (2 if self.random_ties else 0)  # epsilon_greedy's draws
 
     # ------------------------------------------------------------------ views and caches
-    def invalidate(self) -> None:
-        """Forget the views, node tables and scans (rebuilt at the next call)."""
-        self._vkey: tuple | None = None
+    def _pack(self, cap: int) -> None:
+        """(Re)allocate the packed buffers for ``cap`` nodes per network (the static arrays copied in)."""
+        n, g, dt = self.N, int(self.ci[_G]), self.dt
+        floats = {_P_TAB: (n, self.rows, cap), _P_CHAN: self._static[_P_CHAN].shape, _P_SC: (15,), _P_SX: (n, 2, self.D),
+                  _P_SXE: (n, 2, int(self.ci[_WS])), _P_SNORM: (n, 2, g), _P_SO: (n, 2, g, cap), _P_TMP: (5, cap + 1),
+                  _P_BMX: (cap // 256 + 2,), _P_REGS: (5, _CHUNK), _P_REGS1: (5,), _P_QBUF: (2, n, self.A),
+                  _P_XF: (int(self.ci[_W]),), _P_BETA: self._static[_P_BETA].shape}
+        ints = {_P_CI: (_CI_LEN,), _P_OPS: self._static[_P_OPS].shape, _P_PO: self._static[_P_PO].shape,
+                _P_OFF: self._static[_P_OFF].shape, _P_SRC: self._static[_P_SRC].shape, _P_COMP: self._static[_P_COMP].shape,
+                _P_FUZZY: self._static[_P_FUZZY].shape, _P_META: (5,), _P_FLAGS: (n,), _P_INFO: (n + 1,),
+                _P_IBUF: (cap + 1,), _P_PB: ((cap + 1 + 7) // 8,), _P_RS: (1,)}
+        pk = _Packed(floats, ints, dt)
+        for i, arr in self._static.items():
+            pk.views[i][...] = arr
+        v = pk.views
+        self.F, self.T, self.I = pk.F, pk.T, pk.I
+        self.pk = pk
+        self.ci, self.sc = v[_P_CI], v[_P_SC]
+        self.tab, self.meta, self.flags, self.info = v[_P_TAB], v[_P_META], v[_P_FLAGS], v[_P_INFO]
+        # for the batched q_values kernel (k_qbatch takes its arrays one by one)
+        self.chan, self.ops, self.po, self.off, self.src, self.comp = (v[i] for i in (_P_CHAN, _P_OPS, _P_PO, _P_OFF, _P_SRC, _P_COMP))
+        self.tmp, self.tmpi = v[_P_TMP], pk.T[pk.I[5 * _P_TMP] : pk.I[5 * _P_TMP] + 5 * (cap + 1)].reshape(5, cap + 1)
+        self.bmx = pk.T[pk.I[5 * _P_BMX] : pk.I[5 * _P_BMX] + cap // 256 + 2]
+        self.pb = v[_P_PB].view(np.uint8)
+        self.regs, self.regs1 = v[_P_REGS], v[_P_REGS1]
+        self.rs = v[_P_RS].view(np.uint64)
+        self.bo_ = np.zeros((g, cap), dtype=dt)  # batched scan overlaps
+        self._cap = cap
 
     def _sync(self) -> None:
-        """Re-take views and rebuild the node tables when another writer changed the buffers.
-
-        The key: the buffer tensors (identity), their version counters, and the token's
-        value (FusionART replaces it on every change it makes; whole-module weight copies
-        carry it along).
-        """
-        b = self.bufs
-        w, wn, c, tok = b["weight"], b["weight_norm"], b["num_nodes"], b["_token"]
-        vk = self._vkey
-        try:
-            if (vk is not None and vk[0] is w and vk[1] is wn and vk[2] is c and vk[3] is tok and vk[4] == w._version
-                    and vk[5] == wn._version and vk[6] == c._version and vk[7] == tok._version and self._tok_np[()] == vk[8]):
-                return
-            versions = (w._version, wn._version, c._version, tok._version)
-        except RuntimeError:  # inference tensors have no version counter: rebuild at every call
-            versions = (None, None, None, None)
-        self.w, self.wn, self.cnt = w.detach().numpy(), wn.detach().numpy(), c.detach().numpy()
-        # "mean" learning's per-node counts (written in place like the weights); a dummy otherwise
-        self.nc = b["node_count"].detach().numpy() if self.art.has_mean else np.zeros((1, 1), dtype=np.int64)
-        self._tok_np = tok.detach().numpy()
-        n, cap = w.shape[0], w.shape[1]
-        if cap != self._cap:
-            dt, g = self.dt, int(self.ci[_G])
-            self.tab = np.zeros((n, self.rows, cap), dtype=dt)
-            self.sx = np.zeros((n, 2, self.D), dtype=dt)
-            self.sxe = np.zeros((n, 2, int(self.ci[_WS])), dtype=dt)
-            self.snorm = np.zeros((n, 2, g), dtype=dt)
-            self.so = np.zeros((n, 2, g, cap), dtype=dt)
-            self.tmp = np.zeros((5, cap + 1), dtype=dt)
-            self.tmpi = self.tmp.view(np.int32 if dt is np.float32 else np.int64)  # bit patterns for the argmax
-            self.bmx = np.zeros(cap // 256 + 2, dtype=self.tmpi.dtype)
-            self.pb = np.zeros(cap + 1, dtype=np.uint8)
-            self.ibuf = np.zeros(cap + 1, dtype=np.int64)
-            self.bo_ = np.zeros((g, cap), dtype=dt)  # batched scan overlaps
-            self._cap = cap
-        self.meta = np.zeros(5, dtype=np.int64)  # slot valid flags, stamps, clock: scans are stale
-        build_tables(self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc)
-        self._vkey = None if versions[0] is None else (w, wn, c, tok, *versions, self._tok_np[()])
-
-    def _wrote(self) -> None:
-        """After the kernel learned: a fresh token so every torch-side cache keyed on it is stale.
-
-        Written through the numpy view (no torch op, the version counter stays): FusionART's
-        key holds the token's value, so its caches (counts mirror, den table, TDFalcon's
-        scans) all miss and rebuild at the next torch-path call.
-        """
-        val = random.getrandbits(56) | 1
-        self._tok_np[()] = val
-        vk = self._vkey
-        if vk is not None:
-            self._vkey = (vk[0], vk[1], vk[2], vk[3], vk[4], vk[5], vk[6], vk[7], val)
+        """Rebuild the node tables (and re-point the buffers) when FusionART's cache key moved on."""
         art = self.art
-        if art._key_now is not None:  # inside a keyed torch call: its key must follow
-            art._key_now = art._buffers_key()
+        key = art.cache_key()
+        if key is not None and key == self._key:
+            return
+        w, wn, c = art.weight, art.weight_norm, art.num_nodes
+        nc = art.node_count if self.has_mean else self.nc_dummy
+        if w.shape[1] != self._cap:
+            self._pack(w.shape[1])
+        self.pk.point(w, wn, c, nc)
+        self._bufs = (w, wn, c, nc)  # the addresses above stay valid while these are referenced
+        self.w, self.wn, self.cnt = w.detach().numpy(), wn.detach().numpy(), c.detach().numpy()
+        self.meta[:] = 0  # slot valid flags, stamps, clock: the scans are stale
+        build_tables(self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc)
+        self._key = key
 
     def _draw(self, k: int) -> np.ndarray:
         """``k`` uniforms from the module's generator in one ``torch.rand`` call (numpy view)."""
@@ -1372,10 +1457,12 @@ class FusedTDFalcon:
     # ------------------------------------------------------------------ calls
     def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
-        if not self._query(state) or state.numel() != self.N * self.D:
+        if not self.per_action or not self._query(state) or state.numel() != self.N * self.D:
             return None
         lead = state.shape[:-1]
-        if isinstance(epsilon, torch.Tensor):
+        if type(epsilon) is float and 0.0 <= epsilon <= 1.0:
+            self.eps[:] = epsilon
+        elif isinstance(epsilon, torch.Tensor):
             # One value per network (batched seeds with their own schedules), laid out like
             # the query; compared in float32 like epsilon_greedy's draws. Anything else
             # (another shape, a value out of [0, 1]) is the torch path's to refuse.
@@ -1384,9 +1471,9 @@ class FusedTDFalcon:
             e = epsilon.detach().to(torch.float32).reshape(-1)
             if bool(((e < 0) | (e > 1) | torch.isnan(e)).any()):
                 return None
-            eps_values: Any = e.numpy()
+            self.eps[:] = e.numpy()
         elif isinstance(epsilon, (float, int)) and not isinstance(epsilon, bool) and 0.0 <= epsilon <= 1.0:
-            eps_values = epsilon
+            self.eps[:] = epsilon
         else:
             return None
         x = state if state.dtype is self.tdt and state.is_contiguous() else self._state(state)
@@ -1403,22 +1490,16 @@ class FusedTDFalcon:
                 action_mask = action_mask.contiguous()
             maddr = action_mask.data_ptr()
         self._sync()
-        n, a = self.N, self.A
-        random_ties = self.ci[_TIE_RANDOM] == 1
         # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
-        u = self._draw(n * a + n + (2 if random_ties else 0))
-        self.eps[:] = eps_values
+        u = self._draw(self.n_act)
         q = torch.empty(qshape, dtype=self.tdt)
         action = torch.empty(lead, dtype=torch.long)
-        st = k_decide(x.data_ptr(), maddr, q.data_ptr(), action.data_ptr(), 1, u, self.eps, self.flags,
-                      self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc, self.ops, self.po, self.off,
-                      self.src, self.comp, self.sx, self.sxe, self.snorm, self.so, self.meta, self.tmp, self.tmpi,
-                      self.bmx, self.pb, self.regs, self.regs1, self.rs)
+        st = k_act(x.data_ptr(), maddr, q.data_ptr(), action.data_ptr(), 1, u, self.eps, self.F, self.T, self.I)
         if st == BAD_INPUT:
             return None
         if st == EXPLORE:
-            r = self._draw(n * a)  # random_action's draw
-            k_explore(r, maddr, action.data_ptr(), self.flags, n, a)
+            r = self._draw(self.N * self.A)  # random_action's draw
+            k_explore(r, maddr, action.data_ptr(), self.flags, self.N, self.A)
         return action, q
 
     def q_values(self, state: torch.Tensor) -> torch.Tensor | None:
@@ -1431,14 +1512,10 @@ class FusedTDFalcon:
         self._sync()
         n, a, d = self.N, self.A, self.D
         lead = state.shape[:-1]
-        random_ties = self.ci[_TIE_RANDOM] == 1
-        u = self._draw(2) if random_ties else self.sc
+        u = self._draw(2) if self.random_ties else self.sc
         out = torch.empty((*lead, a), dtype=self.tdt)
         if x.numel() == n * d:
-            st = k_decide(x.data_ptr(), 0, out.data_ptr(), 0, 0, u, self.eps, self.flags,
-                          self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc, self.ops, self.po, self.off,
-                          self.src, self.comp, self.sx, self.sxe, self.snorm, self.so, self.meta, self.tmp, self.tmpi,
-                          self.bmx, self.pb, self.regs, self.regs1, self.rs)
+            st = k_act(x.data_ptr(), 0, out.data_ptr(), 0, 0, u, self.eps, self.F, self.T, self.I)
         else:
             xb = x.reshape(n, -1, d).numpy()
             xe = np.zeros(int(self.ci[_WS]), dtype=self.dt)
@@ -1448,31 +1525,22 @@ class FusedTDFalcon:
                           self.regs, self.regs1, self.rs, u)
         return None if st == BAD_INPUT else out
 
-    def update(
-        self,
-        state: torch.Tensor,
-        action: torch.Tensor,
-        reward: torch.Tensor,
-        next_state: torch.Tensor,
-        terminated: torch.Tensor,
-        next_action_mask: torch.Tensor | None,
-        next_action: torch.Tensor | None,
-        active: torch.Tensor | None,
-        q_values: torch.Tensor | None,
-    ) -> Any:
+    def update(self, tr: Transition) -> Any:
         """``TDFalcon.update``; returns a TDUpdate (tensors made on first access) or None (torch path)."""
         n, a, d, tdt = self.N, self.A, self.D, self.tdt
+        state, next_state, action, reward, terminated = tr.state, tr.next_state, tr.action, tr.reward, tr.terminated
         if not (self._query(state) and self._query(next_state) and type(reward) is torch.Tensor and type(terminated) is torch.Tensor):
             return None
         x = state if state.dtype is tdt and state.is_contiguous() else self._state(state)
         x2 = next_state if next_state.dtype is tdt and next_state.is_contiguous() else self._state(next_state)
         if x is None or x2 is None or x.numel() != n * d or x2.numel() != n * d:
             return None
-        if not isinstance(action, torch.Tensor) or action.shape != (n,):
+        if type(action) is not torch.Tensor or action.shape != (n,):
             return None
         # raw host pointers below: a tensor on another device goes to the torch path (and its error)
         if not (action.is_cpu and reward.is_cpu and terminated.is_cpu):
             return None
+        next_action_mask, next_action, active, q_values = tr.next_action_mask, tr.next_action, tr.active, tr.q_values
         if any(t is not None and not (isinstance(t, torch.Tensor) and t.is_cpu) for t in (next_action_mask, next_action, active, q_values)):
             return None
         if action.dtype is not torch.long:
@@ -1485,12 +1553,12 @@ class FusedTDFalcon:
             return None
         if reward.dtype is not tdt:
             if reward.dtype is torch.bool or reward.is_complex():
-                return None  # the torch path raises (TDFalcon._check_update): one rule for both backends
+                return None  # the torch path raises (TDFalcon.check_transition): one rule for both backends
             reward = reward.to(tdt)
         if terminated.dtype is not torch.bool:
             terminated = as_bool_flags("terminated", terminated)
         maddr = naddr = aaddr = qaddr = 0
-        if self.ci[_SARSA] == 1:
+        if self.sarsa:
             if not isinstance(next_action, torch.Tensor) or next_action.shape != (n,) or next_action.dtype.is_floating_point \
                     or next_action.dtype is torch.bool:
                 return None
@@ -1526,34 +1594,34 @@ class FusedTDFalcon:
         if not terminated.is_contiguous():
             terminated = terminated.contiguous()
         self._sync()
-        u = self._draw(2) if self.ci[_TIE_RANDOM] == 1 else self.sc
+        u = self._draw(2) if self.random_ties else self.sc
         fo = np.empty((5, n), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
         io = np.empty((6, n), dtype=np.int64)  # winner, resets, created, learned, clipped, overwritten
         while True:
-            st = k_update(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
-                          aaddr, qaddr, u, fo, io, self.info,
-                          self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc, self.ops, self.po, self.off,
-                          self.src, self.comp, self.beta, self.nc, self.fuzzy, self.sx, self.sxe, self.snorm, self.so,
-                          self.meta, self.tmp, self.tmpi, self.bmx, self.pb, self.ibuf, self.regs, self.regs1, self.rs, self.qbuf, self.xf)
+            st = k_learn(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
+                         aaddr, qaddr, u, fo, io, self.F, self.T, self.I)
             if st != NEED_GROW:
                 break
             # A network commits a node past the buffer: grow it (doubling, FusionART's rule) and rerun;
             # nothing was written, and the rerun's random draws are the same (same seed).
-            self.art._ensure_capacity(int(self.info[0]))
+            self.art.ensure_capacity(int(self.info[0]))
             self._sync()
         if st == BAD_INPUT:
             return None
         if st == CAPACITY:
-            from torchrl_falcon.fusion_art import CapacityError
-
             nets = self.info[1 : 1 + int(self.info[0])].tolist()
             raise CapacityError(
-                f"network(s) {nets} must commit a new node but hold max_nodes={self.art.max_nodes}; raise max_nodes, "
+                f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
                 "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
             )
-        self._wrote()
+        # The kernel learned in place and patched its own tables and scans: every other cache
+        # keyed on the buffers must miss, these tables stay valid.
+        self._key = self.art.mark_changed()
         cls = _LAZY_CLASS or _lazy_class()
         return cls(fo, io)
+
+
+FusedTDFalcon = NumbaBackend  # the name before the backend protocol (issue 14)
 
 
 _LAZY_CLASS: Any = None

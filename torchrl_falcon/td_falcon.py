@@ -24,6 +24,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from torchrl_falcon.backend import FalconSpec, TorchBackend, Transition
 from torchrl_falcon.exploration import (
     check_action_mask,
     epsilon_greedy,
@@ -183,6 +184,20 @@ class TDFalconConfig:
                 f"initial_q = {self.initial_q} is outside q_range [{lo:g}, {hi:g}]; set initial_q inside it "
                 "(or widen falcon.q_range)"
             )
+        object.__setattr__(self, "_frozen", True)
+
+    # Frozen once built: a TDFalcon and its backends read the config at construction (the
+    # numba backend from a FalconSpec), so a later change would reach one path and not the other.
+    def __setattr__(self, name: str, value: Any) -> None:
+        if self.__dict__.get("_frozen", False):
+            raise AttributeError(
+                f"TDFalconConfig is frozen once built, so {name} cannot be set on it; make a new config, e.g. "
+                f"dataclasses.replace(config, {name}=...), and build a new TDFalcon from it"
+            )
+        object.__setattr__(self, name, value)
+
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError(f"TDFalconConfig is frozen once built; {name} cannot be deleted")
 
 
 @dataclass
@@ -279,8 +294,22 @@ class TDFalcon(nn.Module):
         self._state_norms_positive = all(any(m) for m in self.art.complement_masks[:n_groups])
         # |e_a| of an encoded one-hot action (the plain path's float(actions[0, 0].sum())).
         self._action_norm = float(self._encoded_actions()[0, 0].sum())
-        self._fused: Any = None  # kernels.FusedTDFalcon, built at the first call that uses it
-        self._fused_reason: str | None = None  # why the kernels cannot serve this module (None: they can)
+        art = self.art
+        self.spec = FalconSpec(
+            state_dim=self.state_dim, n_actions=self.n_actions, n_networks=art.n_networks, state_groups=tuple(groups),
+            widths=tuple(art.widths), offsets=(*(sl.start for sl in art.slices), art.total_width),
+            complement_masks=tuple(tuple(m) for m in art.complement_masks),
+            alpha=tuple(art.alpha), beta=tuple(art.beta), gamma=tuple(art.gamma), rho=tuple(art.rho),
+            learning=tuple(art.learning), tie_break=art.tie_break, match_tracking=art.match_tracking,
+            match_tracking_eps=art.match_tracking_eps, exact_overwrite=bool(art.exact_overwrite), max_nodes=art.max_nodes,
+            capacity_policy=art.capacity_policy, td_rule=cfg.td_rule, td_alpha=cfg.td_alpha, discount=cfg.discount,
+            initial_q=cfg.initial_q, q_range=cfg.q_range, q_readout=cfg.q_readout, predict_vigilance=cfg.predict_vigilance,
+            failure_target=cfg.failure_target, success_target=cfg.success_target, success_threshold=self.success_threshold,
+            action_selection=cfg.action_selection, action_complemented=self._action_complemented, action_norm=self._action_norm,
+        )
+        self.torch_backend = TorchBackend(self)
+        self._fast: Any = None  # kernels.NumbaBackend, built at the first call that uses it
+        self.fast_backend_reason: str | None = None  # why the numba backend cannot serve this module (None: it can)
         self._drop_caches()
         if cfg.backend == "numba":
             from torchrl_falcon import kernels
@@ -300,9 +329,8 @@ class TDFalcon(nn.Module):
     # keyed on FusionART's buffer key (token, identities, version counters).
     def _drop_caches(self) -> None:
         self._scans: list[dict[str, Any]] = []
-        if getattr(self, "_fused", None) is not None:
-            self._fused = None  # rebuilt for the new device/dtype/buffers at the next call
-        self._fused_checked = False
+        self._fast = None  # rebuilt for the new device/dtype/buffers at the next call
+        self._fast_checked = False
 
     # ------------------------------------------------------------------ backend selection
     # The fused numba kernels (torchrl_falcon/kernels.py) serve a call when the backend is
@@ -312,21 +340,23 @@ class TDFalcon(nn.Module):
     # epsilon, any update, q_values of any batch. Everything else runs the torch path (CUDA
     # always: the torch path is device-agnostic). Bad input detected by a kernel is re-run
     # on the torch path, which raises the precise error.
-    def _kernel(self) -> Any:
-        """The fused backend for this call, or None for the torch path."""
-        fused = self._fused
-        if fused is not None:
-            return fused
-        if self._fused_checked:
+    def fast_backend(self) -> Any:
+        """The numba backend serving this module's calls (``kernels.NumbaBackend``), or None:
+        the torch backend serves them (``fast_backend_reason`` says why, when it is the
+        configuration)."""
+        fast = self._fast
+        if fast is not None:
+            return fast
+        if self._fast_checked:
             return None
-        self._fused_checked = True
+        self._fast_checked = True
         backend = self.config.backend
         if backend == "torch" or self.art.weight.device.type != "cpu":
             return None
         from torchrl_falcon import kernels
 
-        reason = kernels.unsupported_reason(self)
-        self._fused_reason = reason
+        reason = kernels.unsupported_reason(self.spec, self.art.weight.dtype)
+        self.fast_backend_reason = reason
         if reason is not None:
             if backend == "numba" and not kernels.NUMBA_AVAILABLE:
                 raise ImportError(reason)
@@ -340,13 +370,13 @@ class TDFalcon(nn.Module):
                     stacklevel=4,
                 )
             return None
-        self._fused = kernels.FusedTDFalcon(self)
-        return self._fused
+        self._fast = kernels.NumbaBackend(self.spec, self.art)
+        return self._fast
 
     def __getstate__(self) -> dict[str, Any]:
-        # Copies and pickles rebuild the kernel backend (it holds views of these buffers).
-        state = self.__dict__.copy()
-        state["_fused"], state["_fused_checked"] = None, False
+        # Copies and pickles rebuild the numba backend (it holds views of these buffers).
+        state = dict(super().__getstate__())
+        state["_fast"], state["_fast_checked"] = None, False
         return state
 
     def _apply(self, fn: Any, recurse: bool = True) -> TDFalcon:
@@ -360,7 +390,7 @@ class TDFalcon(nn.Module):
     def _encoded_actions(self) -> torch.Tensor:
         art = self.art
         eye = self._eye.expand(self.n_networks, -1, -1)
-        return art._complement(self.action_channel, eye) if self._action_complemented else eye
+        return art.complement(self.action_channel, eye) if self._action_complemented else eye
 
     def _node_rows(self, j: int, channel: int) -> torch.Tensor:
         """Templates ``[N, J + 1, w]`` of ``channel``, row J the uncommitted node's (ones)."""
@@ -380,7 +410,7 @@ class TDFalcon(nn.Module):
     def _node_terms(self, j: int) -> dict[str, Any]:
         art = self.art
         ka, kr = self.action_channel, self.reward_channel
-        den = art._denominators(j)  # [N, J+1, K]
+        den = art.denominators(j)  # [N, J+1, K]
         terms: dict[str, Any] = {"den": den, "o_a": self._action_overlaps(j), "term_a": None, "term_r": None}
         if art.gamma[ka] != 0.0:
             terms["term_a"] = art.gamma[ka] * terms["o_a"] / den[..., ka].unsqueeze(1)
@@ -415,7 +445,7 @@ class TDFalcon(nn.Module):
     def _patch_scans(self, result: LearnResult, key_before: tuple | None) -> None:
         """After one learning step: recompute the learned row's column of the cached scans."""
         art = self.art
-        key_after = art._key()
+        key_after = art.cache_key()
         if key_before is None or key_after is None or not self._scans:
             self._scans = []
             return
@@ -423,9 +453,9 @@ class TDFalcon(nn.Module):
         if not keep:
             self._scans = []
             return
-        j = art._jmax
+        j = art.sync_counts()  # fresh: the learning step just restamped the counts
         if self.n_networks == 1:
-            r = art._last_row if art._last_row is not None else int(result.winner[0])
+            r = art.last_row if art.last_row is not None else int(result.winner[0])
             if r < 0:  # nothing learned
                 for sc in keep:
                     sc["key"] = key_after
@@ -441,7 +471,7 @@ class TDFalcon(nn.Module):
                 sc["key"], sc["j"] = key_after, j
             self._scans = keep
             return
-        ar = art._ar()
+        ar = art.network_index()
         rows = torch.where(result.learned, result.winner, 0)  # others: row 0, unchanged
         committed = rows < art.num_nodes
         weff = torch.where(committed.unsqueeze(-1), art.weight[ar, rows], 1.0).unsqueeze(1)  # [N, 1, W]
@@ -450,7 +480,7 @@ class TDFalcon(nn.Module):
                 grow = j + 1 - o.shape[-1]
                 if grow > 0:
                     o = torch.cat([o, o[..., -1:].expand(*o.shape[:-1], grow)], dim=-1)
-                o[ar, :, rows] = art._min_sum(e, weff[..., art.slices[g]])[..., 0]
+                o[ar, :, rows] = art.min_sum(e, weff[..., art.slices[g]])[..., 0]
                 sc["o_s"][g] = o
             sc["key"], sc["j"] = key_after, j
         self._scans = keep
@@ -458,7 +488,7 @@ class TDFalcon(nn.Module):
     def _state_scan(self, state: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor], int]:
         """Encoded state groups ``[N, *B, w_g]`` and their overlaps ``[N, *B, J + 1]`` (cached)."""
         art = self.art
-        key = art._key()
+        key = art.cache_key()
         n = self.n_networks
         small = (
             isinstance(state, torch.Tensor) and state.dim() >= 2 and state.shape[0] == n
@@ -473,7 +503,7 @@ class TDFalcon(nn.Module):
                     batch = state.shape[1:-1]
                     return [e.view(n, *batch, e.shape[-1]) for e in sc["enc"]], [o.view(n, *batch, j + 1) for o in sc["o_s"]], j
         enc = self.encode_state(state)
-        j = art._sync_counts()
+        j = art.sync_counts()
         o_s = [art.channel_overlap(g, e, j) for g, e in enumerate(enc)]
         if key is not None and small:
             sc = {
@@ -521,16 +551,16 @@ class TDFalcon(nn.Module):
         Runs the fused kernel when the backend allows (see the backend notes), else
         :meth:`_q_values_torch`.
         """
-        fused = self._fused if self._fused is not None else self._kernel()
-        if fused is not None:
-            q = fused.q_values(state)
+        fast = self._fast if self._fast is not None else self.fast_backend()
+        if fast is not None:
+            q = fast.q_values(state)
             if q is not None:
                 return q
-        return self._q_values_torch(state)
+        return self.q_values_torch(state)
 
     @torch.no_grad()
     @keyed
-    def _q_values_torch(self, state: torch.Tensor) -> torch.Tensor:
+    def q_values_torch(self, state: torch.Tensor) -> torch.Tensor:
         """Q(s, a) for every action on the torch path (eqs. 1-3).
 
         One scan of the state channel per state (reused from the previous call when the
@@ -562,7 +592,7 @@ class TDFalcon(nn.Module):
             t = term if t is None else t + term
         if t is None:
             raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
-        t = art._mask_invalid(t, j)
+        t = art.mask_invalid(t, j)
         if self.config.predict_vigilance != "none":
             # Vigilance (eq. 4) in predict mode: a node that fails it does not answer; the
             # uncommitted node always passes, so Q falls back to initial_q.
@@ -638,16 +668,16 @@ class TDFalcon(nn.Module):
         (same epsilon-greedy draws as the torch path); ``direct_access`` always runs on
         the torch path.
         """
-        fused = self._fused if self._fused is not None else self._kernel()
-        if fused is not None and self.config.action_selection == "per_action":
-            out = fused.act(state, epsilon, action_mask)
+        fast = self._fast if self._fast is not None else self.fast_backend()
+        if fast is not None:
+            out = fast.act(state, epsilon, action_mask)
             if out is not None:
                 return out
-        return self._act_torch(state, epsilon, action_mask)
+        return self.act_torch(state, epsilon, action_mask)
 
     @torch.no_grad()
     @keyed
-    def _act_torch(
+    def act_torch(
         self,
         state: torch.Tensor,
         epsilon: float = 0.0,
@@ -758,7 +788,7 @@ class TDFalcon(nn.Module):
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1)
         parts = torch.split(state, self.state_groups, dim=-1)
         art = self.art
-        key_before = art._key()
+        key_before = art.cache_key()
         result = art.learn([*parts, onehot, reward.to(onehot.dtype)], active)
         self._patch_scans(result, key_before)
         return result
@@ -774,21 +804,9 @@ class TDFalcon(nn.Module):
             raise ValueError(f"{name} has shape {tuple(x.shape)}; expected {want}")
         return x.reshape(shape)
 
-    def _check_update(
-        self,
-        state: torch.Tensor,
-        action: torch.Tensor,
-        reward: torch.Tensor,
-        next_state: torch.Tensor,
-        terminated: torch.Tensor,
-        next_action_mask: torch.Tensor | None,
-        next_action: torch.Tensor | None,
-        active: torch.Tensor | None,
-        q_values: torch.Tensor | None,
-        check_states: bool = True,
-    ) -> tuple[Any, ...]:
+    def check_transition(self, tr: Transition, check_states: bool = True) -> Transition:
         """Validate one update's inputs before anything is learned; returns them canonical
-        (``action, reward, terminated, next_action_mask, next_action, active, q_values``).
+        (integer actions as long, flags as bool, rewards and Q values in the weights' dtype).
 
         Every problem is a ``ValueError`` naming the argument: wrong shapes, a reward or
         ``q_values`` outside ``q_range`` or non-finite, flags (``terminated``, ``active``,
@@ -798,6 +816,8 @@ class TDFalcon(nn.Module):
         n, a = self.n_networks, self.n_actions
         dt = self.art.weight.dtype
         lead = torch.Size([n])
+        state, action, reward, next_state, terminated = tr.state, tr.action, tr.reward, tr.next_state, tr.terminated
+        next_action_mask, next_action, active, q_values = tr.next_action_mask, tr.next_action, tr.active, tr.q_values
         for name, x in (("state", state), ("next_state", next_state)):
             if not isinstance(x, torch.Tensor) or x.dim() < 2 or x.shape[0] != n or x.shape[-1] != self.state_dim \
                     or x.numel() != n * self.state_dim:
@@ -834,7 +854,7 @@ class TDFalcon(nn.Module):
                 "q_values", q_values, self._q_lo, self._q_hi,
                 "pass the Q values act() returned for this state (in q_range units), or None to recompute them",
             )
-        return action, reward, terminated, next_action_mask, next_action, active, q_values
+        return Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
 
     def update(
         self,
@@ -857,33 +877,23 @@ class TDFalcon(nn.Module):
         network has not learned since (the paper's cycle), to skip recomputing it.
         One fused kernel call when the backend allows (see the backend notes).
         """
-        fused = self._fused if self._fused is not None else self._kernel()
-        if fused is not None:
-            out = fused.update(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
+        tr = Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
+        fast = self._fast if self._fast is not None else self.fast_backend()
+        if fast is not None:
+            out = fast.update(tr)
             if out is not None:
                 return out
-        return self._update_torch(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
+        return self.update_torch(tr)
 
     @torch.no_grad()
     @keyed
-    def _update_torch(
-        self,
-        state: torch.Tensor,
-        action: torch.Tensor,
-        reward: torch.Tensor,
-        next_state: torch.Tensor,
-        terminated: torch.Tensor,
-        next_action_mask: torch.Tensor | None = None,
-        next_action: torch.Tensor | None = None,
-        active: torch.Tensor | None = None,
-        q_values: torch.Tensor | None = None,
-    ) -> TDUpdate:
+    def update_torch(self, tr: Transition) -> TDUpdate:
         """:meth:`update` on the torch path."""
         n = self.n_networks
         art = self.art
-        action, reward, terminated, next_action_mask, next_action, active, q_values = self._check_update(
-            state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values, check_states=False
-        )
+        tr = self.check_transition(tr, check_states=False)
+        state, action, reward, next_state, terminated = tr.state, tr.action, tr.reward, tr.next_state, tr.terminated
+        next_action_mask, next_action, active, q_values = tr.next_action_mask, tr.next_action, tr.active, tr.q_values
         # The state's scan is usually cached from acting on it; the next state's scan is
         # kept for the next decision (see the cache notes).
         enc, o_s, j = self._state_scan(state.reshape(n, 1, -1))
@@ -924,17 +934,17 @@ class TDFalcon(nn.Module):
         art = self.art
         n = self.n_networks
         ka, kr = self.action_channel, self.reward_channel
-        enc_a = art._complement(ka, self._eye[action])  # [N, w_a]
+        enc_a = art.complement(ka, self._eye[action])  # [N, w_a]
         q_new = self.normalized_q(q_new)
         reward = torch.stack([q_new, 1.0 - q_new], dim=-1).to(art.weight.dtype)
-        enc_r = art._complement(kr, reward)
+        enc_r = art.complement(kr, reward)
         if self._action_complemented:
             o_a = art.channel_overlap(ka, enc_a.unsqueeze(1), j).squeeze(1)
         else:  # |e_a ^ w_j| = w_ja exactly (see the notes above)
             o_a = self._node_rows(j, ka).gather(2, action.view(n, 1, 1).expand(n, j + 1, 1)).squeeze(2)
         o_r = art.channel_overlap(kr, enc_r.unsqueeze(1), j).squeeze(1)
-        key_before = art._key()
-        result = art._learn_encoded(
+        key_before = art.cache_key()
+        result = art.learn_encoded(
             [*(e.reshape(n, -1) for e in enc), enc_a, enc_r], active, [*(o.reshape(n, -1) for o in o_s), o_a, o_r],
             norms_positive=self._state_norms_positive,
         )
@@ -975,10 +985,10 @@ class TDFalcon(nn.Module):
             return None if x is None else x[:, s]
 
         for s in range(steps):
-            self._check_update(
+            self.check_transition(Transition(
                 state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
-                pick(next_action_mask, s), pick(next_action, s), pick(active, s), None,
-            )
+                pick(next_action_mask, s), pick(next_action, s), pick(active, s),
+            ))
         outs = [
             self.update(
                 state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
