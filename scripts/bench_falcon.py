@@ -25,6 +25,11 @@ Prints, in one run, medians over repeated calls on one thread (``torch.set_num_t
 4. ``memory``: bytes per node (buffers and caches) and peak RSS of a process holding a
    network of 10,000 and 100,000 nodes that has made decisions.
 
+5. ``baseline`` (``--only baseline --baseline DIR``): the latency of 1. for this checkout
+   next to another one's (``git worktree add /tmp/main main``), timed by this harness in
+   alternating subprocesses (``--rounds``, best median kept): the before/after of a change
+   in one run, under the same load.
+
 Networks are built with ``FusionART.insert_nodes`` (rule insertion): ``J / 5`` random
 states, each with every one of the 5 actions, so decisions on those states resonate with
 an existing node and the node count stays at ``J`` while timing.
@@ -32,6 +37,7 @@ an existing node and the node count stays at ``J`` while timing.
     python scripts/bench_falcon.py                 # everything
     python scripts/bench_falcon.py --only latency batched --json out.json
     python scripts/bench_falcon.py --only latency --backends torch   # the eager path alone
+    python scripts/bench_falcon.py --only baseline --backends numba --nodes 20 100 1000 10000 --baseline /tmp/main
 """
 
 from __future__ import annotations
@@ -52,7 +58,9 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+# ``--pkg-root DIR`` (the --baseline children): time DIR's torchrl_falcon with this harness.
+PKG_ROOT = Path(sys.argv[sys.argv.index("--pkg-root") + 1]).resolve() if "--pkg-root" in sys.argv else ROOT
+sys.path.insert(0, str(PKG_ROOT))
 
 from torchrl_falcon import TDFalcon, TDFalconConfig  # noqa: E402
 from torchrl_falcon.envs.dynamics import MinefieldConfig, MinefieldDynamics, Outcome  # noqa: E402
@@ -250,33 +258,65 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
     return out
 
 
+def latency_child(nodes: int, reps: int, backend: str) -> None:
+    """One latency figure of this process's package (``--pkg-root``), as a JSON line."""
+    net, states = build_falcon(nodes, backend=backend)
+    wall, cpu = medians_us(decision_fn(net, states), reps, warmup=200)
+    print(json.dumps({"wall_us": wall, "cpu_us": cpu, "nodes_grown": int(net.num_nodes[0]) - nodes}), flush=True)
+
+
+def bench_baseline(node_counts: list[int], reps: int, baseline: str, rounds: int, backend: str, threads: int) -> list[dict]:
+    """Per-decision latency of this checkout next to another one's (``--baseline DIR``, e.g. a
+    ``git worktree`` of main), timed by this same harness: one subprocess per figure, the two
+    alternating ``rounds`` times per node count, the smallest median of each kept (the one
+    least disturbed by other jobs on a shared machine)."""
+    out = []
+    for nodes in node_counts:
+        best: dict[str, dict] = {}
+        for _ in range(rounds):
+            for label, root in (("baseline", baseline), ("ours", str(PKG_ROOT))):
+                cmd = [sys.executable, str(Path(__file__).resolve()), "--latency-child", str(nodes), "--pkg-root", root,
+                       "--reps", str(reps), "--backends", backend, "--threads", str(threads)]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                try:
+                    got = json.loads(proc.stdout.strip().splitlines()[-1])
+                except (ValueError, IndexError):
+                    raise RuntimeError(f"latency child for {root} failed: {proc.stderr[-500:]}") from None
+                prev = best.get(label)
+                best[label] = {k: min(got[k], prev[k]) if prev else got[k] for k in ("wall_us", "cpu_us")} | {"nodes_grown": got["nodes_grown"]}
+        row = {"nodes": nodes, "backend": backend, "rounds": rounds, "baseline": baseline,
+               **{f"{label}_{k}": round(v, 1) for label, d in best.items() for k, v in d.items()}}
+        row["ours_over_baseline_cpu"] = round(best["ours"]["cpu_us"] / best["baseline"]["cpu_us"], 3)
+        out.append(row)
+        print(f"baseline nodes={nodes} ({backend}, best of {rounds}): ours {row['ours_wall_us']} us (cpu {row['ours_cpu_us']}), "
+              f"baseline {row['baseline_wall_us']} us (cpu {row['baseline_cpu_us']}), ours/baseline (cpu) x{row['ours_over_baseline_cpu']}",
+              flush=True)
+    return out
+
+
 def bench_profile(nodes: int, reps: int) -> dict:
     """Where a numba decision's time goes: the two kernel calls alone vs the whole act/update (CPU medians)."""
     from torchrl_falcon import kernels
 
     net, states = build_falcon(nodes, backend="numba")
     decision_fn(net, states)()  # builds the backend and its caches
-    f = net._kernel()
+    f = net.fast_backend()
     s = states[0].reshape(1, 1, -1)
     s2 = states[1].reshape(1, -1)
     act, q = net.act(s, 0.1)
     qq, aa = torch.empty(1, 1, N_ACTIONS), torch.empty(1, 1, dtype=torch.long)
-    u = f._draw(N_ACTIONS + 3)
+    u = f._draw(f.n_act)
 
     def k_act() -> None:
-        kernels.k_decide(s.data_ptr(), 0, qq.data_ptr(), aa.data_ptr(), 1, u, f.eps, f.flags, f.w, f.wn, f.cnt, f.tab, f.ci,
-                         f.chan, f.sc, f.ops, f.po, f.off, f.src, f.comp, f.sx, f.sxe, f.snorm, f.so, f.meta, f.tmp, f.tmpi,
-                         f.bmx, f.pb, f.regs, f.regs1, f.rs)
+        kernels.k_act(s.data_ptr(), 0, qq.data_ptr(), aa.data_ptr(), 1, u, f.eps, f.F, f.T, f.I)
 
     r, t, a1, q1, ss = torch.tensor([0.5]), torch.tensor([False]), act.reshape(1), q.reshape(1, -1), s.reshape(1, -1)
-    fo, io = np.empty((3, 1), dtype=np.float32), np.empty((5, 1), dtype=np.int64)
+    fo, io = np.empty((5, 1), dtype=np.float32), np.empty((6, 1), dtype=np.int64)
     u2 = f._draw(2)
 
     def k_update() -> None:
-        kernels.k_update(ss.data_ptr(), s2.data_ptr(), a1.data_ptr(), r.data_ptr(), t.data_ptr(), 0, 0, 0, q1.data_ptr(), u2, fo, io,
-                         f.info, f.w, f.wn, f.cnt, f.tab, f.ci, f.chan, f.sc, f.ops, f.po, f.off, f.src, f.comp, f.beta, f.omb,
-                         f.fuzzy, f.sx, f.sxe, f.snorm, f.so, f.meta, f.tmp, f.tmpi, f.bmx, f.pb, f.ibuf, f.regs, f.regs1, f.rs,
-                         f.qbuf, f.xf)
+        kernels.k_learn(ss.data_ptr(), s2.data_ptr(), a1.data_ptr(), r.data_ptr(), t.data_ptr(), 0, 0, 0, q1.data_ptr(), u2, fo, io,
+                        f.F, f.T, f.I)
 
     res = {"nodes": nodes}
     res["act_us"] = medians_us(lambda: net.act(s, 0.1), reps)[1]
@@ -454,9 +494,9 @@ def memory_child(nodes: int) -> None:
     cache = net.art._den.numel() * net.art._den.element_size() if net.art._den is not None else 0
     for sc in net._scans:  # the cached state scans: 2 x (J + 1) overlaps
         cache += sum(o.numel() * o.element_size() for o in sc["o_s"])
-    fused = net._fused  # the numba backend's node tables, scan slots and scratch
+    fused = net.fast_backend()  # the numba backend's node tables, scan slots and scratch (packed in F and I)
     if fused is not None:
-        cache += sum(getattr(fused, k).nbytes for k in ("tab", "so", "sx", "sxe", "snorm", "tmp", "pb", "ibuf", "bmx", "bo_"))
+        cache += fused.F.nbytes + fused.I.nbytes + fused.bo_.nbytes
     cap = net.art.capacity
     print(json.dumps({"nodes": nodes, "capacity": cap, "buffer_bytes_per_row": round(bufs / cap, 1), "cache_bytes_per_row": round(cache / cap, 1),
                       "peak_rss_mb": round(peak_rss_kb() / 1024, 1)}))
@@ -538,6 +578,11 @@ def main() -> None:
     p.add_argument("--no-compile-time", action="store_true", help="skip the numba compile-time subprocesses (35 s)")
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--baseline", default=None, metavar="DIR",
+                   help="with --only baseline: another checkout (e.g. `git worktree add /tmp/main main`) timed next to this one")
+    p.add_argument("--rounds", type=int, default=3, help="baseline: alternating rounds per node count (best kept)")
+    p.add_argument("--latency-child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--pkg-root", default=None, help=argparse.SUPPRESS)
     p.add_argument("--plot", nargs="+", metavar=("AFTER_JSON", "BEFORE_JSON"), default=None,
                    help="only draw docs/falcon_latency.png (or --plot-out) from earlier --json files")
     p.add_argument("--plot-out", default=str(ROOT / "docs/falcon_latency.png"))
@@ -549,6 +594,11 @@ def main() -> None:
         memory_child(a.memory_child)
         return
     torch.set_num_threads(a.threads)
+    if a.latency_child is not None:
+        latency_child(a.latency_child, a.reps, a.backends[0])
+        return
+    if "baseline" in a.only and not a.baseline:
+        p.error("--only baseline needs --baseline DIR (a checkout of the version to compare with)")
     try:
         import artlib  # type: ignore[import-not-found]  # noqa: F401
 
@@ -566,6 +616,8 @@ def main() -> None:
         res["numba_one_off"] = numba_compile_s()
     if "latency" in a.only:
         res["latency"] = bench_latency(a.nodes, a.reps, artlib_on, a.backends)
+    if "baseline" in a.only:
+        res["baseline"] = bench_baseline(a.nodes, a.reps, a.baseline, a.rounds, a.backends[0], a.threads)
     if "profile" in a.only and "numba" in a.backends:
         res["profile"] = [bench_profile(n, a.reps) for n in a.nodes]
     if "batched" in a.only:

@@ -54,3 +54,31 @@ def test_core_module_reaches_no_private_attribute(name: str) -> None:
     path = PKG / name
     found = private_reaches(path.read_text())
     assert not found, f"{name} reaches into private attributes of other objects (use or add a public name): {found}"
+
+
+def test_parameters_are_fixed_after_construction() -> None:
+    """Both backends are built from the parameters at construction: changing one afterwards
+    would reach one path and not the other, so it is refused with the way out."""
+    import dataclasses
+
+    from torchrl_falcon import TDFalcon, TDFalconConfig
+
+    net = TDFalcon(3, 2, TDFalconConfig(backend="torch"), seed=0)
+    with pytest.raises(AttributeError, match=r"TDFalconConfig is frozen once built.*dataclasses.replace"):
+        net.config.td_alpha = 0.5
+    with pytest.raises(AttributeError, match=r"TDFalcon.config is fixed at construction"):
+        net.config = TDFalconConfig(td_alpha=0.5)
+    with pytest.raises(AttributeError, match=r"FusionART.rho is fixed at construction.*rho="):
+        net.art.rho = (0.1, 0.1, 0.1)
+    with pytest.raises(TypeError):
+        net.art.rho[0] = 0.1  # type: ignore[index]  # a tuple
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        net.spec.td_alpha = 0.5  # type: ignore[misc]
+    assert net.spec.td_alpha == net.config.td_alpha and net.spec.rho == net.art.rho
+    # what is not configuration stays settable, and copies keep working
+    net.art.overlap_chunk_elems = 1 << 10
+    net.choice_chunk_elems = 1 << 10
+    import copy
+
+    twin = copy.deepcopy(net)
+    assert twin.art.rho == net.art.rho and twin.config == net.config

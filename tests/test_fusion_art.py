@@ -113,7 +113,7 @@ def test_complement_coding_per_dim():
     net = FusionART([3], complement=[[True, False, True]], rho=0.0, dtype=D)
     enc = net.encode(0, torch.tensor([[0.2, 0.4, 0.9]], dtype=D))
     assert enc[0].tolist() == pytest.approx([0.2, 0.4, 0.9, 0.8, 0.1])
-    assert net.widths == [5]
+    assert net.widths == (5,)
 
 
 def test_random_tie_break_is_unbiased_and_index_is_first():

@@ -408,9 +408,9 @@ def test_tensors_on_another_device_go_to_the_torch_path() -> None:
     assert fused.act(s.to("meta").unsqueeze(1), 0.1, None) is None
     assert fused.act(s.unsqueeze(1), 0.1, meta.unsqueeze(1)) is None
     one, r, t = torch.tensor([1]), torch.tensor([0.5]), torch.tensor([False])
-    assert fused.update(s, one, r.to("meta"), s, t, None, None, None, None) is None
-    assert fused.update(s, one, r, s, t, meta, None, None, None) is None
-    assert fused.update(s, one, r, s, t, None, None, None, torch.zeros(1, A)) is not None  # all on CPU: served
+    assert fused.update(Transition(s, one, r.to("meta"), s, t)) is None
+    assert fused.update(Transition(s, one, r, s, t, meta)) is None
+    assert fused.update(Transition(s, one, r, s, t, q_values=torch.zeros(1, A))) is not None  # all on CPU: served
 
 
 def test_per_network_epsilon_runs_the_kernel_and_agrees() -> None:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import functools
 import os
+import random
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -45,6 +46,13 @@ from torchrl_falcon.validation import as_bool_flags, check_range, check_unit_ten
 TieBreak = Literal["random", "index"]
 CapacityPolicy = Literal["error", "freeze"]
 LearningRule = Literal["fuzzy_and", "average", "mean"]
+
+
+# The token's values: a private generator (not the global ``random``, which a user may seed
+# alike in several processes), reseeded in a forked child so parent and child diverge.
+_TOKENS = random.Random()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_TOKENS.seed)
 
 
 def keyed(fn: Callable) -> Callable:
@@ -114,6 +122,13 @@ def _complement_mask(spec: bool | Sequence[bool], dim: int, name: str) -> list[b
     if len(mask) != dim:
         raise ValueError(f"{name} must be a bool or {dim} bools (one per input dim), got {len(mask)}")
     return mask
+
+
+FROZEN_PARAMS = frozenset({
+    "channel_dims", "alpha", "beta", "gamma", "rho", "learning", "complement_masks", "widths", "slices",
+    "total_width", "n_networks", "max_nodes", "capacity_policy", "match_tracking", "match_tracking_channel",
+    "match_tracking_eps", "exact_overwrite", "tie_break", "has_mean",
+})  # FusionART attributes fixed at construction
 
 
 class FusionART(nn.Module):
@@ -211,21 +226,21 @@ class FusionART(nn.Module):
 
         if isinstance(learning, str):
             learning = [learning] * k
-        self.learning = list(learning)
+        self.learning = tuple(learning)
         if len(self.learning) != k or any(r not in ("fuzzy_and", "average", "mean") for r in self.learning):
             raise ValueError(f"learning must be 'fuzzy_and' or 'average' (or 'mean') per channel ({k}), got {learning!r}")
         if isinstance(complement, bool):
             complement = [complement] * k
         if len(complement) != k:
             raise ValueError(f"complement needs one entry per channel ({k}), got {len(complement)}")
-        self.complement_masks = [
-            _complement_mask(c, d, f"complement[{i}]") for i, (c, d) in enumerate(zip(complement, dims, strict=True))
-        ]
-        self.widths = [d + sum(m) for d, m in zip(dims, self.complement_masks, strict=True)]
+        self.complement_masks = tuple(
+            tuple(_complement_mask(c, d, f"complement[{i}]")) for i, (c, d) in enumerate(zip(complement, dims, strict=True))
+        )
+        self.widths = tuple(d + sum(m) for d, m in zip(dims, self.complement_masks, strict=True))
         offsets = [0]
         for w in self.widths:
             offsets.append(offsets[-1] + w)
-        self.slices = [slice(offsets[i], offsets[i + 1]) for i in range(k)]
+        self.slices = tuple(slice(offsets[i], offsets[i + 1]) for i in range(k))
         self.total_width = offsets[-1]
 
         if n_networks < 1:
@@ -248,7 +263,7 @@ class FusionART(nn.Module):
         self.match_tracking = bool(match_tracking)
         self.match_tracking_channel = int(match_tracking_channel)
         self.match_tracking_eps = float(match_tracking_eps)
-        self.exact_overwrite = sorted({int(c) for c in exact_overwrite})
+        self.exact_overwrite = tuple(sorted({int(c) for c in exact_overwrite}))
         if any(not 0 <= c < k for c in self.exact_overwrite):
             raise ValueError(f"exact_overwrite channels must be in 0..{k - 1}, got {list(exact_overwrite)}")
         self.tie_break = tie_break
@@ -285,6 +300,18 @@ class FusionART(nn.Module):
         self.overlap_chunk_elems = 1 << 16
         self._invalidate_caches()
         self._new_token()
+        self._frozen = True
+
+    # The parameters are fixed at construction (FROZEN_PARAMS): TDFalcon's FalconSpec (and
+    # with it the numba backend) and the derived per-dim vectors above are built from them, so
+    # a later change would reach one path and not the other. Tuples, and no re-assignment.
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in FROZEN_PARAMS and self.__dict__.get("_frozen", False):
+            raise AttributeError(
+                f"FusionART.{name} is fixed at construction (the backends and caches are built from it); "
+                f"build a new FusionART (or TDFalcon from a new TDFalconConfig) with {name}={value!r}"
+            )
+        super().__setattr__(name, value)
 
     # ------------------------------------------------------------------ the cache key
     # One mechanism for every cache derived from the node buffers, owned here: this
@@ -329,13 +356,15 @@ class FusionART(nn.Module):
             view = self._tok_view = (tok, tok.detach().numpy() if tok.device.type == "cpu" else None)
         return view[1]
 
-    def _new_token(self) -> None:
-        value = int.from_bytes(os.urandom(7), "little")
+    def _new_token(self) -> int | None:
+        """A fresh token; returns its value when written without a torch op (the version counters unchanged)."""
+        value = _TOKENS.getrandbits(56) | 1  # never 0 (a fresh module's)
         view = self._token_view()
         if view is not None:
             view[()] = value  # no torch op (a few us per decision on the numba path); the value is the key
-        else:
-            self._buffers["_token"].fill_(value)
+            return value
+        self._buffers["_token"].fill_(value)  # bumps the token's version counter
+        return None
 
     def _buffers_key(self) -> tuple | None:
         """Token value, identity and version of the node buffers (None: do not cache)."""
@@ -353,12 +382,14 @@ class FusionART(nn.Module):
         not cache). Computed once per keyed public call, else now."""
         return self._key_now if self._key_now is not None else self._buffers_key()
 
-    def mark_changed(self) -> tuple | None:
+    def mark_changed(self, key: tuple | None = None) -> tuple | None:
         """Declare that the node buffers were changed by another writer (the numba backend's
         learning, a write through ``.data``): every derived cache misses at its next use.
-        Returns the new :meth:`cache_key`."""
-        self._new_token()
-        key = self._buffers_key()
+        Returns the new :meth:`cache_key`. ``key``: the cache key the writer read before
+        writing, when its writes replaced no buffer and bumped no version counter (raw
+        pointer writes): the new key is then that key with the new token (no recomputation)."""
+        value = self._new_token()
+        key = (value, *key[1:]) if key is not None and value is not None else self._buffers_key()
         if self._key_now is not None:  # inside a keyed call: its key follows
             self._key_now = key
         return key
@@ -801,6 +832,21 @@ class FusionART(nn.Module):
         over = None if exact is None else exact.gather(-1, winner.unsqueeze(-1)).squeeze(-1)
         return winner, ahead.sum(-1), over
 
+    # ------------------------------------------------------------------ eq. (5): the one torch copy
+    def learning_target(self, x: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+        """Eq. (5)'s target per dim: ``x ^ w`` (fuzzy AND) or ``x`` ("average"/"mean")."""
+        return torch.where(self._fuzzy_vec, torch.minimum(x, old), x)
+
+    def mean_beta(self, n_new: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+        """"mean" learning's rate: ``max(1 / n_j, beta)`` on its dims (``n_j`` presentations), beta elsewhere."""
+        return torch.where(self._mean_vec, torch.maximum(1.0 / n_new, beta), beta)
+
+    @staticmethod
+    def learning_step(old: torch.Tensor, target: torch.Tensor, beta: torch.Tensor, beta_one: torch.Tensor | None = None) -> torch.Tensor:
+        """Eq. (5) as ``w + beta (target - w)``: no drift when target = w (``(1 - beta) w + beta w``
+        can move w by an ulp); beta = 1 gives the target exactly."""
+        return torch.where(beta == 1.0 if beta_one is None else beta_one, target, old + beta * (target - old))
+
     def ensure_capacity(self, needed: int) -> None:
         """Grow the category buffer (doubling) so every network can hold ``needed`` nodes."""
         cap = self.capacity
@@ -842,6 +888,8 @@ class FusionART(nn.Module):
         self._den = None
         self._den_key = None
         self._new_token()
+        if self._key_now is not None:  # inside a keyed call: its key follows the new tensors
+            self._key_now = self._buffers_key()
 
     @torch.no_grad()
     @keyed
@@ -913,7 +961,7 @@ class FusionART(nn.Module):
         cur = self.weight[ar, rowc]
         old = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(cur), cur)
         beta = torch.where(uncommitted.unsqueeze(-1), torch.ones_like(self._beta_vec), self._beta_vec)
-        target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)  # eq. (5) or "average"/"mean"
+        target = self.learning_target(x, old)
         if over is not None:  # exact_overwrite: the node takes the input whole
             target = torch.where(over.unsqueeze(-1), x, target)
             beta = torch.where(over.unsqueeze(-1), torch.ones_like(beta), beta)
@@ -921,10 +969,8 @@ class FusionART(nn.Module):
             n_old = self.node_count[ar, rowc]
             fresh = uncommitted if over is None else uncommitted | over
             n_new = torch.where(fresh, torch.ones_like(n_old), n_old + 1)
-            step = torch.maximum(1.0 / n_new.to(x.dtype).unsqueeze(-1), beta)  # [N, W]: 1 for a new node
-            beta = torch.where(self._mean_vec, step, beta)
-        # eq. (5) as w + beta (target - w): no drift when target = w; beta = 1 gives target exactly
-        new = torch.where(beta == 1.0, target, old + beta * (target - old))
+            beta = self.mean_beta(n_new.to(x.dtype).unsqueeze(-1), beta)  # [N, W]: 1 for a new node
+        new = self.learning_step(old, target, beta)
         norms = torch.stack([new[:, sl].sum(-1) for sl in self.slices], dim=-1)
         den = self._den_table()  # valid for the buffers before this write
         den_new = torch.stack([self.alpha[c] + norms[:, c] for c in range(self.num_channels)], dim=-1)
@@ -988,14 +1034,13 @@ class FusionART(nn.Module):
         else:
             row = w
             old = self.weight[0, row]
-            target = torch.where(self._fuzzy_vec, torch.minimum(x, old), x)
+            target = self.learning_target(x, old)
             beta, beta_one = self._beta_vec, self._beta_one
             if self.has_mean:
                 n_new = int(self.node_count[0, row]) + 1
-                step = torch.maximum(1.0 / torch.tensor(n_new, dtype=x.dtype, device=x.device), beta)
-                beta = torch.where(self._mean_vec, step, beta)
-                beta_one = beta == 1.0
-            new = torch.where(beta_one, target, old + beta * (target - old))  # eq. (5), see the batched commit
+                beta = self.mean_beta(torch.tensor(n_new, dtype=x.dtype, device=x.device), beta)
+                beta_one = None
+            new = self.learning_step(old, target, beta, beta_one)
         norms = torch.stack([new[sl].sum(-1) for sl in self.slices], dim=-1)
         den = self._den_table()
         self.weight[0, row] = new

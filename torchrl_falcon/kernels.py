@@ -1378,6 +1378,7 @@ class NumbaBackend:
         self.sarsa = spec.sarsa
         self.nc_dummy = np.zeros((1, 1), dtype=np.int64)  # "mean" learning's per-node counts, when there are none
         self._draws: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
+        self._protos: dict[Any, tuple[torch.Tensor, torch.Tensor]] = {}  # act's output shapes (q, action)
         self.eps = np.zeros(self.N, dtype=np.float32)  # per network (a float fills every entry)
         self._key: Any = None  # the FusionART cache key the node tables were built at
         self._bufs: tuple = ()
@@ -1437,7 +1438,7 @@ class NumbaBackend:
         if buf is None:
             t = torch.empty(k, dtype=torch.float32)
             buf = self._draws[k] = (t, t.numpy())
-        torch.rand(k, generator=self.art.generator, out=buf[0])
+        buf[0].uniform_(generator=self.art.generator)  # torch.rand(k, out=...)'s draws, without its argument parsing
         return buf[1]
 
     def _query(self, x: Any) -> bool:
@@ -1457,8 +1458,9 @@ class NumbaBackend:
     # ------------------------------------------------------------------ calls
     def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
-        if not self.per_action or not self._query(state) or state.numel() != self.N * self.D:
-            return None
+        if not (self.per_action and type(state) is torch.Tensor and state.dim() >= 2 and state.shape[0] == self.N
+                and state.shape[-1] == self.D and state.numel() == self.N * self.D and not state.requires_grad and state.is_cpu):
+            return None  # (_query inlined)
         lead = state.shape[:-1]
         if type(epsilon) is float and 0.0 <= epsilon <= 1.0:
             self.eps[:] = epsilon
@@ -1492,8 +1494,10 @@ class NumbaBackend:
         self._sync()
         # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
         u = self._draw(self.n_act)
-        q = torch.empty(qshape, dtype=self.tdt)
-        action = torch.empty(lead, dtype=torch.long)
+        protos = self._protos.get(lead)
+        if protos is None:  # empty_like of a kept tensor: half the cost of torch.empty(shape, dtype=)
+            protos = self._protos[lead] = (torch.empty(qshape, dtype=self.tdt), torch.empty(lead, dtype=torch.long))
+        q, action = torch.empty_like(protos[0]), torch.empty_like(protos[1])
         st = k_act(x.data_ptr(), maddr, q.data_ptr(), action.data_ptr(), 1, u, self.eps, self.F, self.T, self.I)
         if st == BAD_INPUT:
             return None
@@ -1541,8 +1545,9 @@ class NumbaBackend:
         if not (action.is_cpu and reward.is_cpu and terminated.is_cpu):
             return None
         next_action_mask, next_action, active, q_values = tr.next_action_mask, tr.next_action, tr.active, tr.q_values
-        if any(t is not None and not (isinstance(t, torch.Tensor) and t.is_cpu) for t in (next_action_mask, next_action, active, q_values)):
-            return None
+        for t in (next_action_mask, next_action, active, q_values):  # (a loop: a generator expression costs ~1 us)
+            if t is not None and not (isinstance(t, torch.Tensor) and t.is_cpu):
+                return None
         if action.dtype is not torch.long:
             if action.dtype.is_floating_point or action.dtype is torch.bool:
                 return None
@@ -1616,7 +1621,7 @@ class NumbaBackend:
             )
         # The kernel learned in place and patched its own tables and scans: every other cache
         # keyed on the buffers must miss, these tables stay valid.
-        self._key = self.art.mark_changed()
+        self._key = self.art.mark_changed(self._key)  # the kernel wrote through raw pointers: same buffers, same versions
         cls = _LAZY_CLASS or _lazy_class()
         return cls(fo, io)
 

@@ -211,6 +211,12 @@ class TDUpdate:
     learn: LearnResult
 
 
+_FROZEN_FALCON = frozenset({
+    "config", "spec", "art", "state_dim", "n_actions", "state_groups", "action_channel", "reward_channel",
+    "success_threshold", "torch_backend",
+})  # TDFalcon attributes fixed at construction
+
+
 class TDFalcon(nn.Module):
     """One or several (``n_networks``) independent TD-FALCON agents in one module.
 
@@ -308,6 +314,7 @@ class TDFalcon(nn.Module):
             action_selection=cfg.action_selection, action_complemented=self._action_complemented, action_norm=self._action_norm,
         )
         self.torch_backend = TorchBackend(self)
+        self._frozen = True
         self._fast: Any = None  # kernels.NumbaBackend, built at the first call that uses it
         self.fast_backend_reason: str | None = None  # why the numba backend cannot serve this module (None: it can)
         self._drop_caches()
@@ -316,6 +323,16 @@ class TDFalcon(nn.Module):
 
             if not kernels.NUMBA_AVAILABLE:
                 raise ImportError(kernels.NUMBA_MISSING.format(err=kernels.NUMBA_IMPORT_ERROR))
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # The configuration is fixed at construction: the spec (and the numba backend built
+        # from it) would not see a change the torch path sees.
+        if name in _FROZEN_FALCON and self.__dict__.get("_frozen", False):
+            raise AttributeError(
+                f"TDFalcon.{name} is fixed at construction (both backends are built from it); "
+                "build a new TDFalcon from a new TDFalconConfig (dataclasses.replace(config, ...))"
+            )
+        super().__setattr__(name, value)
 
     # ------------------------------------------------------------------ per-node terms, scan cache
     # Per call, the action and reward channels need no scan: with one-hot actions and no
@@ -372,6 +389,15 @@ class TDFalcon(nn.Module):
             return None
         self._fast = kernels.NumbaBackend(self.spec, self.art)
         return self._fast
+
+    def _serve(self, call: str, *args: Any) -> Any:
+        """One backend call: the numba backend's when it takes it (not None), else the torch backend's."""
+        fast = self._fast if self._fast is not None else self.fast_backend()
+        if fast is not None:
+            out = getattr(fast, call)(*args)
+            if out is not None:
+                return out
+        return getattr(self.torch_backend, call)(*args)
 
     def __getstate__(self) -> dict[str, Any]:
         # Copies and pickles rebuild the numba backend (it holds views of these buffers).
@@ -551,12 +577,7 @@ class TDFalcon(nn.Module):
         Runs the fused kernel when the backend allows (see the backend notes), else
         :meth:`_q_values_torch`.
         """
-        fast = self._fast if self._fast is not None else self.fast_backend()
-        if fast is not None:
-            q = fast.q_values(state)
-            if q is not None:
-                return q
-        return self.q_values_torch(state)
+        return self._serve("q_values", state)
 
     @torch.no_grad()
     @keyed
@@ -668,12 +689,7 @@ class TDFalcon(nn.Module):
         (same epsilon-greedy draws as the torch path); ``direct_access`` always runs on
         the torch path.
         """
-        fast = self._fast if self._fast is not None else self.fast_backend()
-        if fast is not None:
-            out = fast.act(state, epsilon, action_mask)
-            if out is not None:
-                return out
-        return self.act_torch(state, epsilon, action_mask)
+        return self._serve("act", state, epsilon, action_mask)
 
     @torch.no_grad()
     @keyed
@@ -877,13 +893,7 @@ class TDFalcon(nn.Module):
         network has not learned since (the paper's cycle), to skip recomputing it.
         One fused kernel call when the backend allows (see the backend notes).
         """
-        tr = Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
-        fast = self._fast if self._fast is not None else self.fast_backend()
-        if fast is not None:
-            out = fast.update(tr)
-            if out is not None:
-                return out
-        return self.update_torch(tr)
+        return self._serve("update", Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values))
 
     @torch.no_grad()
     @keyed
@@ -984,17 +994,13 @@ class TDFalcon(nn.Module):
         def pick(x: torch.Tensor | None, s: int) -> torch.Tensor | None:
             return None if x is None else x[:, s]
 
-        for s in range(steps):
-            self.check_transition(Transition(
-                state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
-                pick(next_action_mask, s), pick(next_action, s), pick(active, s),
-            ))
-        outs = [
-            self.update(
-                state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
-                pick(next_action_mask, s), pick(next_action, s), pick(active, s),
-            )
+        transitions = [
+            Transition(state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
+                       pick(next_action_mask, s), pick(next_action, s), pick(active, s))
             for s in range(steps)
         ]
+        for tr in transitions:
+            self.check_transition(tr)
+        outs = [self._serve("update", tr) for tr in transitions]
         learn = LearnResult(*(torch.stack([getattr(o.learn, f) for o in outs], 1) for f in LearnResult.__dataclass_fields__))
         return TDUpdate(*(torch.stack([getattr(o, f) for o in outs], 1) for f in ("q", "target", "td_error", "clipped")), learn=learn)
