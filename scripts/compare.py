@@ -529,7 +529,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--reps", type=int, default=10000, help="bootstrap replications (default 10000)")
     p.add_argument("--target", type=float, default=TARGET, help="success level of 'trials to' (default 0.9)")
     p.add_argument("--allow-mixed-commits", action="store_true", help="--runs: accept runs from different commits")
-    p.add_argument("--notes", default="", help="text added under the table")
+    p.add_argument("--notes", default="", help="text added under the table (@FILE: the markdown of FILE)")
     return p.parse_args(argv)
 
 
@@ -569,7 +569,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     aggs = [aggregate(g, reps=args.reps, target=args.target) for g in group(seeds).values()]
     command = "python scripts/compare.py " + shlex.join(argv if argv is not None else sys.argv[1:])
-    out = write_report(aggs, args.out, command, ", ".join(commits), args.notes)
+    notes = args.notes
+    if notes.startswith("@"):
+        path = Path(notes[1:])
+        if not path.is_file():
+            print(f"error: --notes {notes}: no such file (pass @FILE with an existing markdown file, or the text itself)", file=sys.stderr)
+            return 2
+        notes = path.read_text().strip()
+    out = write_report(aggs, args.out, command, ", ".join(commits), notes)
     say(f"wrote {out}")
     return 0
 

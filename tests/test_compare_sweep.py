@@ -138,6 +138,11 @@ def test_compare_launches_batched_seeds_and_regenerates_the_doc(tmp_path) -> Non
     dirs = [str(p) for a in by.values() for p in a["run_dirs"]]
     again = tmp_path / "again.md"
     assert compare.main(["--runs", *dirs, "--out", str(again), "--reps", "300"]) == 0
+    notes, annotated = tmp_path / "notes.md", tmp_path / "annotated.md"
+    notes.write_text("## Reading the table\n\nDQN is ahead here.\n")
+    assert compare.main(["--runs", *dirs, "--out", str(annotated), "--reps", "300", "--notes", f"@{tmp_path / 'none.md'}"]) == 2
+    assert compare.main(["--runs", *dirs, "--out", str(annotated), "--reps", "300", "--notes", f"@{notes}"]) == 0
+    assert "## Reading the table\n\nDQN is ahead here." in annotated.read_text()
     regenerated = json.loads(again.with_suffix(".json").read_text())["configs"]
     assert json.dumps(regenerated) == json.dumps(data["configs"])  # as text: nan (no success yet) equals itself
     tables = lambda t: t.split("Protocol:")[1].split("![")[0] + t.split("## Per evaluation point")[1].split("## Runs")[0]  # noqa: E731
