@@ -27,6 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from torchrl_falcon.config import split_top_level  # noqa: E402
 from torchrl_falcon.trainer import load_train_config, make_trainer  # noqa: E402
 
 
@@ -34,26 +35,11 @@ def _point(text: str) -> tuple[str, list[str]]:
     name, sep, sets = text.partition(":")
     if not sep or not name:
         raise SystemExit(f"--point {text!r} is invalid: expected NAME:KEY=V[,KEY=V...] (NAME: for the config as is)")
-    overrides = [s for s in _split(sets) if s]
+    overrides = [s for s in split_top_level(sets) if s]  # dqn.hidden=[128,128] stays one override
     for o in overrides:
         if "=" not in o:
             raise SystemExit(f"--point {text!r}: {o!r} is not KEY=VALUE")
     return name, overrides
-
-
-def _split(sets: str) -> list[str]:
-    """Split on commas outside brackets (``dqn.hidden=[128,128]`` stays one override)."""
-    out, depth, cur = [], 0, ""
-    for ch in sets:
-        depth += ch in "[{"
-        depth -= ch in "]}"
-        if ch == "," and depth == 0:
-            out.append(cur)
-            cur = ""
-        else:
-            cur += ch
-    out.append(cur)
-    return out
 
 
 def run_point(args: argparse.Namespace, name: str, overrides: list[str]) -> dict:

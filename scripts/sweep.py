@@ -84,19 +84,9 @@ def parse_grid(items: Sequence[str]) -> dict[str, list[str]]:
 
 def _split_values(text: str) -> list[str]:
     """Split on commas outside brackets: ``[64,64],[128]`` -> ``["[64,64]", "[128]"]``."""
-    out, depth, cur = [], 0, ""
-    for ch in text:
-        if ch in "[{":
-            depth += 1
-        elif ch in "]}":
-            depth -= 1
-        if ch == "," and depth == 0:
-            out.append(cur)
-            cur = ""
-        else:
-            cur += ch
-    out.append(cur)
-    return [v.strip() for v in out if v.strip()]
+    from torchrl_falcon.config import split_top_level
+
+    return [v.strip() for v in split_top_level(text) if v.strip()]
 
 
 def plan(grid: dict[str, list[str]], seeds: int, common: Sequence[str]) -> list[dict[str, Any]]:

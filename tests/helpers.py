@@ -11,7 +11,8 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
-from torchrl_falcon.trainer import TIMING_COLUMNS
+from torchrl_falcon.train_config import TrainConfig
+from torchrl_falcon.trainer import TIMING_COLUMNS, FalconTrainer, TrainResult, load_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,3 +60,17 @@ def read_rows(path: Path) -> list[dict[str, str]]:
 def strip_timing(rows: list[dict[str, str]], drop: tuple[str, ...] = TIMING_COLUMNS) -> list[dict[str, str]]:
     """``rows`` without the wall-clock columns (``drop``), which differ between equal runs."""
     return [{k: v for k, v in r.items() if k not in drop} for r in rows]
+
+
+#: A learning-curve run's quiet outputs: no TensorBoard, no images, no checkpoints.
+QUIET_RUN = ("logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0")
+
+
+def train_curve(config: Path, trials: int, run_dir: Path) -> tuple[TrainConfig, TrainResult]:
+    """``(cfg, result)`` of ``config`` trained ``trials`` trials quietly through ``FalconTrainer``
+    (scripts/train.py's path); the run must complete every trial. ``result.rows``: one per block."""
+    cfg = load_train_config(config, [f"run.trials={trials}", *QUIET_RUN])
+    result = FalconTrainer(cfg, run_dir, quiet=True, handle_sigint=False).train()
+    assert result.status == "completed" and result.trials == trials
+    return cfg, result
+

@@ -534,3 +534,11 @@ def test_complement_parts_must_be_in_the_observation() -> None:
     assert "allowed parts here: ['mine_sonar', 'target_bearing']" in str(err.value)
     cfg = load_train_config(None, [obs, "agents.complement_parts=[target_bearing]"])
     assert complement_mask(cfg, cfg.env) == [False] * 5 + [True] * 8  # 5 mine sonars, 8 bearing bits
+
+
+def test_split_top_level_keeps_bracketed_commas() -> None:
+    from torchrl_falcon.config import split_top_level
+
+    assert split_top_level("dqn.hidden=[128,128],dqn.lr=0.001") == ["dqn.hidden=[128,128]", "dqn.lr=0.001"]
+    assert split_top_level("[64,64],{a: 1, b: 2}, x") == ["[64,64]", "{a: 1, b: 2}", " x"]  # pieces as written
+    assert split_top_level("") == [""]

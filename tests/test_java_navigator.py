@@ -11,10 +11,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import train_curve
 
 from torchrl_falcon.envs.dynamics import MinefieldConfig
 from torchrl_falcon.td_falcon import TDFalcon
-from torchrl_falcon.trainer import FalconTrainer, complement_mask, load_train_config
+from torchrl_falcon.trainer import complement_mask, load_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "java_navigator.yaml"
@@ -71,12 +72,7 @@ def test_the_java_config_learns_navigation_in_400_trials(tmp_path):
     # Through the training path (scripts/train.py's), seed 0: measured 11 40 50 61% per
     # 100-trial block (~25-30 s); without the terminal labels the config stays near 10% (8-16%
     # per block over 1,000 trials, docs/results.md section 7).
-    cfg = load_train_config(
-        CONFIG,
-        ["run.trials=400", "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0"],
-    )
-    result = FalconTrainer(cfg, tmp_path / "run", quiet=True, handle_sigint=False).train()
-    assert result.status == "completed" and result.trials == 400
+    _, result = train_curve(CONFIG, 400, tmp_path / "run")
     success = [row["success"] for row in result.rows]
     assert len(success) == 4
     assert success[-1] >= 0.45, f"success per 100-trial block: {success}"

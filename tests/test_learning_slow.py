@@ -10,20 +10,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from torchrl_falcon.trainer import FalconTrainer, load_train_config
+from helpers import train_curve
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
 def test_one_agent_navigation_reaches_85_percent_by_trial_500(tmp_path):
-    cfg = load_train_config(
-        ROOT / "configs" / "tuned_navigation_1agents.yaml",
-        ["run.trials=500", "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0"],
-    )
-    result = FalconTrainer(cfg, tmp_path / "run", quiet=True, handle_sigint=False).train()
-    assert result.status == "completed" and result.trials == 500
+    _, result = train_curve(ROOT / "configs" / "tuned_navigation_1agents.yaml", 500, tmp_path / "run")
     success = [row["success"] for row in result.rows]
     assert len(success) == 5
     assert success[-1] >= 0.85, f"success per 100-trial block: {success}"
@@ -35,12 +29,8 @@ def test_two_agents_sharing_one_network_reach_85_percent_by_trial_500(tmp_path):
     # The team path through the trainer: one shared network learning each agent's transition
     # in turn, agent sonars in the state, collisions possible. docs/results.md: 92.9% over
     # trials 401-500 on 5 seeds (seed 0 through this path: 91.0%; 92.5% before the policy queried only the mover).
-    cfg = load_train_config(
-        ROOT / "configs" / "tuned_navigation_2agents.yaml",
-        ["run.trials=500", "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0"],
-    )
+    cfg, result = train_curve(ROOT / "configs" / "tuned_navigation_2agents.yaml", 500, tmp_path / "run")
     assert cfg.agents.shared and cfg.env.n_agents == 2
-    result = FalconTrainer(cfg, tmp_path / "run", quiet=True, handle_sigint=False).train()
     success = [row["success"] for row in result.rows]
     assert success[-1] >= 0.85, f"success per 100-trial block: {success}"
     assert success[-1] > success[0] + 0.4
@@ -52,12 +42,8 @@ def test_four_agents_taking_turns_reach_88_percent_with_few_collisions(tmp_path)
     # agent sonars are proximity sensors, so a collision is announced like a mine hit.
     # 5 seeds: 93.7% over trials 401-500 (seed 0 through this path: 94.5%, collisions 1.5%; collisions 3% before the policy queried only the mover);
     # with simultaneous moves the same setting stays at ~86% with ~9% collisions.
-    cfg = load_train_config(
-        ROOT / "configs" / "tuned_navigation_4agents.yaml",
-        ["run.trials=500", "logger.tensorboard=false", "logger.image_every_trials=0", "checkpoint.every_trials=0"],
-    )
+    cfg, result = train_curve(ROOT / "configs" / "tuned_navigation_4agents.yaml", 500, tmp_path / "run")
     assert cfg.env.move_order == "sequential" and cfg.env.agent_sonar_range == 1
-    result = FalconTrainer(cfg, tmp_path / "run", quiet=True, handle_sigint=False).train()
     last = result.rows[-1]
     assert last["success"] >= 0.88, f"success per 100-trial block: {[r['success'] for r in result.rows]}"
     assert last["collision"] <= 0.06, f"collisions per block: {[r['collision'] for r in result.rows]}"

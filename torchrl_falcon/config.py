@@ -68,6 +68,7 @@ __all__ = [
     "load_yaml",
     "parse_override",
     "save_config",
+    "split_top_level",
     "to_dict",
 ]
 
@@ -655,6 +656,27 @@ def flatten_keys(d: Mapping[str, Any], leaf: Callable[[Any], Any] = lambda v: v,
 # --------------------------------------------------------------------------------------------
 
 _KEY_PART_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
+
+
+def split_top_level(text: str) -> list[str]:
+    """Split on commas outside brackets: ``a=[64,64],b=1`` -> ``["a=[64,64]", "b=1"]`` (pieces as written).
+
+    The list syntax of the sweep scripts' command lines (``--grid``, ``--point``), where a YAML
+    list value holds commas of its own.
+    """
+    out, depth, cur = [], 0, ""
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        if ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    out.append(cur)
+    return out
 
 
 def parse_override(s: str) -> tuple[list[str], Any]:
