@@ -39,6 +39,8 @@ def _load(name: str):
     return mod
 
 
+# compare.py needs rliable (the "stats" extra; CI installs it): without it this file skips, as the Ray tests do without ray.
+pytest.importorskip("rliable", reason='scripts/compare.py needs the "stats" extra: pip install -c constraints.txt -e ".[stats]"')
 compare = _load("compare")
 sweep = _load("sweep")
 
