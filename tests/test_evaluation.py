@@ -147,12 +147,20 @@ def test_same_seed_same_evaluations(tmp_path) -> None:
         run(tmp_path, name, "env.num_envs=1", "run.seeds=3", "eval.every=10", "run.trials=40")
     assert rows(tmp_path / "e" / "eval.csv") == rows(tmp_path / "f" / "eval.csv")
     assert len(rows(tmp_path / "e" / "eval.csv")) == 12
-    # and a fresh Evaluator gives the final networks the same numbers as the run's last evaluation
-    tr = make_trainer(load_train_config(None, [*TINY, "env.num_envs=1", "run.seeds=3", "eval.every=10", "run.trials=40"]),
-                      tmp_path / "e", resume=True, quiet=True, stream=sys.stdout)
+    # and a fresh evaluation of the final networks gives the run's last evaluation of the seed(s)
+    # that finished at the last step (greedy ties by index: no RNG in the actions). A seed that
+    # finished earlier was evaluated then; its field and networks ran on until the slowest seed
+    # finished (trainer docs: batched seeds), so its final networks have learned past that.
+    g = [*TINY, "env.num_envs=1", "run.seeds=3", "eval.every=10", "run.trials=40", "falcon.tie_break=index"]
+    run(tmp_path, "g", *g[len(TINY):])
+    tr = make_trainer(load_train_config(None, g), tmp_path / "g", resume=True, quiet=True, stream=sys.stdout)
+    last = {r["seed"]: r for r in tr.eval_rows if r["trials"] == 40}
+    assert sorted(last) == [0, 1, 2]
     again = tr.evaluate()
-    last = tr.eval_rows[-6:-3]
-    for a, b in zip(again, last, strict=True):
+    at_end = [a for a in again if last[a["seed"]]["env_steps"] == tr.env_steps]
+    assert at_end  # the slowest seed finished at the last step
+    for a in at_end:
+        b = last[a["seed"]]
         assert {k: v for k, v in a.items() if k != "eval_wall_s"} == {k: v for k, v in b.items() if k != "eval_wall_s"}
 
 
@@ -203,9 +211,11 @@ def test_batched_seeds_evaluation_does_not_change_training(tmp_path, extra) -> N
     n = int(on.policy.num_nodes.max())
     assert torch.equal(on.policy.falcon.art.weight[:, :n], off.policy.falcon.art.weight[:, :n])
     ev = rows(tmp_path / "on" / "eval.csv")
-    # one row per seed and evaluation point (10, 20, 30 trials of the slowest seed)
-    assert [(int(r["trials"]), int(r["seed"])) for r in ev] == [(t, k) for t in (10, 20, 30) for k in range(3)]
-    assert all(int(r["seed_trials"]) >= int(r["trials"]) for r in ev)  # a seed may be a few trials ahead
+    # one row per seed and evaluation point (10, 20, 30 trials), each seed evaluated when its own
+    # trials reach the point (a seed with shorter trials earlier: not in seed order)
+    assert sorted((int(r["trials"]), int(r["seed"])) for r in ev) == [(t, k) for t in (10, 20, 30) for k in range(3)]
+    assert all(int(r["seed_trials"]) == int(r["trials"]) for r in ev)
+    assert [int(r["env_steps"]) for r in ev] == sorted(int(r["env_steps"]) for r in ev)  # written as they happen
     assert all(int(r["episodes"]) == 20 for r in ev)
     with (tmp_path / "on" / "eval.csv").open() as f:
         assert tuple(next(csv.reader(f))) == SEEDS_EVAL_COLUMNS
@@ -214,12 +224,14 @@ def test_batched_seeds_evaluation_does_not_change_training(tmp_path, extra) -> N
 @pytest.mark.parametrize("extra", [[], ["env.n_agents=3", "agents.shared=true", "env.move_order=sequential"]],
                          ids=["independent", "shared-sequential"])
 def test_batched_seed_evaluation_equals_a_lone_network_evaluation(tmp_path, extra) -> None:
-    """tie_break: index (greedy actions without RNG): seed k's evaluation in the batched pass is
-    exactly a single-run Evaluator's evaluation of a lone policy holding seed k's networks."""
+    """tie_break: index (greedy actions without RNG): every evaluation of seed k in the batched run
+    is exactly a single-run Evaluator's evaluation of a lone policy holding seed k's networks
+    after field k's transitions up to that evaluation: each seed is evaluated at its own trial
+    count, with no training past the point (a seed with shorter trials is not evaluated later)."""
     from torchrl_falcon.objectives import FalconLoss
     from torchrl_falcon.trainer import make_env, make_policy
 
-    cfg = load_train_config(None, [*TINY, *SEEDS, "falcon.tie_break=index", "eval.every=1000", *extra])
+    cfg = load_train_config(None, [*TINY, *SEEDS, "falcon.tie_break=index", *extra])
     tr = make_trainer(cfg, tmp_path / "b", quiet=True, stream=sys.stdout, handle_sigint=False)
     steps = []
     hook = tr.collector.pre_reset_hook
@@ -229,21 +241,25 @@ def test_batched_seed_evaluation_equals_a_lone_network_evaluation(tmp_path, extr
         steps.append(td.clone())
 
     tr.collector.pre_reset_hook = record
-    tr.train()  # a completed run ends with an evaluation: the final networks
+    tr.train()
     batched = tr.eval_rows
-    assert [r["seed"] for r in batched] == [0, 1, 2]
+    assert sorted((r["trials"], r["seed"]) for r in batched) == [(t, k) for t in (10, 20, 30) for k in range(3)]
+    assert len({r["env_steps"] for r in batched}) > 3  # the seeds reached the points at different steps
     single_cfg = load_train_config(None, [*TINY, "env.num_envs=1", "falcon.tie_break=index", *extra])
     results = set()
     for k in range(3):
         lone = make_policy(single_cfg, make_env(single_cfg))
         loss = FalconLoss(lone)
-        for td in steps:  # field k's transitions: seed k's networks exactly (test_batched_seeds.py)
-            loss(td[k : k + 1])
-        lone.epsilon = 0.0
-        alone = Evaluator(single_cfg).evaluate(lone)
-        got = {key: batched[k][key] for key in alone if key != "eval_wall_s"}
-        assert got == {key: v for key, v in alone.items() if key != "eval_wall_s"}
-        results.add(got["return"])
+        done = 0
+        for row in sorted((r for r in batched if r["seed"] == k), key=lambda r: r["env_steps"]):
+            for td in steps[done : row["env_steps"]]:  # field k's transitions: seed k's networks exactly (test_batched_seeds.py)
+                loss(td[k : k + 1])
+            done = row["env_steps"]
+            lone.epsilon = 0.0
+            alone = Evaluator(single_cfg).evaluate(lone)
+            got = {key: row[key] for key in alone if key != "eval_wall_s"}
+            assert got == {key: v for key, v in alone.items() if key != "eval_wall_s"}, (k, row["trials"])
+            results.add(got["return"])
     assert len(results) > 1  # the seeds' networks differ: the rows are not one evaluation copied
 
 

@@ -59,10 +59,11 @@ __all__ = ["EVAL_COLUMNS", "SEEDS_EVAL_COLUMNS", "Evaluator", "rng_guard"]
 #: held-out means; ``normalized_step`` is nan for gym envs and ``success_rate`` nan without
 #: ``env.success_return``.
 EVAL_COLUMNS = ("trials", "env_steps", "episodes", "success_rate", "normalized_step", "return", "length", "eval_wall_s")
-#: ``eval.csv`` columns with ``run.seeds > 1``: one row per seed and evaluation. ``trials`` is the
-#: evaluation point (the slowest seed's completed trials, as the trainer counts a batched run);
-#: ``seed_trials`` that seed's own completed trials at that moment (>= ``trials``: the seeds'
-#: fields run in lockstep, so a seed with shorter trials is a few trials ahead).
+#: ``eval.csv`` columns with ``run.seeds > 1``: one row per seed and evaluation. With ``eval.unit:
+#: trials`` each seed is evaluated when *its own* completed trials reach the point (``trials``), so
+#: ``seed_trials`` (that seed's trials when it was evaluated) equals ``trials``: a seed with shorter
+#: trials is not evaluated after more training than a slower one. With ``eval.unit: env_steps``
+#: every seed is evaluated at the same env step (``seed_trials``: its trials then).
 SEEDS_EVAL_COLUMNS = ("seed", "trials", "seed_trials", *EVAL_COLUMNS[1:])
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
@@ -149,27 +150,39 @@ class Evaluator:
         out["eval_wall_s"] = time.perf_counter() - t0
         return out
 
-    def evaluate_seeds(self, policy: Policy, generators: Sequence[torch.Generator] = ()) -> list[dict[str, float]]:
+    def evaluate_seeds(
+        self, policy: Policy, generators: Sequence[torch.Generator] = (), only: Sequence[int] | None = None
+    ) -> list[dict[str, float]]:
         """Batched seeds: one greedy ``policy`` over a seed dim on every seed's held-out fields.
 
         ``policy`` reads a TensorDict of batch ``[seeds, W]`` (index k: seed k's copy of the
         wave's W fields) and writes ``("agents", "action")`` ``[seeds, W, n_agents]`` (see the
         module doc). Returns one dict per seed with the keys of :meth:`evaluate`
         (``eval_wall_s``: the whole batched evaluation's time, the same in every dict).
+
+        ``only``: evaluate these seeds (indices, in this order; one dict each); the other
+        copies rest (the policy still sees every row: it is one batched call). The trainer
+        evaluates each seed when *it* reaches an evaluation point, so no seed is evaluated
+        after more training than the point says.
         """
         if self.gym:
             raise ValueError("Evaluator.evaluate_seeds: batched seeds are minefield only; call evaluate() for a gym env")
+        if only is not None:
+            only = [int(k) for k in only]
+            bad = [k for k in only if not 0 <= k < self.seeds]
+            if bad or len(set(only)) != len(only) or not only:
+                raise ValueError(f"Evaluator.evaluate_seeds: only must list distinct seeds in [0, {self.seeds}), got {only}")
         t0 = time.perf_counter()
         with rng_guard(generators), torch.no_grad():
-            out = self._minefield(policy, batched=True)
+            out = self._minefield(policy, batched=True, only=only)
         wall = time.perf_counter() - t0
         for o in out:
             o["eval_wall_s"] = wall
         return out
 
     # ------------------------------------------------------------------ minefield
-    def _minefield(self, policy: Policy, batched: bool) -> list[dict[str, float]]:
-        """One results dict per env copy; ``batched``: ``policy`` sees the copies stacked ``[S, W]``."""
+    def _minefield(self, policy: Policy, batched: bool, only: Sequence[int] | None = None) -> list[dict[str, float]]:
+        """One results dict per env copy (``only``: per listed copy); ``batched``: ``policy`` sees the copies stacked ``[S, W]``."""
         from torchrl_falcon.trainer import trial_records  # the training statistics' definitions
 
         envs, B, S = self.envs, self.wave, self.seeds
@@ -187,6 +200,8 @@ class Evaluator:
                 env.set_seed(self.seed + w)
                 tds.append(env.reset())
             finished = torch.zeros(S, B, dtype=torch.bool, device=dev)
+            if only is not None:  # the copies not asked for rest from the start
+                finished[[k for k in range(S) if k not in only]] = True
             ret = torch.zeros(S, B, dtype=torch.float64, device=dev)
             length = torch.zeros(S, B, dtype=torch.float64, device=dev)
             for _ in range(self.max_steps):
@@ -218,7 +233,7 @@ class Evaluator:
                     break
             else:
                 raise RuntimeError(f"evaluation: {int((~finished).sum())} held-out fields did not end a trial in {self.max_steps} steps")
-        return [_means(recs[k], returns[k], lengths[k]) for k in range(S)]
+        return [_means(recs[k], returns[k], lengths[k]) for k in (range(S) if only is None else only)]
 
     # ------------------------------------------------------------------ gym
     def _gym(self, policy: Policy) -> dict[str, float]:

@@ -429,6 +429,10 @@ class FalconTrainer:
         self._image_due = False
         self.next_eval = cfg.eval.every  # trials/episodes or env steps (eval.unit)
         self.eval_rows: list[dict[str, float]] = []
+        # run.seeds > 1 with eval.unit trials: each seed's next evaluation point and its last
+        # evaluated one (each seed is evaluated at its own trial count: _due_seeds)
+        self.seed_next_eval = [cfg.eval.every] * self.n_seeds
+        self.seed_last_eval = [0] * self.n_seeds
 
         self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
         self.metrics_path = self.run_dir / "metrics.csv"
@@ -469,7 +473,12 @@ class FalconTrainer:
                     self._finished(total) and (self.block.trials or (self.gym and self.block.env_steps))
                 )):  # gym: a last row at the step budget even if no episode ended since the previous one
                     self._end_block()
-                if self._eval_due():
+                if self._per_seed_eval:
+                    due = self._due_seeds(total)
+                    if due:
+                        self.evaluate(seeds=due)
+                        t_last = time.perf_counter()  # evaluation time is not training time
+                elif self._eval_due():
                     self.evaluate()
                     t_last = time.perf_counter()  # evaluation time is not training time
                 if self._checkpoint_due(total):
@@ -479,7 +488,11 @@ class FalconTrainer:
                 self._run_callbacks()
                 if self._stop_reason is not None:
                     raise _StopRequested
-            if self.evaluator is not None and self._eval_point() not in {r[self._eval_unit_key()] for r in self.eval_rows}:
+            if self._per_seed_eval:
+                due = self._due_seeds(total)  # every seed was evaluated at its budget when it got there
+                if due:
+                    self.evaluate(seeds=due)
+            elif self.evaluator is not None and self._eval_point() not in {r[self._eval_unit_key()] for r in self.eval_rows}:
                 self.evaluate()  # a completed run ends with an evaluation
             self.save()
         except _StopRequested:
@@ -542,24 +555,62 @@ class FalconTrainer:
             self.next_eval += self.cfg.eval.every
         return True
 
-    def evaluate(self) -> dict[str, float] | list[dict[str, float]]:
+    @property
+    def _per_seed_eval(self) -> bool:
+        """Batched seeds evaluated at their own trial counts (``run.seeds > 1``, ``eval.unit: trials``)."""
+        return self.evaluator is not None and self.n_seeds > 1 and self.cfg.eval.unit != "env_steps"
+
+    def _due_seeds(self, total: float) -> dict[int, int]:
+        """``{seed: evaluation point}`` for the seeds due now (``run.seeds > 1``, ``eval.unit: trials``).
+
+        A seed is due when its own completed trials reach its next multiple of ``eval.every``,
+        or its budget (``run.trials``: the run's final evaluation, for that seed, the moment it
+        finishes). The seeds' fields run in lockstep, so a seed with shorter trials reaches a
+        point earlier; evaluating it then (not when the slowest seed gets there) keeps every
+        evaluation at exactly the training the point says (``seed_trials == trials``).
+        """
+        due: dict[int, int] = {}
+        every = self.cfg.eval.every
+        for k, t in enumerate(self.seed_trials):
+            if t >= self.seed_next_eval[k]:
+                point = t - t % every  # the multiple reached (one field per seed: t itself)
+                self.seed_next_eval[k] = point + every
+            elif t >= total and self.seed_last_eval[k] < total:
+                point = int(total)
+            else:
+                continue
+            if point > self.seed_last_eval[k]:
+                due[k] = point
+                self.seed_last_eval[k] = point
+        return due
+
+    def evaluate(self, seeds: dict[int, int] | None = None) -> dict[str, float] | list[dict[str, float]]:
         """Greedy evaluation on the held-out episodes now (``evaluation.Evaluator``); logged and returned.
 
-        ``run.seeds > 1``: every seed's networks on the same held-out fields, in one batched
+        ``run.seeds > 1``: the seeds' networks on the same held-out fields, in one batched
         pass (:meth:`Evaluator.evaluate_seeds` with :meth:`_greedy_policy`); one row per seed
         (``seed``, ``trials`` = the evaluation point, ``seed_trials`` = that seed's own trials),
-        returned as a list; TensorBoard ``eval/<name>/seed_<k>``.
+        returned as a list; TensorBoard ``eval/<name>/seed_<k>``. ``seeds``: ``{seed: point}``,
+        only those seeds, each row at its own point (the training loop's per-seed evaluation,
+        :meth:`_due_seeds`); None: every seed now (``trials`` = the slowest seed's trials).
         """
         if self.evaluator is None:
             raise RuntimeError("evaluation is off (eval.every: 0)")
+        if seeds is not None and self.n_seeds == 1:
+            raise ValueError("evaluate(seeds=...) needs run.seeds > 1")
+        order = list(range(self.n_seeds)) if seeds is None else sorted(seeds)
         with self._greedy_policy() as policy:
             if self.n_seeds > 1:
-                results = self.evaluator.evaluate_seeds(policy, self._eval_generators())
+                results = self.evaluator.evaluate_seeds(policy, self._eval_generators(), only=None if seeds is None else order)
             else:
                 results = [self.evaluator.evaluate(policy, self._eval_generators())]
         rows = []
-        for k, res in enumerate(results):
-            lead = {"seed": k, "trials": self.trials, "seed_trials": self.seed_trials[k]} if self.n_seeds > 1 else {"trials": self.trials}
+        for k, res in zip(order, results, strict=True):
+            if self.n_seeds > 1:
+                point = self.trials if seeds is None else seeds[k]
+                lead = {"seed": k, "trials": point, "seed_trials": self.seed_trials[k]}
+            else:
+                lead = {"trials": self.trials}
             rows.append({**lead, "env_steps": self.env_steps, **res})
         cols = self._eval_columns()
         self.eval_rows.extend(rows)
@@ -570,7 +621,7 @@ class FalconTrainer:
         for row in rows:
             suffix = f"/seed_{row['seed']}" if self.n_seeds > 1 else ""
             if self.logger is not None:
-                step = self._tb_step()
+                step = row["trials"] if self.n_seeds > 1 and not self.gym else self._tb_step()
                 for key, tag in (("success_rate", "eval/success_rate"), ("normalized_step", "eval/normalized_step"),
                                  ("return", "eval/return"), ("length", "eval/length")):
                     if not math.isnan(row[key]):
@@ -579,7 +630,7 @@ class FalconTrainer:
                 ns, sr = row["normalized_step"], row["success_rate"]
                 self._say(
                     (f"seed {row['seed']:>3d}  " if self.n_seeds > 1 else "")
-                    + f"eval at {self.trials} {'episodes' if self.gym else 'trials'} / {self.env_steps} steps: "
+                    + f"eval at {row['trials']} {'episodes' if self.gym else 'trials'} / {self.env_steps} steps: "
                     f"success {'n/a' if math.isnan(sr) else f'{100 * sr:.1f}%'}  return {row['return']:.3f}  "
                     f"length {row['length']:.1f}" + ("" if math.isnan(ns) else f"  norm_step {ns:.3f}")
                 )
@@ -930,7 +981,8 @@ class FalconTrainer:
                 "next_eval": self.next_eval,
                 "eval_rows": [dict(r) for r in self.eval_rows],
                 **(
-                    {"seed_trials": list(self.seed_trials), "seed_blocks": [dataclasses.asdict(b) for b in self.seed_blocks]}
+                    {"seed_trials": list(self.seed_trials), "seed_blocks": [dataclasses.asdict(b) for b in self.seed_blocks],
+                     "seed_next_eval": list(self.seed_next_eval), "seed_last_eval": list(self.seed_last_eval)}
                     if self.n_seeds > 1
                     else {}
                 ),
@@ -975,6 +1027,9 @@ class FalconTrainer:
         if self.n_seeds > 1:
             self.seed_trials = [int(v) for v in t["seed_trials"]]
             self.seed_blocks = [BlockStats(**b) for b in t["seed_blocks"]]
+            # checkpoints before per-seed evaluation: every seed at the run's next point
+            self.seed_next_eval = [int(v) for v in t.get("seed_next_eval", [self.next_eval] * self.n_seeds)]
+            self.seed_last_eval = [int(v) for v in t.get("seed_last_eval", [self.next_eval - self.cfg.eval.every] * self.n_seeds)]
         if self.gym:
             self._say("note: a gym env's state cannot be checkpointed; the episode in flight restarts")
         elif isinstance(self.collector, FalconCollector):
@@ -1003,7 +1058,11 @@ class FalconTrainer:
         from torchrl.record.loggers import TensorboardLogger
 
         # The checkpoint at step T is written after the events of step T: purge only later ones.
-        purge = self._tb_step() + 1 if self.trials > 0 or self.env_steps > 0 else None
+        # Batched seeds log each seed's rows at its own trial count: the fastest seed's is the
+        # last step written before the checkpoint (purging from the slowest one's would drop
+        # the faster seeds' events for good: they are not logged again).
+        last = max(self.seed_trials) if self.n_seeds > 1 and not self.gym else self._tb_step()
+        purge = last + 1 if self.trials > 0 or self.env_steps > 0 else None
 
         class _Logger(TensorboardLogger):
             """TensorboardLogger writing into the run dir; on resume, events after the checkpoint are purged."""
