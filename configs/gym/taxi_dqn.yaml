@@ -1,10 +1,10 @@
 # TorchRL DQN on Taxi-v4: 500 states (one-hot), -1 per step, -10 for an illegal pick-up or
 # drop-off, +20 for a delivery; the threshold is a greedy mean return >= 7.0 over 50
 # held-out episodes (random starts; the registered reward threshold is 8). Same env, budget
-# and eval as taxi_falcon.yaml. The 5k budget: see taxi_falcon.yaml. Screened (seed 0): eps annealed
+# and eval as taxi_falcon.yaml. The 30k budget: see taxi_falcon.yaml. Screened (seed 0): eps annealed
 # over 8k frames instead of 4k: -200 at 2.5k (stopped for time).
 algo: dqn
-run: {name: taxi_dqn, seed: 0, env_steps: 5000}
+run: {name: taxi_dqn, seed: 0, env_steps: 30000}
 env:
   kind: gym
   id: Taxi-v4

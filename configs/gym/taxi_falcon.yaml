@@ -2,11 +2,11 @@
 # delivery): the tabular preset on the 500 one-hot states with Q in raw units, q_range
 # [-30, 20] (an illegal action's -10 plus the discounted value of the state), initial_q 0
 # (above every step's -1: untried actions are tried). Same env, budget and eval as taxi_dqn.yaml.
-# The 5k budget is what the shared 2-core benchmark machine allows (docs/benchmarks.md); Taxi
-# needs ~30-40k. Screened (seed 0, 50 eval episodes, greedy return at 2.5k / 5k / 7.5k steps):
-# this config -742 / -712 / -382; with propagation.backward_replay -722 at 2.5k (stopped for time).
+# Budget 30k env steps (was 5k, where neither learner delivered). Screened (seed 0, 50 eval
+# episodes, greedy return at 5k / 10k / 15k / 30k steps): -712 / -235 / -200 / -13.0 (54% of the
+# held-out episodes at >= 7); with propagation.backward_replay -722 at 2.5k (stopped for time).
 algo: falcon
-run: {name: taxi_falcon, seed: 0, env_steps: 5000}
+run: {name: taxi_falcon, seed: 0, env_steps: 30000}
 env:
   kind: gym
   id: Taxi-v4
