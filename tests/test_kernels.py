@@ -367,6 +367,30 @@ def test_lazy_update_behaves_like_tdupdate() -> None:
     assert "TDUpdate" in repr(u)
 
 
+def test_update_totals_from_the_raw_arrays_equal_the_tensors_sums() -> None:
+    # TDUpdate.totals (the trainer's per-step sums): the lazy numba result answers from its raw
+    # arrays without building tensors; the numbers must be those of the torch path's tensors.
+    a, b = pair()  # a: numba, b: torch
+    s, s2 = torch.full((1, D), 0.3), torch.full((1, D), 0.7)
+    for action, reward, done in [(2, 0.5, False), (2, 1.0, True), (1, 0.0, True), (2, 0.5, False)]:
+        args = (torch.tensor([action]), torch.tensor([reward]), s2, torch.tensor([done]))
+        u, v = a.update(s, args[0], args[1], *args[2:]), b.update(s, *args)
+        got = u.totals()  # before any field access: from the raw arrays
+        assert "_raw" in u.__dict__
+        want = (abs(float(v.td_error)), int(v.learn.learned), int(v.learn.created), int(v.clipped))
+        assert got == want and type(got[0]) is float and all(type(x) is int for x in got[1:])
+        assert u.totals() == got and u.q is not None and u.totals() == got  # materialised: the same numbers
+    first = b.update(s, torch.tensor([0]), torch.tensor([0.2]), s2, torch.tensor([False]))
+    assert first.totals()[2] == 1  # action 0 is new: the action field (rho 0.2) rejects every action-2 node
+    # several networks: the float64 sum over the networks that learned
+    c = TDFalcon(D, A, TDFalconConfig(backend="torch"), n_networks=3, seed=0)
+    out = c.update(torch.rand(3, D), torch.tensor([0, 1, 2]), torch.tensor([0.2, 0.4, 0.6]), torch.rand(3, D),
+                   torch.tensor([True, True, True]), active=torch.tensor([True, False, True]))
+    abs_sum, count, created, clipped = out.totals()
+    assert count == 2 and created == 2 and clipped == 0
+    assert abs_sum == float(out.td_error[0].double().abs() + out.td_error[2].double().abs())
+
+
 def test_backend_config_key() -> None:
     assert from_dict(TrainConfig, {"falcon": {"backend": "torch"}}).falcon.backend == "torch"
     with pytest.raises(ConfigError) as info:

@@ -1650,6 +1650,14 @@ def _lazy_class() -> type:
         def __init__(self, fo: np.ndarray, io: np.ndarray) -> None:
             object.__setattr__(self, "_raw", (fo, io))
 
+        def totals(self) -> tuple[float, int, int, int]:
+            raw = self.__dict__.get("_raw")
+            if raw is None or raw[0].shape[1] != 1:
+                return TDUpdate.totals(self)  # materialised, or several networks: the tensors' sums
+            fo, io = raw  # one network: TDUpdate.totals' numbers from the raw arrays (same values)
+            count = int(io[3, 0] != 0)
+            return (abs(float(fo[2, 0])) if count else 0.0), count, int(io[2, 0] != 0), int(io[4, 0] != 0)
+
         def __getattr__(self, name: str) -> Any:
             # Only called when normal lookup fails: the dataclass fields before materialising.
             raw = self.__dict__.get("_raw")

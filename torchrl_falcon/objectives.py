@@ -415,23 +415,8 @@ class FalconLoss(LossModule):
         """
         if out is None:
             return {"td_error_abs_sum": 0.0, "num_updates": 0, "nodes_created": 0, "q_clipped": 0}
-        learned = out.learn.learned.reshape(-1)
-        if learned.numel() == 1:  # one network, one transition (the paper's cycle): Python numbers, no reductions
-            count = int(learned)
-            return {
-                "td_error_abs_sum": abs(float(out.td_error)) if count else 0.0,
-                "num_updates": count,
-                "nodes_created": int(out.learn.created),
-                "q_clipped": int(out.clipped),
-            }
-        count = int(learned.sum())
-        abs_sum = float(torch.where(learned, out.td_error.reshape(-1).abs(), 0.0).sum(dtype=torch.float64)) if count else 0.0
-        return {
-            "td_error_abs_sum": abs_sum,
-            "num_updates": count,
-            "nodes_created": int(out.learn.created.sum()),
-            "q_clipped": int(out.clipped.sum()),
-        }
+        abs_sum, count, created, clipped = out.totals()
+        return {"td_error_abs_sum": abs_sum, "num_updates": count, "nodes_created": created, "q_clipped": clipped}
 
 
 def _per_agent(x: torch.Tensor, m: int, n: int, key: NestedKey) -> torch.Tensor:

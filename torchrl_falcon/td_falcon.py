@@ -210,6 +210,21 @@ class TDUpdate:
     clipped: torch.Tensor  # Q_new fell outside [0, 1] and was clipped into it
     learn: LearnResult
 
+    def totals(self) -> tuple[float, int, int, int]:
+        """The sums a training loop accumulates, as Python numbers.
+
+        ``(sum of |td_error| over the transitions that learned (in float64), transitions that
+        learned, nodes created, targets clipped)``. The numba backend's lazy result answers
+        from its raw arrays without building the tensors.
+        """
+        learned = self.learn.learned.reshape(-1)
+        if learned.numel() == 1:  # one network, one transition (the paper's cycle): no reductions
+            count = int(learned)
+            return (abs(float(self.td_error)) if count else 0.0), count, int(self.learn.created), int(self.clipped)
+        count = int(learned.sum())
+        abs_sum = float(torch.where(learned, self.td_error.reshape(-1).abs(), 0.0).sum(dtype=torch.float64)) if count else 0.0
+        return abs_sum, count, int(self.learn.created.sum()), int(self.clipped.sum())
+
 
 _FROZEN_FALCON = frozenset({
     "config", "spec", "art", "state_dim", "n_actions", "state_groups", "action_channel", "reward_channel",
