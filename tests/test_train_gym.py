@@ -216,7 +216,15 @@ def test_benchmark_merge_of_saved_runs(tmp_path) -> None:
     assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | falcon | 375 (250–500), 2/2 | 1.00 (1.00 – 1.00) | 10 nodes | {wall} | 4.0 |" in text
     assert f"| FrozenLake-v1 (deterministic) (>= 1) | {budget:,} | dqn | not reached, 0/1 | 0.00 (0.00 – 0.00) | 10 parameters | {wall} | n/a |" in text
     assert "Smoke run" in text  # fewer than 5 seeds
+    assert "seeds per row" in text and "Incomplete" not in text  # falcon 0-1, dqn 0: both rows present
     assert text.endswith("## Reading the table\n\nDQN wins nowhere here.\n") and f"--notes {notes}" in text
+    # five seeds of falcon only: a full table for the rows it has, the missing dqn row named
+    a.write_text(json.dumps([run("falcon", k, [[250, 0.0], [500, 1.0]]) for k in range(5)]))
+    assert benchmarks.main(["--merge", str(a), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "Smoke run" not in text and "(seeds 0..4)" in text
+    assert "**Incomplete:** no finished runs of FrozenLake-v1 (deterministic) / dqn" in text
+    assert "| dqn |" not in text
     b.write_text(json.dumps([run("dqn", 0, [[250, 0.0]], steps=budget + 1)]))
     with pytest.raises(SystemExit, match="merge runs of the current configs"):
         benchmarks.main(["--merge", str(a), str(b), "--out", str(out)])
