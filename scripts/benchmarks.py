@@ -226,7 +226,7 @@ def seeds_text(results: list[RunResult]) -> str:
 
 
 def write_report(path: Path, results: list[RunResult], envs: list[str], budgets: dict[str, int], evals: dict[str, dict],
-                 argv: list[str], seeds: int, full: bool = True, notes: Path | None = None,
+                 argv: list[str], full: bool = True, notes: Path | None = None,
                  missing: list[tuple[str, str]] = ()) -> None:
     cpus = os.cpu_count()
     commits = sorted({r.commit for r in results if r.commit})
@@ -334,7 +334,7 @@ def merge(args: argparse.Namespace) -> int:
     how = ["--collect", str(args.collect)] if args.collect else ["--merge", *(str(p) for p in args.merge)]
     if args.notes is not None:
         how += ["--notes", str(args.notes)]
-    write_report(args.out, results, envs, budgets, evals, how, seeds, full=seeds >= 5, notes=args.notes, missing=missing)
+    write_report(args.out, results, envs, budgets, evals, how, full=seeds >= 5, notes=args.notes, missing=missing)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
@@ -373,10 +373,10 @@ def main(argv: list[str] | None = None) -> int:
             # The report so far after every run (marked as partial): a long run cut short keeps its results.
             args.out.parent.mkdir(parents=True, exist_ok=True)
             done = sorted(results, key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
-            write_report(args.out, done, [e for e in envs if any(r.env == e for r in done)], budgets, evals, argv, args.seeds, full=False)
+            write_report(args.out, done, [e for e in envs if any(r.env == e for r in done)], budgets, evals, argv, full=False)
     results.sort(key=lambda r: (envs.index(r.env), algos.index(r.algo), r.seed))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_report(args.out, results, envs, budgets, evals, argv, args.seeds, full=steps is None and args.seeds >= 5, notes=args.notes)
+    write_report(args.out, results, envs, budgets, evals, argv, full=steps is None and args.seeds >= 5, notes=args.notes)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -429,9 +429,8 @@ class FalconTrainer:
         self._image_due = False
         self.next_eval = cfg.eval.every  # trials/episodes or env steps (eval.unit)
         self.eval_rows: list[dict[str, float]] = []
-        # run.seeds > 1 with eval.unit trials: each seed's next evaluation point and its last
-        # evaluated one (each seed is evaluated at its own trial count: _due_seeds)
-        self.seed_next_eval = [cfg.eval.every] * self.n_seeds
+        # run.seeds > 1 with eval.unit trials: each seed's last evaluated point (each seed is
+        # evaluated at its own trial count: _due_seeds)
         self.seed_last_eval = [0] * self.n_seeds
 
         self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
@@ -572,13 +571,8 @@ class FalconTrainer:
         due: dict[int, int] = {}
         every = self.cfg.eval.every
         for k, t in enumerate(self.seed_trials):
-            if t >= self.seed_next_eval[k]:
-                point = t - t % every  # the multiple reached (one field per seed: t itself)
-                self.seed_next_eval[k] = point + every
-            elif t >= total and self.seed_last_eval[k] < total:
-                point = int(total)
-            else:
-                continue
+            # the budget, or the last multiple of eval.every reached (one field per seed: t itself)
+            point = int(total) if t >= total else t - t % every
             if point > self.seed_last_eval[k]:
                 due[k] = point
                 self.seed_last_eval[k] = point
@@ -621,7 +615,7 @@ class FalconTrainer:
         for row in rows:
             suffix = f"/seed_{row['seed']}" if self.n_seeds > 1 else ""
             if self.logger is not None:
-                step = row["trials"] if self.n_seeds > 1 and not self.gym else self._tb_step()
+                step = row["trials"] if self.n_seeds > 1 else self._tb_step()  # batched seeds: minefield only
                 for key, tag in (("success_rate", "eval/success_rate"), ("normalized_step", "eval/normalized_step"),
                                  ("return", "eval/return"), ("length", "eval/length")):
                     if not math.isnan(row[key]):
@@ -982,7 +976,7 @@ class FalconTrainer:
                 "eval_rows": [dict(r) for r in self.eval_rows],
                 **(
                     {"seed_trials": list(self.seed_trials), "seed_blocks": [dataclasses.asdict(b) for b in self.seed_blocks],
-                     "seed_next_eval": list(self.seed_next_eval), "seed_last_eval": list(self.seed_last_eval)}
+                     "seed_last_eval": list(self.seed_last_eval)}
                     if self.n_seeds > 1
                     else {}
                 ),
@@ -1027,8 +1021,7 @@ class FalconTrainer:
         if self.n_seeds > 1:
             self.seed_trials = [int(v) for v in t["seed_trials"]]
             self.seed_blocks = [BlockStats(**b) for b in t["seed_blocks"]]
-            # checkpoints before per-seed evaluation: every seed at the run's next point
-            self.seed_next_eval = [int(v) for v in t.get("seed_next_eval", [self.next_eval] * self.n_seeds)]
+            # checkpoints before per-seed evaluation: every seed at the run's last point
             self.seed_last_eval = [int(v) for v in t.get("seed_last_eval", [self.next_eval - self.cfg.eval.every] * self.n_seeds)]
         if self.gym:
             self._say("note: a gym env's state cannot be checkpointed; the episode in flight restarts")
@@ -1061,7 +1054,7 @@ class FalconTrainer:
         # Batched seeds log each seed's rows at its own trial count: the fastest seed's is the
         # last step written before the checkpoint (purging from the slowest one's would drop
         # the faster seeds' events for good: they are not logged again).
-        last = max(self.seed_trials) if self.n_seeds > 1 and not self.gym else self._tb_step()
+        last = max(self.seed_trials) if self.n_seeds > 1 else self._tb_step()
         purge = last + 1 if self.trials > 0 or self.env_steps > 0 else None
 
         class _Logger(TensorboardLogger):
