@@ -41,6 +41,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from torchrl_falcon.provenance import run_commit, source_commit  # noqa: E402  (after the path insert)
+
 #: env name -> (title, threshold on the greedy mean return)
 ENVS: dict[str, tuple[str, float]] = {
     "frozenlake": ("FrozenLake-v1 (deterministic)", 1.0),
@@ -139,7 +141,7 @@ def run_one(env: str, algo: str, seed: int, steps: int | None, logdir: Path) -> 
         raise RuntimeError(f"{env} {algo} seed {seed} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
     r = read_run(env, algo, seed, Path(m.group(1).strip()))
     r.load = (load0 + os.getloadavg()[1]) / 2
-    r.commit = _COMMIT or commit()
+    r.commit = r.commit or _COMMIT or commit()
     return r
 
 
@@ -153,7 +155,9 @@ def read_run(env: str, algo: str, seed: int, run_dir: Path) -> RunResult:
         kind, size = "nodes", float(last["nodes"])
     else:
         kind, size = "parameters", float(dqn_parameters(run_dir / "config.yaml"))
-    return RunResult(env, algo, seed, str(run_dir), evals, int(last["env_steps"]), float(last["wall_s"]), kind, size)
+    r = RunResult(env, algo, seed, str(run_dir), evals, int(last["env_steps"]), float(last["wall_s"]), kind, size)
+    r.commit = run_commit(run_dir)  # the commit that ran it (None: a run dir from before provenance.json)
+    return r
 
 
 def dqn_parameters(config: Path) -> int:
@@ -203,12 +207,8 @@ _COMMIT: str | None = None  # set once when main() starts runs: HEAD may move wh
 
 
 def commit() -> str:
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + (" (with uncommitted changes)" if dirty else "")
+    head, dirty = source_commit(ROOT)
+    return "unknown" if head is None else head[:7] + (" (with uncommitted changes)" if dirty else "")
 
 
 def seeds_text(results: list[RunResult]) -> str:
@@ -231,6 +231,9 @@ def write_report(path: Path, results: list[RunResult], envs: list[str], budgets:
     cpus = os.cpu_count()
     commits = sorted({r.commit for r in results if r.commit})
     at = f"`{commits[0]}`" if len(commits) == 1 else ", ".join(f"`{c}`" for c in commits) if commits else f"`{commit()}` (the checkout at writing)"
+    unknown = sum(1 for r in results if not r.commit)
+    if commits and unknown:  # never credit a run to another run's commit
+        at += f" ({unknown} of {len(results)} runs recorded no commit; the checkout at writing: `{commit()}`)"
     eval_lines = "\n".join(
         f"- {ENVS[e][0]}: every {evals[e]['every']:,} env steps, {evals[e]['episodes']} held-out episodes (seed {evals[e]['seed']})"
         for e in envs
@@ -288,6 +291,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--collect", type=Path, metavar="LOGDIR",
                    help="write the report from the finished runs under LOGDIR (<env>_<algo>_s<seed>/<time>/, as this script names "
                         "them; the latest finished one per seed) instead of running: invocations cut short or split over seeds")
+    p.add_argument("--runs-commit", metavar="COMMIT",
+                   help="with --collect: the commit of run dirs that hold no provenance.json (runs from before it was "
+                        "written); without it such runs are reported at the checkout's commit, marked as such")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md", help="the report (and its .json)")
     p.add_argument("--notes", type=Path, metavar="MD", help="a markdown file appended to the report (e.g. the reading of the table)")
     return p.parse_args(argv)
@@ -316,6 +322,8 @@ def merge(args: argparse.Namespace) -> int:
     """``--merge``: one report from the per-run results of earlier invocations (their ``.json``)."""
     if args.collect:
         results = collect(args.collect)
+        for r in results:
+            r.commit = r.commit or args.runs_commit
     else:
         results = [RunResult(**{**d, "evals": [tuple(e) for e in d["evals"]]}) for p in args.merge for d in json.loads(p.read_text())]
     envs = [e for e in ENVS if any(r.env == e for r in results)]
@@ -332,6 +340,8 @@ def merge(args: argparse.Namespace) -> int:
     seeds = min(len({r.seed for r in results if (r.env, r.algo) == pair}) for pair in present)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     how = ["--collect", str(args.collect)] if args.collect else ["--merge", *(str(p) for p in args.merge)]
+    if args.collect and args.runs_commit:
+        how += ["--runs-commit", args.runs_commit]
     if args.notes is not None:
         how += ["--notes", str(args.notes)]
     write_report(args.out, results, envs, budgets, evals, how, full=seeds >= 5, notes=args.notes, missing=missing)

@@ -52,6 +52,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from torchrl_falcon.provenance import run_commit, source_commit  # noqa: E402  (after the path insert)
+
 TARGET = 0.9
 RUN_INFO = "compare_run.json"
 INSTALL_HINT = 'pip install -c constraints.txt -e ".[stats]"'
@@ -151,13 +153,8 @@ def interval_estimates(scores: np.ndarray, reps: int = 10000, seed: int = 0) -> 
 
 def git_commit(root: Path = ROOT) -> str:
     """``HEAD``'s hash, ``+dirty`` if tracked files differ from it; ``unknown`` outside git."""
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
+    head, dirty = source_commit(root)
+    return "unknown" if head is None else head + ("+dirty" if dirty else "")
 
 
 def _read_csv(path: Path) -> list[dict[str, str]]:
@@ -213,7 +210,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
             "seed": f"{run.get('seed', 0)}:{k}" if seeds > 1 else str(run.get("seed", 0)),
             "batched": seeds,
             "run_dir": str(run_dir),
-            "commit": info.get("commit", "unknown"),
+            "commit": info.get("commit") or run_commit(run_dir) or "unknown",
             "eval": per.get(k, {}),
             "eval_every": int(ev.get("every", 100)),
             "trials": int(m["trials"]) if m else int(run.get("trials", 0)),

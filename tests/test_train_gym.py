@@ -243,3 +243,25 @@ def test_cliffwalking_falcon_reaches_the_optimal_return(tmp_path) -> None:
     rows = read(run_dir / "metrics.csv")
     assert any(float(r["return"]) == -13.0 for r in rows)  # a block of 20 episodes all on the optimal path
     assert float(read(run_dir / "eval.csv")[-1]["return"]) == -13.0
+
+
+def test_benchmark_collect_names_each_runs_commit(tmp_path) -> None:
+    import json
+
+    budget, _ = benchmarks.check_same_budget("frozenlake")
+    logdir = tmp_path / "runs"
+    for seed, commit in ((0, "1234567890abcdef"), (1, None)):
+        run_dir = logdir / f"frozenlake_falcon_s{seed}" / "20261217-000000"
+        run_dir.mkdir(parents=True)
+        (run_dir / "eval.csv").write_text(f"env_steps,return\n{budget // 2},0.0\n{budget},1.0\n")
+        (run_dir / "metrics.csv").write_text(f"env_steps,wall_s,nodes\n{budget},2.0,10\n")
+        if commit is not None:  # what FalconTrainer writes at a run's start
+            (run_dir / "provenance.json").write_text(json.dumps([{"commit": commit, "dirty": False}]))
+    out = tmp_path / "c.md"
+    assert benchmarks.main(["--collect", str(logdir), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "from runs at commit `1234567` (1 of 2 runs recorded no commit; the checkout at writing: `" in text
+    assert benchmarks.main(["--collect", str(logdir), "--runs-commit", "cea6a01", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "from runs at commit `1234567`, `cea6a01`" in text and "--runs-commit cea6a01" in text
+    assert "| FrozenLake-v1 (deterministic) (>= 1) |" in text and "2/2" in text

@@ -10,6 +10,7 @@ import pytest
 import torch
 from helpers import ROOT, load_script, read_rows, strip_timing, tiny_minefield
 
+from torchrl_falcon import provenance
 from torchrl_falcon.checkpoint import CheckpointError, previous_path
 from torchrl_falcon.config import ConfigError
 from torchrl_falcon.trainer import CHECKPOINT_NAME, FalconTrainer, load_train_config
@@ -102,6 +103,9 @@ def test_tiny_run_writes_outputs(tmp_path, capsys) -> None:
     (run_dir,) = (tmp_path / "runs" / "tiny").iterdir()
     assert (run_dir / "config.yaml").is_file()
     assert load_train_config(run_dir / "config.yaml").env.n_agents == 2  # the resolved config
+    (entry,) = provenance.read(run_dir)  # the commit and versions that produced the run
+    assert entry["commit"] == provenance.source_commit(ROOT)[0]  # this checkout's HEAD (None outside git)
+    assert entry["versions"]["torch"] == torch.__version__ and entry["argv"]
     rows = read_rows(run_dir / "metrics.csv")
     assert [int(r["trials"]) for r in rows] == [10, 20, 30]
     assert set(rows[0]) >= {"trials", "success", "hit_mine", "collision", "timeout", "normalized_step", "nodes", "epsilon", "wall_s"}
@@ -156,6 +160,7 @@ def test_resume_gives_the_same_run(tmp_path, stop_step, extra) -> None:
         assert part.env.dynamics.turn.tolist() == [1, 1]
     resumed = FalconTrainer(tiny_cfg(*extra), run_dir, resume=True, quiet=True, stream=sys.stdout)
     assert resumed.env_steps == stop_step
+    assert len(provenance.read(run_dir)) == 2  # the first start and the resume
     assert resumed.train().status == "completed"
     assert strip_timing(read_rows(run_dir / "metrics.csv")) == strip_timing(full_rows)
     assert resumed.env_steps == full.env_steps
@@ -212,3 +217,31 @@ def test_ctrl_c_saves_checkpoint_and_exits_cleanly(tmp_path) -> None:
 def test_config_error_type() -> None:
     with pytest.raises(ConfigError):
         tiny_cfg("run.trials=0")
+
+
+def test_provenance_names_the_commit_and_refuses_a_corrupt_file(tmp_path) -> None:
+    import subprocess
+
+    repo = tmp_path / "repo"
+    (repo / "pkg").mkdir(parents=True)
+    (repo / "pkg" / "mod.py").write_text("x = 1\n")
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    subprocess.run([*git, "add", "."], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "one"], check=True)
+    head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    assert provenance.source_commit(repo / "pkg") == (head, False)
+    (repo / "pkg" / "mod.py").write_text("x = 2\n")
+    assert provenance.source_commit(repo / "pkg") == (head, True)  # tracked file changed
+    (repo / "venv").mkdir()  # an untracked folder inside the checkout (a wheel in a venv) is not its code
+    assert provenance.source_commit(repo / "venv") == (None, False)
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    assert provenance.run_commit(run_dir) is None  # a run dir from before provenance.json
+    provenance.record(run_dir)
+    provenance.record(run_dir)
+    assert len(provenance.read(run_dir)) == 2
+    (run_dir / provenance.PROVENANCE_NAME).write_text("{not json")
+    with pytest.raises(ValueError, match=r"provenance\.json is not valid JSON"):
+        provenance.read(run_dir)

@@ -51,6 +51,11 @@ class EpsilonConfig:
         return max(self.floor, eps)
 
 
+# A mask with at most this many entries (a single decision) is checked on a host list: one
+# read instead of three ops and a sync.
+_SMALL = 64
+
+
 def check_action_mask(mask: torch.Tensor | None, shape: torch.Size, name: str = "action_mask") -> torch.Tensor | None:
     """Check a feasibility mask matches ``shape`` and leaves at least one action everywhere."""
     if mask is None:
@@ -59,7 +64,6 @@ def check_action_mask(mask: torch.Tensor | None, shape: torch.Size, name: str = 
         raise ValueError(f"{name} has shape {tuple(mask.shape)}, expected {tuple(shape)} (one bool per action)")
     if mask.dtype != torch.bool:
         mask = as_bool_flags(name, mask)  # 0.5 or NaN is an error, not True
-    # Small masks: one host read instead of three ops and a sync.
     if mask.numel() <= _SMALL and all(any(row) for row in mask.reshape(-1, mask.shape[-1]).tolist()):
         return mask
     empty = ~mask.any(-1)
@@ -67,45 +71,6 @@ def check_action_mask(mask: torch.Tensor | None, shape: torch.Size, name: str = 
         idx = tuple(int(i) for i in empty.nonzero()[0])
         raise ValueError(f"{name} at index {idx} marks every action infeasible; at least one action must be allowed")
     return mask
-
-
-# Inputs with at most this many entries (a single decision) take the small paths: the same
-# random draws (same shapes, same order) and the same decisions, decided on host lists
-# instead of in a dozen tiny tensor ops.
-_SMALL = 64
-
-
-def _argmax_keys(keys: list[float], allowed: list[bool]) -> int:
-    """``keys.masked_fill(~allowed, -1.0).argmax()`` on lists (first index among equal keys)."""
-    best, idx = -2.0, 0
-    for i, (k, ok) in enumerate(zip(keys, allowed, strict=True)):
-        k = k if ok else -1.0
-        if k > best:
-            best, idx = k, i
-    return idx
-
-
-def _epsilon_greedy_small(
-    values: torch.Tensor, eps: torch.Tensor, mask: torch.Tensor | None, generator: torch.Generator | None,
-    tie_break: TieBreak = "random",
-) -> tuple[torch.Tensor, torch.Tensor]:
-    n_act = values.shape[-1]
-    batch = values.shape[:-1]
-    rows = values.reshape(-1, n_act).tolist()
-    masks = [[True] * n_act] * len(rows) if mask is None else mask.reshape(-1, n_act).tolist()
-    keys = torch.rand(values.shape, generator=generator).reshape(-1, n_act).tolist()  # masked_argmax's draw
-    greedy = []
-    for v, m, k in zip(rows, masks, keys, strict=True):
-        vm = [x if ok else float("-inf") for x, ok in zip(v, m, strict=True)]
-        top = max(vm)
-        best = [x == top and ok for x, ok in zip(vm, m, strict=True)]
-        greedy.append(best.index(True) if tie_break == "index" else _argmax_keys(k, best))
-    explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)
-    flags = explore.reshape(-1).tolist()
-    if any(flags):
-        rand = torch.rand((*batch, n_act), generator=generator).reshape(-1, n_act).tolist()  # random_action's draw
-        greedy = [_argmax_keys(r, m) if f else g for r, m, f, g in zip(rand, masks, flags, greedy, strict=True)]
-    return torch.tensor(greedy, dtype=torch.long, device=values.device).reshape(batch), explore
 
 
 def masked_argmax(
@@ -163,8 +128,6 @@ def epsilon_greedy(
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
     if not mask_checked:
         mask = check_action_mask(mask, values.shape)
-    if values.numel() <= _SMALL and torch.broadcast_shapes(values.shape[:-1], eps.shape) == values.shape[:-1]:
-        return _epsilon_greedy_small(values, eps, mask, generator, tie_break)
     batch = values.shape[:-1]
     greedy = masked_argmax(values, mask, generator, tie_break)
     explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)

@@ -75,6 +75,38 @@ def keyed(fn: Callable) -> Callable:
     return wrapper
 
 
+# ---------------------------------------------------------------------------------------------
+# Eqs. (1), (3), (4): the one torch copy of each. FusionART's generic forms and TDFalcon's
+# Q-for-all-actions form compute every choice term, match and readout through these three;
+# the numba backend (kernels.py) has its own compiled copy, held to the same bits by the tests.
+def choice_term(gamma: float, overlap: torch.Tensor, denominator: torch.Tensor) -> torch.Tensor:
+    """One channel's term of eq. (1): ``gamma_k |x_k ^ w_jk| / (alpha_k + |w_jk|)``.
+
+    ``overlap`` is ``|x_k ^ w_jk|`` and ``denominator`` ``alpha_k + |w_jk|``, broadcastable;
+    the choice value T_j is the sum of the terms in channel order (gamma_k = 0 terms left out).
+    """
+    return gamma * overlap / denominator
+
+
+def channel_match(overlap: torch.Tensor, norm_x: torch.Tensor, norms_positive: bool = False) -> torch.Tensor:
+    """Eq. (4)'s match of one channel, ``|x_k ^ w_jk| / |x_k|`` (a node passes when it is >= rho_k).
+
+    ``|x_k| = 0`` (an all-zero input without complement coding) matches every node (1).
+    ``norms_positive=True``: the caller knows ``|x_k| > 0`` and the guard is skipped (where it
+    is not, 0 / 0 is nan, which fails ``>= rho`` and passes ``< rho``: callers that test
+    failure with ``<`` get the guard's answer for free).
+    """
+    if norms_positive:
+        return overlap / norm_x
+    return torch.where(norm_x > 0, overlap / norm_x.clamp_min(torch.finfo(overlap.dtype).tiny), torch.ones_like(overlap))
+
+
+def readout(x: torch.Tensor | None, template: torch.Tensor) -> torch.Tensor:
+    """Eq. (3), a channel's readout ``x_k ^ w_Jk`` of the winner J; a channel not presented
+    (``x`` None: the all-ones N) reads the template itself."""
+    return template if x is None else torch.minimum(x, template)
+
+
 class CapacityError(RuntimeError):
     """Raised when a network must commit a node but has reached ``max_nodes``."""
 
@@ -600,8 +632,7 @@ class FusionART(nn.Module):
         for k, ok in enumerate(overlaps):
             if gamma[k] == 0.0:
                 continue
-            denom = den[..., k].reshape(self.n_networks, *([1] * (ok.dim() - 2)), j + 1)
-            term = gamma[k] * ok / denom
+            term = choice_term(gamma[k], ok, den[..., k].reshape(self.n_networks, *([1] * (ok.dim() - 2)), j + 1))
             t = term if t is None else t + term
         if t is None:
             raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
@@ -658,12 +689,12 @@ class FusionART(nn.Module):
         t = self.choice_from_overlaps([self.channel_overlap(k, e, j) for k, e in enumerate(enc)], n_cols=j)
         winner = self.argmax_ties(t)
         rows = self.gather_nodes(winner, j)
-        readout = [torch.minimum(e, rows[..., self.slices[k]]) for k, e in enumerate(enc)]
+        out = [readout(e, rows[..., self.slices[k]]) for k, e in enumerate(enc)]
         committed = winner < j
         lead = (self.n_networks,) + (1,) * (winner.dim() - 1)
         # Public index of the uncommitted node is each network's own count.
         index = torch.where(committed, winner, self.num_nodes.reshape(lead).expand_as(winner))
-        return Prediction(index, committed, readout, t.gather(-1, winner.unsqueeze(-1)).squeeze(-1))
+        return Prediction(index, committed, out, t.gather(-1, winner.unsqueeze(-1)).squeeze(-1))
 
     # ------------------------------------------------------------------ learn, eqs. (1), (2), (4), (5)
     def _search_order(self, t: torch.Tensor) -> torch.Tensor:
@@ -722,7 +753,7 @@ class FusionART(nn.Module):
         passes = torch.ones_like(t, dtype=torch.bool)
         exact: torch.Tensor | None = None
         for k, ok in enumerate(overlaps):
-            match = self._channel_match(enc[k], ok).gather(-1, order)
+            match = channel_match(ok, enc[k].sum(-1, keepdim=True)).gather(-1, order)
             if k in self.exact_overwrite:
                 e = match >= 1.0
                 exact = e if exact is None else exact & e
@@ -745,13 +776,6 @@ class FusionART(nn.Module):
         over = None if exact is None else exact.gather(-1, first.unsqueeze(-1)).squeeze(-1)
         return winner, first, over
 
-    @staticmethod
-    def _channel_match(xk: torch.Tensor, ok: torch.Tensor, norm_x: torch.Tensor | None = None) -> torch.Tensor:
-        """Eq. (4) match |x ^ w| / |x| of one channel; |x| = 0 (an all-zero input without
-        complement coding) matches everything."""
-        norm_x = xk.sum(-1, keepdim=True) if norm_x is None else norm_x
-        return torch.where(norm_x > 0, ok / norm_x.clamp_min(torch.finfo(ok.dtype).tiny), torch.ones_like(ok))
-
     def _matches(
         self, enc: Sequence[torch.Tensor], overlaps: Sequence[torch.Tensor], rho: Sequence[float], norms_positive: bool = False
     ) -> torch.Tensor | None:
@@ -764,12 +788,7 @@ class FusionART(nn.Module):
         for k, ok in enumerate(overlaps):
             if rho[k] <= 0:
                 continue  # match >= 0 always holds
-            norm_x = enc[k].sum(-1, keepdim=True)
-            if norms_positive:
-                p = ok / norm_x >= rho[k]
-                passes = p if passes is None else passes & p
-                continue
-            p = self._channel_match(enc[k], ok, norm_x) >= rho[k]
+            p = channel_match(ok, enc[k].sum(-1, keepdim=True), norms_positive) >= rho[k]
             passes = p if passes is None else passes & p
         return passes
 
@@ -802,9 +821,7 @@ class FusionART(nn.Module):
         exact = None
         if self.exact_overwrite and passes is not None:
             for c in self.exact_overwrite:
-                norm_x = enc[c].sum(-1, keepdim=True)
-                m = overlaps[c] / norm_x if norms_positive else self._channel_match(enc[c], overlaps[c], norm_x)
-                e = m >= 1.0
+                e = channel_match(overlaps[c], enc[c].sum(-1, keepdim=True), norms_positive) >= 1.0
                 exact = e if exact is None else exact & e
             exact = exact & ~passes
             exact[..., j] = False

@@ -471,6 +471,36 @@ if NUMBA_AVAILABLE:
         meta[nslots + s] = meta[2 * nslots]
         return s
 
+    # Eqs. (1) and (4): the one compiled copy of each (scalars; numba inlines them in the loops).
+    @_jit
+    def _term(gm, o, den):
+        """Eq. (1), one channel's term gamma_k |x_k ^ w_jk| / (alpha_k + |w_jk|): o = the overlap, den = the denominator."""
+        return (gm * o) / den
+
+    @_jit
+    def _match(o, den):
+        """Eq. (4)'s match |x_k ^ w_jk| / |x_k|: o = the overlap, den = the input norm (or its guarded max(|x|, tiny))."""
+        return o / den
+
+    @_jit
+    def _match_ok(o, den, rho):
+        """Eq. (4): the match passes vigilance rho (a nan match, 0 / 0, fails)."""
+        return _match(o, den) >= rho
+
+    @_jit
+    def _group_vigilance(o, nx, rho, tiny, cnt_n, pb):
+        """Clear pb[j] for the nodes failing vigilance rho on one channel (overlaps o, input norm nx, eq. 4).
+
+        |x| = 0 (an all-zero, uncoded state group) matches every node; ``tiny`` > 0 divides by
+        max(|x|, tiny) (FusionART's guarded quotient), 0 by |x|.
+        """
+        if rho <= 0 or not nx > 0:
+            return
+        den = max(nx, tiny)
+        for j in range(cnt_n):
+            if not _match_ok(o[j], den, rho):
+                pb[j] = 0
+
     @_jit
     def _vigilance(n, s, g0, cnt_n, g, chan, so, snorm, aw, anorm, orr, rnorm, tiny, pb):
         """Clear pb[j] for nodes failing vigilance (eq. 4) on state groups g0.., the action and the reward channel.
@@ -481,25 +511,14 @@ if NUMBA_AVAILABLE:
         path's, FusionART._matches with positive norms).
         """
         for gg in range(g0, g):
-            rho = chan[2, gg]
-            nx = snorm[n, s, gg]
-            if rho <= 0 or not nx > 0:
-                continue
-            o = so[n, s, gg]
-            den = max(nx, tiny)
-            for j in range(cnt_n):
-                if not (o[j] / den >= rho):
-                    pb[j] = 0
-        rho = chan[2, g]
-        if rho > 0:
-            for j in range(cnt_n):
-                if not (aw[j] / anorm >= rho):
-                    pb[j] = 0
+            _group_vigilance(so[n, s, gg], snorm[n, s, gg], chan[2, gg], tiny, cnt_n, pb)
+        _group_vigilance(aw, anorm, chan[2, g], tiny, cnt_n, pb)  # |one-hot a| = 1 > 0
         rho = chan[2, g + 1]
         if rho > 0 and (rnorm > 0 or tiny == 0):
+            # the reward field (r, 1 - r) has norm 1; tiny = 0 (the update path) divides by it unguarded
             rden = max(rnorm, tiny)
             for j in range(cnt_n):
-                if not (orr[j] / rden >= rho):
+                if not _match_ok(orr[j], rden, rho):
                     pb[j] = 0
 
     @_jit
@@ -507,25 +526,25 @@ if NUMBA_AVAILABLE:
         """st = (first) or st += gamma_g |x_g ^ w_jg| / (alpha_g + |w_jg|) over the committed nodes (eq. 1, one state group)."""
         if first:
             for j in range(cnt_n):
-                st[j] = (gm * o[j]) / (al + nr[j])
+                st[j] = _term(gm, o[j], al + nr[j])
         else:
             for j in range(cnt_n):
-                st[j] = st[j] + (gm * o[j]) / (al + nr[j])
+                st[j] = st[j] + _term(gm, o[j], al + nr[j])
 
     @_jit
-    def _state_term(n, s, cnt_n, ci, chan, tab, so, snorm, st):
-        """sum_g gamma_g |x_g ^ w_jg| / (alpha_g + |w_jg|) per node into st; returns (present, uncommitted term)."""
+    def _state_term(cnt_n, ci, chan, tabn, so_, xn, st):
+        """sum_g gamma_g |x_g ^ w_jg| / (alpha_g + |w_jg|) per node into st (so_ [G, cap]: the state's
+        overlaps, xn [G] its group norms); returns (present, uncommitted term)."""
         has = False
         su = chan[0, 0] - chan[0, 0]
-        tabn = tab[n]
         for g in range(ci[_G]):
             gm = chan[1, g]
             if gm == 0:
                 continue
-            o = so[n, s, g]
+            o = so_[g]
             nr = tabn[ci[_RN] + g]
             al = chan[0, g]
-            tu = (gm * snorm[n, s, g]) / (al + chan[3, g])
+            tu = _term(gm, xn[g], al + chan[3, g])
             _group_term(not has, cnt_n, gm, o, al, nr, st)
             su = tu if not has else su + tu
             has = True
@@ -625,32 +644,30 @@ if NUMBA_AVAILABLE:
         return cnt
 
     @_jit
-    def _q_net(n, s, cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, rs, qout):
-        """Q(s, a) for every action of network n (eqs. 1-3), state scanned in slot s."""
-        cnt_n = cnt[n]
+    def _q_row(cnt_n, ci, chan, sc, tabn, so_, xn, tmp, tmpi, bmx, pb, rs, qrow):
+        """Q(s, a) for every action of one network (eqs. 1-3; predict vigilance, eq. 4) into qrow [A].
+
+        ``so_`` [G, cap]: the state's overlaps |x_g ^ w_jg| with the nodes, ``xn`` [G] its group
+        norms (a scan slot, or a batched query's scratch). The one Q path: act, update and
+        the batched q_values all call it.
+        """
         g = ci[_G]
-        tabn = tab[n]
         st = tmp[0]
         tt = tmp[1]
-        has_s, su = _state_term(n, s, cnt_n, ci, chan, tab, so, snorm, st)
+        has_s, su = _state_term(cnt_n, ci, chan, tabn, so_, xn, st)
         ga = chan[1, g]
         gr = chan[1, g + 1]
-        atu = (ga * sc[_ONE]) / (chan[0, g] + chan[3, g])
-        rtu = (gr * chan[3, g + 1]) / (chan[0, g + 1] + chan[3, g + 1])
+        atu = _term(ga, sc[_ONE], chan[0, g] + chan[3, g])
+        rtu = _term(gr, chan[3, g + 1], chan[0, g + 1] + chan[3, g + 1])
         tu = _combine1(has_s, su, ga, atu, gr, rtu)
         pv = ci[_PV]
         neginf = sc[_NEGINF]
         if pv == 2:
-            # predict vigilance on the state groups: o / |x| < rho fails (nan does not)
+            # predict vigilance on the state groups (the uncommitted node passes)
             for j in range(cnt_n):
                 pb[j] = 1
             for gg in range(g):
-                o = so[n, s, gg]
-                nx = snorm[n, s, gg]
-                rho = chan[2, gg]
-                for j in range(cnt_n):
-                    if o[j] / nx < rho:
-                        pb[j] = 0
+                _group_vigilance(so_[gg], xn[gg], chan[2, gg], sc[_ZERO], cnt_n, pb)
         rt = tabn[ci[_RRT]]
         tie_random = ci[_TIE_RANDOM] == 1
         rho_a = chan[2, g]
@@ -660,14 +677,15 @@ if NUMBA_AVAILABLE:
             if pv >= 1:
                 aw = tabn[ci[_RA] + a]
                 for j in range(cnt_n):
-                    if aw[j] / anorm < rho_a:
+                    if not _match_ok(aw[j], anorm, rho_a) or (pv == 2 and pb[j] == 0):
                         tt[j] = neginf
-                if pv == 2:
-                    for j in range(cnt_n):
-                        if pb[j] == 0:
-                            tt[j] = neginf
             win = _argmax_ties(tt, tmpi[1], cnt_n, tu, tie_random, rs, bmx)
-            qout[n, a] = sc[_INITQ] if win == cnt_n else tabn[ci[_RQ], win]
+            qrow[a] = sc[_INITQ] if win == cnt_n else tabn[ci[_RQ], win]
+
+    @_jit
+    def _q_net(n, s, cnt, ci, chan, sc, tab, so, snorm, tmp, tmpi, bmx, pb, rs, qout):
+        """Q(s, a) for every action of network n, state scanned in slot s (:func:`_q_row`)."""
+        _q_row(cnt[n], ci, chan, sc, tab[n], so[n, s], snorm[n, s], tmp, tmpi, bmx, pb, rs, qout[n])
 
     @_jit
     def _check_unit(x, nn, d):
@@ -770,7 +788,7 @@ if NUMBA_AVAILABLE:
         tt = tmp[1]
         orr = tmp[2]
         rt = tmp[3]
-        has_s, su = _state_term(n, s, cnt_n, ci, chan, tab, so, snorm, st)
+        has_s, su = _state_term(cnt_n, ci, chan, tabn, so[n, s], snorm[n, s], st)
         r0 = qn
         r1 = one - qn
         rnorm = r0 + r1
@@ -784,10 +802,10 @@ if NUMBA_AVAILABLE:
         nr = tabn[ci[_RN] + g + 1]
         if gr != 0:
             for j in range(cnt_n):
-                rt[j] = (gr * orr[j]) / (ar + nr[j])
+                rt[j] = _term(gr, orr[j], ar + nr[j])
         _combine(cnt_n, has_s, st, ga, tabn[ci[_RAT] + a], gr, rt, tt)
-        atu = (ga * one) / (chan[0, g] + chan[3, g])
-        rtu = (gr * rnorm) / (ar + chan[3, g + 1])
+        atu = _term(ga, one, chan[0, g] + chan[3, g])
+        rtu = _term(gr, rnorm, ar + chan[3, g + 1])
         tu = _combine1(has_s, su, ga, atu, gr, rtu)
         aw = tabn[ci[_RA] + a]
         anorm = sc[_ANORM]
@@ -806,7 +824,7 @@ if NUMBA_AVAILABLE:
                     ex = True
                     for gg in range(g):
                         nx = snorm[n, s, gg]
-                        if nx > 0 and not (so[n, s, gg][j] / nx >= one):
+                        if nx > 0 and not _match_ok(so[n, s, gg][j], nx, one):
                             ex = False
                             break
                     if ex:
@@ -854,7 +872,7 @@ if NUMBA_AVAILABLE:
         nx0 = snorm[n, s, 0]
         tiny = sc[_TINY]
         for j in range(cnt_n):
-            mtm[j] = o0[j] / max(nx0, tiny) if nx0 > 0 else one
+            mtm[j] = _match(o0[j], max(nx0, tiny)) if nx0 > 0 else one
             pb[j] = 1
         # the other channels: the sorted search's guarded quotient (FusionART._channel_match)
         _vigilance(n, s, 1, cnt_n, g, chan, so, snorm, aw, anorm, orr, rnorm, tiny, pb)
@@ -1089,67 +1107,26 @@ if NUMBA_AVAILABLE:
 
     @_jit
     def k_qbatch(x, out, w, cnt, tab, ci, chan, sc, ops, po, off, src, comp, xe, xn, o, tmp, tmpi, bmx, pb, regs, regs1, rs, u):
-        """Q(s, a) for a batch ``x [N, B, D]`` (eqs. 1-3): per query one pass over the nodes."""
+        """Q(s, a) for a batch ``x [N, B, D]`` (eqs. 1-3): per query one pass over the nodes for its
+        overlaps (``o`` [G, cap], norms ``xn`` [G]), then :func:`_q_row`."""
         nn = x.shape[0]
         nb = x.shape[1]
         g = ci[_G]
-        na = ci[_A]
         if ci[_TIE_RANDOM] == 1:
             _seed(rs, u[0], u[1])
         for n in range(nn):
             if not _check_unit(x[n], nb, ci[_D]):
                 return BAD_INPUT
         one = sc[_ONE]
-        neginf = sc[_NEGINF]
-        tie_random = ci[_TIE_RANDOM] == 1
-        pv = ci[_PV]
-        ga = chan[1, g]
-        gr = chan[1, g + 1]
-        atu = (ga * one) / (chan[0, g] + chan[3, g])
-        rtu = (gr * chan[3, g + 1]) / (chan[0, g + 1] + chan[3, g + 1])
-        st = tmp[0]
-        tt = tmp[1]
-        rho_a = chan[2, g]
-        anorm = sc[_ANORM]
         for n in range(nn):
             cnt_n = cnt[n]
             tabn = tab[n]
-            rt = tabn[ci[_RRT]]
             for b in range(nb):
                 _encode(x[n], b, xe, ci, src, comp, one)
-                has_s = False
-                su = one - one
                 for gg in range(g):
                     xn[gg] = _plan_row(ops, po[gg], po[gg + 1], xe, off[gg], xe, off[gg], regs1)
                     _plan_nodes(ops, po[gg], po[gg + 1], xe, off[gg], tabn, off[gg], cnt_n, o[gg], regs)
-                    gm = chan[1, gg]
-                    if gm == 0:
-                        continue
-                    al = chan[0, gg]
-                    nr = tabn[ci[_RN] + gg]
-                    og = o[gg]
-                    tu_ = (gm * xn[gg]) / (al + chan[3, gg])
-                    _group_term(not has_s, cnt_n, gm, og, al, nr, st)
-                    su = tu_ if not has_s else su + tu_
-                    has_s = True
-                tu = _combine1(has_s, su, ga, atu, gr, rtu)
-                if pv == 2:
-                    for j in range(cnt_n):
-                        pb[j] = 1
-                    for gg in range(g):
-                        og = o[gg]
-                        for j in range(cnt_n):
-                            if og[j] / xn[gg] < chan[2, gg]:
-                                pb[j] = 0
-                for a in range(na):
-                    _combine(cnt_n, has_s, st, ga, tabn[ci[_RAT] + a], gr, rt, tt)
-                    if pv >= 1:
-                        aw = tabn[ci[_RA] + a]
-                        for j in range(cnt_n):
-                            if aw[j] / anorm < rho_a or (pv == 2 and pb[j] == 0):
-                                tt[j] = neginf
-                    win = _argmax_ties(tt, tmpi[1], cnt_n, tu, tie_random, rs, bmx)
-                    out[n, b, a] = sc[_INITQ] if win == cnt_n else tabn[ci[_RQ], win]
+                _q_row(cnt_n, ci, chan, sc, tabn, o, xn, tmp, tmpi, bmx, pb, rs, out[n, b])
         return OK
 
 

@@ -31,7 +31,14 @@ from torchrl_falcon.exploration import (
     masked_argmax,
     random_action,
 )
-from torchrl_falcon.fusion_art import FusionART, LearnResult, keyed
+from torchrl_falcon.fusion_art import (
+    FusionART,
+    LearnResult,
+    channel_match,
+    choice_term,
+    keyed,
+    readout,
+)
 from torchrl_falcon.validation import as_bool_flags, check_interval_tensor, check_unit_tensor
 
 TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
@@ -454,10 +461,10 @@ class TDFalcon(nn.Module):
         den = art.denominators(j)  # [N, J+1, K]
         terms: dict[str, Any] = {"den": den, "o_a": self._action_overlaps(j), "term_a": None, "term_r": None}
         if art.gamma[ka] != 0.0:
-            terms["term_a"] = art.gamma[ka] * terms["o_a"] / den[..., ka].unsqueeze(1)
+            terms["term_a"] = choice_term(art.gamma[ka], terms["o_a"], den[..., ka].unsqueeze(1))
         if art.gamma[kr] != 0.0:
             ones_r = art.weight.new_ones(self.n_networks, 1, art.widths[kr])
-            terms["term_r"] = art.gamma[kr] * art.channel_overlap(kr, ones_r, j) / den[..., kr].unsqueeze(1)
+            terms["term_r"] = choice_term(art.gamma[kr], art.channel_overlap(kr, ones_r, j), den[..., kr].unsqueeze(1))
         return terms
 
     def _q_of_winner(self, winner: torch.Tensor, j: int) -> torch.Tensor:
@@ -465,12 +472,11 @@ class TDFalcon(nn.Module):
         art, cfg = self.art, self.config
         n = self.n_networks
         flat = winner.reshape(n, -1)
-        w = art.weight[:, :, art.slices[self.reward_channel]]
+        w = art.weight[:, :, art.slices[self.reward_channel]]  # [N, cap, 2]
         idx = flat if j < art.capacity else flat.clamp_max(art.capacity - 1)
-        if cfg.q_readout == "lower":
-            q = w[..., 0].gather(1, idx)
-        else:
-            q = 0.5 * (w[..., 0].gather(1, idx) + 1.0 - w[..., 1].gather(1, idx))
+        # Eq. (3) with the reward field not presented (N = all ones): the winner's template itself.
+        r = readout(None, w.gather(1, idx.unsqueeze(-1).expand(-1, -1, w.shape[-1])))  # [N, M, 2]
+        q = r[..., 0] if cfg.q_readout == "lower" else 0.5 * (r[..., 0] + 1.0 - r[..., 1])
         q = self._raw_q(q)
         return torch.where(flat == j, cfg.initial_q, q).reshape(winner.shape)
 
@@ -618,7 +624,7 @@ class TDFalcon(nn.Module):
         for g, o in enumerate(o_s):
             if art.gamma[g] == 0.0:
                 continue
-            term = art.gamma[g] * o.unsqueeze(-2) / den[..., g].reshape(n, *ones, 1, j + 1)
+            term = choice_term(art.gamma[g], o.unsqueeze(-2), den[..., g].reshape(n, *ones, 1, j + 1))
             t = term if t is None else t + term
         if terms["term_a"] is not None:
             term = terms["term_a"][(slice(None), *([None] * nb))]  # a view: the term is transposed
@@ -633,10 +639,12 @@ class TDFalcon(nn.Module):
             # Vigilance (eq. 4) in predict mode: a node that fails it does not answer; the
             # uncommitted node always passes, so Q falls back to initial_q.
             o_a = terms["o_a"][(slice(None), *([None] * nb))]
-            fails = o_a / self._action_norm < art.rho[self.action_channel]
+            # (a |x| = 0 state group: 0 / 0 = nan, not < rho, so it matches, as channel_match's guard says)
+            fails = channel_match(o_a, self._action_norm, norms_positive=True) < art.rho[self.action_channel]
             if self.config.predict_vigilance == "state_action":
                 for g, (o, e) in enumerate(zip(o_s, enc, strict=True)):
-                    fails = fails | (o.unsqueeze(-2) / e.sum(-1, keepdim=True).unsqueeze(-1) < art.rho[g])
+                    norm = e.sum(-1, keepdim=True).unsqueeze(-1)
+                    fails = fails | (channel_match(o.unsqueeze(-2), norm, norms_positive=True) < art.rho[g])
             fails[..., -1] = False
             t = t.masked_fill(fails, float("-inf"))
         return t

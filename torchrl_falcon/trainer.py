@@ -10,7 +10,7 @@ readable top-level loop::
         policy.epsilon = eps(trials) # decays per completed trial
         ... log a block every 100 trials, checkpoint every N trials
 
-A run directory holds ``config.yaml``, ``metrics.csv``, TensorBoard event files and
+A run directory holds ``config.yaml``, ``provenance.json`` (commit, versions), ``metrics.csv``, TensorBoard event files and
 ``checkpoints/checkpoint.pt`` (see ``docs/training.md``).
 """
 
@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_falcon import run_guard
+from torchrl_falcon import provenance, run_guard
 from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_falcon.collector import FalconCollector, any_true
 from torchrl_falcon.config import flatten_keys, load_config, save_config, to_dict
@@ -442,6 +442,7 @@ class FalconTrainer:
         else:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, self.run_dir / "config.yaml")
+        provenance.record(self.run_dir)  # the commit and versions of this start (each resume adds one)
         self._truncate_metrics()
         self.logger = self._make_logger() if cfg.logger.tensorboard else None
 
