@@ -203,6 +203,20 @@ def test_flat_env_learns_through_public_api(encoding: str) -> None:
 
 
 @pytest.mark.parametrize("group", [None, "team"])
+def test_sarsa_collector_takes_the_action_key_from_the_policy(group: str | None) -> None:
+    """next_action=True without action_key: the next action goes where the policy writes actions."""
+    env = ToyEnv(group=group)
+    policy = FalconPolicy.from_env(env, falcon_preset("tabular", td_rule="sarsa"), epsilon=0.5, seed=0)
+    col = FalconCollector(env, policy, next_action=True)
+    assert col.action_key == policy.action_key == ("action" if group is None else (group, "action"))
+    loss = FalconLoss(policy)
+    for _ in range(3):
+        batch = col.step()
+        assert batch.get(("next", *((policy.action_key,) if group is None else policy.action_key))).shape == batch.get(policy.action_key).shape
+        loss(batch)  # SARSA reads the next action at ("next", action_key): a wrong key would raise KeyError
+
+
+@pytest.mark.parametrize("group", [None, "team"])
 def test_action_mask_from_the_specs_is_honoured(group: str | None) -> None:
     env = ToyEnv(group=group, only=2, action="one_hot")
     policy = FalconPolicy.from_env(env, epsilon=1.0, seed=0)

@@ -247,6 +247,9 @@ class FalconCollector(BaseCollector):
             used as is (no copy): the learner updates it in place between batches.
         total_frames: stop after this many frames (env steps x num_envs); -1 = never.
         next_action: choose the next action before learning (SARSA; see module doc).
+        action_key: where the next action goes (SARSA) and is kept; None (default): the
+            policy's ``action_key`` (a :class:`FalconPolicy` reads it from the env's specs,
+            e.g. ``"action"`` on a flat gym env), else the env's.
         pre_reset_hook: ``hook(env, step_td)`` called after each step, before done
             fields are reset (on the fast path ``step_td`` is the :class:`Transition`).
         fast: use the tensor-level fast path (see the module doc) when the env and the
@@ -261,7 +264,7 @@ class FalconCollector(BaseCollector):
         *,
         total_frames: int = -1,
         next_action: bool = False,
-        action_key: str | tuple[str, ...] = ("agents", "action"),
+        action_key: str | tuple[str, ...] | None = None,
         pre_reset_hook: Callable[[EnvBase, TensorDictBase], None] | None = None,
         fast: bool = False,
     ) -> None:
@@ -273,6 +276,8 @@ class FalconCollector(BaseCollector):
         self.total_frames = int(total_frames) if total_frames > 0 else float("inf")
         self.init_random_frames = 0
         self.next_action = bool(next_action)
+        if action_key is None:  # where the policy writes its action (FalconPolicy: from the env's specs), else the env's
+            action_key = getattr(policy, "action_key", None) or env.action_key
         self.action_key = action_key
         self.pre_reset_hook = pre_reset_hook
         self._carrier: TensorDictBase | None = None

@@ -198,7 +198,7 @@ def make_collector(
     """
     sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
     if cfg.env.kind == "gym":  # flat keys; no trail images
-        return FalconCollector(env, policy, next_action=sarsa, action_key="action")
+        return FalconCollector(env, policy, next_action=sarsa)  # the action key from the policy (flat: "action")
     if cfg.collector.kind == "falcon":
         return FalconCollector(env, policy, next_action=sarsa, pre_reset_hook=pre_reset_hook, fast=cfg.algo == "falcon")
     if sarsa:
