@@ -100,10 +100,15 @@ def test_seed_k_learns_exactly_what_a_lone_network_learns_from_field_k(tmp_path:
     per_field = trainer.policy.falcon.n_networks // seeds
     art = trainer.policy.falcon.art
     single_cfg = load_train_config(None, [*TINY, "falcon.tie_break=index", *extra])
+    # The step at which each field ended its 6th trial: seed k learns up to it and no further
+    # (its field keeps stepping until the slowest seed is done).
+    ended = torch.stack([td.get(("next", "stats", "valid")).reshape(seeds) for td in steps]).long().cumsum(0)
+    budget_step = [int((ended[:, k] >= 6).nonzero()[0]) for k in range(seeds)]
+    assert min(budget_step) < len(steps) - 1  # some seed finished early: its later steps must not be learned
     for k in range(seeds):
         lone = make_policy(single_cfg, _one_field_env(single_cfg))
         loss = FalconLoss(lone)
-        for td in steps:
+        for td in steps[: budget_step[k] + 1]:
             loss(td[k : k + 1])
         nets = slice(k * per_field, (k + 1) * per_field)
         assert torch.equal(lone.num_nodes, art.num_nodes[nets])

@@ -245,3 +245,26 @@ def test_batched_seeds_give_the_statistics_of_single_runs(tmp_path) -> None:
     assert abs(float(late_b - late_s)) < 0.12, (batched, single)
     assert abs(float(early_b - early_s)) < 0.12, (batched, single)
     assert not math.isnan(float(late_b))
+
+
+def test_a_seed_at_its_budget_learns_no_more(tmp_path) -> None:
+    """A seed that reaches run.trials first keeps stepping, but its weights, Adam moments and
+    target stay as they were at its budget while the slower seeds go on learning."""
+    seen: dict[int, tuple[dict[str, torch.Tensor], torch.Tensor, int]] = {}
+
+    def snap(trainer) -> None:
+        for k, t in enumerate(trainer.trials_per_seed):
+            if t >= trainer.cfg.run.trials and k not in seen:
+                seen[k] = (params_of(trainer, k), target_of(trainer, k), trainer.updates)
+
+    trainer = trainer_of(tmp_path, "run", "run.seeds=3", "run.trials=12", "dqn.learning_starts=8", callbacks=[snap])
+    trainer.train()
+    first = min(seen, key=lambda k: seen[k][2])
+    assert trainer.updates > seen[first][2]  # updates went on after that seed was done
+    for k, (params, target, _) in seen.items():
+        for key, v in params_of(trainer, k).items():
+            assert torch.equal(v, params[key]), (k, key)
+        assert torch.equal(target_of(trainer, k), target)
+    slowest = max(seen, key=lambda k: seen[k][2])
+    assert seen[slowest][2] > seen[first][2]
+    assert not all(torch.equal(v, seen[first][0][key]) for key, v in params_of(trainer, slowest).items()) or slowest == first

@@ -275,3 +275,35 @@ def test_one_state_group_equals_no_split():
         a.update(s, act, r, s2, torch.tensor([False]))
         b.update(s, act, r, s2, torch.tensor([False]))
     assert torch.equal(a.art.weight, b.art.weight)
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_frozen_networks_learn_nothing_on_either_backend(backend: str) -> None:
+    if backend == "numba":
+        pytest.importorskip("numba")
+    net = TDFalcon(4, 3, TDFalconConfig(backend=backend), n_networks=3, seed=0)
+    g = torch.Generator().manual_seed(1)
+
+    def step(active=None):
+        s, s2 = torch.rand(3, 4, generator=g), torch.rand(3, 4, generator=g)
+        return net.update(s, torch.tensor([0, 1, 2]), torch.rand(3, generator=g), s2, torch.zeros(3, dtype=torch.bool), active=active)
+
+    step()
+    net.freeze_networks([False, True, False])
+    assert net.frozen_networks == (False, True, False)
+    w1, n1 = net.art.weight[1].clone(), int(net.num_nodes[1])
+    w0 = net.art.weight[0].clone()
+    for _ in range(5):
+        out = step()
+        assert not bool(out.learn.learned[1]) and bool(out.learn.learned[0])
+    out = step(active=torch.tensor([False, True, True]))  # the caller's mask is kept: network 0 skips too
+    assert out.learn.learned.tolist() == [False, False, True]
+    seq = net.update_sequence(torch.rand(3, 2, 4, generator=g), torch.zeros(3, 2, dtype=torch.long), torch.rand(3, 2, generator=g),
+                              torch.rand(3, 2, 4, generator=g), torch.zeros(3, 2, dtype=torch.bool))
+    assert not bool(seq.learn.learned[1].any())
+    assert torch.equal(net.art.weight[1], w1) and int(net.num_nodes[1]) == n1
+    assert not torch.equal(net.art.weight[0], w0)  # the others learned
+    net.freeze_networks(None)
+    assert step().learn.learned.tolist() == [True, True, True]
+    with pytest.raises(ValueError, match="expected 3 bools"):
+        net.freeze_networks([True, False])

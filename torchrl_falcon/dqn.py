@@ -479,10 +479,32 @@ class DQNTrainer(FalconTrainer):
         per_seed.sum().backward()
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         gn = clip_grad_norm_per_seed_(params, self.seeds, d.grad_clip)
+        frozen = self._frozen_rows(params[0].device)
+        kept = None if frozen is None else [(t, t.view(self.seeds, -1)[frozen].clone()) for t in self._seed_tensors(params)]
         self.optimizer.step()
         self.target_updater.step()
+        for t, rows in kept or ():  # seeds past their budget: weights, Adam moments and targets as they were
+            t.view(self.seeds, -1)[frozen] = rows
         self.updates += 1
         return {"loss": float(per_seed.detach().mean()), "grad_norm": float(gn.mean())}
+
+    def _freeze_seeds(self, done: tuple[bool, ...]) -> None:
+        """Seeds at their budget: their rows of every seed-major tensor are restored after each update."""
+        self._frozen = torch.tensor(done, dtype=torch.bool) if any(done) else None
+
+    def _frozen_rows(self, device: torch.device) -> torch.Tensor | None:
+        frozen = getattr(self, "_frozen", None)
+        return None if frozen is None else frozen.to(device)
+
+    def _seed_tensors(self, params: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Every tensor with the seed-major leading dim an update writes: the parameters (their
+        ``.data``), the optimizer's per-parameter state of the same shape (Adam's moments) and
+        the target network's parameters."""
+        out = [p.data for p in params]
+        for p in params:
+            out += [v for v in self.optimizer.state.get(p, {}).values() if isinstance(v, torch.Tensor) and v.shape == p.shape]
+        out += [t.data for t in self.loss.target_value_network_params.values(True, True)]
+        return out
 
     @property
     def seeds(self) -> int:

@@ -16,8 +16,10 @@ resonance search on (S, all-ones A, R = (1, 0)) and read the action from the win
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -337,6 +339,7 @@ class TDFalcon(nn.Module):
         )
         self.torch_backend = TorchBackend(self)
         self._frozen = True
+        self._halted: tuple[bool, ...] | None = None  # freeze_networks: networks that learn nothing
         self._fast: Any = None  # kernels.NumbaBackend, built at the first call that uses it
         self.fast_backend_reason: str | None = None  # why the numba backend cannot serve this module (None: it can)
         self._drop_caches()
@@ -412,8 +415,44 @@ class TDFalcon(nn.Module):
         self._fast = kernels.NumbaBackend(self.spec, self.art)
         return self._fast
 
+    # ------------------------------------------------------------------ frozen networks
+    def freeze_networks(self, frozen: Sequence[bool] | torch.Tensor | None) -> None:
+        """Stop individual networks from learning: ``frozen`` ``[N]`` bool (True: frozen), None: all learn.
+
+        Every later :meth:`update` / :meth:`update_sequence` (and so ``FalconLoss``, the
+        propagation options and replay) treats a frozen network's transitions as inactive on
+        both backends: its nodes stay exactly as they are. It still acts. E.g. batched seeds
+        (``run.seeds``) freeze a seed's networks when it reaches its trial budget. Not saved
+        in the state dict (the trainer sets it again from its counters after a load).
+        """
+        if frozen is None:
+            self._halted = None
+            return
+        flags = torch.as_tensor(frozen)
+        if flags.shape != (self.n_networks,) or flags.dtype not in (torch.bool, torch.uint8, torch.int64, torch.int32):
+            raise ValueError(f"freeze_networks: expected {self.n_networks} bools (one per network), got {tuple(flags.shape)} {flags.dtype}")
+        halted = tuple(bool(v) for v in as_bool_flags("frozen", flags).tolist())
+        self._halted = halted if any(halted) else None
+
+    @property
+    def frozen_networks(self) -> tuple[bool, ...]:
+        """Per network: True if :meth:`freeze_networks` froze it."""
+        return self._halted if self._halted is not None else (False,) * self.n_networks
+
+    def _unfrozen_active(self, active: Any, like: torch.Tensor) -> Any:
+        """``active`` [N] with the frozen networks switched off (anything malformed is left for check_transition)."""
+        keep = torch.tensor([not h for h in self._halted], dtype=torch.bool, device=getattr(like, "device", None))
+        if active is None:
+            return keep
+        if isinstance(active, torch.Tensor) and active.shape == keep.shape:
+            return as_bool_flags("active", active) & keep
+        return active
+
     def _serve(self, call: str, *args: Any) -> Any:
         """One backend call: the numba backend's when it takes it (not None), else the torch backend's."""
+        if call == "update" and self._halted is not None:
+            tr = args[0]
+            args = (dataclasses.replace(tr, active=self._unfrozen_active(tr.active, tr.state)),)
         fast = self._fast if self._fast is not None else self.fast_backend()
         if fast is not None:
             out = getattr(fast, call)(*args)

@@ -688,6 +688,7 @@ class FalconTrainer:
         self.trials = min(self.seed_trials)
         if self.next_image_trial and self.trials >= self.next_image_trial:
             self._image_due = True
+        self._freeze_finished_seeds()
         self._set_exploration()
 
     def _block_row(self, b: BlockStats, trials: int, nodes: float, epsilon: float, **lead: Any) -> dict[str, Any]:
@@ -776,6 +777,25 @@ class FalconTrainer:
         b.updates += metrics["num_updates"]
         b.nodes_created += metrics["nodes_created"]
         b.q_clipped += metrics["q_clipped"]
+
+    def _freeze_finished_seeds(self) -> None:
+        """``run.seeds > 1``: a seed at its budget (``run.trials``) learns nothing more, so its networks
+        (checkpoint, final evaluation) are a single run's at its budget; its field keeps stepping
+        until the slowest seed is done (after a step and after a load)."""
+        if self.n_seeds == 1:
+            return
+        done = tuple(t >= self.cfg.run.trials for t in self.seed_trials)
+        if done != getattr(self, "_seeds_frozen", None):
+            self._seeds_frozen = done
+            self._freeze_seeds(done)
+
+    def _freeze_seeds(self, done: tuple[bool, ...]) -> None:
+        """Freeze the networks of the seeds marked in ``done`` (FALCON: :meth:`TDFalcon.freeze_networks`)."""
+        policy = self.policy
+        n = policy.n_agents
+        flags = torch.tensor(done, dtype=torch.bool, device=policy.falcon.art.device).reshape(-1, 1, 1).expand(-1, n, 1)
+        nets = policy.to_networks(flags)  # seed k's fields -> its networks ([N, rows, 1])
+        policy.falcon.freeze_networks(nets.reshape(nets.shape[0], -1).any(-1))
 
     def _set_exploration(self) -> None:
         """Bring epsilon up to date with the counters (after every step and after a load).
@@ -1038,6 +1058,7 @@ class FalconTrainer:
         torch.set_rng_state(rng["torch"])
         random.setstate(_as_random_state(rng["python"]))
         np.random.set_state(rng["numpy"])
+        self._freeze_finished_seeds()
         self._set_exploration()
         if self.gym:
             self.collector.reset()  # new episodes (the env and running sums start afresh)
