@@ -310,3 +310,43 @@ def test_evaluate_seeds_gives_each_copy_the_same_fields() -> None:
     for r in (one, *many):
         r.pop("eval_wall_s")
     assert many == [one, one, one]
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_seed_batched_greedy_queries_only_the_acting_agents(shared: bool) -> None:
+    """The env applies only the agents at ("agents", "mask"): the others are not queried and get
+    the first allowed action; the acting ones get what querying everybody gives them."""
+    from tensordict import TensorDict
+
+    from torchrl_falcon.trainer import SeedBatchedGreedy, make_env, make_policy
+
+    cfg = load_train_config(None, [*TINY, "env.num_envs=1", "run.seeds=2", "env.n_agents=3", f"agents.shared={str(shared).lower()}"])
+    policy = make_policy(cfg, make_env(cfg))
+    g = torch.Generator().manual_seed(0)
+    d, w = policy.falcon.state_dim, 4
+    for _ in range(30):  # some nodes, so the greedy actions are not all the uncommitted node's
+        s = torch.rand(policy.falcon.n_networks, d, generator=g)
+        policy.falcon.update(s, torch.randint(5, (policy.falcon.n_networks,), generator=g), torch.rand(policy.falcon.n_networks, generator=g),
+                             torch.rand(policy.falcon.n_networks, d, generator=g), torch.zeros(policy.falcon.n_networks, dtype=torch.bool))
+    obs = torch.rand(2, w, 3, d, generator=g)
+    allowed = torch.rand(2, w, 3, 5, generator=g) > 0.3
+    allowed[..., 4] = True
+    acting = torch.zeros(2, w, 3, dtype=torch.bool)
+    acting[0, :, 1] = True  # seed 0: agent 1 moves in every field; seed 1 rests
+    acting[0, 2, 0] = True
+
+    def td(mask: torch.Tensor | None) -> TensorDict:
+        t = TensorDict({("agents", "observation"): obs, ("agents", "action_mask"): allowed}, batch_size=[2, w])
+        if mask is not None:
+            t.set(("agents", "mask"), mask)
+        return t
+
+    rows = []
+    act = policy.falcon.act
+    policy.falcon.act = lambda state, *a, **k: rows.append(state.shape[1]) or act(state, *a, **k)
+    full = SeedBatchedGreedy(policy)(td(None)).get(("agents", "action"))
+    part = SeedBatchedGreedy(policy)(td(acting)).get(("agents", "action"))
+    assert rows[0] == (w * 3 if shared else w)  # everybody
+    assert rows[1] == (w + 1 if shared else w)  # the largest count of acting rows per network
+    assert torch.equal(part[acting], full[acting])
+    assert torch.equal(part[~acting], allowed.to(torch.uint8).argmax(-1)[~acting])

@@ -206,7 +206,16 @@ class Evaluator:
             length = torch.zeros(S, B, dtype=torch.float64, device=dev)
             for _ in range(self.max_steps):
                 if batched:  # one policy call for every seed: [S, W]
-                    action = policy(_stack_agents(tds)).get(key)
+                    stacked = _stack_agents(tds)
+                    resting = finished.all(-1)
+                    acting = stacked.get(("agents", "mask"), None)
+                    if acting is not None and bool(resting.any()):
+                        # a resting copy's env is not stepped: no agent of it needs an action
+                        # (SeedBatchedGreedy queries only the agents marked here)
+                        acting = acting.clone()
+                        acting[resting] = False
+                        stacked.set(("agents", "mask"), acting)
+                    action = policy(stacked).get(key)
                     for k in range(S):
                         tds[k].set(key, action[k])
                 else:

@@ -1224,15 +1224,22 @@ class SeedBatchedGreedy:
 
     Row k of the batch (W fields: seed k's copy of the held-out fields) is answered by seed k's
     networks (network ``k * n + i`` for agent i, or ``k`` if shared), all seeds in one
-    :meth:`TDFalcon.act` call with epsilon 0 (greedy Q, eqs. 1-4, per action). Every agent is
-    queried (the env applies the movers' actions only). Reads the policy's observation and
-    action-mask keys ``[S, W, n, d]`` / ``[S, W, n, A]``; writes its action key ``[S, W, n]``.
+    :meth:`TDFalcon.act` call with epsilon 0 (greedy Q, eqs. 1-4, per action). Reads the
+    policy's observation and action-mask keys ``[S, W, n, d]`` / ``[S, W, n, A]``; writes its
+    action key ``[S, W, n]``.
+
+    Only the agents at ``acting_key`` (``[S, W, n]`` bool; the env's ``("agents", "mask")``:
+    the agents whose action the step applies) are queried: with sequential moves one agent per
+    field instead of all n. The others get the first allowed action, which the env ignores.
+    Each network's acting rows are queried in their order, padded to the largest count with
+    its other rows; without the entry every agent is queried.
     """
 
-    def __init__(self, policy: FalconPolicy) -> None:
+    def __init__(self, policy: FalconPolicy, acting_key: Any = ("agents", "mask")) -> None:
         if not policy.per_env:
             raise ValueError("SeedBatchedGreedy needs a FalconPolicy with per_env=True (one set of networks per seed)")
         self.policy = policy
+        self.acting_key = acting_key
 
     @torch.no_grad()
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
@@ -1245,15 +1252,30 @@ class SeedBatchedGreedy:
             )
         s, w, n, d = obs.shape
         mask = None if pol.action_mask_key is None else td.get(pol.action_mask_key, None)
+        acting = None if self.acting_key is None else td.get(self.acting_key, None)
         x = obs.to(pol.falcon.art.weight.dtype)
         if mask is not None and mask.dtype is not torch.bool:
             mask = mask.bool()
-        if pol.shared:  # network k answers all W * n agents of its seed
-            state, m = x.reshape(s, w * n, d), None if mask is None else mask.reshape(s, w * n, -1)
-        else:  # network k * n + i answers agent i of the W fields
-            state = x.permute(0, 2, 1, 3).reshape(s * n, w, d)
-            m = None if mask is None else mask.permute(0, 2, 1, 3).reshape(s * n, w, -1)
-        action, _ = pol.falcon.act(state, 0.0, m)
+
+        def nets(t: torch.Tensor) -> torch.Tensor:  # [S, W, n, ...] -> [networks, rows, ...]
+            if pol.shared:  # network k answers all W * n agents of its seed
+                return t.reshape(s, w * n, *t.shape[3:])
+            return t.movedim(2, 1).reshape(s * n, w, *t.shape[3:])  # network k * n + i: agent i of the W fields
+
+        state, m = nets(x), None if mask is None else nets(mask)
+        if acting is None:
+            action, _ = pol.falcon.act(state, 0.0, m)
+        else:
+            sel = nets(acting.reshape(s, w, n).bool())  # [networks, rows]
+            rows = int(sel.sum(1).max())
+            action = (m.to(torch.uint8).argmax(-1) if m is not None  # placeholder: the first allowed action
+                      else torch.zeros(sel.shape, dtype=torch.long, device=state.device))
+            if rows > 0:
+                idx = torch.argsort((~sel).to(torch.uint8), dim=1, stable=True)[:, :rows]  # acting rows first, in order
+                sub_m = None if m is None else m.gather(1, idx.unsqueeze(-1).expand(-1, -1, m.shape[-1]))
+                sub, _ = pol.falcon.act(state.gather(1, idx.unsqueeze(-1).expand(-1, -1, d)), 0.0, sub_m)
+                sub = torch.where(sel.gather(1, idx), sub, action.gather(1, idx))  # padding rows keep the placeholder
+                action = action.scatter(1, idx, sub)
         action = action.reshape(s, w, n) if pol.shared else action.reshape(s, n, w).permute(0, 2, 1)
         if pol.action_encoding == "one_hot":
             action = torch.nn.functional.one_hot(action, pol.falcon.n_actions)
