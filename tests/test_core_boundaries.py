@@ -82,3 +82,20 @@ def test_parameters_are_fixed_after_construction() -> None:
 
     twin = copy.deepcopy(net)
     assert twin.art.rho == net.art.rho and twin.config == net.config
+
+
+def test_no_grad_decorator_builds_no_graph_and_restores_the_mode() -> None:
+    import torch
+
+    from torchrl_falcon.no_grad import no_grad
+
+    @no_grad
+    def double(x: torch.Tensor) -> torch.Tensor:
+        return x * 2
+
+    x = torch.ones(3, requires_grad=True)
+    assert torch.is_grad_enabled()
+    assert not double(x).requires_grad and torch.is_grad_enabled()  # context entered, then left
+    with torch.no_grad():
+        assert not double(x).requires_grad and not torch.is_grad_enabled()  # already off: no context
+    assert double.__name__ == "double"

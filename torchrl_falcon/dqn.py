@@ -408,6 +408,8 @@ class DQNTrainer(FalconTrainer):
     (``dqn.eps_unit``).
     """
 
+    needs_grad = True  # gradient updates in the loop
+
     # ------------------------------------------------------------------ learner hooks
     def _build_learner(self) -> None:
         cfg = self.cfg

@@ -39,6 +39,7 @@ from torchrl.objectives import LossModule
 from torchrl.trainers import OptimizationStepper
 
 from torchrl_falcon.fusion_art import LearnResult
+from torchrl_falcon.no_grad import no_grad
 from torchrl_falcon.policy import FalconPolicy, missing_key_error
 from torchrl_falcon.td_falcon import TDUpdate
 
@@ -203,12 +204,12 @@ class FalconLoss(LossModule):
             raise missing_key_error(td, key, what, option, "FalconLoss")
         return x
 
-    @torch.no_grad()
+    @no_grad
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Learn from ``tensordict``'s transitions (in place); return the metrics (see :meth:`metrics`)."""
         return self.metrics(self.learn(tensordict))
 
-    @torch.no_grad()
+    @no_grad
     def learn(self, batch: TensorDictBase) -> TDUpdate | None:
         """:meth:`forward` without the metrics: learn, return the raw update (None: nothing learned).
 
@@ -239,7 +240,7 @@ class FalconLoss(LossModule):
                 )
         return self._update(obs, action, reward, next_obs, terminated, truncated, active, next_mask, next_action)
 
-    @torch.no_grad()
+    @no_grad
     def update(
         self,
         obs: torch.Tensor,

@@ -58,6 +58,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase, interaction_type
 
+from torchrl_falcon.no_grad import no_grad
 from torchrl_falcon.td_falcon import TDFalcon, TDFalconConfig
 
 if TYPE_CHECKING:
@@ -404,7 +405,7 @@ class FalconPolicy(TensorDictModuleBase):
             return (action.to(torch.uint8) if action.dtype is torch.bool else action).argmax(-1)
         return action if action.dtype is torch.long else action.long()
 
-    @torch.no_grad()
+    @no_grad
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key, None)
         if obs is None:
@@ -416,7 +417,7 @@ class FalconPolicy(TensorDictModuleBase):
         tensordict.set(self.action_value_key, q)
         return tensordict
 
-    @torch.no_grad()
+    @no_grad
     def act(
         self,
         observation: torch.Tensor,

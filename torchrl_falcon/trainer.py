@@ -375,6 +375,9 @@ class FalconTrainer:
         handle_sigint: the first Ctrl-C stops at the next step boundary with a checkpoint.
     """
 
+    #: Whether the training loop needs autograd (DQN's gradient updates); FALCON learns without it.
+    needs_grad = False
+
     def __init__(
         self,
         cfg: TrainConfig,
@@ -455,6 +458,8 @@ class FalconTrainer:
         old_handler = self._install_sigint()
         status = "completed"
         t_last = time.perf_counter()
+        grad_before = torch.is_grad_enabled()
+        torch.set_grad_enabled(self.needs_grad)  # FALCON: no autograd anywhere in the loop (no per-call no_grad contexts)
         try:
             collector = iter(self.collector)
             while not self._finished(total):
@@ -503,6 +508,7 @@ class FalconTrainer:
                 f"checkpoint saved to {self.checkpoint_path}; continue with --resume {self.run_dir}"
             )
         finally:
+            torch.set_grad_enabled(grad_before)
             self._restore_sigint(old_handler)
             if pbar is not None:
                 pbar.close()
