@@ -492,10 +492,10 @@ class DQNTrainer(FalconTrainer):
 
     def _freeze_seeds(self, done: tuple[bool, ...]) -> None:
         """Seeds at their budget: their rows of every seed-major tensor are restored after each update."""
-        self._frozen = torch.tensor(done, dtype=torch.bool) if any(done) else None
+        self._frozen_seeds = torch.tensor(done, dtype=torch.bool) if any(done) else None
 
     def _frozen_rows(self, device: torch.device) -> torch.Tensor | None:
-        frozen = getattr(self, "_frozen", None)
+        frozen = getattr(self, "_frozen_seeds", None)
         return None if frozen is None else frozen.to(device)
 
     def _seed_tensors(self, params: list[torch.Tensor]) -> list[torch.Tensor]:
