@@ -71,12 +71,13 @@ def _transitions(env: MinefieldEnv, policy: FalconPolicy, steps: int) -> list:
     return [col.step() for _ in range(steps)]
 
 
+@pytest.mark.parametrize("num_envs", [3, 1])  # [3]: the batched path; [1]: one transition per network (_update_one)
 @pytest.mark.parametrize("bootstrap", [True, False])
-def test_loss_equals_sequential_updates(bootstrap: bool) -> None:
+def test_loss_equals_sequential_updates(bootstrap: bool, num_envs: int) -> None:
     """FalconLoss on [B] transitions == TDFalcon.update per env in order, inactive agents skipped."""
-    env = small_env()
+    env = small_env(num_envs=num_envs)
     policy = make_policy(env)
-    batches = _transitions(env, policy, 12)
+    batches = _transitions(env, policy, 12 if num_envs > 1 else 40)
     loss = FalconLoss(policy, bootstrap_on_truncation=bootstrap)
     ref = copy.deepcopy(policy.falcon)
     saw_inactive = saw_trunc = False
@@ -105,6 +106,21 @@ def test_loss_equals_sequential_updates(bootstrap: bool) -> None:
     assert saw_inactive and saw_trunc
     n = int(ref.num_nodes.max())
     assert torch.equal(policy.falcon.art.weight[:, :n], ref.art.weight[:, :n])
+
+
+def test_loss_rejects_a_per_agent_entry_of_the_wrong_shape() -> None:
+    env = small_env(num_envs=1)
+    policy = make_policy(env)
+    loss = FalconLoss(policy)
+    obs = torch.rand(1, 2, env.obs_dim)
+    args = dict(obs=obs, action=torch.zeros(1, 2, dtype=torch.long), next_obs=obs, terminated=torch.zeros(1, 2, 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"entry at \('agents', 'reward'\) has shape \[1, 3\]"):
+        loss.update(reward=torch.zeros(1, 3), **args)
+    twin = FalconLoss(copy.deepcopy(policy))
+    per_agent = twin.update(reward=torch.ones(1, 2), **args)
+    out = loss.update(reward=torch.ones(1, 1), **args)  # a root (team) reward: every agent's
+    assert out.learn.learned.tolist() == [True, True] and torch.equal(out.target, per_agent.target)
+    assert torch.equal(policy.falcon.art.weight, twin.policy.falcon.art.weight)
 
 
 def test_loss_shared_network_learns_agents_in_order() -> None:

@@ -278,6 +278,8 @@ class FalconLoss(LossModule):
         m, n = obs.shape[0], obs.shape[1]
         falcon = policy.falcon
         dtype = policy.state_dtype
+        if m == 1 and (n == 1 or not policy.shared):
+            return self._update_one(falcon, n, dtype, obs, next_obs, action, reward, terminated, truncated, active, next_mask, next_action)
         obs = _cast(obs, dtype)
         next_obs = _cast(next_obs, dtype)
         # Per-agent scalars [M, n] (a root/team entry [M, 1] applies to every agent).
@@ -287,8 +289,6 @@ class FalconLoss(LossModule):
             terminal = terminal | _per_agent(truncated, m, n, keys.truncated).bool()
         active = torch.ones(m, n, dtype=torch.bool, device=obs.device) if active is None else _cast(_per_agent(active, m, n, keys.mask), torch.bool)
         next_mask = None if next_mask is None else _cast(next_mask, torch.bool)
-        if m == 1 and (n == 1 or not policy.shared):
-            return self._update_one(falcon, n, obs, next_obs, action, reward, terminal, active, next_mask, next_action)
 
         state = self._net(obs)
         next_state = self._net(next_obs)
@@ -350,20 +350,30 @@ class FalconLoss(LossModule):
         self._set_last(out, False)
         return out
 
-    def _update_one(self, falcon: Any, n: int, obs, next_obs, action, reward, terminal, active, next_mask, next_action) -> TDUpdate | None:
+    def _update_one(self, falcon: Any, n: int, dtype: torch.dtype, obs, next_obs, action, reward, terminated, truncated,
+                    active, next_mask, next_action) -> TDUpdate | None:
         """One transition per network (one env step, independent networks or one agent).
 
         The network layout ``[N, 1, ...]`` is the agent layout ``[1, n, ...]`` with the unit
-        dim dropped, so the tensors go to :meth:`TDFalcon.update` as ``[N, ...]`` views: what
-        :meth:`TDFalcon.update_sequence` would do for a sequence of one, without the stacking.
+        dim dropped, so the entries go to :meth:`TDFalcon.update` as ``[N, ...]`` views (the
+        per-agent scalars straight from ``[1, n]`` / ``[1, n, 1]`` or a root ``[1]`` / ``[1, 1]``):
+        what :meth:`TDFalcon.update_sequence` would do for a sequence of one, without the stacking.
         """
-        active = active.reshape(n)
-        if not (bool(active) if n == 1 else bool(active.any())):
-            self._set_last(None, False)
-            return None
+        keys = self.tensor_keys
+        if active is not None:
+            active = _cast(_agents_of_one(active, n, keys.mask), torch.bool)
+            if not (bool(active) if n == 1 else bool(active.any())):
+                self._set_last(None, False)
+                return None
+        terminal = _cast(_agents_of_one(terminated, n, keys.terminated), torch.bool)
+        if truncated is not None and not self.bootstrap_on_truncation:
+            truncated = _agents_of_one(truncated, n, keys.truncated)
+            if bool(truncated) if n == 1 else bool(truncated.any()):  # a timeout: no bootstrap (usually none: no op)
+                terminal = terminal | truncated.bool()
         out = falcon.update(
-            obs.reshape(n, -1), _cast(action.reshape(n), torch.long), reward.reshape(n), next_obs.reshape(n, -1), terminal.reshape(n),
-            None if next_mask is None else next_mask.reshape(n, -1),
+            _cast(obs.reshape(n, -1), dtype), _cast(action.reshape(n), torch.long), _cast(_agents_of_one(reward, n, keys.reward), dtype),
+            _cast(next_obs.reshape(n, -1), dtype), terminal,
+            None if next_mask is None else _cast(next_mask.reshape(n, -1), torch.bool),
             None if next_action is None else next_action.reshape(n), active,
         )
         self._set_last(out, True)
@@ -427,6 +437,16 @@ def _per_agent(x: torch.Tensor, m: int, n: int, key: NestedKey) -> torch.Tensor:
     if x.numel() == m:
         return x.reshape(m, 1).expand(m, n)
     raise ValueError(f"FalconLoss: the entry at {key!r} has shape {list(x.shape)}; expected one value per agent [{m}, {n}] or per env [{m}, 1]")
+
+
+def _agents_of_one(x: torch.Tensor, n: int, key: NestedKey) -> torch.Tensor:
+    """``[n]`` from one transition's per-agent ``[1, n]`` / ``[1, n, 1]``, or its root ``[1]`` / ``[1, 1]`` for every agent."""
+    if x.numel() == n and x.dim() >= 2 and x.shape[:2] == (1, n):
+        return x.reshape(n)
+    if x.numel() == 1:  # a root entry (one agent: also its own [1] / [1, 1])
+        x = x if x.dim() == 1 else x.reshape(1)
+        return x if n == 1 else x.expand(n)
+    raise ValueError(f"FalconLoss: the entry at {key!r} has shape {list(x.shape)}; expected one value per agent [1, {n}] or per env [1, 1]")
 
 
 def _cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
