@@ -498,6 +498,16 @@ def bench_navigation(trials: int, backend: str = "auto", dynamics: str = "numba"
             "final_nodes": int(net.num_nodes[0]), "success_rate_all_trials": round(successes / trials, 3)}
 
 
+def bench_navigation_process(trials: int, backend: str, dynamics: str, threads: int) -> dict:
+    """:func:`bench_navigation` in a fresh process (what :func:`bench_trainer` pays too: imports, cache loads)."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--lean-child", "--trials", str(trials), "--backends", backend,
+           "--dynamics", dynamics, "--threads", str(threads)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the lean loop's process failed (exit {proc.returncode}):\n{(proc.stdout + proc.stderr)[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def bench_trainer(trials: int, backend: str = "auto", dynamics: str = "numba") -> dict:
     """``scripts/train.py --config configs/navigation_1agents.yaml --quiet`` with :func:`navigation_overrides`.
 
@@ -626,6 +636,8 @@ def main() -> None:
     p.add_argument("--trainer", action="store_true",
                    help="navigation: also time scripts/train.py on configs/navigation_1agents.yaml (same overrides) and print "
                         "both per-decision costs and their ratio")
+    p.add_argument("--trainer-rounds", type=int, default=1,
+                   help="navigation --trainer: alternate the lean loop and train.py this many times; the median ratio")
     p.add_argument("--dynamics", default="numba", choices=["numba", "torch", "auto"],
                    help="navigation: the minefield dynamics backend of both the lean loop and the trainer")
     p.add_argument("--memory-nodes", nargs="*", type=int, default=[10000, 100000])
@@ -637,6 +649,7 @@ def main() -> None:
                    help="with --only baseline: another checkout (e.g. `git worktree add /tmp/main main`) timed next to this one")
     p.add_argument("--rounds", type=int, default=3, help="baseline: alternating rounds per node count (best kept)")
     p.add_argument("--latency-child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--lean-child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--pkg-root", default=None, help=argparse.SUPPRESS)
     p.add_argument("--plot", nargs="+", metavar=("AFTER_JSON", "BEFORE_JSON"), default=None,
                    help="only draw docs/falcon_latency.png (or --plot-out) from earlier --json files")
@@ -651,6 +664,9 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     if a.latency_child is not None:
         latency_child(a.latency_child, a.reps, a.backends[0])
+        return
+    if a.lean_child:
+        print(json.dumps(bench_navigation(a.trials, backend=a.backends[0], dynamics=a.dynamics)), flush=True)
         return
     if "baseline" in a.only and not a.baseline:
         p.error("--only baseline needs --baseline DIR (a checkout of the version to compare with)")
@@ -679,18 +695,34 @@ def main() -> None:
         res["peak_kernel"], res["batched"] = bench_batched(a.batch_nodes, a.batches, a.max_elems, a.backends)
         res["batched_cuda"] = bench_batched_cuda(a.batch_nodes, a.batches)
     if "navigation" in a.only:
-        res["navigation"] = nav = bench_navigation(a.trials, backend=a.backends[0], dynamics=a.dynamics)
-        print(f"navigation (lean loop): {nav}", flush=True)
-        if a.trainer:
+        # --trainer-rounds N: lean loop and train.py alternately N times, a ratio per adjacent
+        # pair and their median (this machine's speed drifts by up to 30% over a minute).
+        ratios = []
+        for r in range(a.trainer_rounds if a.trainer else 1):
+            if a.trainer:  # a fresh process, as train.py: both sides load the numba caches in their timed region
+                nav = bench_navigation_process(a.trials, backend=a.backends[0], dynamics=a.dynamics, threads=a.threads)
+            else:
+                nav = bench_navigation(a.trials, backend=a.backends[0], dynamics=a.dynamics)
+            res["navigation"] = nav
+            print(f"navigation (lean loop): {nav}", flush=True)
+            if not a.trainer:
+                break
             res["trainer"] = tr = bench_trainer(a.trials, backend=a.backends[0], dynamics=a.dynamics)
             print(f"trainer (scripts/train.py): {tr}", flush=True)
             if "us_per_decision" in tr:
                 ratio = tr["us_per_decision"] / nav["us_per_decision"]
-                res["trainer_ratio"] = round(ratio, 2)
+                ratios.append(ratio)
                 same = "same decisions" if tr["decisions"] == nav["decisions"] else f"decisions differ ({tr['decisions']} vs {nav['decisions']})"
                 print(f"per decision, 1-agent navigation, {a.trials} trials, falcon backend {a.backends[0]}, dynamics backend "
                       f"{nav['dynamics']}: lean loop {nav['us_per_decision']} us, train.py {tr['us_per_decision']} us, "
-                      f"ratio {ratio:.2f} (target <= 1.5); {same}; load {os.getloadavg()[0]:.1f}", flush=True)
+                      f"ratio {ratio:.2f} (target <= 1.5); {same}; load {os.getloadavg()[0]:.1f}"
+                      + (f" (round {r + 1}/{a.trainer_rounds})" if a.trainer_rounds > 1 else ""), flush=True)
+        if ratios:
+            res["trainer_ratio"] = round(statistics.median(ratios), 2)
+            res["trainer_ratios"] = [round(x, 2) for x in ratios]
+            if len(ratios) > 1:
+                print(f"train.py / lean loop over {len(ratios)} alternating rounds: median {statistics.median(ratios):.2f} "
+                      f"(range {min(ratios):.2f}-{max(ratios):.2f}; target <= 1.5)", flush=True)
     if "memory" in a.only:
         res["memory"] = bench_memory(a.memory_nodes)
     res["load_after"] = os.getloadavg()
