@@ -668,6 +668,8 @@ def main() -> None:
     if a.lean_child:
         print(json.dumps(bench_navigation(a.trials, backend=a.backends[0], dynamics=a.dynamics)), flush=True)
         return
+    if a.trainer_rounds < 1:
+        p.error(f"--trainer-rounds must be >= 1, got {a.trainer_rounds}")
     if "baseline" in a.only and not a.baseline:
         p.error("--only baseline needs --baseline DIR (a checkout of the version to compare with)")
     try:
@@ -694,29 +696,28 @@ def main() -> None:
     if "batched" in a.only:
         res["peak_kernel"], res["batched"] = bench_batched(a.batch_nodes, a.batches, a.max_elems, a.backends)
         res["batched_cuda"] = bench_batched_cuda(a.batch_nodes, a.batches)
-    if "navigation" in a.only:
-        # --trainer-rounds N: lean loop and train.py alternately N times, a ratio per adjacent
-        # pair and their median (this machine's speed drifts by up to 30% over a minute).
+    if "navigation" in a.only and not a.trainer:
+        res["navigation"] = nav = bench_navigation(a.trials, backend=a.backends[0], dynamics=a.dynamics)
+        print(f"navigation (lean loop): {nav}", flush=True)
+    elif "navigation" in a.only:
+        # The lean loop and train.py alternately, --trainer-rounds times, each in a fresh process
+        # (both load the numba caches in their timed regions): a ratio per adjacent pair and
+        # their median (this machine's speed drifts by up to 30% over a minute).
         ratios = []
-        for r in range(a.trainer_rounds if a.trainer else 1):
-            if a.trainer:  # a fresh process, as train.py: both sides load the numba caches in their timed region
-                nav = bench_navigation_process(a.trials, backend=a.backends[0], dynamics=a.dynamics, threads=a.threads)
-            else:
-                nav = bench_navigation(a.trials, backend=a.backends[0], dynamics=a.dynamics)
-            res["navigation"] = nav
+        for r in range(a.trainer_rounds):
+            res["navigation"] = nav = bench_navigation_process(a.trials, backend=a.backends[0], dynamics=a.dynamics, threads=a.threads)
             print(f"navigation (lean loop): {nav}", flush=True)
-            if not a.trainer:
-                break
             res["trainer"] = tr = bench_trainer(a.trials, backend=a.backends[0], dynamics=a.dynamics)
             print(f"trainer (scripts/train.py): {tr}", flush=True)
-            if "us_per_decision" in tr:
-                ratio = tr["us_per_decision"] / nav["us_per_decision"]
-                ratios.append(ratio)
-                same = "same decisions" if tr["decisions"] == nav["decisions"] else f"decisions differ ({tr['decisions']} vs {nav['decisions']})"
-                print(f"per decision, 1-agent navigation, {a.trials} trials, falcon backend {a.backends[0]}, dynamics backend "
-                      f"{nav['dynamics']}: lean loop {nav['us_per_decision']} us, train.py {tr['us_per_decision']} us, "
-                      f"ratio {ratio:.2f} (target <= 1.5); {same}; load {os.getloadavg()[0]:.1f}"
-                      + (f" (round {r + 1}/{a.trainer_rounds})" if a.trainer_rounds > 1 else ""), flush=True)
+            if "us_per_decision" not in tr:
+                continue
+            ratio = tr["us_per_decision"] / nav["us_per_decision"]
+            ratios.append(ratio)
+            same = "same decisions" if tr["decisions"] == nav["decisions"] else f"decisions differ ({tr['decisions']} vs {nav['decisions']})"
+            print(f"per decision, 1-agent navigation, {a.trials} trials, falcon backend {a.backends[0]}, dynamics backend "
+                  f"{nav['dynamics']}: lean loop {nav['us_per_decision']} us, train.py {tr['us_per_decision']} us, "
+                  f"ratio {ratio:.2f} (target <= 1.5); {same}; load {os.getloadavg()[0]:.1f}"
+                  + (f" (round {r + 1}/{a.trainer_rounds})" if a.trainer_rounds > 1 else ""), flush=True)
         if ratios:
             res["trainer_ratio"] = round(statistics.median(ratios), 2)
             res["trainer_ratios"] = [round(x, 2) for x in ratios]

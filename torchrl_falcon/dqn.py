@@ -409,6 +409,8 @@ class DQNTrainer(FalconTrainer):
     """
 
     needs_grad = True  # gradient updates in the loop
+    #: ``run.seeds > 1``: the seeds at their budget ([S] bool on the parameters' device; None: none yet).
+    _frozen_seeds: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ learner hooks
     def _build_learner(self) -> None:
@@ -481,7 +483,7 @@ class DQNTrainer(FalconTrainer):
         per_seed.sum().backward()
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         gn = clip_grad_norm_per_seed_(params, self.seeds, d.grad_clip)
-        frozen = self._frozen_rows(params[0].device)
+        frozen = self._frozen_seeds
         kept = None if frozen is None else [(t, t.view(self.seeds, -1)[frozen].clone()) for t in self._seed_tensors(params)]
         self.optimizer.step()
         self.target_updater.step()
@@ -492,11 +494,8 @@ class DQNTrainer(FalconTrainer):
 
     def _freeze_seeds(self, done: tuple[bool, ...]) -> None:
         """Seeds at their budget: their rows of every seed-major tensor are restored after each update."""
-        self._frozen_seeds = torch.tensor(done, dtype=torch.bool) if any(done) else None
-
-    def _frozen_rows(self, device: torch.device) -> torch.Tensor | None:
-        frozen = getattr(self, "_frozen_seeds", None)
-        return None if frozen is None else frozen.to(device)
+        device = self.optimizer.param_groups[0]["params"][0].device
+        self._frozen_seeds = torch.tensor(done, dtype=torch.bool, device=device) if any(done) else None
 
     def _seed_tensors(self, params: list[torch.Tensor]) -> list[torch.Tensor]:
         """Every tensor with the seed-major leading dim an update writes: the parameters (their

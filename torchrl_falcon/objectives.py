@@ -38,6 +38,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 from torchrl.trainers import OptimizationStepper
 
+from torchrl_falcon.collector import any_true
 from torchrl_falcon.fusion_art import LearnResult
 from torchrl_falcon.no_grad import no_grad
 from torchrl_falcon.policy import FalconPolicy, missing_key_error
@@ -362,13 +363,13 @@ class FalconLoss(LossModule):
         keys = self.tensor_keys
         if active is not None:
             active = _cast(_agents_of_one(active, n, keys.mask), torch.bool)
-            if not (bool(active) if n == 1 else bool(active.any())):
+            if not any_true(active):
                 self._set_last(None, False)
                 return None
         terminal = _cast(_agents_of_one(terminated, n, keys.terminated), torch.bool)
         if truncated is not None and not self.bootstrap_on_truncation:
             truncated = _agents_of_one(truncated, n, keys.truncated)
-            if bool(truncated) if n == 1 else bool(truncated.any()):  # a timeout: no bootstrap (usually none: no op)
+            if any_true(truncated):  # a timeout: no bootstrap (usually none: no op)
                 terminal = terminal | truncated.bool()
         out = falcon.update(
             _cast(obs.reshape(n, -1), dtype), _cast(action.reshape(n), torch.long), _cast(_agents_of_one(reward, n, keys.reward), dtype),

@@ -428,6 +428,7 @@ class FalconTrainer:
         self.rows: list[dict[str, float]] = []
         # run.seeds > 1: trials and the current block per seed (self.trials: the slowest seed's)
         self.seed_trials = [0] * self.n_seeds
+        self._seeds_frozen: tuple[bool, ...] | None = None  # the seeds at their budget, as last frozen
         self.seed_blocks = [BlockStats() for _ in range(self.n_seeds)]
         self._image_due = False
         self.next_eval = cfg.eval.every  # trials/episodes or env steps (eval.unit)
@@ -791,7 +792,7 @@ class FalconTrainer:
         if self.n_seeds == 1:
             return
         done = tuple(t >= self.cfg.run.trials for t in self.seed_trials)
-        if done != getattr(self, "_seeds_frozen", None):
+        if done != self._seeds_frozen:
             self._seeds_frozen = done
             self._freeze_seeds(done)
 
