@@ -47,7 +47,12 @@ def _collect(fast: bool, steps: int, env_kw: dict, shared: bool = False, td_rule
     policy = FalconPolicy.build(env.obs_dim, 5, env.n_agents, TDFalconConfig(td_rule=td_rule), shared=shared, epsilon=0.3, seed=4)
     loss = FalconLoss(policy)
     sarsa = td_rule.endswith("sarsa")
-    col = FalconCollector(env, policy, next_action=sarsa, fast=fast)
+    before_reset = []  # each step's entries copied before the ended fields are reset
+
+    def hook(env, step):
+        before_reset.append((step.to_tensordict() if isinstance(step, Transition) else step).clone())
+
+    col = FalconCollector(env, policy, next_action=sarsa, fast=fast, pre_reset_hook=hook)
     assert col.fast is fast and col.fast_refusal is None
     batches, metrics, raw = [], [], []
     for _ in range(steps):
@@ -60,8 +65,10 @@ def _collect(fast: bool, steps: int, env_kw: dict, shared: bool = False, td_rule
         assert torch.equal(td.get(("agents", "action")), act)
         batches.append(td.clone())
         raw.append(td)  # not copied: later steps and resets must leave it as it is
-    for i, (a, b) in enumerate(zip(raw, batches, strict=True)):
+    for i, (a, b, c) in enumerate(zip(raw, batches, before_reset, strict=True)):
         _assert_same_td(a, b, f"step {i}, read after the run (a later step or reset wrote into it)")
+        c = c.exclude(*(k for k in c.keys(True, True) if k not in set(b.keys(True, True))))  # (SARSA: the next action comes after the hook)
+        _assert_same_td(a.select(*c.keys(True, True)), c, f"step {i}, read after the run (its own reset wrote into it)")
     return batches, metrics, policy
 
 

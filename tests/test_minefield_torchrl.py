@@ -51,19 +51,51 @@ def test_keys_shapes_and_dtypes():
     assert set(env.observation_parts) <= set(nxt["agents"].keys())
 
 
-def test_returned_tensors_are_fresh():
-    env = MinefieldEnv(num_envs=2, n_agents=2, seed=0, max_steps=5)
+@pytest.mark.parametrize("n_agents", [1, 2])
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_returned_tensors_are_fresh(n_agents, backend):
+    # The snapshot hands out the state tensors, the action mask and the acting flags without a
+    # copy: a later step or reset must never write into them.
+    env = MinefieldEnv(num_envs=2, n_agents=n_agents, seed=0, max_steps=5, backend=backend)
     td = env.reset()
     reset_tensors = [(v, v.clone()) for v in td.values(True, True)]
     saved = []
+    ends = 0
     for _ in range(12):  # crosses two trial ends, so resets run too
-        out, td = env.step_and_maybe_reset(env.rand_action(td))
-        saved.append((out, out.clone()))
+        out = env.step(env.rand_action(td))
+        saved.append((out, out.clone()))  # before the reset of the fields that ended at this step
+        ends += int(out["next", "done"].sum())
+        td = env.maybe_reset(env.step_mdp(out))
+    assert ends >= 2
     for k, (out, copy) in enumerate(saved):
         assert (out == copy).all(), f"step {k} was modified by later steps or resets"
     assert all(torch.equal(v, c) for v, c in reset_tensors)
     obs = [o["next", "agents", "observation"] for o, _ in saved[0:2]]
     assert not torch.equal(obs[0], obs[1])
+
+
+@pytest.mark.parametrize("n_agents", [1, 3])
+def test_root_done_flags_are_the_fields_flags(n_agents):
+    # One agent takes a shortcut (no reduction over the agent dim): same flags as the dynamics'.
+    env = MinefieldEnv(num_envs=4, n_agents=n_agents, grid_size=6, n_mines=4, seed=2, max_steps=4)
+    td = env.reset()
+    ends = 0
+    for _ in range(40):
+        out, td = env.step_and_maybe_reset(env.rand_action(td))
+        nxt = out["next"]  # the step's own entries (before the reset of the ended fields)
+        assert torch.equal(nxt["done"].squeeze(-1), nxt["terminated"].squeeze(-1) | nxt["truncated"].squeeze(-1))
+        field_done = ~nxt["agents", "mask"].any(-1)
+        assert torch.equal(nxt["done"].squeeze(-1), field_done)
+        timed_out = nxt["agents", "truncated"].squeeze(-1).any(-1)
+        assert torch.equal(nxt["truncated"].squeeze(-1), field_done & timed_out)
+        assert torch.equal(nxt["terminated"].squeeze(-1), field_done & ~timed_out)
+        ends += int(nxt["done"].sum())
+    assert ends >= 4
+    d = env.dynamics  # and on the current state, against the dynamics' properties
+    snap = env.snapshot()
+    assert torch.equal(snap["done"].squeeze(-1), d.field_done)
+    assert torch.equal(snap["terminated"].squeeze(-1), d.field_terminated)
+    assert torch.equal(snap["truncated"].squeeze(-1), d.field_truncated)
 
 
 def test_rollout_data_matches_a_manual_replay():

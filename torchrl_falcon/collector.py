@@ -158,6 +158,12 @@ class _Entries:
             value = self.entries.get(key, _MISSING)
         return value
 
+    def add(self, key: NestedKey, value: torch.Tensor) -> None:
+        """One more extra entry (also in the TensorDict, if a reader built it already)."""
+        self.extra[key] = value
+        if self._td is not None:
+            self._td.set(key, value)
+
     def tensordict(self) -> TensorDictBase:
         if self._td is None:
             td = self.env.as_tensordict(self.entries)
@@ -209,10 +215,14 @@ class Transition:
 
     def get(self, key: NestedKey, default: Any = _MISSING) -> Any:
         """The entry at ``key`` (a tensor, or a TensorDict for a group), like ``TensorDict.get``."""
-        if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
-            value = self._next.lookup(key[1:])
+        # (_Entries.lookup inlined: a loss and the trainer read ~10 entries per step)
+        if type(key) is tuple and len(key) > 1 and key[0] == "next":
+            level, sub = self._next, (key[1] if len(key) == 2 else key[1:])
         else:
-            value = self._root.lookup(key)
+            level, sub = self._root, (key[0] if type(key) is tuple and len(key) == 1 else key)
+        value = level.extra.get(sub, _MISSING)
+        if value is _MISSING:
+            value = level.entries.get(sub, _MISSING)
         if value is not _MISSING:
             return value
         td = self.to_tensordict()
@@ -393,7 +403,7 @@ class FalconCollector(BaseCollector):
         extra = {}
         if self.next_action:
             chosen, _ = policy.act(*self._policy_inputs(nxt))
-            nxt.extra[akey] = chosen
+            nxt.add(akey, chosen)  # (after the hook: a TensorDict it built gets the entry too)
             extra[akey] = chosen.clone()
             self._pending = ~done
         if any_true(done):

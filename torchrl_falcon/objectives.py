@@ -182,8 +182,32 @@ class FalconLoss(LossModule):
         return None
 
     @property
+    def policy(self) -> FalconPolicy:
+        """The policy whose networks learn (a registered submodule; read from the registry
+        directly: LossModule's attribute fallback costs ~5 us, read on every step)."""
+        try:
+            return self._modules["policy"]  # type: ignore[return-value]
+        except KeyError:
+            raise AttributeError("policy") from None
+
+    @property
     def falcon(self):
         return self.policy.falcon
+
+    def _read_plan(self) -> tuple:
+        """The entries :meth:`learn` reads, as full keys (built once per key set, not per step)."""
+        k = self.tensor_keys
+        sig = (k.observation, k.action, k.action_mask, k.mask, k.reward, k.terminated, k.truncated, self.bootstrap_on_truncation)
+        plan = self.__dict__.get("_plan")
+        if plan is None or plan[0] != sig:
+            plan = (sig, (
+                k.observation, _next(k.observation), k.action, _next(k.reward), _next(k.terminated),
+                # a timeout is read only when it ends bootstrapping
+                None if k.truncated is None or self.bootstrap_on_truncation else _next(k.truncated),
+                k.mask, None if k.action_mask is None else _next(k.action_mask), _next(k.action),
+            ))
+            self.__dict__["_plan"] = plan
+        return plan[1]
 
     @property
     def needs_next_action(self) -> bool:
@@ -219,25 +243,24 @@ class FalconLoss(LossModule):
         The update is ``[N]`` (one transition per network) or ``[N, S]``; :attr:`last_update`
         gives it as ``[N, S]``, :meth:`summary` as numbers, :meth:`metrics` as a TensorDict.
         """
-        keys = self.tensor_keys
-        policy = self.policy
+        k_obs, k_next_obs, k_action, k_reward, k_terminated, k_truncated, k_mask, k_next_mask, k_next_action = self._read_plan()
         flat = flatten_transitions(batch)
         need = self._need
-        obs = need(flat, keys.observation, "observation", "observation")
-        next_obs = need(flat, _next(keys.observation), "next observation", "observation")
-        action = need(flat, keys.action, "action", "action")
-        reward = need(flat, _next(keys.reward), "reward", "reward")
-        terminated = need(flat, _next(keys.terminated), "terminated flag", "terminated")
-        truncated = None if keys.truncated is None else flat.get(_next(keys.truncated), None)
-        active = None if keys.mask is None else flat.get(keys.mask, None)
-        next_mask = None if keys.action_mask is None else flat.get(_next(keys.action_mask), None)
+        obs = need(flat, k_obs, "observation", "observation")
+        next_obs = need(flat, k_next_obs, "next observation", "observation")
+        action = need(flat, k_action, "action", "action")
+        reward = need(flat, k_reward, "reward", "reward")
+        terminated = need(flat, k_terminated, "terminated flag", "terminated")
+        truncated = None if k_truncated is None else flat.get(k_truncated, None)
+        active = None if k_mask is None else flat.get(k_mask, None)
+        next_mask = None if k_next_mask is None else flat.get(k_next_mask, None)
         next_action = None
-        if policy.falcon.config.td_rule.endswith("sarsa"):  # self.needs_next_action
-            next_action = flat.get(_next(keys.action), None)
+        if self.needs_next_action:
+            next_action = flat.get(k_next_action, None)
             if next_action is None:
                 raise KeyError(
-                    f"td_rule={self.falcon.config.td_rule!r} needs the next action at {_next(keys.action)}; "
-                    f"collect with FalconCollector(env, policy, next_action=True, action_key={keys.action!r})"
+                    f"td_rule={self.falcon.config.td_rule!r} needs the next action at {k_next_action}; "
+                    f"collect with FalconCollector(env, policy, next_action=True, action_key={k_action!r})"
                 )
         return self._update(obs, action, reward, next_obs, terminated, truncated, active, next_mask, next_action)
 

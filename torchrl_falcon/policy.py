@@ -196,6 +196,24 @@ class FalconPolicy(TensorDictModuleBase):
         self.epsilon = epsilon
         self._sync_dtype()
 
+    # The two attributes read on every step, looked up in the registries directly:
+    # TensorDictModuleBase's attribute fallback costs ~4 us per read, a quarter of act's own
+    # work. (Assigning ``policy.falcon = other`` still registers it as a submodule.)
+    @property
+    def falcon(self) -> TDFalcon:
+        """The networks (a registered submodule)."""
+        try:
+            return self._modules["falcon"]  # type: ignore[return-value]
+        except KeyError:
+            raise AttributeError("falcon") from None
+
+    @property
+    def _epsilon(self) -> torch.Tensor:
+        try:
+            return self._buffers["_epsilon"]  # type: ignore[return-value]
+        except KeyError:  # (register_buffer asks hasattr before registering it)
+            raise AttributeError("_epsilon") from None
+
     @property
     def state_dtype(self) -> torch.dtype:
         """The dtype the networks read states in (their templates'; observations are cast to it)."""
@@ -368,10 +386,13 @@ class FalconPolicy(TensorDictModuleBase):
     def to_networks(self, x: torch.Tensor) -> torch.Tensor:
         """Agent layout ``[*B, n, ...]`` -> network layout ``[N, M, ...]`` (see module doc)."""
         n = self.n_agents
-        if x.dim() < 2 or x.shape[-2] != n:
+        shape = x.shape
+        if len(shape) < 2 or shape[-2] != n:
             # Per-agent tensors have the agent dim right before the feature dim.
             raise ValueError(f"expected a per-agent tensor [..., n_agents={n}, features], got shape {tuple(x.shape)}")
-        feat = x.shape[-1:]
+        if len(shape) == 3 and shape[0] == 1 and not self.per_env and (n == 1 or self.shared):
+            return x  # one field [1, n, d] is already the network layout ([n = 1, 1, d], shared [1, n, d])
+        feat = shape[-1:]
         if self.per_env:
             if x.shape[:-2].numel() != self.num_envs:
                 raise ValueError(
@@ -387,9 +408,9 @@ class FalconPolicy(TensorDictModuleBase):
 
     def from_networks(self, y: torch.Tensor, batch: torch.Size) -> torch.Tensor:
         """Inverse of :meth:`to_networks` for outputs ``[N, M, *tail]`` -> ``[*batch, n, *tail]``."""
-        tail = y.shape[2:]
         if self.per_env or self.shared or y.shape[1] == 1:  # shared, or one field per network: a plain reshape
-            return y.reshape(*batch, self.n_agents, *tail)
+            return _reshaped(y, batch, self.n_agents)
+        tail = y.shape[2:]
         return y.transpose(0, 1).reshape(*batch, self.n_agents, *tail)
 
     # ------------------------------------------------------------------ acting
@@ -451,7 +472,7 @@ class FalconPolicy(TensorDictModuleBase):
         action, q = falcon.act(state, epsilon, net_mask)
         # action is [N, M]: give it a trailing unit dim so the layout helpers treat it per agent.
         if self.per_env or self.shared or action.shape[1] == 1:
-            action = action.reshape(*batch, self.n_agents)  # what from_networks does for these layouts
+            action = _reshaped(action, batch, self.n_agents)  # what from_networks does for these layouts
         else:
             action = self.from_networks(action.unsqueeze(-1), batch).squeeze(-1)
         return self._encode(action, self.from_networks(q, batch))
@@ -762,3 +783,13 @@ def env_layout(env: EnvBase, **overrides: Any) -> EnvLayout:
         truncated_key=truncated_key,
         device=device,
     )
+
+
+def _reshaped(y: torch.Tensor, batch: torch.Size, n: int) -> torch.Tensor:
+    """``y`` ``[N, M, *tail]`` as ``[*batch, n, *tail]`` (same elements); ``y`` itself when it has that shape already.
+
+    (One field: ``[1, n, *tail]`` both ways; a reshape costs more than the whole check.)
+    """
+    if len(batch) == 1 and y.shape[0] == batch[0] and y.shape[1] == n:
+        return y
+    return y.reshape(*batch, n, *y.shape[2:])

@@ -683,13 +683,15 @@ class MinefieldDynamics:
         heading = self.heading if heading is None else heading
         return _lookup(self._feasible_table, self._flat(pos) * 8 + heading)
 
-    def action_mask(self) -> torch.Tensor:
+    def action_mask(self, copy: bool = True) -> torch.Tensor:
         """``[B,n,5]`` bool mask of allowed actions.
 
         Feasible = the move stays on the grid. Two cases the paper does not
         cover: an agent in a corner facing it (all 5 moves leave the grid) may
         take any action, which then turns it in place; a done agent's actions
         are ignored, so its mask is all True (a masked policy always has a choice).
+        ``copy=False``: the cached tensor itself, to be read only (every step and reset
+        makes a new one and never writes into an old one; ``MinefieldEnv.snapshot``).
         """
         # Cached per state (the env asks for it several times a step); rebuilt
         # after every step/reset. Callers get a fresh tensor each time.
@@ -703,7 +705,7 @@ class MinefieldDynamics:
                 feasible = self.feasible_moves()
                 free = (~feasible.any(-1) | ~self.active).unsqueeze(-1)
                 self._mask, self._mask_key = feasible | free, key
-        return self._mask.clone()
+        return self._mask.clone() if copy else self._mask
 
     # ------------------------------------------------------------------ observation
     def _nearest_on_rays(
@@ -841,7 +843,7 @@ class MinefieldDynamics:
     #: The state tensors ``MinefieldEnv.snapshot`` hands out as they are (no copy): a step
     #: rebinds them to new tensors, never writes into them; a reset or ``set_state`` writes into
     #: them in place, so it first rebinds them to copies (:meth:`_detach_outputs`).
-    OUTPUT_TENSORS: tuple[str, ...] = ("obs", "terminated", "truncated", "stats_valid", "outcome", "steps", "start_dist")
+    OUTPUT_TENSORS: tuple[str, ...] = ("obs", "active", "terminated", "truncated", "stats_valid", "outcome", "steps", "start_dist")
 
     def _detach_outputs(self) -> None:
         """Rebind :attr:`OUTPUT_TENSORS` to copies before an in-place write (reset, ``set_state``),
@@ -1111,15 +1113,17 @@ class MinefieldDynamics:
                 )
         return action
 
-    def acting(self) -> torch.Tensor:
+    def acting(self, copy: bool = True) -> torch.Tensor:
         """``[B,n]`` bool: the agents whose action the next :meth:`step` applies.
 
         Simultaneous mode: every active agent. Sequential mode: the active agent whose
         turn it is (``turn``), one per running field. Only these agents' transitions
-        are experience: the env writes this as ``("agents", "mask")``.
+        are experience: the env writes this as ``("agents", "mask")``. ``copy=False``
+        (simultaneous mode): ``active`` itself, to be read only (an output tensor: a
+        step rebinds it, a reset writes into a copy).
         """
         if not self.sequential:
-            return self.active.clone()
+            return self.active.clone() if copy else self.active
         return self.active & (self._arange_n == self.turn.unsqueeze(-1))
 
     def step(self, action: torch.Tensor) -> torch.Tensor:

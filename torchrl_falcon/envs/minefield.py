@@ -180,20 +180,25 @@ class MinefieldEnv(EnvBase):
         "done")``, ``("agents", "reward")`` (``reward`` ``[B, n]`` given), the root
         ``"done" | "terminated" | "truncated"`` and ``("stats", ...)``; the named observation
         parts are left to :meth:`as_tensordict` (views of the observation). The state tensors
-        are handed out without a copy: a step rebinds the dynamics to new tensors, and a reset
-        (or ``set_state``) rebinds them to copies before it writes
-        (``MinefieldDynamics.OUTPUT_TENSORS``).
+        and the action mask are handed out without a copy: a step rebinds the dynamics to new
+        tensors, and a reset (or ``set_state``) rebinds them to copies before it writes
+        (``MinefieldDynamics.OUTPUT_TENSORS``); the mask cache is a new tensor per state.
         """
         d = self.dynamics
         terminated = d.terminated.unsqueeze(-1)
         truncated = d.truncated.unsqueeze(-1)
-        # d.field_truncated / d.field_terminated / d.field_done, with each reduction done once.
-        field_done = ~d.active.any(-1, keepdim=True)
-        timed_out = d.truncated.any(-1, keepdim=True)
+        # d.field_truncated / d.field_terminated / d.field_done, with each reduction done once
+        # (none for one agent: its [B, 1] flags are the fields' own).
+        if self.n_agents == 1:
+            field_done, timed_out = ~d.active, d.truncated
+        else:
+            field_done = ~d.active.any(-1, keepdim=True)
+            timed_out = d.truncated.any(-1, keepdim=True)
         out: dict[str | tuple[str, ...], torch.Tensor] = {
             ("agents", "observation"): d.obs,
-            ("agents", "action_mask"): d.action_mask(),
-            ("agents", "mask"): d.acting(),  # sequential mode: only the agent whose turn it is
+            # The mask and the acting flags as they are, like the state tensors (see above).
+            ("agents", "action_mask"): d.action_mask(copy=False),
+            ("agents", "mask"): d.acting(copy=False),  # sequential mode: only the agent whose turn it is
             ("agents", "terminated"): terminated,
             ("agents", "truncated"): truncated,
             ("agents", "done"): terminated | truncated,
