@@ -322,3 +322,25 @@ def test_observation_matches_recomputation_from_state():
         active = d.active
         torch.testing.assert_close(td["agents", "observation"][active], fresh[active])
         assert current(env)["agents", "observation"].shape == (16, 4, 19)
+
+
+@pytest.mark.parametrize("n_agents", [1, 3])
+def test_snapshot_parts_rest_keeps_its_state(n_agents):
+    # snapshot_parts' rest() is made later (when a reader asks): it must give the flags of the
+    # state it was taken in, also after later steps and resets.
+    env = MinefieldEnv(num_envs=3, n_agents=n_agents, grid_size=6, n_mines=4, seed=5, max_steps=3)
+    env.reset()
+    pending = []
+    for _ in range(8):
+        reward = env.step_tensors(env.rand_action()[("agents", "action")])
+        full = {k: v.clone() for k, v in env.snapshot(reward).items()}
+        entries, rest = env.snapshot_parts(reward)
+        assert set(entries) | set(rest()) == set(full) and not set(entries) & set(rest())
+        pending.append((full, entries, rest))
+        done = full["done"].reshape(-1)
+        if bool(done.any()):
+            env.reset_fields(done)
+    assert any(bool(f["truncated"].any()) for f, _, _ in pending)  # timeouts happened, so the flags vary
+    for i, (full, entries, rest) in enumerate(pending):
+        for k, v in {**entries, **rest()}.items():
+            assert torch.equal(v, full[k]), f"step {i}: {k}"

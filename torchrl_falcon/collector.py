@@ -22,10 +22,11 @@ flags, trial stats), the same content ``Collector`` yields without its time dim.
 
 **Fast path** (``fast=True``; what ``scripts/train.py`` uses on the minefield): when the env
 offers the tensor-level protocol (``step_tensors``, ``reset_fields``, ``snapshot``,
-``as_tensordict``: :class:`~torchrl_falcon.envs.MinefieldEnv`) and the policy is a
-:class:`~torchrl_falcon.policy.FalconPolicy` (``act`` on tensors), a step is
-``policy.act -> env.step_tensors -> env.snapshot`` (+ ``env.reset_fields`` where a trial
-ended), with no TensorDict, no ``step_mdp`` and no ``maybe_reset``. It yields a
+``snapshot_parts``, ``as_tensordict``: :class:`~torchrl_falcon.envs.MinefieldEnv`) and the
+policy is a :class:`~torchrl_falcon.policy.FalconPolicy` (``act`` on tensors), a step is
+``policy.act -> env.step_tensors -> env.snapshot_parts`` (+ ``env.reset_fields`` where a
+trial ended), with no TensorDict, no ``step_mdp`` and no ``maybe_reset``; the done flags
+no FALCON step reads are made only when something reads them. It yields a
 :class:`Transition`: ``get(key)`` returns the entries of the TensorDict the generic path
 yields (the same tensors, the same values, the same random draws: tested bit for bit), and
 the TensorDict itself is built only for a key outside the snapshot or any other use
@@ -124,7 +125,7 @@ NestedKey = str | tuple[str, ...]
 _MISSING = object()
 #: The methods an env offers for the fast path (looked up on its class, so that a wrapper that
 #: forwards attributes to the env it wraps, e.g. ``TransformedEnv``, does not pass for it).
-FAST_ENV_METHODS = ("step_tensors", "reset_fields", "snapshot", "as_tensordict")
+FAST_ENV_METHODS = ("step_tensors", "reset_fields", "snapshot", "snapshot_parts", "as_tensordict")
 
 
 def any_true(x: torch.Tensor) -> bool:
@@ -141,21 +142,35 @@ def _norm(key: NestedKey) -> NestedKey:
 
 class _Entries:
     """Entries of one TensorDict level as a ``{key: tensor}`` dict (a snapshot, plus extras such
-    as the action), with the TensorDict built on first need."""
+    as the action), with the TensorDict built on first need.
 
-    __slots__ = ("_td", "entries", "env", "extra")
+    ``rest``: the snapshot's other entries, made on first need (``MinefieldEnv.snapshot_parts``).
+    """
 
-    def __init__(self, env: Any, entries: dict, extra: dict | None = None) -> None:
+    __slots__ = ("_td", "entries", "env", "extra", "rest")
+
+    def __init__(self, env: Any, entries: dict, extra: dict | None = None, rest: Callable[[], dict] | None = None) -> None:
         self.env = env
         self.entries = entries
         self.extra = {} if extra is None else extra
+        self.rest = rest
         self._td: TensorDictBase | None = None
+
+    def complete(self) -> bool:
+        """Add the ``rest`` entries (a new dict: ``entries`` may be shared); False if there were none left."""
+        if self.rest is None:
+            return False
+        self.entries = {**self.entries, **self.rest()}
+        self.rest = None
+        return True
 
     def lookup(self, key: NestedKey) -> Any:
         key = _norm(key)
         value = self.extra.get(key, _MISSING)
         if value is _MISSING:
             value = self.entries.get(key, _MISSING)
+            if value is _MISSING and self.complete():
+                value = self.entries.get(key, _MISSING)
         return value
 
     def add(self, key: NestedKey, value: torch.Tensor) -> None:
@@ -166,6 +181,7 @@ class _Entries:
 
     def tensordict(self) -> TensorDictBase:
         if self._td is None:
+            self.complete()
             td = self.env.as_tensordict(self.entries)
             for key, value in self.extra.items():
                 td.set(key, value)
@@ -223,6 +239,8 @@ class Transition:
         value = level.extra.get(sub, _MISSING)
         if value is _MISSING:
             value = level.entries.get(sub, _MISSING)
+            if value is _MISSING and level.complete():
+                value = level.entries.get(sub, _MISSING)
         if value is not _MISSING:
             return value
         td = self.to_tensordict()
@@ -385,7 +403,8 @@ class FalconCollector(BaseCollector):
                 state = _Entries.from_tensordict(env, self._carrier)
             else:
                 env.reset_fields(None)
-                state = _Entries(env, env.snapshot())
+                entries, rest = env.snapshot_parts()
+                state = _Entries(env, entries, rest=rest)
         action, q = policy.act(*self._policy_inputs(state))
         if self._pending is not None:
             chosen = state.lookup(self.action_key)
@@ -393,26 +412,28 @@ class FalconCollector(BaseCollector):
                 keep = self._pending.reshape(*self._pending.shape, *([1] * (chosen.dim() - self._pending.dim())))
                 action = torch.where(keep, chosen, action)
         akey, qkey, batch = self._fast_keys
-        root = _Entries(env, state.entries, {**state.extra, akey: action, qkey: q})
+        root = _Entries(env, state.entries, {**state.extra, akey: action, qkey: q}, state.rest)
         reward = env.step_tensors(action)
-        nxt = _Entries(env, env.snapshot(reward))
+        entries, rest = env.snapshot_parts(reward)
+        nxt = _Entries(env, entries, rest=rest)
         out = Transition(root, nxt, batch)
         if self.pre_reset_hook is not None:
             self.pre_reset_hook(env, out)
-        done = nxt.entries["done"].reshape(batch)
+        done = nxt.entries["done"]  # [*batch, 1]
         extra = {}
         if self.next_action:
             chosen, _ = policy.act(*self._policy_inputs(nxt))
             nxt.add(akey, chosen)  # (after the hook: a TensorDict it built gets the entry too)
             extra[akey] = chosen.clone()
-            self._pending = ~done
+            self._pending = ~done.reshape(batch)
         if any_true(done):
-            env.reset_fields(done)
-            self._state = _Entries(env, env.snapshot(), extra)
+            env.reset_fields(done.reshape(batch))
+            entries, rest = env.snapshot_parts()
+            self._state = _Entries(env, entries, extra, rest)
         else:
             entries = dict(nxt.entries)
             del entries["agents", "reward"]  # step_mdp drops the reward
-            self._state = _Entries(env, entries, extra)
+            self._state = _Entries(env, entries, extra, nxt.rest)
         self._carrier = None
         self._frames += self.frames_per_batch
         self._iter += 1

@@ -197,14 +197,17 @@ class FalconLoss(LossModule):
     def _read_plan(self) -> tuple:
         """The entries :meth:`learn` reads, as full keys (built once per key set, not per step)."""
         k = self.tensor_keys
-        sig = (k.observation, k.action, k.action_mask, k.mask, k.reward, k.terminated, k.truncated, self.bootstrap_on_truncation)
+        falcon = self.falcon
+        sig = (k.observation, k.action, k.action_mask, k.mask, k.reward, k.terminated, k.truncated, self.bootstrap_on_truncation, falcon)
         plan = self.__dict__.get("_plan")
         if plan is None or plan[0] != sig:
             plan = (sig, (
                 k.observation, _next(k.observation), k.action, _next(k.reward), _next(k.terminated),
                 # a timeout is read only when it ends bootstrapping
                 None if k.truncated is None or self.bootstrap_on_truncation else _next(k.truncated),
-                k.mask, None if k.action_mask is None else _next(k.action_mask), _next(k.action),
+                k.mask, None if k.action_mask is None else _next(k.action_mask),
+                # the next action only for SARSA (the networks' config is frozen)
+                _next(k.action) if falcon.config.td_rule.endswith("sarsa") else None,
             ))
             self.__dict__["_plan"] = plan
         return plan[1]
@@ -255,7 +258,7 @@ class FalconLoss(LossModule):
         active = None if k_mask is None else flat.get(k_mask, None)
         next_mask = None if k_next_mask is None else flat.get(k_next_mask, None)
         next_action = None
-        if self.needs_next_action:
+        if k_next_action is not None:  # self.needs_next_action
             next_action = flat.get(k_next_action, None)
             if next_action is None:
                 raise KeyError(

@@ -267,23 +267,37 @@ class BlockStats:
         }
 
 
-def trial_records(next_td: TensorDictBase, pursuit: bool, with_env: bool = False) -> list[dict[str, float]]:
+class NextEntries:
+    """The ``"next"`` entries of a collector batch, read one by one: ``get(("stats", "valid"))``
+    is ``batch.get(("next", "stats", "valid"))`` (the fast path's batch builds no TensorDict for it)."""
+
+    __slots__ = ("batch",)
+
+    def __init__(self, batch: Any) -> None:
+        self.batch = batch
+
+    def get(self, key: str | tuple[str, ...]) -> Any:
+        return self.batch.get(("next", key) if isinstance(key, str) else ("next", *key))
+
+
+def trial_records(next_td: TensorDictBase | NextEntries, pursuit: bool, with_env: bool = False) -> list[dict[str, float]]:
     """One record per trial that ended at this step (env order): rates and normalized steps.
 
     Navigation: success = share of the team's agents that reached the target (paper 4.1).
     Pursuit: success = 1 if any predator captured the prey (paper 4.2). hit_mine, collision
     and timeout are shares of agents in both tasks. Normalized step = steps / shortest
     distance, over the successful agents. ``with_env``: each record also holds ``"env"``,
-    the index of its field (batched seeds: the seed).
+    the index of its field (batched seeds: the seed). ``next_td``: the step's ``"next"``
+    entries, anything whose ``get`` takes the nested ``("stats", name)`` keys (a TensorDict,
+    or :class:`NextEntries` of a collector batch).
     """
-    stats = next_td.get("stats")
-    valid = stats.get("valid").reshape(-1)
+    valid = next_td.get(("stats", "valid")).reshape(-1)
     if not bool(valid.any()):
         return []
     idx = valid.nonzero().squeeze(-1)
-    outcome = stats.get("outcome").reshape(valid.shape[0], -1)[idx].cpu()
-    steps = stats.get("steps").reshape(valid.shape[0], -1)[idx].cpu().double()
-    dist = stats.get("start_dist").reshape(valid.shape[0], -1)[idx].cpu().double()
+    outcome = next_td.get(("stats", "outcome")).reshape(valid.shape[0], -1)[idx].cpu()
+    steps = next_td.get(("stats", "steps")).reshape(valid.shape[0], -1)[idx].cpu().double()
+    dist = next_td.get(("stats", "start_dist")).reshape(valid.shape[0], -1)[idx].cpu().double()
     ok = outcome == Outcome.SUCCESS
     share = lambda code: (outcome == code).double().mean(-1)  # noqa: E731
     success = ok.any(-1).double() if pursuit else ok.double().mean(-1)
@@ -429,6 +443,7 @@ class FalconTrainer:
         # run.seeds > 1: trials and the current block per seed (self.trials: the slowest seed's)
         self.seed_trials = [0] * self.n_seeds
         self._seeds_frozen: tuple[bool, ...] | None = None  # the seeds at their budget, as last frozen
+        self._eps_set: tuple[int, float] | None = None  # (trials, policy epsilon) at the last epsilon set
         self.seed_blocks = [BlockStats() for _ in range(self.n_seeds)]
         self._image_due = False
         self.next_eval = cfg.eval.every  # trials/episodes or env steps (eval.unit)
@@ -686,7 +701,7 @@ class FalconTrainer:
             b.decisions += d
             b.env_steps += 1
         ended = any_true(flat.get(("next", "stats", "valid")))
-        for rec in trial_records(flat.get("next"), self.pursuit, with_env=True) if ended else ():
+        for rec in trial_records(NextEntries(flat), self.pursuit, with_env=True) if ended else ():
             k = rec["env"]
             if self.seed_trials[k] >= total:
                 continue  # this seed is done; its field runs on until every seed is
@@ -744,7 +759,7 @@ class FalconTrainer:
         if not self.gym:
             if not any_true(flat.get(("next", "stats", "valid"))):
                 return []  # the usual step (no trial ended): no "next" group read (the fast path builds none)
-            return trial_records(flat.get("next"), self.pursuit)
+            return trial_records(NextEntries(flat), self.pursuit)
         nxt = flat.get("next")
         self._ep_return += nxt.get("reward").reshape(-1).to(torch.float64).cpu()
         self._ep_length += 1
@@ -812,15 +827,15 @@ class FalconTrainer:
             value = self.cfg.epsilon.value
             self.policy.epsilon = [value(t) for t in self.seed_trials]
             return
-        eps = self.cfg.epsilon.value(self.trials)
-        # It changes at most once per trial: skip the setter (an nn.Module attribute, the
-        # largest per-step cost of the accounting) while both the wanted value and the policy's
-        # (float32) value are what they were after the last set.
-        last = getattr(self, "_eps_set", None)
-        if last is not None and last[0] == eps and last[1] == self.policy.epsilon:
+        # It changes at most once per trial (the schedule is a function of the trial count):
+        # skip the setter (an nn.Module attribute, the largest per-step cost of the accounting)
+        # while both the trial count and the policy's (float32) value are what they were after
+        # the last set.
+        last = self._eps_set
+        if last is not None and last[0] == self.trials and last[1] == self.policy.epsilon:
             return
-        self.policy.epsilon = eps
-        self._eps_set = (eps, self.policy.epsilon)
+        self.policy.epsilon = self.cfg.epsilon.value(self.trials)
+        self._eps_set = (self.trials, self.policy.epsilon)
 
     def _epsilon(self) -> float:
         if self.n_seeds > 1:

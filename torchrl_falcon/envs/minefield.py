@@ -6,7 +6,7 @@ dynamics' tensors to TorchRL's multi-agent key conventions and specs.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -184,35 +184,52 @@ class MinefieldEnv(EnvBase):
         tensors, and a reset (or ``set_state``) rebinds them to copies before it writes
         (``MinefieldDynamics.OUTPUT_TENSORS``); the mask cache is a new tensor per state.
         """
+        entries, rest = self.snapshot_parts(reward)
+        entries.update(rest())
+        return entries
+
+    def snapshot_parts(
+        self, reward: torch.Tensor | None = None
+    ) -> tuple[dict[str | tuple[str, ...], torch.Tensor], Callable[[], dict[str | tuple[str, ...], torch.Tensor]]]:
+        """:meth:`snapshot` in two parts: ``(entries, rest)``; ``rest()`` gives the other entries.
+
+        ``rest`` holds the done flags a FALCON step does not read (the agents' ``truncated``
+        and ``done``, the root ``terminated`` and ``truncated``), computed when called, from
+        this state's tensors (the same values whenever it is called):
+        ``FalconCollector(fast=True)`` calls it only when a reader asks for one of them.
+        """
         d = self.dynamics
         terminated = d.terminated.unsqueeze(-1)
-        truncated = d.truncated.unsqueeze(-1)
-        # d.field_truncated / d.field_terminated / d.field_done, with each reduction done once
-        # (none for one agent: its [B, 1] flags are the fields' own).
-        if self.n_agents == 1:
-            field_done, timed_out = ~d.active, d.truncated
-        else:
-            field_done = ~d.active.any(-1, keepdim=True)
-            timed_out = d.truncated.any(-1, keepdim=True)
+        # d.field_done: no reduction for one agent (its [B, 1] flags are the field's own)
+        field_done = ~d.active if self.n_agents == 1 else ~d.active.any(-1, keepdim=True)
         out: dict[str | tuple[str, ...], torch.Tensor] = {
             ("agents", "observation"): d.obs,
             # The mask and the acting flags as they are, like the state tensors (see above).
             ("agents", "action_mask"): d.action_mask(copy=False),
             ("agents", "mask"): d.acting(copy=False),  # sequential mode: only the agent whose turn it is
             ("agents", "terminated"): terminated,
-            ("agents", "truncated"): truncated,
-            ("agents", "done"): terminated | truncated,
         }
         if reward is not None:
             out["agents", "reward"] = reward.unsqueeze(-1)
         out["done"] = field_done  # = field_truncated | field_terminated
-        out["terminated"] = field_done & ~timed_out
-        out["truncated"] = field_done & timed_out
         out["stats", "valid"] = d.stats_valid.unsqueeze(-1)
         out["stats", "outcome"] = d.outcome
         out["stats", "steps"] = d.steps
         out["stats", "start_dist"] = d.start_dist
-        return out
+        truncated_now, one = d.truncated, self.n_agents == 1
+
+        def rest() -> dict[str | tuple[str, ...], torch.Tensor]:
+            # d.field_truncated / d.field_terminated, with the reduction done once
+            truncated = truncated_now.unsqueeze(-1)
+            timed_out = truncated_now if one else truncated_now.any(-1, keepdim=True)
+            return {
+                ("agents", "truncated"): truncated,
+                ("agents", "done"): terminated | truncated,
+                "terminated": field_done & ~timed_out,
+                "truncated": field_done & timed_out,
+            }
+
+        return out, rest
 
     def as_tensordict(self, entries: dict[str | tuple[str, ...], torch.Tensor]) -> TensorDictBase:
         """The TensorDict of a :meth:`snapshot` (what :meth:`_step` / :meth:`_reset` return).
