@@ -248,12 +248,17 @@ class FalconLoss(LossModule):
         """
         k_obs, k_next_obs, k_action, k_reward, k_terminated, k_truncated, k_mask, k_next_mask, k_next_action = self._read_plan()
         flat = flatten_transitions(batch)
-        need = self._need
-        obs = need(flat, k_obs, "observation", "observation")
-        next_obs = need(flat, k_next_obs, "next observation", "observation")
-        action = need(flat, k_action, "action", "action")
-        reward = need(flat, k_reward, "reward", "reward")
-        terminated = need(flat, k_terminated, "terminated flag", "terminated")
+        get = flat.get
+        obs, next_obs, action, reward, terminated = (
+            get(k_obs, None), get(k_next_obs, None), get(k_action, None), get(k_reward, None), get(k_terminated, None)
+        )
+        if obs is None or next_obs is None or action is None or reward is None or terminated is None:
+            need = self._need  # the error naming the first missing key
+            need(flat, k_obs, "observation", "observation")
+            need(flat, k_next_obs, "next observation", "observation")
+            need(flat, k_action, "action", "action")
+            need(flat, k_reward, "reward", "reward")
+            need(flat, k_terminated, "terminated flag", "terminated")
         truncated = None if k_truncated is None else flat.get(k_truncated, None)
         active = None if k_mask is None else flat.get(k_mask, None)
         next_mask = None if k_next_mask is None else flat.get(k_next_mask, None)
