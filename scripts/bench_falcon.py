@@ -45,6 +45,7 @@ an existing node and the node count stays at ``J`` while timing.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import platform
@@ -456,46 +457,107 @@ def navigation_overrides(trials: int, backend: str, dynamics: str) -> list[str]:
     return [f"run.trials={trials}", "eval.every=0", f"falcon.backend={backend}", f"env.backend={dynamics}"]
 
 
-def bench_navigation(trials: int, backend: str = "auto", dynamics: str = "numba") -> dict:
+class LeanLoop:
     """The lean loop: ``MinefieldDynamics`` + ``TDFalcon`` on ``configs/navigation_1agents.yaml``.
 
     The config's env, TD-FALCON parameters, epsilon schedule, seeds (env ``run.seed``,
     networks ``run.seed + 1``, as the trainer) and threads, with the falcon backend
     ``backend`` and the dynamics backend ``dynamics``: what ``scripts/train.py`` runs on the
-    same config, minus the TorchRL pieces, so :func:`bench_trainer` makes the same decisions.
+    same config, minus the TorchRL pieces, so the trainer makes the same decisions.
     """
-    from torchrl_falcon.trainer import load_train_config
+
+    def __init__(self, trials: int, backend: str = "auto", dynamics: str = "numba") -> None:
+        from torchrl_falcon.trainer import load_train_config
+
+        cfg = self.cfg = load_train_config(NAV_CONFIG, navigation_overrides(trials, backend, dynamics))
+        env = cfg.env.minefield()
+        env.seed = cfg.run.seed if env.seed is None else env.seed
+        if env.num_envs != 1 or env.n_agents != 1:
+            raise ValueError(f"{NAV_CONFIG} must be one field with one agent for the lean loop, got {env.num_envs} x {env.n_agents}")
+        torch.set_num_threads(cfg.run.threads)
+        self.dyn = MinefieldDynamics(env)
+        self.net = TDFalcon(env.obs_dim, 5, cfg.falcon, seed=cfg.run.seed + 1)
+        self.trials, self.decisions, self.successes = 0, 0, 0
+        self.dyn.reset()
+
+    def run(self, trials: int | None = None, decisions: int | None = None) -> None:
+        """Until ``trials`` trials in all, or ``decisions`` more decisions (whichever is given)."""
+        dyn, net, cfg, d = self.dyn, self.net, self.cfg, self.dyn.obs_dim
+        stop = None if decisions is None else self.decisions + decisions
+        while (self.trials < trials) if stop is None else (self.decisions < stop):
+            obs = dyn.obs.reshape(1, 1, d)
+            eps = cfg.epsilon.value(self.trials)
+            active = dyn.active.reshape(1).clone()
+            action, q = net.act(obs, eps, dyn.action_mask().reshape(1, 1, 5))
+            reward = dyn.step(action.reshape(1, 1))
+            self.decisions += 1
+            net.update(obs.reshape(1, d), action.reshape(1), reward.reshape(1), dyn.obs.reshape(1, d), dyn.terminated.reshape(1),
+                       next_action_mask=dyn.action_mask().reshape(1, 5), active=active, q_values=q.reshape(1, 5))
+            if bool(dyn.stats_valid[0]):
+                self.successes += int((dyn.outcome[0] == Outcome.SUCCESS).all())
+                self.trials += 1
+                dyn.reset(dyn.stats_valid.clone())
+
+
+def bench_navigation(trials: int, backend: str = "auto", dynamics: str = "numba") -> dict:
+    """:class:`LeanLoop` for ``trials`` trials, timed from the first reset (numba cache loads included, as the trainer's)."""
+    t0 = time.perf_counter()
+    loop = LeanLoop(trials, backend, dynamics)
+    loop.run(trials=trials)
+    wall = time.perf_counter() - t0
+    return {"backend": backend, "dynamics": loop.dyn.backend, "trials": trials, "wall_s": round(wall, 2), "decisions": loop.decisions,
+            "decisions_per_s": round(loop.decisions / wall), "us_per_decision": round(1e6 * wall / loop.decisions, 1),
+            "final_nodes": int(loop.net.num_nodes[0]), "success_rate_all_trials": round(loop.successes / trials, 3)}
+
+
+def bench_trainer_interleaved(trials: int, chunk: int, backend: str = "auto", dynamics: str = "numba") -> dict:
+    """``FalconTrainer.train()`` (what train.py runs) and the lean loop interleaved in one process.
+
+    A trainer callback runs ``chunk`` lean-loop decisions after every ``chunk`` env steps, so
+    the two sides alternate every few hundred ms and the machine's drift (up to 30% within a
+    minute here) hits both alike. Per chunk: the trainer's thread time between callbacks (its
+    steps, the callback call itself, logging and checkpoints) and the lean loop's thread time
+    in the callback, per decision; their ratio per chunk, median and the ratio of the totals.
+    The trainer runs ``configs/navigation_1agents.yaml`` with :func:`navigation_overrides` and
+    no progress bar, as ``bench_trainer``; the lean loop its own field and networks, same seeds.
+    """
+    import tempfile
+
+    from torchrl_falcon.trainer import load_train_config, make_trainer
+
+    lean = LeanLoop(10**9, backend, dynamics)
+    marks: list[tuple[int, int, int, int]] = []  # (thread ns on entry, on exit, trainer decisions, lean decisions)
+    last = {"decisions": 0}
+
+    def interleave(trainer) -> None:
+        if trainer.decisions - last["decisions"] < chunk:
+            return
+        t_in = time.thread_time_ns()
+        before = lean.decisions
+        lean.run(decisions=chunk)
+        marks.append((t_in, time.thread_time_ns(), trainer.decisions - last["decisions"], lean.decisions - before))
+        last["decisions"] = trainer.decisions
 
     cfg = load_train_config(NAV_CONFIG, navigation_overrides(trials, backend, dynamics))
-    env = cfg.env.minefield()
-    env.seed = cfg.run.seed if env.seed is None else env.seed
-    if env.num_envs != 1 or env.n_agents != 1:
-        raise ValueError(f"{NAV_CONFIG} must be one field with one agent for the lean loop, got {env.num_envs} x {env.n_agents}")
-    torch.set_num_threads(cfg.run.threads)
-    dyn = MinefieldDynamics(env)
-    net = TDFalcon(env.obs_dim, 5, cfg.falcon, seed=cfg.run.seed + 1)
-    d = env.obs_dim
-    trials_done, decisions, successes = 0, 0, 0
-    t0 = time.perf_counter()  # from the first reset, as the trainer's wall_s (numba cache loads on both sides)
-    dyn.reset()
-    while trials_done < trials:
-        obs = dyn.obs.reshape(1, 1, d)
-        eps = cfg.epsilon.value(trials_done)
-        active = dyn.active.reshape(1).clone()
-        action, q = net.act(obs, eps, dyn.action_mask().reshape(1, 1, 5))
-        reward = dyn.step(action.reshape(1, 1))
-        decisions += 1
-        net.update(obs.reshape(1, d), action.reshape(1), reward.reshape(1), dyn.obs.reshape(1, d), dyn.terminated.reshape(1),
-                   next_action_mask=dyn.action_mask().reshape(1, 5), active=active,
-                   q_values=q.reshape(1, 5))
-        if bool(dyn.stats_valid[0]):
-            successes += int((dyn.outcome[0] == Outcome.SUCCESS).all())
-            trials_done += 1
-            dyn.reset(dyn.stats_valid.clone())
-    wall = time.perf_counter() - t0
-    return {"backend": backend, "dynamics": dyn.backend, "trials": trials, "wall_s": round(wall, 2), "decisions": decisions,
-            "decisions_per_s": round(decisions / wall), "us_per_decision": round(1e6 * wall / decisions, 1),
-            "final_nodes": int(net.num_nodes[0]), "success_rate_all_trials": round(successes / trials, 3)}
+    logdir = Path(tempfile.mkdtemp(prefix="bench_interleaved_"))
+    try:
+        trainer = make_trainer(cfg, logdir / "run", quiet=True, callbacks=[interleave], handle_sigint=False, stream=io.StringIO())
+        t0 = time.thread_time_ns()
+        trainer.train()
+    finally:
+        shutil.rmtree(logdir, ignore_errors=True)
+    ratios, tr_ns, lean_ns, tr_dec, lean_dec = [], 0, 0, 0, 0
+    prev_out = t0
+    for t_in, t_out, n_tr, n_lean in marks:
+        t, ln = t_in - prev_out, t_out - t_in
+        prev_out = t_out
+        tr_ns, lean_ns, tr_dec, lean_dec = tr_ns + t, lean_ns + ln, tr_dec + n_tr, lean_dec + n_lean
+        ratios.append((t / n_tr) / (ln / n_lean))
+    ratios = ratios[1:]  # the first chunk: the trainer's first steps load the numba caches
+    return {"backend": backend, "dynamics": dynamics, "trials": trials, "chunk": chunk, "chunks": len(ratios),
+            "train_us_per_decision": round(tr_ns / tr_dec / 1e3, 1), "lean_us_per_decision": round(lean_ns / lean_dec / 1e3, 1),
+            "ratio_median": round(statistics.median(ratios), 2), "ratio_range": [round(min(ratios), 2), round(max(ratios), 2)],
+            "ratio_quartiles": [round(q, 2) for q in statistics.quantiles(ratios, n=4)]}
 
 
 def bench_navigation_process(trials: int, backend: str, dynamics: str, threads: int) -> dict:
@@ -638,6 +700,9 @@ def main() -> None:
                         "both per-decision costs and their ratio")
     p.add_argument("--trainer-rounds", type=int, default=1,
                    help="navigation --trainer: alternate the lean loop and train.py this many times; the median ratio")
+    p.add_argument("--interleaved", type=int, default=0, metavar="CHUNK",
+                   help="navigation --trainer: also run FalconTrainer.train() in this process with the lean loop interleaved "
+                        "every CHUNK decisions (thread time; the ratio per chunk is the figure least moved by the machine's drift)")
     p.add_argument("--dynamics", default="numba", choices=["numba", "torch", "auto"],
                    help="navigation: the minefield dynamics backend of both the lean loop and the trainer")
     p.add_argument("--memory-nodes", nargs="*", type=int, default=[10000, 100000])
@@ -718,6 +783,12 @@ def main() -> None:
                   f"{nav['dynamics']}: lean loop {nav['us_per_decision']} us, train.py {tr['us_per_decision']} us, "
                   f"ratio {ratio:.2f} (target <= 1.5); {same}; load {os.getloadavg()[0]:.1f}"
                   + (f" (round {r + 1}/{a.trainer_rounds})" if a.trainer_rounds > 1 else ""), flush=True)
+        if a.interleaved:
+            res["trainer_interleaved"] = inter = bench_trainer_interleaved(a.trials, a.interleaved, backend=a.backends[0], dynamics=a.dynamics)
+            print(f"interleaved in one process (FalconTrainer.train with the lean loop every {a.interleaved} decisions, thread time): "
+                  f"train {inter['train_us_per_decision']} us, lean {inter['lean_us_per_decision']} us per decision; ratio per chunk "
+                  f"median {inter['ratio_median']} (quartiles {inter['ratio_quartiles'][0]}-{inter['ratio_quartiles'][2]}, range "
+                  f"{inter['ratio_range'][0]}-{inter['ratio_range'][1]}, {inter['chunks']} chunks; target <= 1.5)", flush=True)
         if ratios:
             res["trainer_ratio"] = round(statistics.median(ratios), 2)
             res["trainer_ratios"] = [round(x, 2) for x in ratios]
