@@ -478,11 +478,13 @@ class LeanLoop:
         self.dyn = MinefieldDynamics(env)
         self.net = TDFalcon(env.obs_dim, 5, cfg.falcon, seed=cfg.run.seed + 1)
         self.trials, self.decisions, self.successes = 0, 0, 0
-        self.dyn.reset()
 
     def run(self, trials: int | None = None, decisions: int | None = None) -> None:
-        """Until ``trials`` trials in all, or ``decisions`` more decisions (whichever is given)."""
+        """Until ``trials`` trials in all, or ``decisions`` more decisions (whichever is given); the
+        first call starts with the first reset (as the trainer's first step does)."""
         dyn, net, cfg, d = self.dyn, self.net, self.cfg, self.dyn.obs_dim
+        if not dyn.has_been_reset:
+            dyn.reset()
         stop = None if decisions is None else self.decisions + decisions
         while (self.trials < trials) if stop is None else (self.decisions < stop):
             obs = dyn.obs.reshape(1, 1, d)
@@ -501,8 +503,8 @@ class LeanLoop:
 
 def bench_navigation(trials: int, backend: str = "auto", dynamics: str = "numba") -> dict:
     """:class:`LeanLoop` for ``trials`` trials, timed from the first reset (numba cache loads included, as the trainer's)."""
-    t0 = time.perf_counter()
     loop = LeanLoop(trials, backend, dynamics)
+    t0 = time.perf_counter()  # from the first reset, as the trainer's wall_s (numba cache loads on both sides)
     loop.run(trials=trials)
     wall = time.perf_counter() - t0
     return {"backend": backend, "dynamics": loop.dyn.backend, "trials": trials, "wall_s": round(wall, 2), "decisions": loop.decisions,

@@ -165,7 +165,10 @@ class _Entries:
         return True
 
     def lookup(self, key: NestedKey) -> Any:
-        key = _norm(key)
+        return self.find(_norm(key))
+
+    def find(self, key: NestedKey) -> Any:
+        """The entry at ``key`` (already in the snapshot's convention, :func:`_norm`), or ``_MISSING``."""
         value = self.extra.get(key, _MISSING)
         if value is _MISSING:
             value = self.entries.get(key, _MISSING)
@@ -231,16 +234,11 @@ class Transition:
 
     def get(self, key: NestedKey, default: Any = _MISSING) -> Any:
         """The entry at ``key`` (a tensor, or a TensorDict for a group), like ``TensorDict.get``."""
-        # (_Entries.lookup inlined: a loss and the trainer read ~10 entries per step)
+        # (the key split and _norm inline: a loss and the trainer read ~10 entries per step)
         if type(key) is tuple and len(key) > 1 and key[0] == "next":
-            level, sub = self._next, (key[1] if len(key) == 2 else key[1:])
+            value = self._next.find(key[1] if len(key) == 2 else key[1:])
         else:
-            level, sub = self._root, (key[0] if type(key) is tuple and len(key) == 1 else key)
-        value = level.extra.get(sub, _MISSING)
-        if value is _MISSING:
-            value = level.entries.get(sub, _MISSING)
-            if value is _MISSING and level.complete():
-                value = level.entries.get(sub, _MISSING)
+            value = self._root.find(key[0] if type(key) is tuple and len(key) == 1 else key)
         if value is not _MISSING:
             return value
         td = self.to_tensordict()

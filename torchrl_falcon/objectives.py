@@ -207,7 +207,7 @@ class FalconLoss(LossModule):
                 None if k.truncated is None or self.bootstrap_on_truncation else _next(k.truncated),
                 k.mask, None if k.action_mask is None else _next(k.action_mask),
                 # the next action only for SARSA (the networks' config is frozen)
-                _next(k.action) if falcon.config.td_rule.endswith("sarsa") else None,
+                _next(k.action) if self.needs_next_action else None,
             ))
             self.__dict__["_plan"] = plan
         return plan[1]

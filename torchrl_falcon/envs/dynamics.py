@@ -694,7 +694,7 @@ class MinefieldDynamics:
         makes a new one and never writes into an old one; ``MinefieldEnv.snapshot``).
         """
         # Cached per state (the env asks for it several times a step); rebuilt
-        # after every step/reset. Callers get a fresh tensor each time.
+        # after every step/reset. Callers get a fresh tensor each time (unless copy=False).
         key = (self.pos, self.heading, self.active, self._version)
         if self._mask_key is None or any(
             a is not b for a, b in zip(key, self._mask_key, strict=True)
