@@ -368,7 +368,7 @@ class FusionART(nn.Module):
         self._den_key: tuple | None = None
         self._arange_n: torch.Tensor | None = None
         self._key_now: tuple | None = None
-        self._tok_view: tuple | None = None  # (token tensor, its numpy view): the token's value without a torch op
+        self._tok_view: tuple | None = None  # (token tensor, a memoryview of it): the token's value without a torch op
         self.last_row: int | None = None  # row the last one-network commit wrote (host int)
 
     def _apply(self, fn: Any, recurse: bool = True) -> FusionART:
@@ -381,30 +381,34 @@ class FusionART(nn.Module):
         state["_tok_view"] = None
         return state
 
-    def _token_view(self) -> Any:
-        tok = self._buffers["_token"]
+    def _token_view(self, tok: torch.Tensor) -> Any:
+        """A one-item memoryview of the (CPU) token's memory, None on another device: the
+        value read and written with no torch op and no numpy scalar (~0.1 us, not ~1.5)."""
         view = self._tok_view
         if view is None or view[0] is not tok:
-            view = self._tok_view = (tok, tok.detach().numpy() if tok.device.type == "cpu" else None)
+            mv = memoryview(tok.detach().reshape(1).numpy()) if tok.device.type == "cpu" else None
+            view = self._tok_view = (tok, mv)
         return view[1]
 
     def _new_token(self) -> int | None:
         """A fresh token; returns its value when written without a torch op (the version counters unchanged)."""
         value = _TOKENS.getrandbits(56) | 1  # never 0 (a fresh module's)
-        view = self._token_view()
+        tok = self._buffers["_token"]
+        view = self._token_view(tok)
         if view is not None:
-            view[()] = value  # no torch op (a few us per decision on the numba path); the value is the key
+            view[0] = value  # no torch op (a few us per decision on the numba path); the value is the key
             return value
-        self._buffers["_token"].fill_(value)  # bumps the token's version counter
+        tok.fill_(value)  # bumps the token's version counter
         return None
 
     def _buffers_key(self) -> tuple | None:
         """Token value, identity and version of the node buffers (None: do not cache)."""
         b = self._buffers  # this module's own buffer dict (nn.Module attribute lookups cost ~0.3 us each)
         w, wn, c, tok = b["weight"], b["weight_norm"], b["num_nodes"], b["_token"]
-        view = self._token_view()
+        view = self._tok_view
+        view = view[1] if view is not None and view[0] is tok else self._token_view(tok)
         try:
-            return (int(view[()]) if view is not None else int(tok), id(tok), tok._version, id(w), w._version,
+            return (view[0] if view is not None else int(tok), id(tok), tok._version, id(w), w._version,
                     id(wn), wn._version, id(c), c._version)
         except RuntimeError:  # inference tensors have no version counter
             return None

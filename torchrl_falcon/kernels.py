@@ -1357,6 +1357,14 @@ class NumbaBackend:
         self._draws: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
         self._protos: dict[Any, tuple[torch.Tensor, torch.Tensor]] = {}  # act's output shapes (q, action)
         self.eps = np.zeros(self.N, dtype=np.float32)  # per network (a float fills every entry)
+        self._eps_value: float | None = None  # the float every entry of eps holds (act's fast check)
+        # The state, batch and mask shapes of the last call act's general checks accepted.
+        self._act_shape: Any = None
+        self._act_lead: Any = None
+        self._act_qshape: Any = None
+        # update's fast check: the state layout last accepted (Q-learning rules only), [N], N * A.
+        self._upd_shape: Any = None
+        self._n_shape, self._na_numel = torch.Size([self.N]), self.N * na
         self._key: Any = None  # the FusionART cache key the node tables were built at
         self._bufs: tuple = ()
         self._cap = -1
@@ -1435,12 +1443,49 @@ class NumbaBackend:
     # ------------------------------------------------------------------ calls
     def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
+        # The usual call, checked in few attribute reads (each costs ~0.5 us, a decision's budget
+        # is a few tens): a state of the shape last accepted, in the weights' dtype, contiguous,
+        # on the CPU, a float epsilon, a contiguous bool mask of the matching shape or none.
+        # Anything else takes the general checks in _act_inputs (same acceptance, same result).
+        lead = self._act_lead
+        if (type(state) is torch.Tensor and state.shape == self._act_shape and state.dtype is self.tdt and state.is_cpu
+                and not state.requires_grad and state.is_contiguous() and type(epsilon) is float and 0.0 <= epsilon <= 1.0
+                and (action_mask is None or (type(action_mask) is torch.Tensor and action_mask.shape == self._act_qshape
+                                             and action_mask.dtype is torch.bool and action_mask.is_cpu
+                                             and action_mask.is_contiguous()))):
+            if epsilon != self._eps_value:
+                self.eps[:] = epsilon
+                self._eps_value = epsilon
+            x, maddr = state, (0 if action_mask is None else action_mask.data_ptr())
+        else:
+            inputs = self._act_inputs(state, epsilon, action_mask)
+            if inputs is None:
+                return None
+            x, lead, action_mask, maddr = inputs  # (action_mask: converted, its address read below)
+        self._sync()
+        # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
+        u = self._draw(self.n_act)
+        protos = self._protos[lead]  # empty_like of a kept tensor: half the cost of torch.empty(shape, dtype=)
+        q, action = torch.empty_like(protos[0]), torch.empty_like(protos[1])
+        st = k_act(x.data_ptr(), maddr, q.data_ptr(), action.data_ptr(), 1, u, self.eps, self.F, self.T, self.I)
+        if st == BAD_INPUT:
+            return None
+        if st == EXPLORE:
+            r = self._draw(self.N * self.A)  # random_action's draw
+            k_explore(r, maddr, action.data_ptr(), self.flags, self.N, self.A)
+        return action, q
+
+    def _act_inputs(self, state: Any, epsilon: Any, action_mask: Any) -> tuple | None:
+        """act's general checks and conversions: (state as the kernels read it, batch shape, mask as
+        they read it, its address), or None for the torch path. Remembers an accepted call's
+        shapes for act's fast check."""
         if not (self.per_action and type(state) is torch.Tensor and state.dim() >= 2 and state.shape[0] == self.N
                 and state.shape[-1] == self.D and state.numel() == self.N * self.D and not state.requires_grad and state.is_cpu):
             return None  # (_query inlined)
         lead = state.shape[:-1]
+        value = None  # the float now in every entry of eps (act's fast check skips rewriting it)
         if type(epsilon) is float and 0.0 <= epsilon <= 1.0:
-            self.eps[:] = epsilon
+            self.eps[:] = value = epsilon
         elif isinstance(epsilon, torch.Tensor):
             # One value per network (batched seeds with their own schedules), laid out like
             # the query; compared in float32 like epsilon_greedy's draws. Anything else
@@ -1455,6 +1500,7 @@ class NumbaBackend:
             self.eps[:] = epsilon
         else:
             return None
+        self._eps_value = value
         x = state if state.dtype is self.tdt and state.is_contiguous() else self._state(state)
         if x is None:
             return None
@@ -1468,20 +1514,10 @@ class NumbaBackend:
             if not action_mask.is_contiguous():
                 action_mask = action_mask.contiguous()
             maddr = action_mask.data_ptr()
-        self._sync()
-        # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
-        u = self._draw(self.n_act)
-        protos = self._protos.get(lead)
-        if protos is None:  # empty_like of a kept tensor: half the cost of torch.empty(shape, dtype=)
-            protos = self._protos[lead] = (torch.empty(qshape, dtype=self.tdt), torch.empty(lead, dtype=torch.long))
-        q, action = torch.empty_like(protos[0]), torch.empty_like(protos[1])
-        st = k_act(x.data_ptr(), maddr, q.data_ptr(), action.data_ptr(), 1, u, self.eps, self.F, self.T, self.I)
-        if st == BAD_INPUT:
-            return None
-        if st == EXPLORE:
-            r = self._draw(self.N * self.A)  # random_action's draw
-            k_explore(r, maddr, action.data_ptr(), self.flags, self.N, self.A)
-        return action, q
+        if lead not in self._protos:
+            self._protos[lead] = (torch.empty(qshape, dtype=self.tdt), torch.empty(lead, dtype=torch.long))
+        self._act_shape, self._act_lead, self._act_qshape = state.shape, lead, torch.Size(qshape)
+        return x, lead, action_mask, maddr
 
     def q_values(self, state: torch.Tensor) -> torch.Tensor | None:
         """``TDFalcon.q_values`` for ``[N, *batch, D]`` states; None: use the torch path."""
@@ -1508,6 +1544,62 @@ class NumbaBackend:
 
     def update(self, tr: Transition) -> Any:
         """``TDFalcon.update``; returns a TDUpdate (tensors made on first access) or None (torch path)."""
+        n, tdt = self.N, self.tdt
+        state, next_state, action, reward, terminated = tr.state, tr.next_state, tr.action, tr.reward, tr.terminated
+        mask, q_values = tr.next_action_mask, tr.q_values
+        # The sense-act-learn loop's call (Q-learning, the act's mask and Q values, no active
+        # flags), checked in few attribute reads: states of the layout last accepted, in the
+        # weights' dtype; [N] long / weights'-dtype / bool action, reward, terminated; [N, A]
+        # bool mask and Q values; all contiguous on the CPU. Anything else: _update_inputs.
+        shape, nshape = self._upd_shape, self._n_shape
+        if (shape is not None and type(state) is torch.Tensor and type(next_state) is torch.Tensor and state.shape == shape
+                and next_state.shape == shape and state.dtype is tdt and next_state.dtype is tdt and state.is_cpu and next_state.is_cpu
+                and not state.requires_grad and not next_state.requires_grad and state.is_contiguous() and next_state.is_contiguous()
+                and type(action) is torch.Tensor and action.shape == nshape and action.dtype is torch.long and action.is_cpu
+                and action.is_contiguous() and type(reward) is torch.Tensor and reward.shape == nshape and reward.dtype is tdt
+                and reward.is_cpu and reward.is_contiguous() and type(terminated) is torch.Tensor and terminated.shape == nshape
+                and terminated.dtype is torch.bool and terminated.is_cpu and terminated.is_contiguous()
+                and type(mask) is torch.Tensor and mask.dtype is torch.bool and mask.numel() == self._na_numel and mask.is_cpu
+                and mask.is_contiguous() and type(q_values) is torch.Tensor and q_values.dtype is tdt
+                and q_values.numel() == self._na_numel and q_values.is_cpu and q_values.is_contiguous()
+                and tr.active is None and tr.next_action is None):
+            x, x2, maddr, naddr, aaddr, qaddr = state, next_state, mask.data_ptr(), 0, 0, q_values.data_ptr()
+        else:
+            inputs = self._update_inputs(tr)
+            if inputs is None:
+                return None
+            x, x2, action, reward, terminated, maddr, naddr, aaddr, qaddr, _alive = inputs
+        self._sync()
+        u = self._draw(2) if self.random_ties else self.sc
+        fo = np.empty((5, n), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
+        io = np.empty((6, n), dtype=np.int64)  # winner, resets, created, learned, clipped, overwritten
+        while True:
+            st = k_learn(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
+                         aaddr, qaddr, u, fo, io, self.F, self.T, self.I)
+            if st != NEED_GROW:
+                break
+            # A network commits a node past the buffer: grow it (doubling, FusionART's rule) and rerun;
+            # nothing was written, and the rerun's random draws are the same (same seed).
+            self.art.ensure_capacity(int(self.info[0]))
+            self._sync()
+        if st == BAD_INPUT:
+            return None
+        if st == CAPACITY:
+            nets = self.info[1 : 1 + int(self.info[0])].tolist()
+            raise CapacityError(
+                f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
+                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+            )
+        # The kernel learned in place and patched its own tables and scans: every other cache
+        # keyed on the buffers must miss, these tables stay valid.
+        self._key = self.art.mark_changed(self._key)  # the kernel wrote through raw pointers: same buffers, same versions
+        cls = _LAZY_CLASS or _lazy_class()
+        return cls(fo, io)
+
+    def _update_inputs(self, tr: Transition) -> tuple | None:
+        """update's general checks and conversions: the kernel's tensors and addresses (and the
+        converted tensors behind them), or None for the torch path. Remembers an accepted call's
+        state layout for update's fast check."""
         n, a, d, tdt = self.N, self.A, self.D, self.tdt
         state, next_state, action, reward, terminated = tr.state, tr.next_state, tr.action, tr.reward, tr.terminated
         if not (self._query(state) and self._query(next_state) and type(reward) is torch.Tensor and type(terminated) is torch.Tensor):
@@ -1575,32 +1667,10 @@ class NumbaBackend:
             reward = reward.contiguous()
         if not terminated.is_contiguous():
             terminated = terminated.contiguous()
-        self._sync()
-        u = self._draw(2) if self.random_ties else self.sc
-        fo = np.empty((5, n), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
-        io = np.empty((6, n), dtype=np.int64)  # winner, resets, created, learned, clipped, overwritten
-        while True:
-            st = k_learn(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
-                         aaddr, qaddr, u, fo, io, self.F, self.T, self.I)
-            if st != NEED_GROW:
-                break
-            # A network commits a node past the buffer: grow it (doubling, FusionART's rule) and rerun;
-            # nothing was written, and the rerun's random draws are the same (same seed).
-            self.art.ensure_capacity(int(self.info[0]))
-            self._sync()
-        if st == BAD_INPUT:
-            return None
-        if st == CAPACITY:
-            nets = self.info[1 : 1 + int(self.info[0])].tolist()
-            raise CapacityError(
-                f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
-                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
-            )
-        # The kernel learned in place and patched its own tables and scans: every other cache
-        # keyed on the buffers must miss, these tables stay valid.
-        self._key = self.art.mark_changed(self._key)  # the kernel wrote through raw pointers: same buffers, same versions
-        cls = _LAZY_CLASS or _lazy_class()
-        return cls(fo, io)
+        if not self.sarsa and state.shape == next_state.shape:
+            self._upd_shape = state.shape  # (the fast check's; SARSA reads a next action, so never there)
+        # the converted flags and values are returned too: their addresses must stay valid until the kernel ran
+        return x, x2, action, reward, terminated, maddr, naddr, aaddr, qaddr, (next_action_mask, next_action, active, q_values)
 
 
 FusedTDFalcon = NumbaBackend  # the name before the backend protocol (issue 14)
