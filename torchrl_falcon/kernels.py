@@ -1142,22 +1142,22 @@ if NUMBA_AVAILABLE:
         o = hd[5 * i]
         return buf[o : o + hd[5 * i + 1]]
 
+    # The 2-4 dim views are made from the address (a reshape calls numba's C helper for its
+    # stride check, ~40 ns each, two dozen per call); the buffers are C-contiguous (_raw).
     @_jit
     def _v2(buf, hd, i):
-        o = hd[5 * i]
-        return buf[o : o + hd[5 * i + 1] * hd[5 * i + 2]].reshape((hd[5 * i + 1], hd[5 * i + 2]))
+        p = _voidptr(buf.ctypes.data + hd[5 * i] * buf.itemsize)
+        return numba.carray(p, (hd[5 * i + 1], hd[5 * i + 2]), buf.dtype)
 
     @_jit
     def _v3(buf, hd, i):
-        o = hd[5 * i]
-        d0, d1, d2 = hd[5 * i + 1], hd[5 * i + 2], hd[5 * i + 3]
-        return buf[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
+        p = _voidptr(buf.ctypes.data + hd[5 * i] * buf.itemsize)
+        return numba.carray(p, (hd[5 * i + 1], hd[5 * i + 2], hd[5 * i + 3]), buf.dtype)
 
     @_jit
     def _v4(buf, hd, i):
-        o = hd[5 * i]
-        d0, d1, d2, d3 = hd[5 * i + 1], hd[5 * i + 2], hd[5 * i + 3], hd[5 * i + 4]
-        return buf[o : o + d0 * d1 * d2 * d3].reshape((d0, d1, d2, d3))
+        p = _voidptr(buf.ctypes.data + hd[5 * i] * buf.itemsize)
+        return numba.carray(p, (hd[5 * i + 1], hd[5 * i + 2], hd[5 * i + 3], hd[5 * i + 4]), buf.dtype)
 
     @_jit
     def _nodes(F, ib):
@@ -1171,8 +1171,16 @@ if NUMBA_AVAILABLE:
         return w, wn, cnt, nc
 
     @_jit
+    def _raw(a):
+        """``a`` (C-contiguous) as a view with no memory owner: its views are made and dropped
+        without reference counting. Views of an argument array carry its owner, and each one
+        costs two atomic count updates; at small networks those were a third of a call."""
+        return numba.carray(_voidptr(a.ctypes.data), a.shape, a.dtype)
+
+    @_jit
     def k_act(x_addr, mask_addr, q_addr, a_addr, mode, u, eps, F, T, ib):
         """:func:`k_decide` on the packed buffers."""
+        u, eps, F, T, ib = _raw(u), _raw(eps), _raw(F), _raw(T), _raw(ib)
         w, wn, cnt, _ = _nodes(F, ib)
         return k_decide(x_addr, mask_addr, q_addr, a_addr, mode, u, eps, _v1(ib, ib, _P_FLAGS),
                         w, wn, cnt, _v3(F, ib, _P_TAB), _v1(ib, ib, _P_CI), _v2(F, ib, _P_CHAN), _v1(F, ib, _P_SC),
@@ -1184,6 +1192,7 @@ if NUMBA_AVAILABLE:
     @_jit
     def k_learn(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, na_addr, act_addr, qv_addr, u, fo, io, F, T, ib):
         """:func:`k_update` on the packed buffers."""
+        u, fo, io, F, T, ib = _raw(u), _raw(fo), _raw(io), _raw(F), _raw(T), _raw(ib)
         w, wn, cnt, nc = _nodes(F, ib)
         return k_update(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, na_addr, act_addr, qv_addr, u, fo, io,
                         _v1(ib, ib, _P_INFO), w, wn, cnt, _v3(F, ib, _P_TAB), _v1(ib, ib, _P_CI), _v2(F, ib, _P_CHAN),
