@@ -27,6 +27,8 @@ Prints, in one run, medians over repeated calls on one thread (``torch.set_num_t
 4. ``memory``: bytes per node (buffers and caches) and peak RSS of a process holding a
    network of 10,000 and 100,000 nodes that has made decisions.
 
+   With ``--java scripts/java_falcon`` (its README: the Java sources and a JDK) also the Java
+   TD-FALCON's latency at each size, alternating with ours ``--rounds`` times, best of each.
 5. ``baseline`` (``--only baseline --baseline DIR``): the latency of 1. for this checkout
    next to another one's (``git worktree add /tmp/main main``), timed by this harness in
    alternating subprocesses (``--rounds``, best median kept): the before/after of a change
@@ -49,6 +51,7 @@ import io
 import json
 import os
 import platform
+import re
 import resource
 import shutil
 import statistics
@@ -230,16 +233,34 @@ def numba_compile_s() -> dict:
     return out
 
 
-def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: list[str]) -> list[dict]:
+def java_latency(java_dir: str, nodes: int) -> dict:
+    """The Java TD-FALCON's per-decision latency at ``nodes`` (scripts/java_falcon/run.sh's line)."""
+    proc = subprocess.run([str(Path(java_dir) / "run.sh"), str(nodes)], capture_output=True, text=True)
+    m = re.search(r"java nodes=\d+ before=\d+ after=(\d+) us/decision=([\d.]+)", proc.stdout)
+    if proc.returncode != 0 or m is None:
+        raise RuntimeError(f"{java_dir}/run.sh {nodes} failed (exit {proc.returncode}): {(proc.stderr or proc.stdout)[-500:]}")
+    return {"us": float(m.group(2)), "after": int(m.group(1))}
+
+
+def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: list[str], java: str | None = None,
+                  rounds: int = 1) -> list[dict]:
+    """Latency per node count; with ``java`` (scripts/java_falcon) the Java's too, each of ours and
+    its ``rounds`` times in alternation, the best of each kept (both under the same load)."""
     out = []
     for nodes in node_counts:
         row: dict = {"nodes": nodes}
-        for backend in backends:
-            net, states = build_falcon(nodes, backend=backend)
-            decision = decision_fn(net, states)
-            wall, cpu = medians_us(decision, reps, warmup=200)  # past first-call and cache effects
-            row[f"{backend}_us"], row[f"{backend}_cpu_us"] = round(wall, 1), round(cpu, 1)
-            row[f"{backend}_nodes_grown"] = int(net.num_nodes[0]) - nodes
+        for r in range(rounds if java else 1):
+            for backend in backends:
+                net, states = build_falcon(nodes, backend=backend)
+                decision = decision_fn(net, states)
+                wall, cpu = medians_us(decision, reps, warmup=200)  # past first-call and cache effects
+                if r == 0 or wall < row[f"{backend}_us"]:
+                    row[f"{backend}_us"], row[f"{backend}_cpu_us"] = round(wall, 1), round(cpu, 1)
+                    row[f"{backend}_nodes_grown"] = int(net.num_nodes[0]) - nodes
+            if java:
+                got = java_latency(java, nodes)
+                if r == 0 or got["us"] < row["java_us"]:
+                    row["java_us"], row["java_nodes_after"] = got["us"], got["after"]
         net, states = build_falcon(nodes, backend="torch")
         w = torch.cat([x[0] for x in net.art.encode_all(node_pool(nodes)[1])], -1) if nodes else torch.ones(0, 35)
         naive = NaiveTDFalcon(w)
@@ -257,6 +278,10 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
         out.append(row)
         parts = ", ".join(f"{b} {row[f'{b}_us']} us (cpu {row[f'{b}_cpu_us']})" for b in backends)
         extra = f", artlib {row['artlib_us']} us" if artlib_on else ""
+        if java:
+            row["java_over_ours"] = round(row["java_us"] / ours, 2)
+            extra += (f", java {row['java_us']} us (grown to {row['java_nodes_after']} nodes), java/{backends[0]} "
+                      f"x{row['java_over_ours']} (best of {rounds}, alternating)")
         print(f"latency nodes={nodes}: {parts}, naive {ref:.1f} us, naive/{backends[0]} x{ref / ours:.1f}{extra}", flush=True)
     return out
 
@@ -714,7 +739,10 @@ def main() -> None:
     p.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="with --only baseline: another checkout (e.g. `git worktree add /tmp/main main`) timed next to this one")
-    p.add_argument("--rounds", type=int, default=3, help="baseline: alternating rounds per node count (best kept)")
+    p.add_argument("--rounds", type=int, default=3, help="baseline, and latency with --java: alternating rounds per node count (best kept)")
+    p.add_argument("--java", default=None, metavar="DIR",
+                   help="latency: also time the Java TD-FALCON with DIR/run.sh (scripts/java_falcon, see its README), "
+                        "alternating with ours")
     p.add_argument("--latency-child", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--lean-child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--pkg-root", default=None, help=argparse.SUPPRESS)
@@ -755,7 +783,7 @@ def main() -> None:
     if "numba" in a.backends and ("latency" in a.only or "batched" in a.only) and not a.no_compile_time:
         res["numba_one_off"] = numba_compile_s()
     if "latency" in a.only:
-        res["latency"] = bench_latency(a.nodes, a.reps, artlib_on, a.backends)
+        res["latency"] = bench_latency(a.nodes, a.reps, artlib_on, a.backends, a.java, a.rounds)
     if "baseline" in a.only:
         res["baseline"] = bench_baseline(a.nodes, a.reps, a.baseline, a.rounds, a.backends[0], a.threads)
     if "profile" in a.only and "numba" in a.backends:

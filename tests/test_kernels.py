@@ -456,3 +456,86 @@ def test_per_network_epsilon_runs_the_kernel_and_agrees() -> None:
     # A shape that does not lay out one value per query is the torch path's to judge.
     with pytest.raises(ValueError, match="epsilon"):
         a.act(torch.rand(4, 1, D), torch.tensor([[0.5], [1.5], [0.0], [0.0]]))
+
+
+def test_the_fast_checks_take_what_the_general_ones_take() -> None:
+    """act/update check the usual call (the layout last accepted) in a few reads and hand
+    anything else to the general checks: after the usual call has been seen, every variant
+    (another epsilon, dtype, layout, mask or flags) still takes the torch path's decisions,
+    and bad input through the usual layout still raises the torch path's errors."""
+    a, b = pair(tie_break="index")
+    gen = torch.Generator().manual_seed(5)
+    states = minefield_states(12, gen)
+    full = torch.ones(1, A, dtype=torch.bool)
+    fast, general = a.fast_backend(), {"act": 0, "update": 0}
+
+    def counting(call: str, checks):
+        def counted(*args):
+            general[call] += 1
+            return checks(*args)
+        return counted
+
+    fast._act_inputs = counting("act", fast._act_inputs)
+    fast._update_inputs = counting("update", fast._update_inputs)
+
+    def both(call, *args, **kwargs):
+        return getattr(a, call)(*args, **kwargs), getattr(b, call)(*args, **kwargs)
+
+    def acts(s, eps, mask):
+        (act_a, q_a), (act_b, q_b) = both("act", s, eps, mask)
+        assert torch.equal(act_a, act_b) and torch.equal(q_a, q_b), (eps, mask)
+        return act_a.reshape(1), q_a.reshape(1, A)
+
+    def learns(s, act, s2, **kw):
+        reward, term = kw.pop("reward", torch.tensor([0.5])), kw.pop("terminated", torch.tensor([False]))
+        u, v = both("update", s, act, reward, s2, term, **kw)
+        assert_same_update(u, v)
+
+    for t in range(40):
+        s, s2 = states[t % 12 : t % 12 + 1], states[(t + 5) % 12 : (t + 5) % 12 + 1]
+        variant = t % 8
+        eps = [0.0, 1.0, 0.3, 1, 0.0, 1.0, torch.tensor([[0.5]]), 0.2][variant]  # a float changing, an int, a tensor
+        mask = full if variant % 2 else None
+        if variant == 2:
+            mask = torch.tensor([[1.0, 0.0, 1.0, 1.0, 0.0]])  # exact 0/1 numbers
+        if variant == 3:
+            cols = torch.zeros(A, 2, dtype=torch.bool)
+            cols[:, 0] = torch.tensor([True, False, True, True, False])
+            mask = cols[:, 0].unsqueeze(0)  # [1, A], not contiguous
+        x = s.double() if variant == 4 else s  # converted to the weights' dtype
+        if variant == 5:
+            x = torch.stack([s, 1 - s], -1)[..., 0]  # s, not contiguous (raw memory would read s and 1 - s interleaved)
+            assert not x.is_contiguous()
+        act, q = acts(x, eps, mask)
+        if variant in (0, 1):  # the usual update: the act's mask and Q values
+            learns(s, act, s2, next_action_mask=full, q_values=q)
+        elif variant == 2:
+            learns(s, act, s2, next_action_mask=full, q_values=q, active=torch.tensor([t % 3 != 0]))
+        elif variant == 3:
+            learns(s, act, s2, reward=torch.tensor([1.0], dtype=torch.float64), terminated=torch.tensor([1]))
+        elif variant == 4:
+            learns(s, act.int(), s2, next_action_mask=full.float(), q_values=q.double())
+        else:
+            learns(s.double(), act, s2, next_action_mask=None, q_values=None)
+    assert_same_nodes(a, b)
+    # Only the usual calls took the fast check: acts of variants 0, 1 and 7 (a float epsilon, no
+    # or a bool mask, the weights' dtype, contiguous) and updates of variants 0 and 1, each but
+    # the very first (t = 0, which the general checks accept and remember): 40 - 14 and 40 - 9.
+    assert general == {"act": 26, "update": 31}, general
+    good, nan = states[:1], states[:1].clone()
+    nan[0, 2] = float("nan")
+    for net in (a, b):  # the usual layout, bad values: the kernels hand them to the torch path, which raises
+        net.act(good, 0.1, full)
+        with pytest.raises(ValueError, match="non-finite"):
+            net.act(nan, 0.1, full)
+        with pytest.raises(ValueError, match="every action infeasible"):
+            net.act(good, 0.1, torch.zeros(1, A, dtype=torch.bool))
+        with pytest.raises(ValueError, match="epsilon"):
+            net.act(good, 1.5, full)
+        _, q = net.act(good, 0.1, full)
+        with pytest.raises(ValueError, match="reward"):
+            net.update(good, torch.tensor([0]), torch.tensor([1.5]), good, torch.tensor([False]), next_action_mask=full, q_values=q)
+        with pytest.raises(ValueError, match="non-finite"):
+            net.update(good, torch.tensor([0]), torch.tensor([0.5]), nan, torch.tensor([False]), next_action_mask=full, q_values=q)
+        with pytest.raises(ValueError, match="out of range"):
+            net.update(good, torch.tensor([7]), torch.tensor([0.5]), good, torch.tensor([False]), next_action_mask=full, q_values=q)

@@ -394,7 +394,8 @@ class FusionART(nn.Module):
         """A fresh token; returns its value when written without a torch op (the version counters unchanged)."""
         value = _TOKENS.getrandbits(56) | 1  # never 0 (a fresh module's)
         tok = self._buffers["_token"]
-        view = self._token_view(tok)
+        view = self._tok_view
+        view = view[1] if view is not None and view[0] is tok else self._token_view(tok)
         if view is not None:
             view[0] = value  # no torch op (a few us per decision on the numba path); the value is the key
             return value
