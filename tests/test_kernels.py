@@ -519,9 +519,10 @@ def test_the_fast_checks_take_what_the_general_ones_take() -> None:
             learns(s.double(), act, s2, next_action_mask=None, q_values=None)
     assert_same_nodes(a, b)
     # Only the usual calls took the fast check: acts of variants 0, 1 and 7 (a float epsilon, no
-    # or a bool mask, the weights' dtype, contiguous) and updates of variants 0 and 1, each but
-    # the very first (t = 0, which the general checks accept and remember): 40 - 14 and 40 - 9.
-    assert general == {"act": 26, "update": 31}, general
+    # or a bool mask, the weights' dtype, contiguous) and updates of variants 0, 1 and 2 (the
+    # act's mask and Q values, bool active flags or none), each but the very first (t = 0, which
+    # the general checks accept and remember): 40 - 14 of each.
+    assert general == {"act": 26, "update": 26}, general
     good, nan = states[:1], states[:1].clone()
     nan[0, 2] = float("nan")
     for net in (a, b):  # the usual layout, bad values: the kernels hand them to the torch path, which raises
