@@ -1142,8 +1142,8 @@ if NUMBA_AVAILABLE:
         o = hd[5 * i]
         return buf[o : o + hd[5 * i + 1]]
 
-    # The 2-4 dim views are made from the address (a reshape calls numba's C helper for its
-    # stride check, ~40 ns each, two dozen per call); the buffers are C-contiguous (_raw).
+    # The 2-4 dim views are made from the address (a reshape calls numba's C helper,
+    # numba_attempt_nocopy_reshape, for each); the buffers are C-contiguous (_raw).
     @_jit
     def _v2(buf, hd, i):
         p = _voidptr(buf.ctypes.data + hd[5 * i] * buf.itemsize)
