@@ -1558,23 +1558,23 @@ class NumbaBackend:
         mask, q_values, active = tr.next_action_mask, tr.q_values, tr.active
         # The sense-act-learn loop's call (a Q-learning rule; the trainer's, with its active flags,
         # or the lean loop's, with the act's Q values), checked in few attribute reads: states of
-        # the layout last accepted, in the weights' dtype; [N] long / weights'-dtype / bool
-        # action, reward, terminated; [N, A] bool mask and Q values in the weights' dtype, [N]
-        # bool active flags, each given or not; all contiguous on the CPU. Anything else:
-        # _update_inputs.
+        # the layout last accepted, in the weights' dtype; an [N] long action; N rewards in the
+        # weights' dtype and N bool terminated flags (any layout, as the general checks take
+        # them); N * A bool mask and Q values in the weights' dtype and N bool active flags, each
+        # given or not; all contiguous on the CPU. Anything else: _update_inputs.
         shape, nshape, na = self._upd_shape, self._n_shape, self._na_numel
         if (shape is not None and type(state) is torch.Tensor and type(next_state) is torch.Tensor and state.shape == shape
                 and next_state.shape == shape and state.dtype is tdt and next_state.dtype is tdt and state.is_cpu and next_state.is_cpu
                 and not state.requires_grad and not next_state.requires_grad and state.is_contiguous() and next_state.is_contiguous()
                 and type(action) is torch.Tensor and action.shape == nshape and action.dtype is torch.long and action.is_cpu
-                and action.is_contiguous() and type(reward) is torch.Tensor and reward.shape == nshape and reward.dtype is tdt
-                and reward.is_cpu and reward.is_contiguous() and type(terminated) is torch.Tensor and terminated.shape == nshape
+                and action.is_contiguous() and type(reward) is torch.Tensor and reward.numel() == n and reward.dtype is tdt
+                and reward.is_cpu and reward.is_contiguous() and type(terminated) is torch.Tensor and terminated.numel() == n
                 and terminated.dtype is torch.bool and terminated.is_cpu and terminated.is_contiguous() and tr.next_action is None
                 and (mask is None or (type(mask) is torch.Tensor and mask.dtype is torch.bool and mask.numel() == na and mask.is_cpu
                                       and mask.is_contiguous()))
                 and (q_values is None or (type(q_values) is torch.Tensor and q_values.dtype is tdt and q_values.numel() == na
                                           and q_values.is_cpu and q_values.is_contiguous()))
-                and (active is None or (type(active) is torch.Tensor and active.shape == nshape and active.dtype is torch.bool
+                and (active is None or (type(active) is torch.Tensor and active.numel() == n and active.dtype is torch.bool
                                         and active.is_cpu and active.is_contiguous()))):
             x, x2, naddr = state, next_state, 0
             maddr = 0 if mask is None else mask.data_ptr()

@@ -392,20 +392,29 @@ class FalconLoss(LossModule):
         what :meth:`TDFalcon.update_sequence` would do for a sequence of one, without the stacking.
         """
         keys = self.tensor_keys
+        # One agent: every entry is [1, 1, ...] (or a root [1] / [1, 1]), which TDFalcon.update
+        # takes as it is (one network, inner unit dims); only the action must be [1]. That saves
+        # six reshapes per step (~2 us each). Otherwise the agent dim becomes the network dim.
+        per_net = _unit_of_one if n == 1 else _agents_of_one
         if active is not None:
-            active = _cast(_agents_of_one(active, n, keys.mask), torch.bool)
+            active = _cast(per_net(active, n, keys.mask), torch.bool)
             if not any_true(active):
                 self._set_last(None, False)
                 return None
-        terminal = _cast(_agents_of_one(terminated, n, keys.terminated), torch.bool)
+        terminal = _cast(per_net(terminated, n, keys.terminated), torch.bool)
         if truncated is not None and not self.bootstrap_on_truncation:
             truncated = _agents_of_one(truncated, n, keys.truncated)
             if any_true(truncated):  # a timeout: no bootstrap (usually none: no op)
                 terminal = terminal | truncated.bool()
+        if n == 1:
+            state, next_state = obs, next_obs  # [1, ..., D]: TDFalcon.update checks numel and the network dim
+            mask = next_mask
+        else:
+            state, next_state = obs.reshape(n, -1), next_obs.reshape(n, -1)
+            mask = None if next_mask is None else next_mask.reshape(n, -1)
         out = falcon.update(
-            _cast(obs.reshape(n, -1), dtype), _cast(action.reshape(n), torch.long), _cast(_agents_of_one(reward, n, keys.reward), dtype),
-            _cast(next_obs.reshape(n, -1), dtype), terminal,
-            None if next_mask is None else _cast(next_mask.reshape(n, -1), torch.bool),
+            _cast(state, dtype), _cast(action.reshape(n), torch.long), _cast(per_net(reward, n, keys.reward), dtype),
+            _cast(next_state, dtype), terminal, None if mask is None else _cast(mask, torch.bool),
             None if next_action is None else next_action.reshape(n), active,
         )
         self._set_last(out, True)
@@ -479,6 +488,11 @@ def _agents_of_one(x: torch.Tensor, n: int, key: NestedKey) -> torch.Tensor:
         x = x if x.dim() == 1 else x.reshape(1)
         return x if n == 1 else x.expand(n)
     raise ValueError(f"FalconLoss: the entry at {key!r} has shape {list(x.shape)}; expected one value per agent [1, {n}] or per env [1, 1]")
+
+
+def _unit_of_one(x: torch.Tensor, n: int, key: NestedKey) -> torch.Tensor:
+    """One agent's entry as it is (any shape of one value); :func:`_agents_of_one`'s error otherwise."""
+    return x if x.numel() == 1 else _agents_of_one(x, n, key)
 
 
 def _cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
