@@ -394,8 +394,7 @@ class FusionART(nn.Module):
         """A fresh token; returns its value when written without a torch op (the version counters unchanged)."""
         value = _TOKENS.getrandbits(56) | 1  # never 0 (a fresh module's)
         tok = self._buffers["_token"]
-        view = self._tok_view
-        view = view[1] if view is not None and view[0] is tok else self._token_view(tok)
+        view = self._token_view(tok)
         if view is not None:
             view[0] = value  # no torch op (a few us per decision on the numba path); the value is the key
             return value
@@ -406,8 +405,7 @@ class FusionART(nn.Module):
         """Token value, identity and version of the node buffers (None: do not cache)."""
         b = self._buffers  # this module's own buffer dict (nn.Module attribute lookups cost ~0.3 us each)
         w, wn, c, tok = b["weight"], b["weight_norm"], b["num_nodes"], b["_token"]
-        view = self._tok_view
-        view = view[1] if view is not None and view[0] is tok else self._token_view(tok)
+        view = self._token_view(tok)
         try:
             return (view[0] if view is not None else int(tok), id(tok), tok._version, id(w), w._version,
                     id(wn), wn._version, id(c), c._version)
