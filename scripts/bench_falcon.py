@@ -13,6 +13,8 @@ Prints, in one run, medians over repeated calls on one thread (``torch.set_num_t
    machine). The numba kernels are warmed up first; their one-off compile time (a fresh
    cache directory, in a subprocess) and cache-load time are printed separately.
    ``profile``: where the numba decision's time goes (kernel calls vs Python around them).
+   With ``--java scripts/java_falcon`` (its README: the Java sources and a JDK) also the Java
+   TD-FALCON's latency at each size, alternating with ours ``--rounds`` times, best of each.
 2. ``batched``: ``TDFalcon.q_values`` on ``[1, B, state_dim]`` states, B in {64, 1024,
    8192}, at 1,000 and 10,000 nodes, for both backends, as state-queries x nodes x state-dims per second,
    next to this machine's measured peak for a fused min-sum over the same bytes (a small
@@ -27,8 +29,6 @@ Prints, in one run, medians over repeated calls on one thread (``torch.set_num_t
 4. ``memory``: bytes per node (buffers and caches) and peak RSS of a process holding a
    network of 10,000 and 100,000 nodes that has made decisions.
 
-   With ``--java scripts/java_falcon`` (its README: the Java sources and a JDK) also the Java
-   TD-FALCON's latency at each size, alternating with ours ``--rounds`` times, best of each.
 5. ``baseline`` (``--only baseline --baseline DIR``): the latency of 1. for this checkout
    next to another one's (``git worktree add /tmp/main main``), timed by this harness in
    alternating subprocesses (``--rounds``, best median kept): the before/after of a change
