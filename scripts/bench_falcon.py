@@ -171,7 +171,7 @@ class NaiveTDFalcon:
 
 
 # ---------------------------------------------------------------------------- 1. latency
-def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int = 4096):
+def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int = 4096, fused: bool = False):
     """One decision (act + update with the act's Q) on a pre-drawn stream of the pool's states.
 
     The stream, the reward and the masks are made beforehand and states are ``[1, D]``
@@ -194,7 +194,19 @@ def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int 
         net.update(s, action, reward, nxt, term, next_action_mask=next_mask, q_values=q)
         pos[0] = i + 1 if i + 2 < length else 0
 
-    return decision
+    if not fused:
+        return decision
+    # update_and_act: the same calls, the update of one decision fused with the act of the next
+    # (act on stream[i + 1] is the next decision's act), so the same decisions in the same order.
+    carry = list(net.act(stream[0], 0.1, mask))
+
+    def fused_decision() -> None:
+        i = pos[0]
+        _, carry[0], carry[1] = net.update_and_act(stream[i], carry[0], reward, stream[i + 1], term, next_action_mask=next_mask,
+                                                   q_values=carry[1], epsilon=0.1)
+        pos[0] = i + 1 if i + 2 < length else 0
+
+    return fused_decision
 
 
 _COMPILE_CHILD = r"""

@@ -81,6 +81,7 @@ NUMBA_MISSING = (
 
 # Status codes returned by the kernels.
 OK, BAD_INPUT, EXPLORE, NEED_GROW, CAPACITY = 0, 1, 2, 3, 4
+ACTED = 8  # k_step: the update is done, plus the act's status
 
 # Plan opcodes: r[d] = min(x[a], w[a]); r[d] += min(x[a], w[a]); r[d] += r[a]; r[d] = r[a].
 _SET_MIN, _ADD_MIN, _ADD_REG, _SET_REG = 0, 1, 2, 3
@@ -1204,6 +1205,18 @@ if NUMBA_AVAILABLE:
                         _v1(F, ib, _P_XF))
 
 
+    @_jit
+    def k_step(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, act_addr, qv_addr, nl, u, fo, io,
+               y_addr, ymask_addr, q_addr, aout_addr, eps, F, T, ib):
+        """:func:`k_learn` then :func:`k_act` on ``y`` in one call (``TDFalcon.update_and_act``,
+        Q-learning rules): ``u`` holds the update's ``nl`` draws, then the act's. Returns the
+        update's status when it is not OK (nothing acted), else ``ACTED +`` the act's."""
+        u, fo, io, eps, F, T, ib = _raw(u), _raw(fo), _raw(io), _raw(eps), _raw(F), _raw(T), _raw(ib)
+        st = k_learn(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, qv_addr, u[:nl], fo, io, F, T, ib)
+        if st != OK:
+            return st
+        return ACTED + k_act(y_addr, ymask_addr, q_addr, aout_addr, 1, u[nl:], eps, F, T, ib)
+
 # ============================================================================ the backend object
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 _CHUNK = 512  # nodes per vectorised chunk of a scan (the [5, 512] register block stays in L1)
@@ -1452,25 +1465,10 @@ class NumbaBackend:
     # ------------------------------------------------------------------ calls
     def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
-        # The usual call, checked in few attribute reads (each costs ~0.5 us, a decision's budget
-        # is a few tens): a state of the shape last accepted, in the weights' dtype, contiguous,
-        # on the CPU, a float epsilon, a contiguous bool mask of the matching shape or none.
-        # Anything else takes the general checks in _act_inputs (same acceptance, same result).
-        lead = self._act_lead
-        if (type(state) is torch.Tensor and state.shape == self._act_shape and state.dtype is self.tdt and state.is_cpu
-                and not state.requires_grad and state.is_contiguous() and type(epsilon) is float and 0.0 <= epsilon <= 1.0
-                and (action_mask is None or (type(action_mask) is torch.Tensor and action_mask.shape == self._act_qshape
-                                             and action_mask.dtype is torch.bool and action_mask.is_cpu
-                                             and action_mask.is_contiguous()))):
-            if epsilon != self._eps_value:
-                self.eps[:] = epsilon
-                self._eps_value = epsilon
-            x, maddr = state, (0 if action_mask is None else action_mask.data_ptr())
-        else:
-            inputs = self._act_inputs(state, epsilon, action_mask)
-            if inputs is None:
-                return None
-            x, lead, action_mask, maddr = inputs  # (action_mask: converted, its address read below)
+        inputs = self._act_args(state, epsilon, action_mask)
+        if inputs is None:
+            return None
+        x, lead, maddr, _alive = inputs
         self._sync()
         # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
         u = self._draw(self.n_act)
@@ -1480,14 +1478,34 @@ class NumbaBackend:
         if st == BAD_INPUT:
             return None
         if st == EXPLORE:
-            r = self._draw(self.N * self.A)  # random_action's draw
-            k_explore(r, maddr, action.data_ptr(), self.flags, self.N, self.A)
+            self._explore(maddr, action)
         return action, q
 
+    def _explore(self, maddr: int, action: torch.Tensor) -> None:
+        r = self._draw(self.N * self.A)  # random_action's draw, for the networks that explore
+        k_explore(r, maddr, action.data_ptr(), self.flags, self.N, self.A)
+
+    def _act_args(self, state: Any, epsilon: Any, action_mask: Any) -> tuple | None:
+        """act's inputs as the kernels read them: (state, batch shape, mask address, the
+        converted mask behind it), or None for the torch path."""
+        # The usual call, checked in few attribute reads (each costs ~0.5 us, a decision's budget
+        # is a few tens): a state of the shape last accepted, in the weights' dtype, contiguous,
+        # on the CPU, a float epsilon, a contiguous bool mask of the matching shape or none.
+        # Anything else takes the general checks in _act_inputs (same acceptance, same result).
+        if (type(state) is torch.Tensor and state.shape == self._act_shape and state.dtype is self.tdt and state.is_cpu
+                and not state.requires_grad and state.is_contiguous() and type(epsilon) is float and 0.0 <= epsilon <= 1.0
+                and (action_mask is None or (type(action_mask) is torch.Tensor and action_mask.shape == self._act_qshape
+                                             and action_mask.dtype is torch.bool and action_mask.is_cpu
+                                             and action_mask.is_contiguous()))):
+            if epsilon != self._eps_value:
+                self.eps[:] = epsilon
+                self._eps_value = epsilon
+            return state, self._act_lead, (0 if action_mask is None else action_mask.data_ptr()), None
+        return self._act_inputs(state, epsilon, action_mask)
+
     def _act_inputs(self, state: Any, epsilon: Any, action_mask: Any) -> tuple | None:
-        """act's general checks and conversions: (state as the kernels read it, batch shape, mask as
-        they read it, its address), or None for the torch path. Remembers an accepted call's
-        shapes for act's fast check."""
+        """act's general checks and conversions (:meth:`_act_args`' result), or None for the torch
+        path. Remembers an accepted call's shapes for the fast check."""
         if not (self.per_action and type(state) is torch.Tensor and state.dim() >= 2 and state.shape[0] == self.N
                 and state.shape[-1] == self.D and state.numel() == self.N * self.D and not state.requires_grad and state.is_cpu):
             return None  # (_query inlined)
@@ -1526,7 +1544,7 @@ class NumbaBackend:
         if lead not in self._protos:
             self._protos[lead] = (torch.empty(qshape, dtype=self.tdt), torch.empty(lead, dtype=torch.long))
         self._act_shape, self._act_lead, self._act_qshape = state.shape, lead, torch.Size(qshape)
-        return x, lead, action_mask, maddr
+        return x, lead, maddr, action_mask  # (the converted mask: its address must stay valid until the kernel ran)
 
     def q_values(self, state: torch.Tensor) -> torch.Tensor | None:
         """``TDFalcon.q_values`` for ``[N, *batch, D]`` states; None: use the torch path."""
@@ -1553,6 +1571,98 @@ class NumbaBackend:
 
     def update(self, tr: Transition) -> Any:
         """``TDFalcon.update``; returns a TDUpdate (tensors made on first access) or None (torch path)."""
+        inputs = self._update_args(tr)
+        if inputs is None:
+            return None
+        x, x2, action, reward, terminated, maddr, naddr, aaddr, qaddr, _alive = inputs
+        self._sync()
+        u = self._draw(2) if self.random_ties else self.sc
+        fo = np.empty((5, self.N), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
+        io = np.empty((6, self.N), dtype=np.int64)  # winner, resets, created, learned, clipped, overwritten
+        while True:
+            st = k_learn(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
+                         aaddr, qaddr, u, fo, io, self.F, self.T, self.I)
+            if st != NEED_GROW:
+                break
+            self._grow()
+        if st == BAD_INPUT:
+            return None
+        if st == CAPACITY:
+            raise self._capacity_error()
+        # The kernel learned in place and patched its own tables and scans: every other cache
+        # keyed on the buffers must miss, these tables stay valid.
+        self._key = self.art.mark_changed(self._key)  # the kernel wrote through raw pointers: same buffers, same versions
+        cls = _LAZY_CLASS or _lazy_class()
+        return cls(fo, io)
+
+    def _grow(self) -> None:
+        # A network commits a node past the buffer: grow it (doubling, FusionART's rule) and rerun;
+        # nothing was written, and the rerun's random draws are the same (same seed).
+        self.art.ensure_capacity(int(self.info[0]))
+        self._sync()
+
+    def _capacity_error(self) -> CapacityError:
+        nets = self.info[1 : 1 + int(self.info[0])].tolist()
+        return CapacityError(
+            f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
+            "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+        )
+
+    def update_and_act(self, tr: Transition, epsilon: Any, state: torch.Tensor, action_mask: torch.Tensor | None) -> Any:
+        """``TDFalcon.update_and_act`` (Q-learning rules): ``update(tr)`` then ``act(state, epsilon,
+        action_mask)`` in one kernel call, with the same draws in the same order (the update's, then
+        the act's, as one ``torch.rand``). Returns ``(update, action, q_values)``; ``(update, None,
+        None)`` when the update is done but the act is not one the kernel takes (the caller then
+        acts); None when nothing was done (the caller then runs the two calls)."""
+        if self.sarsa:
+            return None
+        upd = self._update_args(tr)
+        if upd is None:
+            return None
+        if (state is tr.next_state and upd[9] is None and state.shape == self._act_shape and type(epsilon) is float
+                and 0.0 <= epsilon <= 1.0 and (action_mask is None or (action_mask is tr.next_action_mask
+                                                                      and action_mask.shape == self._act_qshape))):
+            # The act is on the next state and mask the update's fast check just took (the sense-act-learn
+            # cycle): what remains of act's fast check is the shapes and epsilon.
+            if epsilon != self._eps_value:
+                self.eps[:] = epsilon
+                self._eps_value = epsilon
+            act = (state, self._act_lead, 0 if action_mask is None else upd[5], None)
+        else:
+            act = self._act_args(state, epsilon, action_mask)
+            if act is None:
+                return None
+        x, x2, action, reward, terminated, maddr, _naddr, aaddr, qaddr, _alive = upd
+        y, lead, ymaddr, _alive_mask = act
+        self._sync()
+        nl = 2 if self.random_ties else 0
+        u = self._draw(nl + self.n_act)
+        fo = np.empty((5, self.N), dtype=self.dt)
+        io = np.empty((6, self.N), dtype=np.int64)
+        protos = self._protos[lead]
+        q, chosen = torch.empty_like(protos[0]), torch.empty_like(protos[1])
+        while True:
+            st = k_step(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, aaddr, qaddr,
+                        nl, u, fo, io, y.data_ptr(), ymaddr, q.data_ptr(), chosen.data_ptr(), self.eps, self.F, self.T, self.I)
+            if st != NEED_GROW:
+                break
+            self._grow()
+        if st == BAD_INPUT:
+            return None
+        if st == CAPACITY:
+            raise self._capacity_error()
+        self._key = self.art.mark_changed(self._key)
+        cls = _LAZY_CLASS or _lazy_class()
+        if st == ACTED + BAD_INPUT:
+            return cls(fo, io), None, None
+        if st == ACTED + EXPLORE:
+            self._explore(ymaddr, chosen)
+        return cls(fo, io), chosen, q
+
+    def _update_args(self, tr: Transition) -> tuple | None:
+        """update's inputs as the kernel reads them: (state, next state, action, reward, terminated,
+        the next-action mask's, next action's, active flags' and Q values' addresses (0: none), the
+        converted tensors behind them), or None for the torch path."""
         n, tdt = self.N, self.tdt
         state, next_state, action, reward, terminated = tr.state, tr.next_state, tr.action, tr.reward, tr.terminated
         mask, q_values, active = tr.next_action_mask, tr.q_values, tr.active
@@ -1576,46 +1686,15 @@ class NumbaBackend:
                                           and q_values.is_cpu and q_values.is_contiguous()))
                 and (active is None or (type(active) is torch.Tensor and active.numel() == n and active.dtype is torch.bool
                                         and active.is_cpu and active.is_contiguous()))):
-            x, x2, naddr = state, next_state, 0
             maddr = 0 if mask is None else mask.data_ptr()
             qaddr = 0 if q_values is None else q_values.data_ptr()
             aaddr = 0 if active is None else active.data_ptr()
-        else:
-            inputs = self._update_inputs(tr)
-            if inputs is None:
-                return None
-            x, x2, action, reward, terminated, maddr, naddr, aaddr, qaddr, _alive = inputs
-        self._sync()
-        u = self._draw(2) if self.random_ties else self.sc
-        fo = np.empty((5, n), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
-        io = np.empty((6, n), dtype=np.int64)  # winner, resets, created, learned, clipped, overwritten
-        while True:
-            st = k_learn(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
-                         aaddr, qaddr, u, fo, io, self.F, self.T, self.I)
-            if st != NEED_GROW:
-                break
-            # A network commits a node past the buffer: grow it (doubling, FusionART's rule) and rerun;
-            # nothing was written, and the rerun's random draws are the same (same seed).
-            self.art.ensure_capacity(int(self.info[0]))
-            self._sync()
-        if st == BAD_INPUT:
-            return None
-        if st == CAPACITY:
-            nets = self.info[1 : 1 + int(self.info[0])].tolist()
-            raise CapacityError(
-                f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
-                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
-            )
-        # The kernel learned in place and patched its own tables and scans: every other cache
-        # keyed on the buffers must miss, these tables stay valid.
-        self._key = self.art.mark_changed(self._key)  # the kernel wrote through raw pointers: same buffers, same versions
-        cls = _LAZY_CLASS or _lazy_class()
-        return cls(fo, io)
+            return state, next_state, action, reward, terminated, maddr, 0, aaddr, qaddr, None
+        return self._update_inputs(tr)
 
     def _update_inputs(self, tr: Transition) -> tuple | None:
-        """update's general checks and conversions: the kernel's tensors and addresses (and the
-        converted tensors behind them), or None for the torch path. Remembers an accepted call's
-        state layout for update's fast check."""
+        """update's general checks and conversions (:meth:`_update_args`' result), or None for the
+        torch path. Remembers an accepted call's state layout for the fast check."""
         n, a, d, tdt = self.N, self.A, self.D, self.tdt
         state, next_state, action, reward, terminated = tr.state, tr.next_state, tr.action, tr.reward, tr.terminated
         if not (self._query(state) and self._query(next_state) and type(reward) is torch.Tensor and type(terminated) is torch.Tensor):

@@ -957,6 +957,58 @@ class TDFalcon(nn.Module):
         """
         return self._serve("update", Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values))
 
+    def update_and_act(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_state: torch.Tensor,
+        terminated: torch.Tensor,
+        next_action_mask: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+        q_values: torch.Tensor | None = None,
+        *,
+        epsilon: float = 0.0,
+        act_state: torch.Tensor | None = None,
+        act_mask: torch.Tensor | None = None,
+    ) -> tuple[TDUpdate, torch.Tensor, torch.Tensor]:
+        """:meth:`update` then :meth:`act`, as one call: the sense-act-learn cycle's learn step
+        for the transition just made, then the choice at the state it reached (Table 1, steps
+        5-6 then 2-4). Returns ``(update, action, q_values)``, exactly what
+        ``update(state, action, reward, next_state, terminated, next_action_mask, active=active,
+        q_values=q_values)`` followed by ``act(act_state, epsilon, act_mask)`` return (same random
+        draws, same order, same errors).
+
+        ``act_state`` defaults to ``next_state`` and ``act_mask`` then to ``next_action_mask``;
+        where an episode ended, pass the reset state (and its mask, if any) as ``act_state``
+        (``act_mask`` then defaults to None). The returned ``q_values`` are the Q values to pass
+        to the next call. One fused kernel call on the numba backend (about half the cost of the
+        two calls at small networks); the two calls elsewhere. Q-learning rules only: SARSA's
+        update needs the next action before it learns (call :meth:`act`, then :meth:`update` with
+        ``next_action``).
+        """
+        if self.spec.sarsa:
+            raise ValueError(
+                f"update_and_act runs the update before the act, but td_rule={self.config.td_rule!r} needs the next action "
+                "to update: call act(next_state) first, then update(..., next_action=...)"
+            )
+        if act_state is None:
+            act_state = next_state
+            if act_mask is None:
+                act_mask = next_action_mask
+        tr = Transition(state, action, reward, next_state, terminated, next_action_mask, None, active, q_values)
+        fast = self._fast if self._fast is not None else self.fast_backend()
+        if fast is not None:
+            if self._halted is not None:
+                tr = dataclasses.replace(tr, active=self._unfrozen_active(tr.active, tr.state))
+            out = fast.update_and_act(tr, epsilon, act_state, act_mask)
+            if out is not None:
+                if out[1] is None:  # learned; the act is the torch path's (which raises for bad input)
+                    return (out[0], *self.torch_backend.act(act_state, epsilon, act_mask))
+                return out
+        upd = self.update(state, action, reward, next_state, terminated, next_action_mask, active=active, q_values=q_values)
+        return (upd, *self.act(act_state, epsilon, act_mask))
+
     @torch.no_grad()
     @keyed
     def update_torch(self, tr: Transition) -> TDUpdate:
