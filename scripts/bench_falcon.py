@@ -195,6 +195,7 @@ def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int 
         pos[0] = i + 1 if i + 2 < length else 0
 
     if not fused:
+        decision.state_now = lambda: stream[pos[0]]  # the state the next decision acts on
         return decision
     # update_and_act: the same calls, the update of one decision fused with the act of the next
     # (act on stream[i + 1] is the next decision's act), so the same decisions in the same order.
@@ -263,12 +264,14 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
         row: dict = {"nodes": nodes}
         for r in range(rounds if java else 1):
             for backend in backends:
-                net, states = build_falcon(nodes, backend=backend)
-                decision = decision_fn(net, states)
-                wall, cpu = medians_us(decision, reps, warmup=200)  # past first-call and cache effects
-                if r == 0 or wall < row[f"{backend}_us"]:
-                    row[f"{backend}_us"], row[f"{backend}_cpu_us"] = round(wall, 1), round(cpu, 1)
-                    row[f"{backend}_nodes_grown"] = int(net.num_nodes[0]) - nodes
+                # numba also as TDFalcon.update_and_act (the act of the next decision fused with this update)
+                for label, fused in ((backend, False), *((("numba_fused", True),) if backend == "numba" else ())):
+                    net, states = build_falcon(nodes, backend=backend)
+                    decision = decision_fn(net, states, fused=fused)
+                    wall, cpu = medians_us(decision, reps, warmup=200)  # past first-call and cache effects
+                    if r == 0 or wall < row[f"{label}_us"]:
+                        row[f"{label}_us"], row[f"{label}_cpu_us"] = round(wall, 1), round(cpu, 1)
+                        row[f"{label}_nodes_grown"] = int(net.num_nodes[0]) - nodes
             if java:
                 got = java_latency(java, nodes)
                 if r == 0 or got["us"] < row["java_us"]:
@@ -288,14 +291,39 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
         if artlib_on:
             row["artlib_us"] = bench_artlib(nodes, states)
         out.append(row)
-        parts = ", ".join(f"{b} {row[f'{b}_us']} us (cpu {row[f'{b}_cpu_us']})" for b in backends)
+        labels = [*backends, *(["numba_fused"] if "numba" in backends else [])]
+        parts = ", ".join(f"{b} {row[f'{b}_us']} us (cpu {row[f'{b}_cpu_us']})" for b in labels)
+        if "numba" in backends:
+            row["numba_fused_same_decisions"] = fused_same_decisions(nodes)
+            parts += " (same decisions: " + ("yes" if row["numba_fused_same_decisions"] else "NO") + ")"
         extra = f", artlib {row['artlib_us']} us" if artlib_on else ""
         if java:
             row["java_over_ours"] = round(row["java_us"] / ours, 2)
             extra += (f", java {row['java_us']} us (grown to {row['java_nodes_after']} nodes), java/{backends[0]} "
-                      f"x{row['java_over_ours']} (best of {rounds}, alternating)")
+                      f"x{row['java_over_ours']}")
+            if "numba" in backends:
+                row["java_over_fused"] = round(row["java_us"] / row["numba_fused_us"], 2)
+                extra += f", java/numba_fused x{row['java_over_fused']}"
+            extra += f" (best of {rounds}, alternating)"
         print(f"latency nodes={nodes}: {parts}, naive {ref:.1f} us, naive/{backends[0]} x{ref / ours:.1f}{extra}", flush=True)
     return out
+
+
+def fused_same_decisions(nodes: int, steps: int = 300) -> bool:
+    """The fused decision (``update_and_act``) and the two calls end in the same state after
+    ``steps`` decisions: same nodes, same templates, same generator state."""
+    nets = []
+    for fused in (False, True):
+        net, states = build_falcon(nodes, backend="numba")
+        decision = decision_fn(net, states, fused=fused)
+        for _ in range(steps):
+            decision()
+        if not fused:  # the fused decisions have made the next decision's act already
+            net.act(decision.state_now(), 0.1, torch.ones(1, N_ACTIONS, dtype=torch.bool))
+        nets.append(net)
+    a, b = nets
+    return (torch.equal(a.num_nodes, b.num_nodes) and torch.equal(a.art.weight, b.art.weight)
+            and torch.equal(a.generator.get_state(), b.generator.get_state()))
 
 
 def latency_child(nodes: int, reps: int, backend: str) -> None:
