@@ -1465,10 +1465,25 @@ class NumbaBackend:
     # ------------------------------------------------------------------ calls
     def act(self, state: torch.Tensor, epsilon: Any, action_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``TDFalcon.act`` (per_action) for one query per network; None: use the torch path."""
-        inputs = self._act_args(state, epsilon, action_mask)
-        if inputs is None:
-            return None
-        x, lead, maddr, _alive = inputs
+        # The usual call, checked in few attribute reads (each costs ~0.5 us, a decision's budget
+        # is a few tens): a state of the shape last accepted, in the weights' dtype, contiguous,
+        # on the CPU, a float epsilon, a contiguous bool mask of the matching shape or none.
+        # Anything else takes the general checks in _act_inputs (same acceptance, same result).
+        lead = self._act_lead
+        if (type(state) is torch.Tensor and state.shape == self._act_shape and state.dtype is self.tdt and state.is_cpu
+                and not state.requires_grad and state.is_contiguous() and type(epsilon) is float and 0.0 <= epsilon <= 1.0
+                and (action_mask is None or (type(action_mask) is torch.Tensor and action_mask.shape == self._act_qshape
+                                             and action_mask.dtype is torch.bool and action_mask.is_cpu
+                                             and action_mask.is_contiguous()))):
+            if epsilon != self._eps_value:
+                self.eps[:] = epsilon
+                self._eps_value = epsilon
+            x, maddr = state, (0 if action_mask is None else action_mask.data_ptr())
+        else:
+            inputs = self._act_inputs(state, epsilon, action_mask)
+            if inputs is None:
+                return None
+            x, lead, maddr, action_mask = inputs  # (action_mask: converted; alive until the kernel ran)
         self._sync()
         # epsilon_greedy's draws, in its order: greedy keys [N, A], explore [N] (+ a seed for ties)
         u = self._draw(self.n_act)
@@ -1485,27 +1500,10 @@ class NumbaBackend:
         r = self._draw(self.N * self.A)  # random_action's draw, for the networks that explore
         k_explore(r, maddr, action.data_ptr(), self.flags, self.N, self.A)
 
-    def _act_args(self, state: Any, epsilon: Any, action_mask: Any) -> tuple | None:
-        """act's inputs as the kernels read them: (state, batch shape, mask address, the
-        converted mask behind it), or None for the torch path."""
-        # The usual call, checked in few attribute reads (each costs ~0.5 us, a decision's budget
-        # is a few tens): a state of the shape last accepted, in the weights' dtype, contiguous,
-        # on the CPU, a float epsilon, a contiguous bool mask of the matching shape or none.
-        # Anything else takes the general checks in _act_inputs (same acceptance, same result).
-        if (type(state) is torch.Tensor and state.shape == self._act_shape and state.dtype is self.tdt and state.is_cpu
-                and not state.requires_grad and state.is_contiguous() and type(epsilon) is float and 0.0 <= epsilon <= 1.0
-                and (action_mask is None or (type(action_mask) is torch.Tensor and action_mask.shape == self._act_qshape
-                                             and action_mask.dtype is torch.bool and action_mask.is_cpu
-                                             and action_mask.is_contiguous()))):
-            if epsilon != self._eps_value:
-                self.eps[:] = epsilon
-                self._eps_value = epsilon
-            return state, self._act_lead, (0 if action_mask is None else action_mask.data_ptr()), None
-        return self._act_inputs(state, epsilon, action_mask)
-
     def _act_inputs(self, state: Any, epsilon: Any, action_mask: Any) -> tuple | None:
-        """act's general checks and conversions (:meth:`_act_args`' result), or None for the torch
-        path. Remembers an accepted call's shapes for the fast check."""
+        """act's general checks and conversions: (state as the kernels read it, batch shape, mask
+        address, the converted mask behind it), or None for the torch path. Remembers an
+        accepted call's shapes for act's fast check."""
         if not (self.per_action and type(state) is torch.Tensor and state.dim() >= 2 and state.shape[0] == self.N
                 and state.shape[-1] == self.D and state.numel() == self.N * self.D and not state.requires_grad and state.is_cpu):
             return None  # (_query inlined)
@@ -1628,8 +1626,8 @@ class NumbaBackend:
                 self.eps[:] = epsilon
                 self._eps_value = epsilon
             act = (state, self._act_lead, 0 if action_mask is None else upd[5], None)
-        else:
-            act = self._act_args(state, epsilon, action_mask)
+        else:  # e.g. a reset state after an episode end: act's general checks (same acceptance)
+            act = self._act_inputs(state, epsilon, action_mask)
             if act is None:
                 return None
         x, x2, action, reward, terminated, maddr, _naddr, aaddr, qaddr, _alive = upd
