@@ -170,3 +170,24 @@ def test_sarsa_rules_are_refused_with_the_order_they_need() -> None:
     s = torch.full((1, D), 0.5)
     with pytest.raises(ValueError, match=r"call act\(next_state\) first, then update\(\.\.\., next_action=\.\.\.\)"):
         net.update_and_act(s, torch.tensor([0]), torch.tensor([0.5]), s, torch.tensor([False]))
+
+
+@pytest.mark.parametrize("variant", ["per-network epsilon", "direct_access"])
+def test_other_act_forms_equal_the_two_calls(variant: str) -> None:
+    """A per-network epsilon tensor (act's general checks, still the kernel) and direct_access
+    selection (the torch path's act) give what the two calls give."""
+    cfg = {"action_selection": "direct_access"} if variant == "direct_access" else {}
+    fused, separate = make("numba", 2, **cfg), make("numba", 2, **cfg)
+    eps = torch.tensor([0.0, 1.0]) if variant == "per-network epsilon" else 0.2
+    gen = torch.Generator().manual_seed(2)
+    states = torch.rand(40, 2, D, generator=gen)
+    act_f, q_f = fused.act(states[0], eps)
+    act_s, q_s = separate.act(states[0], eps)
+    for t in range(1, 40):
+        r, term = torch.rand(2, generator=gen), torch.tensor([False, t % 9 == 0])
+        upd_f, act_f, q_f = fused.update_and_act(states[t - 1], act_f, r, states[t], term, q_values=q_f, epsilon=eps)
+        upd_s = separate.update(states[t - 1], act_s, r, states[t], term, q_values=q_s)
+        act_s, q_s = separate.act(states[t], eps)
+        assert torch.equal(act_f, act_s) and torch.equal(q_f, q_s) and torch.equal(upd_f.target, upd_s.target), t
+    assert_same_state(fused, separate)
+    assert int(fused.num_nodes.min()) > 3
