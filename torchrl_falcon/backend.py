@@ -11,9 +11,12 @@ the three methods of :class:`FalconBackend`. Two exist:
 
 A backend that cannot serve a particular call (another device, a batch shape it does not
 take, bad input it detects) returns ``None`` and the torch backend serves it: one set of
-rules for both. The numba backend is built from a :class:`FalconSpec` (plain, frozen
-numbers: widths, parameters, masks) and the module's public node buffers, never from
-private attributes; one :class:`Transition` carries an update's arguments to either.
+rules for both. ``TDFalcon.update_and_act`` (an update, then the act at the state it
+reached) is offered to the numba backend's ``update_and_act`` as one call; anything it does
+not take is the two calls above, each served as usual. The numba backend is built from a
+:class:`FalconSpec` (plain, frozen numbers: widths, parameters, masks) and the module's
+public node buffers, never from private attributes; one :class:`Transition` carries an
+update's arguments to either.
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ the cost up to thousands of nodes. The kernels here do the same work in one call
   (Q_new, 1 - Q_new)): choice (1), search with vigilance and mismatch reset (2, 4, match
   tracking optional), template learning (5) or a new node, ``max_nodes`` and
   ``capacity_policy``, ``active`` networks;
+* ``update_and_act``: the two above in one call (``k_step``), for the sense-act-learn cycle;
 * ``q_values`` on a big batch ``[N, B, D]``: one pass over the nodes per query, the
   min-sum (eq. 1's overlaps) fused with the choice terms and the running argmax; nothing of
   shape ``[B, nodes, dims]`` is built.
@@ -1204,7 +1205,6 @@ if NUMBA_AVAILABLE:
                         _v2(F, ib, _P_REGS), _v1(F, ib, _P_REGS1), _v1(ib, ib, _P_RS).view(np.uint64), _v3(F, ib, _P_QBUF),
                         _v1(F, ib, _P_XF))
 
-
     @_jit
     def k_step(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, act_addr, qv_addr, nl, u, fo, io,
                y_addr, ymask_addr, q_addr, aout_addr, eps, F, T, ib):
@@ -1216,6 +1216,7 @@ if NUMBA_AVAILABLE:
         if st != OK:
             return st
         return ACTED + k_act(y_addr, ymask_addr, q_addr, aout_addr, 1, u[nl:], eps, F, T, ib)
+
 
 # ============================================================================ the backend object
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
