@@ -1578,34 +1578,35 @@ class NumbaBackend:
         u = self._draw(2) if self.random_ties else self.sc
         fo = np.empty((5, self.N), dtype=self.dt)  # q, target, td_error; the reward field's target, scratch
         io = np.empty((6, self.N), dtype=np.int64)  # winner, resets, created, learned, clipped, overwritten
-        while True:
-            st = k_learn(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, naddr,
-                         aaddr, qaddr, u, fo, io, self.F, self.T, self.I)
-            if st != NEED_GROW:
-                break
-            self._grow()
+        st = self._learning_call(k_learn, x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(),
+                                 maddr, naddr, aaddr, qaddr, u, fo, io)
         if st == BAD_INPUT:
             return None
-        if st == CAPACITY:
-            raise self._capacity_error()
         # The kernel learned in place and patched its own tables and scans: every other cache
         # keyed on the buffers must miss, these tables stay valid.
         self._key = self.art.mark_changed(self._key)  # the kernel wrote through raw pointers: same buffers, same versions
         cls = _LAZY_CLASS or _lazy_class()
         return cls(fo, io)
 
-    def _grow(self) -> None:
-        # A network commits a node past the buffer: grow it (doubling, FusionART's rule) and rerun;
-        # nothing was written, and the rerun's random draws are the same (same seed).
-        self.art.ensure_capacity(int(self.info[0]))
-        self._sync()
+    def _learning_call(self, kernel: Any, *args: Any) -> int:
+        """A learning kernel (``k_learn``, ``k_step``) on the packed buffers; returns its status.
 
-    def _capacity_error(self) -> CapacityError:
-        nets = self.info[1 : 1 + int(self.info[0])].tolist()
-        return CapacityError(
-            f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
-            "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
-        )
+        While a network must commit a node past the buffer (``NEED_GROW``: nothing was written),
+        the buffer grows (doubling, FusionART's rule) and the kernel reruns, with the same draws
+        (same seed). A network full at ``max_nodes`` raises CapacityError."""
+        while True:
+            st = kernel(*args, self.F, self.T, self.I)  # (F, T, I re-read: growing re-packs them)
+            if st != NEED_GROW:
+                break
+            self.art.ensure_capacity(int(self.info[0]))
+            self._sync()
+        if st == CAPACITY:
+            nets = self.info[1 : 1 + int(self.info[0])].tolist()
+            raise CapacityError(
+                f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
+                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+            )
+        return st
 
     def update_and_act(self, tr: Transition, epsilon: Any, state: torch.Tensor, action_mask: torch.Tensor | None) -> Any:
         """``TDFalcon.update_and_act`` (Q-learning rules): ``update(tr)`` then ``act(state, epsilon,
@@ -1640,16 +1641,10 @@ class NumbaBackend:
         io = np.empty((6, self.N), dtype=np.int64)
         protos = self._protos[lead]
         q, chosen = torch.empty_like(protos[0]), torch.empty_like(protos[1])
-        while True:
-            st = k_step(x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(), maddr, aaddr, qaddr,
-                        nl, u, fo, io, y.data_ptr(), ymaddr, q.data_ptr(), chosen.data_ptr(), self.eps, self.F, self.T, self.I)
-            if st != NEED_GROW:
-                break
-            self._grow()
+        st = self._learning_call(k_step, x.data_ptr(), x2.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(),
+                                 maddr, aaddr, qaddr, nl, u, fo, io, y.data_ptr(), ymaddr, q.data_ptr(), chosen.data_ptr(), self.eps)
         if st == BAD_INPUT:
             return None
-        if st == CAPACITY:
-            raise self._capacity_error()
         self._key = self.art.mark_changed(self._key)
         cls = _LAZY_CLASS or _lazy_class()
         if st == ACTED + BAD_INPUT:
