@@ -983,9 +983,9 @@ class TDFalcon(nn.Module):
         where an episode ended, pass the reset state (and its mask, if any) as ``act_state``
         (``act_mask`` then defaults to None). The returned ``q_values`` are the Q values to pass
         to the next call. One fused kernel call on the numba backend (7-10 us less per decision
-        than the two calls up to 1,000 nodes: docs/performance.md); the two calls elsewhere. Q-learning rules only: SARSA's
-        update needs the next action before it learns (call :meth:`act`, then :meth:`update` with
-        ``next_action``).
+        than the two calls up to 1,000 nodes: docs/performance.md); the two calls elsewhere.
+        Q-learning rules only: SARSA's update needs the next action before it learns (call
+        :meth:`act`, then :meth:`update` with ``next_action``).
         """
         if self.spec.sarsa:
             raise ValueError(
