@@ -14,7 +14,9 @@ Prints, in one run, medians over repeated calls on one thread (``torch.set_num_t
    cache directory, in a subprocess) and cache-load time are printed separately.
    ``profile``: where the numba decision's time goes (kernel calls vs Python around them).
    With ``--java scripts/java_falcon`` (its README: the Java sources and a JDK) also the Java
-   TD-FALCON's latency at each size, alternating with ours ``--rounds`` times, best of each.
+   TD-FALCON's latency at each size, alternating with ours ``--rounds`` times, best of each,
+   and ours also timed as the Java times itself (median of 5 batch means). ``numba_fused``:
+   the same decisions as ``TDFalcon.update_and_act`` (checked to end in the same state).
 2. ``batched``: ``TDFalcon.q_values`` on ``[1, B, state_dim]`` states, B in {64, 1024,
    8192}, at 1,000 and 10,000 nodes, for both backends, as state-queries x nodes x state-dims per second,
    next to this machine's measured peak for a fused min-sum over the same bytes (a small
@@ -97,6 +99,18 @@ def medians_us(fn, reps: int, warmup: int = 5) -> tuple[float, float]:
         wall.append(t1 - t0)
         cpu.append(c1 - c0)
     return statistics.median(wall) / 1e3, statistics.median(cpu) / 1e3
+
+
+def batch_mean_us(fn, n: int, reps: int = 5) -> float:
+    """The Java harness's statistic (scripts/java_falcon): the median over ``reps`` batches of
+    the mean us per call in a batch of ``n`` calls (every call counted, slow ones included)."""
+    means = []
+    for _ in range(reps):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            fn()
+        means.append((time.perf_counter_ns() - t0) / n / 1e3)
+    return statistics.median(means)
 
 
 def node_pool(nodes: int, seed: int = 0) -> tuple[torch.Tensor, list[torch.Tensor]]:
@@ -272,6 +286,10 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
                     if r == 0 or wall < row[f"{label}_us"]:
                         row[f"{label}_us"], row[f"{label}_cpu_us"] = round(wall, 1), round(cpu, 1)
                         row[f"{label}_nodes_grown"] = int(net.num_nodes[0]) - nodes
+                    if java:  # also the Java's statistic: batches of 1,000 (100 at > 1,000 nodes), median of 5 means
+                        batch = batch_mean_us(decision, 1000 if nodes <= 1000 else 100)
+                        if r == 0 or batch < row[f"{label}_batch_us"]:
+                            row[f"{label}_batch_us"] = round(batch, 1)
             if java:
                 got = java_latency(java, nodes)
                 if r == 0 or got["us"] < row["java_us"]:
@@ -304,7 +322,8 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
             if "numba" in backends:
                 row["java_over_fused"] = round(row["java_us"] / row["numba_fused_us"], 2)
                 extra += f", java/numba_fused x{row['java_over_fused']}"
-            extra += f" (best of {rounds}, alternating)"
+            batches = ", ".join(f"{b} {row[f'{b}_batch_us']}" for b in labels)
+            extra += f" (best of {rounds}, alternating); as the Java times itself (batch means): {batches} us"
         print(f"latency nodes={nodes}: {parts}, naive {ref:.1f} us, naive/{backends[0]} x{ref / ours:.1f}{extra}", flush=True)
     return out
 
