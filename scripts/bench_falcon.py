@@ -217,9 +217,11 @@ def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int 
 
     def fused_decision() -> None:
         i = pos[0]
+        j = i + 1 if i + 2 < length else 0  # where the next decision acts (the stream wraps as above)
+        act_state, act_mask = (None, None) if j else (stream[0], mask)
         _, carry[0], carry[1] = net.update_and_act(stream[i], carry[0], reward, stream[i + 1], term, next_action_mask=next_mask,
-                                                   q_values=carry[1], epsilon=0.1)
-        pos[0] = i + 1 if i + 2 < length else 0
+                                                   q_values=carry[1], epsilon=0.1, act_state=act_state, act_mask=act_mask)
+        pos[0] = j
 
     return fused_decision
 
@@ -330,11 +332,12 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
 
 def fused_same_decisions(nodes: int, steps: int = 300) -> bool:
     """The fused decision (``update_and_act``) and the two calls end in the same state after
-    ``steps`` decisions: same nodes, same templates, same generator state."""
+    ``steps`` decisions: same nodes, same templates, same generator state (on a stream of 64,
+    so it wraps, as the timed ones do)."""
     nets = []
     for fused in (False, True):
         net, states = build_falcon(nodes, backend="numba")
-        decision = decision_fn(net, states, fused=fused)
+        decision = decision_fn(net, states, fused=fused, length=64)
         for _ in range(steps):
             decision()
         if not fused:  # the fused decisions have made the next decision's act already

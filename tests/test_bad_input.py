@@ -87,6 +87,23 @@ def test_bad_reward_mask_and_epsilon():
         epsilon_greedy(torch.zeros(2, 5), 1.5)
 
 
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_epsilon_tensor_that_does_not_fit_the_batch(backend):
+    """An epsilon tensor must broadcast to the query's batch: one that does not is an error naming
+    its shape (it used to broadcast the action itself, e.g. [4] actions to [4, 4], or fail inside
+    torch); a one-value tensor in any layout is that value."""
+    net = TDFalcon(3, 5, TDFalconConfig(backend=backend), n_networks=4, seed=0)
+    s = torch.rand(4, 3)
+    for eps in (torch.full((2, 2), 0.1), torch.full((4, 1), 0.1), torch.full((3,), 0.1)):
+        with pytest.raises(ValueError, match=rf"epsilon has shape {tuple(eps.shape)}".replace("(", r"\(").replace(")", r"\)")):
+            net.act(s, eps)
+    one = TDFalcon(3, 5, TDFalconConfig(backend=backend), seed=0)
+    action, q = one.act(torch.rand(1, 3), torch.tensor([[0.5]]))
+    assert action.shape == (1,) and q.shape == (1, 5)
+    action, _ = net.act(s, torch.tensor([0.0, 1.0, 0.0, 1.0]))  # one value per network: fits
+    assert action.shape == (4,)
+
+
 def test_bad_td_config():
     with pytest.raises(ValueError, match=r"gamma must sum to 1"):
         TDFalconConfig(gamma=(0.5, 0.5, 0.5))

@@ -141,28 +141,53 @@ def test_an_act_the_kernel_does_not_take_still_follows_the_update() -> None:
 
 
 @pytest.mark.parametrize("backend", ["numba", "torch"])
-def test_bad_input_raises_the_two_calls_errors(backend: str) -> None:
-    net, ref = make(backend, tie_break="index"), make(backend, tie_break="index")
+def test_a_refused_update_learns_nothing(backend: str) -> None:
+    net = make(backend, tie_break="index")
     good = torch.full((1, D), 0.5)
     nan = good.clone()
     nan[0, 2] = float("nan")
     args = (good, torch.tensor([0]), torch.tensor([0.5]))
     with pytest.raises(ValueError, match="non-finite"):
         net.update_and_act(*args, nan, torch.tensor([False]), epsilon=0.1)
-    assert int(net.num_nodes[0]) == 0  # a refused update learns nothing
     with pytest.raises(ValueError, match="out of range"):
         net.update_and_act(good, torch.tensor([A]), torch.tensor([0.5]), good, torch.tensor([False]))
-    with pytest.raises(ValueError, match="epsilon"):
-        net.update_and_act(*args, good, torch.tensor([False]), epsilon=1.5)
-    # A bad act state after a good update: the update is done, then the act raises (as the two calls do).
-    with pytest.raises(ValueError, match="non-finite"):
-        net.update_and_act(*args, good, torch.tensor([False]), epsilon=0.1, act_state=nan)
-    with pytest.raises(ValueError, match="every action infeasible"):
-        net.update_and_act(*args, good, torch.tensor([False]), epsilon=0.1, act_mask=torch.zeros(1, A, dtype=torch.bool))
-    for _ in range(2):
-        ref.update(*args, good, torch.tensor([False]))
-    assert int(net.num_nodes[0]) == 1
-    assert torch.equal(net.art.weight, ref.art.weight)
+    assert int(net.num_nodes[0]) == 0
+    # (the act's draws of a refused update are spent too: documented, so the generator is not compared)
+
+
+BAD_ACTS = {
+    "NaN act state": ({"act_state": "nan"}, "non-finite"),
+    "all-false act mask": ({"act_mask": torch.zeros(2, A, dtype=torch.bool)}, "every action infeasible"),
+    "act mask of 2s": ({"act_state": "good", "act_mask": torch.full((2, A), 2)}, "0/1|bool"),
+    "epsilon out of [0, 1]": ({"epsilon": 1.5}, "epsilon"),
+    "epsilon of another shape": ({"epsilon": torch.full((2, 2), 0.1)}, "epsilon"),
+}
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+@pytest.mark.parametrize("case", list(BAD_ACTS))
+def test_a_bad_act_after_a_good_update_raises_as_the_two_calls_do(backend: str, case: str) -> None:
+    """The update is done, then the act raises the same error: nodes, templates and generator
+    (random ties) end as after update() then a raising act()."""
+    kw, match = dict(BAD_ACTS[case][0]), BAD_ACTS[case][1]
+    fused, separate = make(backend, 2), make(backend, 2)
+    gen = torch.Generator().manual_seed(3)
+    for t in range(3):  # distinct transitions: each one changes the templates
+        s, s2 = torch.rand(2, D, generator=gen), torch.rand(2, D, generator=gen)
+        args = (s, torch.tensor([t % A, (t + 1) % A]), torch.rand(2, generator=gen), s2, torch.tensor([False, False]))
+        bad = dict(kw)
+        if bad.get("act_state") == "nan":
+            bad["act_state"] = torch.full((2, D), float("nan"))
+        elif bad.get("act_state") == "good":
+            bad["act_state"] = torch.rand(2, D, generator=gen)
+        bad.setdefault("epsilon", 0.3)
+        with pytest.raises((ValueError, RuntimeError), match=match):
+            fused.update_and_act(*args, **bad)
+        separate.update(*args)
+        with pytest.raises((ValueError, RuntimeError), match=match):
+            separate.act(bad.get("act_state", s2), bad["epsilon"], bad.get("act_mask"))
+        assert_same_state(fused, separate)
+    assert int(fused.num_nodes.min()) >= 2
 
 
 def test_sarsa_rules_are_refused_with_the_order_they_need() -> None:

@@ -14,7 +14,7 @@ from typing import Literal
 
 import torch
 
-from torchrl_falcon.validation import as_bool_flags
+from torchrl_falcon.validation import as_bool_flags, broadcasts_to
 
 TieBreak = Literal["random", "index"]
 
@@ -126,9 +126,16 @@ def epsilon_greedy(
         eps = torch.as_tensor(epsilon, dtype=torch.float32)
         if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+    batch = values.shape[:-1]
+    if eps.numel() == 1:
+        eps = eps.reshape(())  # one value, in any layout: it must not change the action's shape
+    if not broadcasts_to(eps.shape, batch):
+        raise ValueError(
+            f"epsilon has shape {tuple(eps.shape)}, which does not broadcast to the batch shape {tuple(batch)}; "
+            "pass a float, or a tensor laid out like the query's batch (e.g. one value per network)"
+        )
     if not mask_checked:
         mask = check_action_mask(mask, values.shape)
-    batch = values.shape[:-1]
     greedy = masked_argmax(values, mask, generator, tie_break)
     explore = torch.rand(batch, generator=generator).to(values.device) < eps.to(values.device)
     if not bool(explore.any()):

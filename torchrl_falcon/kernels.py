@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 import torchrl_falcon.numba_cache  # noqa: F401  (numba caches to a user folder; must precede @njit)
-from torchrl_falcon.validation import as_bool_flags
+from torchrl_falcon.validation import as_bool_flags, broadcasts_to
 
 try:
     import numba
@@ -1516,7 +1516,7 @@ class NumbaBackend:
             # One value per network (batched seeds with their own schedules), laid out like
             # the query; compared in float32 like epsilon_greedy's draws. Anything else
             # (another shape, a value out of [0, 1]) is the torch path's to refuse.
-            if epsilon.numel() != self.N or not epsilon.is_cpu or torch.broadcast_shapes(lead, epsilon.shape) != lead:
+            if epsilon.numel() != self.N or not epsilon.is_cpu or not broadcasts_to(epsilon.shape, lead):
                 return None
             e = epsilon.detach().to(torch.float32).reshape(-1)
             if bool(((e < 0) | (e > 1) | torch.isnan(e)).any()):
@@ -1533,7 +1533,7 @@ class NumbaBackend:
         qshape = (*lead, self.A)
         maddr = 0
         if action_mask is not None:
-            if action_mask.shape != qshape or not action_mask.is_cpu:
+            if type(action_mask) is not torch.Tensor or action_mask.shape != qshape or not action_mask.is_cpu:
                 return None
             if action_mask.dtype is not torch.bool:
                 action_mask = as_bool_flags("action_mask", action_mask)
@@ -1613,7 +1613,8 @@ class NumbaBackend:
         action_mask)`` in one kernel call, with the same draws in the same order (the update's, then
         the act's, as one ``torch.rand``). Returns ``(update, action, q_values)``; ``(update, None,
         None)`` when the update is done but the act is not one the kernel takes (the caller then
-        acts); None when nothing was done (the caller then runs the two calls)."""
+        acts); None when nothing was learned (the caller then runs the two calls). The act's draws
+        are made before the update runs: an update the kernel refuses or that raises has spent them."""
         if self.sarsa:
             return None
         upd = self._update_args(tr)
@@ -1629,7 +1630,10 @@ class NumbaBackend:
                 self._eps_value = epsilon
             act = (state, self._act_lead, 0 if action_mask is None else upd[5], None)
         else:  # e.g. a reset state after an episode end: act's general checks (same acceptance)
-            act = self._act_inputs(state, epsilon, action_mask)
+            try:
+                act = self._act_inputs(state, epsilon, action_mask)
+            except ValueError:  # a mask that is not 0/1 (as_bool_flags): the two calls learn, then act raises
+                return None
             if act is None:
                 return None
         x, x2, action, reward, terminated, maddr, _naddr, aaddr, qaddr, _alive = upd

@@ -985,7 +985,10 @@ class TDFalcon(nn.Module):
         to the next call. One fused kernel call on the numba backend (7-10 us less per decision
         than the two calls up to 1,000 nodes: docs/performance.md); the two calls elsewhere.
         Q-learning rules only: SARSA's update needs the next action before it learns (call
-        :meth:`act`, then :meth:`update` with ``next_action``).
+        :meth:`act`, then :meth:`update` with ``next_action``). One difference on an error: an
+        update that raises (bad input, :class:`CapacityError`) has also spent the act's random
+        draws on the numba backend (they are drawn with the update's, in one call), so after such
+        an error the generator is ahead of the two calls'.
         """
         if self.spec.sarsa:
             raise ValueError(

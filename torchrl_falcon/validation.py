@@ -11,6 +11,13 @@ from collections.abc import Sequence
 import torch
 
 
+def broadcasts_to(shape: Sequence[int], target: Sequence[int]) -> bool:
+    """``shape`` broadcasts to ``target`` unchanged (torch's rule; False, not an error, otherwise)."""
+    if len(shape) > len(target):
+        return False
+    return all(d == 1 or d == t for d, t in zip(reversed(shape), reversed(target), strict=False))
+
+
 def per_channel(name: str, value: float | Sequence[float], n: int) -> tuple[float, ...]:
     """Broadcast a scalar to ``n`` channels or check a sequence has ``n`` entries."""
     if isinstance(value, (int, float)) and not isinstance(value, bool):
