@@ -540,3 +540,24 @@ def test_the_fast_checks_take_what_the_general_ones_take() -> None:
             net.update(good, torch.tensor([0]), torch.tensor([0.5]), nan, torch.tensor([False]), next_action_mask=full, q_values=q)
         with pytest.raises(ValueError, match="out of range"):
             net.update(good, torch.tensor([7]), torch.tensor([0.5]), good, torch.tensor([False]), next_action_mask=full, q_values=q)
+
+
+def test_masks_and_q_values_laid_out_networks_last_are_refused_on_both_backends() -> None:
+    """A [A, N] mask or Q tensor has N * A entries but another layout: reading it as [N, A] would
+    misread it, so the kernels refuse it (the usual layout seen first, so the fast check is armed)
+    and the torch path raises, as it does for the torch backend."""
+    a, b = pair(n_networks=2)
+    gen = torch.Generator().manual_seed(4)
+    s, s2 = random_states(2, gen), random_states(2, gen)
+    act, r, term = torch.tensor([0, 1]), torch.tensor([0.5, 0.2]), torch.tensor([False, False])
+    full = torch.ones(2, A, dtype=torch.bool)
+    for net in (a, b):
+        _, q = net.act(s, 0.1, full)
+        net.update(s, act, r, s2, term, next_action_mask=full, q_values=q)  # the usual call
+        with pytest.raises(ValueError, match=r"next_action_mask has shape \(5, 2\)"):
+            net.update(s, act, r, s2, term, next_action_mask=torch.ones(A, 2, dtype=torch.bool))
+        with pytest.raises(ValueError, match=r"q_values has shape \(5, 2\)"):
+            net.update(s, act, r, s2, term, next_action_mask=full, q_values=q.reshape(A, 2))
+        with pytest.raises(ValueError, match=r"reward has shape \(1, 2\)"):
+            net.update(s, act, r.reshape(1, 2), s2, term)
+    assert_same_nodes(a, b)

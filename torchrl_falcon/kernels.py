@@ -1667,9 +1667,10 @@ class NumbaBackend:
         # The sense-act-learn loop's call (a Q-learning rule; the trainer's, with its active flags,
         # or the lean loop's, with the act's Q values), checked in few attribute reads: states of
         # the layout last accepted, in the weights' dtype; an [N] long action; N rewards in the
-        # weights' dtype and N bool terminated flags (any layout, as the general checks take
-        # them); N * A bool mask and Q values in the weights' dtype and N bool active flags, each
-        # given or not; all contiguous on the CPU. Anything else: _update_inputs.
+        # weights' dtype and N bool terminated flags (networks first, as TDFalcon._check_shape
+        # takes them); N * A bool mask and Q values in the weights' dtype, N first (a transposed [A, N]
+        # mask would be misread), and N bool active flags, each given or not; all contiguous on the
+        # CPU. Anything else: _update_inputs.
         shape, nshape, na = self._upd_shape, self._n_shape, self._na_numel
         if (shape is not None and type(state) is torch.Tensor and type(next_state) is torch.Tensor and state.shape == shape
                 and next_state.shape == shape and state.dtype is tdt and next_state.dtype is tdt and state.is_cpu and next_state.is_cpu
@@ -1678,12 +1679,13 @@ class NumbaBackend:
                 and action.is_contiguous() and type(reward) is torch.Tensor and reward.numel() == n and reward.dtype is tdt
                 and reward.is_cpu and reward.is_contiguous() and type(terminated) is torch.Tensor and terminated.numel() == n
                 and terminated.dtype is torch.bool and terminated.is_cpu and terminated.is_contiguous() and tr.next_action is None
-                and (mask is None or (type(mask) is torch.Tensor and mask.dtype is torch.bool and mask.numel() == na and mask.is_cpu
-                                      and mask.is_contiguous()))
+                and (n == 1 or (reward.shape[0] == n and terminated.shape[0] == n))
+                and (mask is None or (type(mask) is torch.Tensor and mask.dtype is torch.bool and mask.numel() == na
+                                      and mask.shape[0] == n and mask.is_cpu and mask.is_contiguous()))
                 and (q_values is None or (type(q_values) is torch.Tensor and q_values.dtype is tdt and q_values.numel() == na
-                                          and q_values.is_cpu and q_values.is_contiguous()))
+                                          and q_values.shape[0] == n and q_values.is_cpu and q_values.is_contiguous()))
                 and (active is None or (type(active) is torch.Tensor and active.numel() == n and active.dtype is torch.bool
-                                        and active.is_cpu and active.is_contiguous()))):
+                                        and active.is_cpu and active.is_contiguous() and (n == 1 or active.shape[0] == n)))):
             maddr = 0 if mask is None else mask.data_ptr()
             qaddr = 0 if q_values is None else q_values.data_ptr()
             aaddr = 0 if active is None else active.data_ptr()
@@ -1716,7 +1718,7 @@ class NumbaBackend:
             action = action.long()
         if not action.is_contiguous():  # e.g. action[:, s] in update_sequence: the kernel reads raw memory
             action = action.contiguous()
-        if reward.numel() != n or terminated.numel() != n:
+        if not (_laid_out(reward, n, n) and _laid_out(terminated, n, n)):  # TDFalcon._check_shape's rule
             return None
         if reward.dtype is not tdt:
             if reward.dtype is torch.bool or reward.is_complex():
@@ -1732,7 +1734,7 @@ class NumbaBackend:
             next_action = next_action.long().contiguous()
             naddr = next_action.data_ptr()
         elif next_action_mask is not None:
-            if next_action_mask.numel() != n * a:
+            if not _laid_out(next_action_mask, n, n * a):
                 return None
             if next_action_mask.dtype is not torch.bool:
                 next_action_mask = as_bool_flags("next_action_mask", next_action_mask)
@@ -1740,14 +1742,14 @@ class NumbaBackend:
                 next_action_mask = next_action_mask.contiguous()
             maddr = next_action_mask.data_ptr()
         if active is not None:
-            if active.numel() != n:
+            if not _laid_out(active, n, n):
                 return None
             if active.dtype is not torch.bool:
                 active = as_bool_flags("active", active)
             active = active.contiguous()
             aaddr = active.data_ptr()
         if q_values is not None:
-            if q_values.numel() != n * a:
+            if not _laid_out(q_values, n, n * a):
                 return None
             if q_values.dtype is not tdt:
                 if not q_values.is_floating_point():
@@ -1764,6 +1766,11 @@ class NumbaBackend:
             self._upd_shape = state.shape  # (the fast check's; SARSA reads a next action, so never there)
         # the converted flags and values are returned too: their addresses must stay valid until the kernel ran
         return x, x2, action, reward, terminated, maddr, naddr, aaddr, qaddr, (next_action_mask, next_action, active, q_values)
+
+
+def _laid_out(x: torch.Tensor, n: int, numel: int) -> bool:
+    """``numel`` entries, ``n`` networks first (or a 0-dim single value): TDFalcon._check_shape's rule."""
+    return x.numel() == numel and (x.dim() == 0 or x.shape[0] == n)
 
 
 FusedTDFalcon = NumbaBackend  # the name before the backend protocol (issue 14)
