@@ -561,3 +561,44 @@ def test_masks_and_q_values_laid_out_networks_last_are_refused_on_both_backends(
         with pytest.raises(ValueError, match=r"reward has shape \(1, 2\)"):
             net.update(s, act, r.reshape(1, 2), s2, term)
     assert_same_nodes(a, b)
+
+
+@pytest.mark.parametrize("how", ["module", "tensordict"])
+def test_node_buffers_moved_to_shared_memory_are_followed(how: str) -> None:
+    """share_memory_() moves a buffer's memory but keeps the tensor and its version (TorchRL's
+    multi-process collectors do it through TensorDict.from_module): the kernels re-point at the
+    new memory (they used to read and write the freed one) and keep agreeing with the torch path."""
+    from tensordict import TensorDict
+
+    a, b = pair()
+    run_pair(a, b, 30, seed=7)
+    old = a.art.weight.data_ptr()
+    for net in (a, b):
+        if how == "module":
+            net.art.share_memory()
+        else:
+            TensorDict.from_module(net).data.share_memory_()
+    assert a.art.weight.data_ptr() != old and a.art.weight.is_shared()
+    junk = [torch.rand(4096) for _ in range(20)]  # reuse the freed memory
+    run_pair(a, b, 60, seed=8)
+    assert int(dict(a.art.named_buffers())["_token"]) == a.art.cache_key()[0]  # the key reads the moved token
+    del junk
+
+
+def test_node_buffers_the_kernels_were_not_built_for_are_refused() -> None:
+    """A dtype changed through the FusionART itself, or counts past the buffers, are clear errors
+    (the kernels read and write the buffers raw: they used to overrun or corrupt them)."""
+    net = TDFalcon(D, A, TDFalconConfig(backend="numba"), seed=0, dtype=torch.float64)
+    s = torch.rand(1, D, dtype=torch.float64)
+    net.act(s, 0.1)
+    net.art.float()
+    with pytest.raises(RuntimeError, match=r"convert the TDFalcon instead \(falcon.float\(\)"):
+        net.act(s.float(), 0.1)
+    net = TDFalcon(D, A, TDFalconConfig(backend="numba"), seed=0)
+    s = torch.rand(1, D)
+    net.act(s, 0.1)
+    with pytest.raises(ValueError, match=r"num_nodes \[5000\] does not fit this FusionART's 64 node rows"):
+        net.art.load_state_dict({"num_nodes": torch.tensor([5000])}, strict=False)
+    net.art.num_nodes.fill_(5000)  # a direct write (version bumped): caught before the kernels read it
+    with pytest.raises(ValueError, match=r"num_nodes \[5000\] does not fit the node buffers' 64 rows"):
+        net.act(s, 0.1)

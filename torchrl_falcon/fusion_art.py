@@ -383,11 +383,14 @@ class FusionART(nn.Module):
 
     def _token_view(self, tok: torch.Tensor) -> Any:
         """A one-item memoryview of the (CPU) token's memory, None on another device: the
-        value read and written with no torch op and no numpy scalar (~0.1 us, not ~1.5)."""
+        value read and written with no torch op and no numpy scalar (~0.1 us, not ~1.5).
+        Re-taken when the token's memory moved (``share_memory_()`` keeps the tensor, not its
+        address: the old view would read and write freed memory)."""
         view = self._tok_view
-        if view is None or view[0] is not tok:
+        ptr = tok.data_ptr()
+        if view is None or view[0] is not tok or view[2] != ptr:
             mv = memoryview(tok.detach().reshape(1).numpy()) if tok.device.type == "cpu" else None
-            view = self._tok_view = (tok, mv)
+            view = self._tok_view = (tok, mv, ptr)
         return view[1]
 
     def _new_token(self) -> int | None:
@@ -1186,6 +1189,13 @@ class FusionART(nn.Module):
             # Resize to the saved row count so the default loader's shape check passes; the
             # buffer grows again (doubling) on the next new node.
             self._resize(saved.shape[1])
+        elif prefix + "num_nodes" in state_dict:  # counts without templates: they must fit the buffers held
+            counts = state_dict[prefix + "num_nodes"]
+            if isinstance(counts, torch.Tensor) and counts.numel() and (int(counts.max()) > self.capacity or int(counts.min()) < 0):
+                raise ValueError(
+                    f"{prefix}num_nodes {counts.tolist()} does not fit this FusionART's {self.capacity} node rows "
+                    f"and the state dict has no {key} to resize them: load the whole state dict (weight with num_nodes)"
+                )
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         if key in state_dict:
             # Rows past each network's count are the uncommitted template (ones, norm 0);

@@ -1390,6 +1390,7 @@ class NumbaBackend:
         self._n_shape, self._na_numel = torch.Size([self.N]), self.N * na
         self._key: Any = None  # the FusionART cache key the node tables were built at
         self._bufs: tuple = ()
+        self._addrs: tuple = ()  # the node buffers' addresses the kernels were pointed at
         self._cap = -1
         self.n_act = self.N * na + self.N + (2 if self.random_ties else 0)  # epsilon_greedy's draws
 
@@ -1424,21 +1425,52 @@ class NumbaBackend:
         self._cap = cap
 
     def _sync(self) -> None:
-        """Rebuild the node tables (and re-point the buffers) when FusionART's cache key moved on."""
+        """Rebuild the node tables (and re-point the buffers) when FusionART's cache key moved on
+        or a node buffer's memory moved (``share_memory_()``, as TorchRL's multi-process
+        collectors do, keeps a tensor's identity and version but not its address: the kernels
+        would read and write freed memory)."""
         art = self.art
         key = art.cache_key()
         if key is not None and key == self._key:
-            return
+            w, wn, c, nc = self._bufs
+            if (w.data_ptr() == self._addrs[0] and wn.data_ptr() == self._addrs[1] and c.data_ptr() == self._addrs[2]
+                    and (nc is self.nc_dummy or nc.data_ptr() == self._addrs[3])):
+                return
         w, wn, c = art.weight, art.weight_norm, art.num_nodes
         nc = art.node_count if self.has_mean else self.nc_dummy
+        self._check_buffers(w, wn, c, nc)
         if w.shape[1] != self._cap:
             self._pack(w.shape[1])
         self.pk.point(w, wn, c, nc)
         self._bufs = (w, wn, c, nc)  # the addresses above stay valid while these are referenced
+        self._addrs = tuple(int(v) for v in self.pk.I[_P_ADDR : _P_ADDR + 4])
         self.w, self.wn, self.cnt = w.detach().numpy(), wn.detach().numpy(), c.detach().numpy()
         self.meta[:] = 0  # slot valid flags, stamps, clock: the scans are stale
         build_tables(self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc)
         self._key = key
+
+    def _check_buffers(self, w: torch.Tensor, wn: torch.Tensor, c: torch.Tensor, nc: Any) -> None:
+        """The node buffers are what the kernels were built for (they read and write them raw)."""
+        n, tdt = self.N, self.tdt
+        cap = w.shape[1] if w.dim() == 3 else -1
+        if not (w.dtype is tdt and wn.dtype is tdt and c.dtype is torch.int64 and w.is_cpu and wn.is_cpu and c.is_cpu
+                and w.is_contiguous() and wn.is_contiguous() and c.is_contiguous()
+                and tuple(w.shape) == (n, cap, self.spec.total_width) and tuple(wn.shape) == (n, cap, self.spec.n_channels)
+                and tuple(c.shape) == (n,)
+                and (not self.has_mean or (nc.dtype is torch.int64 and nc.is_cpu and nc.is_contiguous()
+                                           and tuple(nc.shape) == (n, cap)))):
+            raise RuntimeError(
+                f"this TDFalcon's numba backend was built for contiguous CPU {tdt} node buffers [n_networks={n}, nodes, "
+                f"{self.spec.total_width}]; its FusionART now holds {w.dtype} {tuple(w.shape)} on {w.device} (changed "
+                "through the FusionART itself, e.g. falcon.art.float()): convert the TDFalcon instead (falcon.float(), "
+                "falcon.to(...)), which rebuilds its backends"
+            )
+        counts = c.detach().numpy()
+        if counts.size and (int(counts.min()) < 0 or int(counts.max()) > cap):
+            raise ValueError(
+                f"num_nodes {counts.tolist()} does not fit the node buffers' {cap} rows: the buffers were changed "
+                "inconsistently (a num_nodes written without its templates); load a whole state dict"
+            )
 
     def _draw(self, k: int) -> np.ndarray:
         """``k`` uniforms from the module's generator in one ``torch.rand`` call (numpy view)."""
