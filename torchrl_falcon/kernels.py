@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 import torchrl_falcon.numba_cache  # noqa: F401  (numba caches to a user folder; must precede @njit)
-from torchrl_falcon.validation import as_bool_flags, broadcasts_to
+from torchrl_falcon.validation import as_bool_flags, broadcasts_to, laid_out
 
 try:
     import numba
@@ -1750,7 +1750,7 @@ class NumbaBackend:
             action = action.long()
         if not action.is_contiguous():  # e.g. action[:, s] in update_sequence: the kernel reads raw memory
             action = action.contiguous()
-        if not (_laid_out(reward, n, n) and _laid_out(terminated, n, n)):  # TDFalcon._check_shape's rule
+        if not (laid_out(reward, n, n) and laid_out(terminated, n, n)):  # the torch path's rule (TDFalcon._check_shape)
             return None
         if reward.dtype is not tdt:
             if reward.dtype is torch.bool or reward.is_complex():
@@ -1766,7 +1766,7 @@ class NumbaBackend:
             next_action = next_action.long().contiguous()
             naddr = next_action.data_ptr()
         elif next_action_mask is not None:
-            if not _laid_out(next_action_mask, n, n * a):
+            if not laid_out(next_action_mask, n, n * a):
                 return None
             if next_action_mask.dtype is not torch.bool:
                 next_action_mask = as_bool_flags("next_action_mask", next_action_mask)
@@ -1774,14 +1774,14 @@ class NumbaBackend:
                 next_action_mask = next_action_mask.contiguous()
             maddr = next_action_mask.data_ptr()
         if active is not None:
-            if not _laid_out(active, n, n):
+            if not laid_out(active, n, n):
                 return None
             if active.dtype is not torch.bool:
                 active = as_bool_flags("active", active)
             active = active.contiguous()
             aaddr = active.data_ptr()
         if q_values is not None:
-            if not _laid_out(q_values, n, n * a):
+            if not laid_out(q_values, n, n * a):
                 return None
             if q_values.dtype is not tdt:
                 if not q_values.is_floating_point():
@@ -1798,11 +1798,6 @@ class NumbaBackend:
             self._upd_shape = state.shape  # (the fast check's; SARSA reads a next action, so never there)
         # the converted flags and values are returned too: their addresses must stay valid until the kernel ran
         return x, x2, action, reward, terminated, maddr, naddr, aaddr, qaddr, (next_action_mask, next_action, active, q_values)
-
-
-def _laid_out(x: torch.Tensor, n: int, numel: int) -> bool:
-    """``numel`` entries, ``n`` networks first (or a 0-dim single value): TDFalcon._check_shape's rule."""
-    return x.numel() == numel and (x.dim() == 0 or x.shape[0] == n)
 
 
 FusedTDFalcon = NumbaBackend  # the name before the backend protocol (issue 14)

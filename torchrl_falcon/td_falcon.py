@@ -41,7 +41,12 @@ from torchrl_falcon.fusion_art import (
     keyed,
     readout,
 )
-from torchrl_falcon.validation import as_bool_flags, check_interval_tensor, check_unit_tensor
+from torchrl_falcon.validation import (
+    as_bool_flags,
+    check_interval_tensor,
+    check_unit_tensor,
+    laid_out,
+)
 
 TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
 STATE, ACTION, REWARD = 0, 1, 2  # indices into TDFalconConfig's (state, action, reward) tuples
@@ -877,8 +882,7 @@ class TDFalcon(nn.Module):
         want = "[" + ", ".join(("n_networks=" if i == 0 else "") + str(d) for i, d in enumerate(shape)) + "]"
         if not isinstance(x, torch.Tensor):
             raise ValueError(f"{name} must be a torch.Tensor of shape {want}, got {type(x).__name__}")
-        numel = math.prod(shape)
-        if x.numel() != numel or (x.dim() > 0 and x.shape[0] != shape[0]):
+        if not laid_out(x, shape[0], math.prod(shape)):
             raise ValueError(f"{name} has shape {tuple(x.shape)}; expected {want}")
         return x.reshape(shape)
 
@@ -982,7 +986,7 @@ class TDFalcon(nn.Module):
         ``act_state`` defaults to ``next_state`` and ``act_mask`` then to ``next_action_mask``;
         where an episode ended, pass the reset state (and its mask, if any) as ``act_state``
         (``act_mask`` then defaults to None). The returned ``q_values`` are the Q values to pass
-        to the next call. One fused kernel call on the numba backend (7-10 us less per decision
+        to the next call. One fused kernel call on the numba backend (6-10 us less per decision
         than the two calls up to 1,000 nodes: docs/performance.md); the two calls elsewhere.
         Q-learning rules only: SARSA's update needs the next action before it learns (call
         :meth:`act`, then :meth:`update` with ``next_action``). One difference on an error: an

@@ -18,6 +18,12 @@ def broadcasts_to(shape: Sequence[int], target: Sequence[int]) -> bool:
     return all(d == 1 or d == t for d, t in zip(reversed(shape), reversed(target), strict=False))
 
 
+def laid_out(x: torch.Tensor, n: int, numel: int) -> bool:
+    """``x`` holds ``numel`` entries with the ``n`` networks first (or is one 0-dim value): the
+    layout both backends take for per-network inputs (rewards, flags, masks, Q values)."""
+    return x.numel() == numel and (x.dim() == 0 or x.shape[0] == n)
+
+
 def per_channel(name: str, value: float | Sequence[float], n: int) -> tuple[float, ...]:
     """Broadcast a scalar to ``n`` channels or check a sequence has ``n`` entries."""
     if isinstance(value, (int, float)) and not isinstance(value, bool):
