@@ -185,7 +185,7 @@ class NaiveTDFalcon:
 
 
 # ---------------------------------------------------------------------------- 1. latency
-def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int = 4096, fused: bool = False):
+def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int = 4096, fused: bool | str = False):
     """One decision (act + update with the act's Q) on a pre-drawn stream of the pool's states.
 
     The stream, the reward and the masks are made beforehand and states are ``[1, D]``
@@ -211,6 +211,30 @@ def decision_fn(net: TDFalcon, states: torch.Tensor, seed: int = 1, length: int 
     if not fused:
         decision.state_now = lambda: stream[pos[0]]  # the state the next decision acts on
         return decision
+    if fused == "cycle":
+        # TDFalcon.cycle: the same decisions on the cycle's own buffers. Writing each observation
+        # into them (a numpy copy) is part of the decision, as it is in a user's loop.
+        cycle = net.cycle(0.1, action_mask=True)
+        obs, rows = cycle.obs.numpy(), [x.numpy() for x in stream]
+        cycle.reward[:] = reward
+        obs[:] = rows[0]
+        cycle.begin()
+        step = cycle.step
+
+        def cycle_decision() -> None:
+            i = pos[0]
+            obs[:] = rows[i + 1]
+            if i + 2 < length:
+                step()
+                pos[0] = i + 1
+            else:  # the stream wraps: learn the last transition, then act at the first state
+                cycle.learn()
+                obs[:] = rows[0]
+                cycle.begin()
+                pos[0] = 0
+
+        cycle_decision.cycle = cycle
+        return cycle_decision
     # update_and_act: the same calls, the update of one decision fused with the act of the next
     # (act on stream[i + 1] is the next decision's act), so the same decisions in the same order.
     carry = list(net.act(stream[0], 0.1, mask))
@@ -281,7 +305,7 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
         for r in range(rounds if java else 1):
             for backend in backends:
                 # numba also as TDFalcon.update_and_act (the act of the next decision fused with this update)
-                for label, fused in ((backend, False), *((("numba_fused", True),) if backend == "numba" else ())):
+                for label, fused in ((backend, False), *((("numba_fused", True), ("numba_cycle", "cycle")) if backend == "numba" else ())):
                     net, states = build_falcon(nodes, backend=backend)
                     decision = decision_fn(net, states, fused=fused)
                     wall, cpu = medians_us(decision, reps, warmup=200)  # past first-call and cache effects
@@ -311,11 +335,13 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
         if artlib_on:
             row["artlib_us"] = bench_artlib(nodes, states)
         out.append(row)
-        labels = [*backends, *(["numba_fused"] if "numba" in backends else [])]
+        labels = [*backends, *(["numba_fused", "numba_cycle"] if "numba" in backends else [])]
         parts = ", ".join(f"{b} {row[f'{b}_us']} us (cpu {row[f'{b}_cpu_us']})" for b in labels)
         if "numba" in backends:
             row["numba_fused_same_decisions"] = fused_same_decisions(nodes)
-            parts += " (same decisions: " + ("yes" if row["numba_fused_same_decisions"] else "NO") + ")"
+            row["numba_cycle_same_decisions"] = fused_same_decisions(nodes, mode="cycle")
+            parts += (" (same decisions: fused " + ("yes" if row["numba_fused_same_decisions"] else "NO") + ", cycle "
+                      + ("yes" if row["numba_cycle_same_decisions"] else "NO") + ")")
         extra = f", artlib {row['artlib_us']} us" if artlib_on else ""
         if java:
             row["java_over_ours"] = round(row["java_us"] / ours, 2)
@@ -323,25 +349,28 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
                       f"x{row['java_over_ours']}")
             if "numba" in backends:
                 row["java_over_fused"] = round(row["java_us"] / row["numba_fused_us"], 2)
-                extra += f", java/numba_fused x{row['java_over_fused']}"
+                row["java_over_cycle"] = round(row["java_us"] / row["numba_cycle_us"], 2)
+                extra += f", java/numba_fused x{row['java_over_fused']}, java/numba_cycle x{row['java_over_cycle']}"
             batches = ", ".join(f"{b} {row[f'{b}_batch_us']}" for b in labels)
             extra += f" (best of {rounds}, alternating); as the Java times itself (batch means): {batches} us"
         print(f"latency nodes={nodes}: {parts}, naive {ref:.1f} us, naive/{backends[0]} x{ref / ours:.1f}{extra}", flush=True)
     return out
 
 
-def fused_same_decisions(nodes: int, steps: int = 300) -> bool:
-    """The fused decision (``update_and_act``) and the two calls end in the same state after
-    ``steps`` decisions: same nodes, same templates, same generator state (on a stream of 64,
-    so it wraps, as the timed ones do)."""
+def fused_same_decisions(nodes: int, steps: int = 300, mode: bool | str = True) -> bool:
+    """The fused decision (``update_and_act``, or ``mode="cycle"``: ``TDFalcon.cycle``) and the two
+    calls end in the same state after ``steps`` decisions: same nodes, same templates, same
+    generator state (on a stream of 64, so it wraps, as the timed ones do)."""
     nets = []
-    for fused in (False, True):
+    for fused in (False, mode):
         net, states = build_falcon(nodes, backend="numba")
         decision = decision_fn(net, states, fused=fused, length=64)
         for _ in range(steps):
             decision()
         if not fused:  # the fused decisions have made the next decision's act already
             net.act(decision.state_now(), 0.1, torch.ones(1, N_ACTIONS, dtype=torch.bool))
+        if fused == "cycle":
+            decision.cycle.close()  # hands the generator back (rewound past the draws used)
         nets.append(net)
     a, b = nets
     return (torch.equal(a.num_nodes, b.num_nodes) and torch.equal(a.art.weight, b.art.weight)

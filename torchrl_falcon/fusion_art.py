@@ -324,6 +324,7 @@ class FusionART(nn.Module):
         if self.has_mean:
             self.register_buffer("node_count", torch.zeros(n_networks, cap, dtype=torch.long, device=device))
         self.register_buffer("_alpha_vec", torch.tensor(self.alpha, dtype=dtype, device=device), persistent=False)
+        self._lease: Callable[[torch.Generator], None] | None = None  # a block-drawing user's release (lease_generator)
         self.generator = torch.Generator()
         if seed is not None:
             self.generator.manual_seed(int(seed))
@@ -376,10 +377,49 @@ class FusionART(nn.Module):
         return super()._apply(fn, recurse)
 
     def __getstate__(self) -> dict[str, Any]:
-        # A copy's token is another tensor: the numpy view is re-taken from it.
+        # A copy's token is another tensor: the numpy view is re-taken from it. A copy's
+        # generator is where the draws made one call at a time would have left it.
+        self.end_lease()
         state = dict(super().__getstate__())
         state["_tok_view"] = None
         return state
+
+    # ------------------------------------------------------------------ the generator
+    # One stream for every random draw of this module and of the TDFalcon around it (ties,
+    # epsilon-greedy). A user that draws ahead in blocks (FalconStepper: its decisions take
+    # their uniforms from a pool, one torch call per many decisions) holds a lease: the
+    # first other use of ``generator`` (any draw, a checkpoint's get_state) ends it, and the
+    # release callback puts the generator where the draws made one call at a time would
+    # have left it (torch's CPU uniform_ is serial: k draws then m equal k + m draws, and
+    # leave the same state). So a stream never depends on whether draws were pooled.
+    @property
+    def generator(self) -> torch.Generator:
+        """The module's ``torch.Generator`` (ends a pending :meth:`lease_generator` first)."""
+        if self._lease is not None:
+            self.end_lease()
+        return self._generator
+
+    @generator.setter
+    def generator(self, value: torch.Generator) -> None:
+        self.end_lease()
+        self._generator = value
+
+    def lease_generator(self, release: Callable[[torch.Generator], None]) -> torch.Generator:
+        """The generator, for a user that draws ahead of its use (see the notes above): ``release``
+        (pass the same object each time) is called once with the generator, at the first other use
+        of :attr:`generator` (or :meth:`end_lease`), and must rewind it past exactly the draws used.
+        Ends another holder's lease first."""
+        if self._lease is not release:
+            self.end_lease()
+            self._lease = release
+        return self._generator
+
+    def end_lease(self) -> None:
+        """End the pending generator lease, if any (its holder rewinds the generator)."""
+        release = self.__dict__.get("_lease")
+        if release is not None:
+            self._lease = None
+            release(self._generator)
 
     def _token_view(self, tok: torch.Tensor) -> Any:
         """A one-item memoryview of the (CPU) token's memory, None on another device: the
@@ -397,21 +437,29 @@ class FusionART(nn.Module):
         """A fresh token; returns its value when written without a torch op (the version counters unchanged)."""
         value = _TOKENS.getrandbits(56) | 1  # never 0 (a fresh module's)
         tok = self._buffers["_token"]
-        view = self._token_view(tok)
-        if view is not None:
-            view[0] = value  # no torch op (a few us per decision on the numba path); the value is the key
+        view = self._tok_view  # (_token_view inlined: this runs once per learning decision)
+        if view is None or view[0] is not tok or view[2] != tok.data_ptr():
+            self._token_view(tok)
+            view = self._tok_view
+        if view[1] is not None:
+            view[1][0] = value  # no torch op (a few us per decision on the numba path); the value is the key
             return value
-        tok.fill_(value)  # bumps the token's version counter
+        tok.fill_(value)
         return None
 
     def _buffers_key(self) -> tuple | None:
-        """Token value, identity and version of the node buffers (None: do not cache)."""
+        """Token value, identity and version of the node buffers (None: do not cache). The token's
+        own identity and version add nothing: its value is read from the current token."""
         b = self._buffers  # this module's own buffer dict (nn.Module attribute lookups cost ~0.3 us each)
-        w, wn, c, tok = b["weight"], b["weight_norm"], b["num_nodes"], b["_token"]
-        view = self._token_view(tok)
+        tok = b["_token"]
+        view = self._tok_view  # (_token_view inlined: this runs at every keyed call)
+        if view is None or view[0] is not tok or view[2] != tok.data_ptr():
+            self._token_view(tok)
+            view = self._tok_view
+        w, wn, c = b["weight"], b["weight_norm"], b["num_nodes"]
+        mv = view[1]
         try:
-            return (view[0] if view is not None else int(tok), id(tok), tok._version, id(w), w._version,
-                    id(wn), wn._version, id(c), c._version)
+            return (mv[0] if mv is not None else int(tok), id(w), w._version, id(wn), wn._version, id(c), c._version)
         except RuntimeError:  # inference tensors have no version counter
             return None
 

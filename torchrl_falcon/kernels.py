@@ -81,7 +81,7 @@ NUMBA_MISSING = (
 )
 
 # Status codes returned by the kernels.
-OK, BAD_INPUT, EXPLORE, NEED_GROW, CAPACITY = 0, 1, 2, 3, 4
+OK, BAD_INPUT, EXPLORE, NEED_GROW, CAPACITY, NEED_DRAWS = 0, 1, 2, 3, 4, 5
 ACTED = 8  # k_step: the update is done, plus the act's status
 
 # Plan opcodes: r[d] = min(x[a], w[a]); r[d] += min(x[a], w[a]); r[d] += r[a]; r[d] = r[a].
@@ -1217,6 +1217,47 @@ if NUMBA_AVAILABLE:
             return st
         return ACTED + k_act(y_addr, ymask_addr, q_addr, aout_addr, 1, u[nl:], eps, F, T, ib)
 
+    @_jit
+    def k_cycle(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, act_addr, q_addr, mode, nl, pool, pc, fo, io, eps, F, T, ib):
+        """A :class:`~torchrl_falcon.stepper.FalconStepper` call on its own buffers: mode 1 (``step``)
+        learns the transition (x, a, r, y, t) with x's Q values ``q`` (k_learn), then acts on ``y``
+        into (a, q) and copies y into x; mode 0 (``begin``) only acts and copies; mode 2 (``learn``)
+        only learns. The uniforms come from ``pool`` at the cursor ``pc[0]``, in the two calls'
+        order (the update's ``nl``, the act's, the exploring networks' random actions), and the
+        cursor moves past the ones used; ``NEED_DRAWS`` (nothing done) when the pool may not hold
+        enough. Statuses as :func:`k_step` (mode 1), :func:`k_act` (mode 0), :func:`k_learn` (2)."""
+        pool, pc, fo, io, eps, F, T, ib = _raw(pool), _raw(pc), _raw(fo), _raw(io), _raw(eps), _raw(F), _raw(T), _raw(ib)
+        ci = _v1(ib, ib, _P_CI)
+        nn, na = ci[_N], ci[_A]
+        n_act = nn * na + nn + (2 if ci[_TIE_RANDOM] == 1 else 0)
+        c = pc[0]
+        if c + nl + n_act + nn * na > pool.shape[0]:  # the most one call can use
+            return NEED_DRAWS
+        acted = 0
+        if mode != 0:
+            st = k_learn(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, q_addr, pool[c : c + nl], fo, io, F, T, ib)
+            if st != OK:
+                return st  # NEED_GROW reruns with the same draws: the cursor has not moved
+            c += nl
+            pc[0] = c
+            if mode == 2:
+                return OK
+            acted = ACTED
+        st = k_act(y_addr, m_addr, q_addr, a_addr, 1, pool[c : c + n_act], eps, F, T, ib)
+        c += n_act  # spent, as act's draw is before its kernel runs
+        pc[0] = c
+        if st == BAD_INPUT:
+            return acted + BAD_INPUT
+        if st == EXPLORE:
+            k_explore(pool[c : c + nn * na], m_addr, a_addr, _v1(ib, ib, _P_FLAGS), nn, na)
+            pc[0] = c + nn * na
+        d = ci[_D]
+        x = numba.carray(_voidptr(x_addr), (nn * d,), F.dtype)
+        y = numba.carray(_voidptr(y_addr), (nn * d,), F.dtype)
+        for i in range(nn * d):
+            x[i] = y[i]
+        return acted + OK
+
 
 # ============================================================================ the backend object
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
@@ -1242,6 +1283,24 @@ def unsupported_reason(spec: FalconSpec, dtype: torch.dtype) -> str | None:
     if max(spec.widths) >= 64 * lanes:
         return f"a channel wider than {64 * lanes - 1} (torch's multi-level cascade sum is not reproduced)"
     return None
+
+
+class StepperCalls:
+    """What :meth:`NumbaBackend.bind_stepper` returns: ``call(mode)`` (``k_cycle``'s status;
+    modes ``BEGIN``, ``STEP``, ``LEARN``), the last update's ``fo``/``io`` arrays (q, target,
+    td_error, ...; winner, resets, created, learned, clipped, overwritten: rows as
+    :class:`TDUpdate` reads them) and ``release()`` (ends the generator lease: rewinds it)."""
+
+    BEGIN, STEP, LEARN = 0, 1, 2
+    __slots__ = ("call", "fo", "io", "release")
+
+    def __init__(self, call: Any, fo: np.ndarray, io: np.ndarray, release: Any) -> None:
+        self.call, self.fo, self.io, self.release = call, fo, io, release
+
+    def update(self) -> Any:
+        """The last learning call's :class:`~torchrl_falcon.td_falcon.TDUpdate` (copied: valid after later calls)."""
+        cls = _LAZY_CLASS or _lazy_class()
+        return cls(self.fo.copy(), self.io.copy())
 
 
 class _Packed:
@@ -1688,6 +1747,73 @@ class NumbaBackend:
         if st == ACTED + EXPLORE:
             self._explore(ymaddr, chosen)
         return cls(fo, io), chosen, q
+
+    def bind_stepper(self, x: torch.Tensor, y: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
+                     terminated: torch.Tensor, mask: torch.Tensor | None, active: torch.Tensor | None, q: torch.Tensor,
+                     eps: np.ndarray, pool_decisions: int = 64) -> StepperCalls:
+        """The kernel calls of a :class:`~torchrl_falcon.stepper.FalconStepper` on its own buffers
+        (state ``x``, observation ``y``, ...: contiguous CPU tensors of this module's dtype and
+        layout, which the stepper owns and never moves). Nothing is checked per call but the
+        values (the kernels' unit-range, action and reward checks: BAD_INPUT).
+
+        The uniforms are drawn ``pool_decisions`` decisions at a time under a generator lease
+        (:meth:`FusionART.lease_generator`): the pool's state ``saved`` is the generator's
+        before ``pool[0]``, so a release (anyone else using the generator) rewinds it to
+        ``saved`` plus the values used, exactly where one draw per call would have left it."""
+        art, n, a = self.art, self.N, self.A
+        nl = 2 if self.random_ties else 0
+        per = nl + self.n_act
+        size = pool_decisions * per + per + n * a  # a whole call's worst case past the last refill
+        pool_t = torch.empty(size, dtype=torch.float32)
+        pool = pool_t.numpy()
+        pc = np.array([size], dtype=np.int64)  # cursor: past the end (nothing drawn yet)
+        fo = np.empty((5, n), dtype=self.dt)
+        io = np.empty((6, n), dtype=np.int64)
+        held: list[Any] = [None]  # the generator state before pool[0] while the lease is held
+        addrs = (x.data_ptr(), y.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(),
+                 0 if mask is None else mask.data_ptr(), 0 if active is None else active.data_ptr(), q.data_ptr())
+        xa, ya, aa, ra, ta, ma, acta, qa = addrs
+        scratch = torch.empty(size, dtype=torch.float32)
+
+        def release(g: torch.Generator) -> None:
+            g.set_state(held[0])
+            used = int(pc[0])
+            if used:
+                scratch[:used].uniform_(generator=g)  # past exactly the values used
+            held[0] = None
+            pc[0] = size
+
+        def refill() -> None:
+            if held[0] is not None:  # rewind to the first unused value, then draw a whole pool from there
+                art.end_lease()
+            g = art.lease_generator(release)
+            held[0] = g.get_state()
+            pool_t.uniform_(generator=g)
+            pc[0] = 0
+
+        def rerun(mode: int, st: int) -> int:
+            while st in (NEED_DRAWS, NEED_GROW):
+                if st == NEED_DRAWS:
+                    refill()
+                    st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps, self.F, self.T, self.I)
+                else:  # grows the buffers and reruns (same draws: the cursor has not moved); CAPACITY raises
+                    st = self._learning_call(k_cycle, xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps)
+            if st == CAPACITY:
+                self._learning_call(k_cycle, xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps)  # raises
+            return st
+
+        sync = self._sync
+
+        def call(mode: int) -> int:
+            sync()
+            st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps, self.F, self.T, self.I)
+            if NEED_GROW <= st <= NEED_DRAWS:
+                st = rerun(mode, st)
+            if mode != 0 and (st == OK or st >= ACTED):
+                self._key = art.mark_changed(self._key)  # raw writes: every other cache keyed on the buffers misses
+            return st
+
+        return StepperCalls(call, fo, io, art.end_lease)
 
     def _update_args(self, tr: Transition) -> tuple | None:
         """update's inputs as the kernel reads them: (state, next state, action, reward, terminated,

@@ -21,7 +21,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from torch import nn
@@ -47,6 +47,9 @@ from torchrl_falcon.validation import (
     check_unit_tensor,
     laid_out,
 )
+
+if TYPE_CHECKING:
+    from torchrl_falcon.cycle import FalconCycle
 
 TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
 STATE, ACTION, REWARD = 0, 1, 2  # indices into TDFalconConfig's (state, action, reward) tuples
@@ -438,6 +441,11 @@ class TDFalcon(nn.Module):
             raise ValueError(f"freeze_networks: expected {self.n_networks} bools (one per network), got {tuple(flags.shape)} {flags.dtype}")
         halted = tuple(bool(v) for v in as_bool_flags("frozen", flags).tolist())
         self._halted = halted if any(halted) else None
+
+    @property
+    def any_frozen(self) -> bool:
+        """Whether :meth:`freeze_networks` froze any network (cheap: checked per call by FalconCycle)."""
+        return self._halted is not None
 
     @property
     def frozen_networks(self) -> tuple[bool, ...]:
@@ -1015,6 +1023,21 @@ class TDFalcon(nn.Module):
                 return out
         upd = self.update(state, action, reward, next_state, terminated, next_action_mask, active=active, q_values=q_values)
         return (upd, *self.act(act_state, epsilon, act_mask))
+
+    def cycle(
+        self,
+        epsilon: float | Sequence[float] | torch.Tensor = 0.0,
+        *,
+        action_mask: bool = False,
+        active: bool = False,
+        pool_decisions: int = 64,
+    ) -> FalconCycle:
+        """The sense-act-learn cycle on buffers it owns (:class:`~torchrl_falcon.cycle.FalconCycle`):
+        one call per decision, the decisions of :meth:`update_and_act`, at about a third of its
+        cost at small networks on the numba backend."""
+        from torchrl_falcon.cycle import FalconCycle
+
+        return FalconCycle(self, epsilon, action_mask=action_mask, active=active, pool_decisions=pool_decisions)
 
     @torch.no_grad()
     @keyed

@@ -1,0 +1,268 @@
+"""TDFalcon.cycle (FalconCycle): the sense-act-learn cycle on buffers it owns takes exactly the
+decisions of the public calls (act, update: same draws in the same order, same results), on
+both backends, with pooled draws that leave the generator where one draw per call would."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_falcon import TDFalcon, TDFalconConfig
+from torchrl_falcon import kernels as K
+from torchrl_falcon.cycle import FalconCycle
+
+D, A = 6, 4
+BACKENDS = ["torch", pytest.param("numba", marks=pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed"))]
+
+
+def make(backend: str, n: int = 1, dtype: torch.dtype = torch.float32, **cfg) -> TDFalcon:
+    return TDFalcon(D, A, TDFalconConfig(backend=backend, **cfg), n_networks=n, seed=5, dtype=dtype)
+
+
+def inputs(n: int, steps: int, dt: torch.dtype, seed: int = 0) -> list[tuple]:
+    """(obs, mask, reward, terminated, active) per step; an episode ends where any network terminates."""
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    for t in range(steps):
+        obs = torch.rand(n, D, generator=gen, dtype=dt)
+        if t % 7 == 3:
+            obs[:, :2] = 0.5  # repeated coordinates: ties and resonance with old nodes
+        mask = torch.rand(n, A, generator=gen) > 0.3
+        mask[:, t % A] = True
+        reward = torch.rand(n, generator=gen, dtype=dt)
+        term = torch.rand(n, generator=gen) < 0.08
+        active = torch.rand(n, generator=gen) < 0.7 if t % 5 == 0 else torch.ones(n, dtype=torch.bool)
+        out.append((obs, mask, reward, term, active))
+    return out
+
+
+def reference(net: TDFalcon, steps: list[tuple], eps: float) -> list[tuple]:
+    """The two public calls: act at the first state; per step update(...) then act at the new
+    state, or at an episode end update(...) then act at the next step's state."""
+    obs, mask = steps[0][0], steps[0][1]
+    action, q = net.act(obs, eps, mask)
+    state, out, new_episode = obs, [], False
+    for obs, mask, reward, term, active in steps[1:]:
+        if new_episode:
+            action, q = net.act(obs, eps, mask)
+            state, new_episode = obs, False
+            out.append((action.clone(), q.clone()))
+            continue
+        upd = net.update(state, action, reward, obs, term, next_action_mask=mask, active=active, q_values=q)
+        out.append((upd.q.clone(), upd.target.clone(), upd.learn.winner.clone(), upd.learn.created.clone()))
+        if bool(term.any()):
+            new_episode = True
+            continue
+        action, q = net.act(obs, eps, mask)
+        state = obs
+        out.append((action.clone(), q.clone()))
+    return out
+
+
+def run_cycle(cycle: FalconCycle, steps: list[tuple]) -> list[tuple]:
+    """The same stream through the cycle: begin, step, learn at an episode end, begin again."""
+    obs, mask = steps[0][0], steps[0][1]
+    cycle.obs[:] = obs
+    cycle.mask[:] = mask
+    cycle.begin()
+    out, new_episode = [], False
+    for obs, mask, reward, term, active in steps[1:]:
+        cycle.obs[:] = obs
+        cycle.mask[:] = mask
+        if new_episode:
+            cycle.begin()
+            new_episode = False
+            out.append((cycle.action.clone(), cycle.q_values.clone()))
+            continue
+        cycle.reward[:] = reward
+        cycle.terminated[:] = term
+        cycle.active[:] = active
+        if bool(term.any()):
+            upd = cycle.learn()
+            new_episode = True
+        else:
+            cycle.step()
+            upd = cycle.last_update
+        out.append((upd.q.clone(), upd.target.clone(), upd.learn.winner.clone(), upd.learn.created.clone()))
+        if not new_episode:
+            out.append((cycle.action.clone(), cycle.q_values.clone()))
+    return out
+
+
+def assert_same(a: list, b: list) -> None:
+    assert len(a) == len(b)
+    for t, (x, y) in enumerate(zip(a, b, strict=True)):
+        for i, (u, v) in enumerate(zip(x, y, strict=True)):
+            assert torch.equal(u, v), (t, i, u, v)
+
+
+def assert_same_state(a: TDFalcon, b: TDFalcon) -> None:
+    assert torch.equal(a.num_nodes, b.num_nodes)
+    assert torch.equal(a.art.weight, b.art.weight)
+    assert torch.equal(a.generator.get_state(), b.generator.get_state())
+
+
+CASES = {
+    "paper, random ties": (1, torch.float32, {}),
+    "three networks": (3, torch.float32, {}),
+    "index ties, q_learning": (2, torch.float32, {"tie_break": "index", "td_rule": "q_learning"}),
+    "growth past the buffer": (2, torch.float32, {"initial_capacity": 1}),
+    "float64": (1, torch.float64, {"match_tracking": True}),
+}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("case", list(CASES))
+def test_cycle_takes_the_public_calls_decisions(backend: str, case: str) -> None:
+    n, dt, cfg = CASES[case]
+    steps = inputs(n, 160, dt)
+    ref, net = make(backend, n, dt, **cfg), make(backend, n, dt, **cfg)
+    want = reference(ref, steps, eps=0.3)
+    with net.cycle(0.3, action_mask=True, active=True, pool_decisions=3) as cycle:  # a small pool: many refills
+        got = run_cycle(cycle, steps)
+    assert_same(want, got)
+    assert_same_state(ref, net)  # the generator handed back where the one-call-at-a-time draws leave it
+    assert int(net.num_nodes.sum()) > n  # it learned
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sarsa_cycle_acts_then_learns(backend: str) -> None:
+    steps = inputs(1, 60, torch.float32, seed=3)
+    ref, net = make(backend, td_rule="bounded_sarsa"), make(backend, td_rule="bounded_sarsa")
+    state = steps[0][0]
+    action, q = ref.act(state, 0.2)
+    cycle = net.cycle(0.2)
+    cycle.obs[:] = state
+    cycle.begin()
+    assert torch.equal(cycle.action, action)
+    for obs, _mask, reward, _term, _active in steps[1:]:
+        next_action, next_q = ref.act(obs, 0.2)
+        ref.update(state, action, reward, obs, torch.tensor([False]), q_values=q, next_action=next_action)
+        state, action, q = obs, next_action, next_q
+        cycle.step(obs=obs, reward=reward, terminated=False)
+        assert torch.equal(cycle.action, action) and torch.equal(cycle.q_values, q)
+    assert_same_state(ref, net)
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_other_uses_of_the_generator_see_the_one_call_stream() -> None:
+    """Acting through the public calls and checkpointing between cycle steps: the generator is
+    first rewound past the pooled draws used, so both streams stay the two calls' exactly."""
+    steps = inputs(1, 80, torch.float32, seed=1)
+    ref, net = make("numba"), make("numba")
+    probe = torch.rand(1, D, generator=torch.Generator().manual_seed(9))
+    ref_a, ref_q = ref.act(steps[0][0], 0.25)
+    state = steps[0][0]
+    cycle = net.cycle(0.25)  # the default pool: 64 decisions per draw
+    cycle.obs[:] = state
+    cycle.begin()
+    for t, (obs, _mask, reward, _term, _active) in enumerate(steps[1:]):
+        ref.update(state, ref_a, reward, obs, torch.tensor([False]), q_values=ref_q)
+        ref_a, ref_q = ref.act(obs, 0.25)
+        state = obs
+        cycle.step(obs=obs, reward=reward, terminated=False)
+        assert torch.equal(cycle.action, ref_a)
+        if t % 9 == 4:  # another consumer of the generator between two cycle steps
+            assert torch.equal(ref.act(probe, 0.5)[0], net.act(probe, 0.5)[0])
+        if t % 13 == 6:  # a checkpoint holds the generator's state: the one-call-at-a-time one
+            assert torch.equal(ref.state_dict()["art._extra_state"]["generator"], net.state_dict()["art._extra_state"]["generator"])
+    cycle.close()
+    assert_same_state(ref, net)
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_numba_cycle_is_one_kernel_call_per_decision(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = {"k_cycle": 0, "k_step": 0}
+    for name in calls:
+        kernel = getattr(K, name)
+
+        def counted(*args, _k=kernel, _n=name):
+            calls[_n] += 1
+            return _k(*args)
+
+        monkeypatch.setattr(K, name, counted)
+    net = make("numba", initial_capacity=512)
+    cycle = net.cycle(0.1)
+    steps = inputs(1, 101, torch.float32)
+    cycle.begin(steps[0][0])
+    for obs, _m, reward, _t, _a in steps[1:]:
+        cycle.step(obs, reward, False)
+    assert calls["k_step"] == 0
+    assert 101 <= calls["k_cycle"] <= 101 + 100 // 64 + 2  # (+ a rerun after each pool refill)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_values_raise_the_public_calls_errors(backend: str) -> None:
+    net = make(backend)
+    cycle = net.cycle(0.1, action_mask=True)
+    with pytest.raises(RuntimeError, match="before begin"):
+        cycle.step()
+    cycle.obs[:] = 0.5
+    cycle.begin()
+    cycle.obs[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="state"):
+        cycle.step()
+    cycle.obs[:] = 0.2
+    cycle.reward[:] = 7.0  # outside q_range [0, 1]
+    with pytest.raises(ValueError, match=r"q_range|reward"):
+        cycle.step()
+    cycle.reward[:] = 0.5
+    cycle.action[:] = A  # an action learned must be one of the A actions
+    with pytest.raises(ValueError, match="action"):
+        cycle.step()
+    cycle.action[:] = 1
+    cycle.mask[:] = False
+    with pytest.raises(ValueError, match="mask"):
+        cycle.step()
+    cycle.mask[:] = True
+    cycle.step()  # good values again: it runs
+    assert 0 <= int(cycle.action) < A
+
+
+def test_buffers_are_owned_and_settings_checked() -> None:
+    net = make("torch")
+    cycle = net.cycle()
+    with pytest.raises(AttributeError):
+        cycle.obs = torch.zeros(1, D)
+    with pytest.raises(AttributeError, match="action_mask=True"):
+        _ = cycle.mask
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        cycle.epsilon = 1.5
+    with pytest.raises(ValueError, match="one per network"):
+        cycle.epsilon = [0.1, 0.2]
+    with pytest.raises(ValueError, match="pool_decisions"):
+        net.cycle(pool_decisions=0)
+    assert cycle.obs.dtype == net.art.weight.dtype and cycle.action.dtype == torch.long
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_converted_falcon_is_a_clear_error_and_moved_buffers_are_rebound() -> None:
+    net = make("numba")
+    cycle = net.cycle(0.1)
+    cycle.begin(torch.full((1, D), 0.3))
+    cycle.obs.share_memory_()  # moves the buffers' memory: the cycle re-points its kernels, no stale reads
+    ref = make("numba")
+    a, q = ref.act(torch.full((1, D), 0.3), 0.1)
+    x2 = torch.full((1, D), 0.6)
+    ref.update(torch.full((1, D), 0.3), a, torch.tensor([0.5]), x2, torch.tensor([False]), q_values=q)
+    a2, _ = ref.act(x2, 0.1)
+    cycle.step(x2, 0.5, False)
+    assert torch.equal(cycle.action, a2)
+    assert torch.equal(net.art.weight, ref.art.weight)
+    net.double()
+    with pytest.raises(RuntimeError, match="make a new cycle"):
+        cycle.step(x2, 0.5, False)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_frozen_networks_learn_nothing(backend: str) -> None:
+    net = make(backend, n=2)
+    cycle = net.cycle(0.1)
+    steps = inputs(2, 30, torch.float32)
+    cycle.begin(steps[0][0])
+    net.freeze_networks([True, False])
+    before = net.art.weight[0].clone()
+    for obs, _m, reward, _t, _a in steps[1:]:
+        cycle.step(obs, reward, torch.zeros(2, dtype=torch.bool))
+    assert torch.equal(net.art.weight[0], before)
+    assert int(net.num_nodes[1]) > 1
