@@ -4,6 +4,7 @@ both backends, with pooled draws that leave the generator where one draw per cal
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -266,3 +267,144 @@ def test_frozen_networks_learn_nothing(backend: str) -> None:
         cycle.step(obs, reward, torch.zeros(2, dtype=torch.bool))
     assert torch.equal(net.art.weight[0], before)
     assert int(net.num_nodes[1]) > 1
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_a_refused_act_spends_its_draws_once() -> None:
+    """An act the kernel refuses (NaN state; all-false mask after the update learned): the
+    torch path raises, and the generator is where the public calls leave it."""
+    ref, net = make("numba"), make("numba")
+    bad = torch.full((1, D), 0.5)
+    bad[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite") as want:
+        ref.act(bad, 0.3)
+    cycle = net.cycle(0.3, action_mask=True)
+    with pytest.raises(ValueError, match="non-finite") as got:
+        cycle.begin(bad)
+    assert str(got.value) == str(want.value)
+    assert_same_state(ref, net)
+    s, s2 = torch.full((1, D), 0.2), torch.full((1, D), 0.7)
+    a, q = ref.act(s, 0.3)
+    cycle.begin(s)
+    none = torch.zeros(1, A, dtype=torch.bool)
+    with pytest.raises(ValueError, match="infeasible"):
+        ref.update_and_act(s, a, torch.tensor([0.5]), s2, torch.tensor([True]), next_action_mask=none, q_values=q, epsilon=0.3)
+    cycle.mask[:] = False  # terminated: the update needs no feasible next action, the act does
+    with pytest.raises(ValueError, match="infeasible"):
+        cycle.step(s2, 0.5, True)
+    assert_same_state(ref, net)
+    assert torch.equal(cycle.last_update.q, q.gather(1, a.view(1, 1)).view(1))
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_capacity_error_keeps_the_stream_and_the_last_update() -> None:
+    from torchrl_falcon import CapacityError
+
+    ref, net = make("numba", max_nodes=2), make("numba", max_nodes=2)
+    steps = inputs(1, 12, torch.float32, seed=4)
+    cycle = net.cycle(0.2)
+    state = steps[0][0]
+    a, q = ref.act(state, 0.2)
+    cycle.begin(state)
+    last = None
+    for obs, _m, reward, _t, _a in steps[1:]:
+        try:
+            upd, a2, q2 = ref.update_and_act(state, a, reward, obs, torch.tensor([False]), q_values=q, epsilon=0.2)
+        except CapacityError:
+            with pytest.raises(CapacityError, match="max_nodes=2"):
+                cycle.step(obs, reward, False)
+            break
+        cycle.step(obs, reward, False)
+        state, a, q, last = obs, a2, q2, upd
+    else:
+        pytest.fail("no network reached max_nodes")
+    assert_same_state(ref, net)  # the step's draws spent, as update_and_act's
+    assert torch.equal(cycle.last_update.target, last.target)  # the last successful update, intact
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("cfg", [{"action_selection": "direct_access"}, {"td_rule": "sarsa"}])
+def test_unfused_configurations_run_the_public_calls(backend: str, cfg: dict) -> None:
+    steps = inputs(1, 40, torch.float32, seed=2)
+    ref, net = make(backend, **cfg), make(backend, **cfg)
+    sarsa = "sarsa" in cfg.get("td_rule", "")
+    state = steps[0][0]
+    a, q = ref.act(state, 0.3)
+    cycle = net.cycle(0.3)
+    cycle.begin(state)
+    for t, (obs, _m, reward, _term, _a) in enumerate(steps[1:]):
+        end = t % 9 == 8
+        term = torch.tensor([end and t % 2 == 0])
+        if sarsa:
+            a2, q2 = ref.act(obs, 0.3)
+            ref.update(state, a, reward, obs, term, q_values=q, next_action=a2)
+        elif end:
+            ref.update(state, a, reward, obs, term, q_values=q)
+        else:
+            _, a2, q2 = ref.update_and_act(state, a, reward, obs, term, q_values=q, epsilon=0.3)
+        if end:  # an episode's last transition (ended or truncated), then a new one at the same obs
+            cycle.learn(obs, reward, term)
+            a, q = ref.act(obs, 0.3)
+            cycle.begin()
+        else:
+            cycle.step(obs, reward, term)
+            a, q = a2, q2
+        state = obs
+        assert torch.equal(cycle.action, a), t
+    cycle.close()
+    assert_same_state(ref, net)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_begin_clears_terminated_and_a_changed_network_is_asked_again(backend: str) -> None:
+    net = make(backend)
+    cycle = net.cycle(0.0)
+    cycle.begin(torch.full((1, D), 0.3))
+    cycle.learn(torch.full((1, D), 0.6), 0.5, True)
+    cycle.begin(torch.full((1, D), 0.6))
+    assert not bool(cycle.terminated)  # the next episode's steps are not terminal unless written so
+    # Another writer between two decisions (a load): the update takes Q(state) from the network
+    # now, not the Q values acted on before the change.
+    other = make(backend)
+    other.update(torch.full((1, D), 0.6), torch.tensor([int(cycle.action)]), torch.tensor([1.0]), torch.full((1, D), 0.1),
+                 torch.tensor([True]))
+    net.load_state_dict(other.state_dict())
+    ref = make(backend)
+    ref.load_state_dict(other.state_dict())
+    want = ref.update(torch.full((1, D), 0.6), cycle.action.clone(), torch.tensor([0.5]), torch.full((1, D), 0.9),
+                      torch.tensor([False]))
+    cycle.step(torch.full((1, D), 0.9), 0.5, False)
+    assert torch.equal(cycle.last_update.q, want.q) and torch.equal(cycle.last_update.target, want.target)
+    assert float(want.q) > 0  # (the stale Q values acted on were the fresh network's initial 0)
+
+
+def test_a_cycle_cannot_be_copied_and_old_pickles_load() -> None:
+    import copy
+    import pickle
+
+    net = make("torch")
+    cycle = net.cycle(np.float32(0.25))  # numpy and 0-d numbers are numbers
+    assert cycle.epsilon == 0.25
+    for fn in (copy.copy, copy.deepcopy, pickle.dumps):
+        with pytest.raises(TypeError, match="make a new cycle"):
+            fn(cycle)
+    state = net.art.__getstate__()  # a FusionART pickled before the generator lease: a plain attribute
+    state["generator"] = state.pop("_generator")
+    del state["_lease"]
+    old = object.__new__(type(net.art))
+    old.__setstate__(state)
+    assert torch.equal(old.generator.get_state(), net.art.generator.get_state())
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_a_kept_generator_handle_is_said_and_its_use_kept(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(K, "_HANDLE_WARNED", [])  # (said once per process)
+    net = make("numba")
+    kept = net.generator  # a handle kept across cycle calls
+    cycle = net.cycle(0.3)
+    cycle.begin(torch.full((1, D), 0.4))
+    cycle.step(torch.full((1, D), 0.6), 0.5, False)
+    kept.manual_seed(123)  # behind the lease's back
+    with pytest.warns(RuntimeWarning, match="handle kept from before"):
+        cycle.close()
+    assert torch.equal(net.generator.get_state(), torch.Generator().manual_seed(123).get_state())

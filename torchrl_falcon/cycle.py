@@ -16,7 +16,14 @@ random draws in the same order, too: the numba path draws its uniforms many deci
 time under a generator lease (:meth:`FusionART.lease_generator`), and any other use of the
 generator (another call, a checkpoint) first rewinds it to where one draw per call would
 have left it. Bad values (a NaN observation, a reward outside ``q_range``, an action out of
-range, an all-false mask) raise the public calls' errors.
+range, an all-false mask) raise the public calls' errors. One refinement: the Q values of the
+last act are the next update's Q(state, .) unless the network changed in between (another
+writer, a ``load_state_dict``: FusionART's cache key moved), when the update computes them from
+the current network (``q_values=None``).
+
+Networks whose episodes end at different times (N > 1): ``learn()`` (every network's transition,
+with its ``terminated`` flag), write the first observations of the networks that ended into
+``obs`` (the others keep theirs), ``begin()``: exactly ``update_and_act(..., act_state=...)``.
 
 A Gymnasium loop::
 
@@ -38,6 +45,7 @@ A Gymnasium loop::
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -63,19 +71,22 @@ class FalconCycle:
     ``action`` before :meth:`step` or :meth:`learn` makes that the action learned (e.g. the
     action actually taken).
 
-    Calls: :meth:`begin` (act at ``obs``: an episode's first decision), :meth:`step` (learn
-    the transition from the previous ``obs`` with ``action``, ``reward``, ``terminated``, then
-    act at the new ``obs``), :meth:`learn` (learn only: an episode's last transition, ended or
-    truncated). :attr:`last_update` is the last learning call's
-    :class:`~torchrl_falcon.td_falcon.TDUpdate`. Q-learning and bounded Q-learning run as one
-    fused call; SARSA rules run :meth:`TDFalcon.act` then :meth:`TDFalcon.update` (they need
-    the next action to learn). Networks frozen by :meth:`TDFalcon.freeze_networks` learn
-    nothing, as in every update.
+    Calls: :meth:`begin` (act at ``obs``: an episode's first decision; clears ``terminated``),
+    :meth:`step` (learn the transition from the previous ``obs`` with ``action``, ``reward``,
+    ``terminated``, then act at the new ``obs``), :meth:`learn` (learn only: an episode's last
+    transition, ended or truncated; :meth:`begin` comes next). :attr:`last_update` is the last
+    learning call's :class:`~torchrl_falcon.td_falcon.TDUpdate`. Q-learning and bounded
+    Q-learning with ``per_action`` selection run as one fused call on the numba backend;
+    everything else runs the public calls (SARSA rules act first, then learn: they need the next
+    action; their :meth:`learn` acts at ``obs`` too). Networks frozen by
+    :meth:`TDFalcon.freeze_networks` learn nothing, as in every update.
 
-    ``epsilon``: the exploration rate, one float or one per network (settable: decay it
-    between episodes). ``pool_decisions``: decisions per random draw on the numba backend
-    (the stream is the same for any value). Use as a context manager or call :meth:`close`
-    to hand the generator back at once (it is also handed back at its next other use).
+    ``epsilon``: the exploration rate, one number or one per network (settable: decay it
+    between episodes). ``pool_decisions``: decisions per random draw on the numba backend (the
+    stream is the same for any value; the pool holds at most ~1M uniforms). The cycle hands the
+    generator back at its next other use through ``falcon.generator`` (keep no handle of it
+    across cycle calls), or now with :meth:`close` or at the end of a ``with`` block. A cycle
+    is bound to its module's memory: it cannot be copied or pickled (make a new one).
     """
 
     def __init__(
@@ -87,7 +98,7 @@ class FalconCycle:
         active: bool = False,
         pool_decisions: int = 64,
     ) -> None:
-        if not (isinstance(pool_decisions, int) and pool_decisions >= 1):
+        if type(pool_decisions) is not int or pool_decisions < 1:
             raise ValueError(f"pool_decisions must be a positive int, got {pool_decisions!r}")
         self.falcon = falcon
         n, d, a = falcon.n_networks, falcon.state_dim, falcon.n_actions
@@ -105,23 +116,26 @@ class FalconCycle:
             o += -(-int(np.prod(shape)) * size // _ALIGN) * _ALIGN
         self._block = torch.zeros(o, dtype=torch.uint8, device=self.device)
         for (name, shape, dt, size), off in zip(layout, offsets, strict=True):
-            view = self._block[off : off + int(np.prod(shape)) * size].view(dt).view(shape)
-            object.__setattr__(self, name, view)
+            setattr(self, name, self._block[off : off + int(np.prod(shape)) * size].view(dt).view(shape))
         self._mask.fill_(True)
         self._active.fill_(True)
         self._use_mask, self._use_active = bool(action_mask), bool(active)
         self._eps = np.zeros(n, dtype=np.float32)  # the kernels' per-network epsilon
         self._eps_arg: float | torch.Tensor = 0.0  # the public calls' epsilon
         self.epsilon = epsilon
-        self._pool_decisions = pool_decisions
+        per_decision = n * a + n + 2 + 2
+        self._pool_decisions = max(1, min(pool_decisions, (1 << 20) // per_decision))
+        # The fused call: Q-learning rules (SARSA learns Q(s', a'): act first) and epsilon-greedy per action.
+        self._fusable = not falcon.spec.sarsa and falcon.config.action_selection == "per_action"
         self._sarsa = falcon.spec.sarsa
         self._backend: Any = None
         self._calls: Any = None
         self._ptr = -1
-        self._fast = falcon.fast_backend  # (bound methods: read once, called per decision)
-        self._ptr_now = self._block.data_ptr
-        self._last: Any = None  # the last TDUpdate, or the binding whose arrays hold it (_last_raw)
+        self._fast = falcon.fast_backend  # (a bound method: read once, called per decision)
+        self._last: Any = None  # the last TDUpdate, or (_last_raw) the binding's arrays hold it
         self._last_raw = False
+        self._fast_last = False  # the last call ran on the binding (its last_key is the Q buffer's)
+        self._q_key: Any = None  # the cache key the Q buffer was computed at (general path)
         self._began = False
 
     # ------------------------------------------------------------------ buffers
@@ -153,11 +167,15 @@ class FalconCycle:
     @epsilon.setter
     def epsilon(self, value: float | Sequence[float] | torch.Tensor) -> None:
         n = self.falcon.n_networks
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not 0.0 <= float(value) <= 1.0:  # (NaN fails too)
+        if isinstance(value, numbers.Real) or (np.ndim(value) == 0 and not isinstance(value, (str, bytes))):
+            try:
+                v = float(value)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"epsilon must be a number in [0, 1] or {n} of them, got {value!r}") from exc
+            if isinstance(value, bool) or not 0.0 <= v <= 1.0:  # (NaN fails too)
                 raise ValueError(f"epsilon must lie in [0, 1], got {value!r}")
-            self._eps[:] = float(value)
-            self._eps_arg = float(value)
+            self._eps[:] = v
+            self._eps_arg = v
             return
         eps = torch.as_tensor(value, dtype=torch.float32).detach().cpu()
         if eps.shape != (n,):
@@ -169,13 +187,19 @@ class FalconCycle:
 
     # ------------------------------------------------------------------ calls
     def begin(self, obs: Any = None) -> torch.Tensor:
-        """Act at ``obs`` (written first if given): an episode's first decision. Returns :attr:`action`."""
+        """Act at ``obs`` (written first if given): an episode's first decision. Clears
+        ``terminated``. Returns :attr:`action`."""
+        self._began = False
+        self._terminated.fill_(False)
         if obs is not None:
             self._write(obs, None, None)
         calls = self._bound()
-        if calls is None or calls.call(0) != 0:  # 0: OK
-            self._act()
-            self._state.copy_(self._obs)
+        if calls is None:
+            self._act(self.falcon.act)
+        elif calls.call(0) != 0:  # (0: OK) refused: the act's draws are spent, the torch path raises
+            self._act(self.falcon.torch_backend.act)
+        else:
+            self._fast_last = True
         self._began = True
         return self._action
 
@@ -188,37 +212,41 @@ class FalconCycle:
         # The binding serves while the module's backend, the buffers' memory and the frozen set are
         # the ones it was made for (a few attribute reads: a decision costs ~10 us here).
         calls = self._calls
-        if (calls is not None and self._began and self._fast() is self._backend and self._ptr_now() == self._ptr
+        if (calls is not None and self._began and self._fast() is self._backend and self._block.data_ptr() == self._ptr
                 and not self.falcon.any_frozen):
             st = calls.call(1)
-            if st == 8:  # ACTED + OK
-                self._last_raw = True
-                return self._action
         else:
             calls = self._bound() if self._began else None  # (before begin(): the public calls' error)
             st = -1 if calls is None else calls.call(1)
-            if st == 8:
-                self._last_raw = True
-                return self._action
-        if st == 9:  # learned; the act refused (bad input): the public act raises
+        if st == 8:  # ACTED + OK
+            self._last_raw = self._fast_last = True
+            return self._action
+        if st == 9:  # learned; the act refused (its draws spent): the torch path's act raises
             self._last, self._last_raw = calls.update(), False
-            self._act()
-            self._state.copy_(self._obs)
+            self._act(self.falcon.torch_backend.act)
             return self._action
         self._general_step()
         return self._action
 
-    def learn(self, obs: torch.Tensor | None = None, reward: Any = None, terminated: Any = None) -> TDUpdate:
-        """Learn the transition to ``obs`` and act no more (an episode's last step). Returns its update."""
+    def learn(self, obs: Any = None, reward: Any = None, terminated: Any = None) -> TDUpdate:
+        """Learn the transition to ``obs`` and act no more (an episode's last step; :meth:`begin`
+        comes next). Returns its update."""
         self._write(obs, reward, terminated)
-        calls = self._bound() if self._began else None
+        if not self._began:
+            raise RuntimeError("FalconCycle.learn before begin(): write the first observation and call begin() first")
+        calls = self._bound()
         if calls is not None and calls.call(2) == 0:
-            self._last, self._last_raw = calls.update(), False
+            self._last, self._last_raw, self._fast_last = calls.update(), False, True
         else:
-            self._check_began()
-            self._last, self._last_raw = self.falcon.update(
-                self._state, self._action, self._reward, self._obs, self._terminated, next_action_mask=self._mask_arg(),
-                active=self._active_arg(), q_values=self._q), False
+            falcon = self.falcon
+            next_action = None
+            if self._sarsa:  # SARSA's update reads Q(s', a'): the next action is drawn first, as in the two calls
+                next_action, _ = falcon.act(self._obs, self._eps_arg, self._mask_arg())
+            self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated,
+                                       next_action_mask=None if self._sarsa else self._mask_arg(), active=self._active_arg(),
+                                       q_values=self._q_arg(), next_action=next_action)
+            self._last_raw = self._fast_last = False
+            self._q_key = None  # the Q buffer is the state's, not obs's: the next act replaces it
         self._began = False  # the episode is over: the next call is begin()
         return self._last
 
@@ -240,22 +268,33 @@ class FalconCycle:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        raise TypeError(
+            "a FalconCycle is bound to its TDFalcon's memory (its kernels hold raw addresses): it cannot be copied "
+            "or pickled; copy the TDFalcon and make a new cycle, falcon.cycle(...)"
+        )
+
     # ------------------------------------------------------------------ internals
     def _write(self, obs: Any, reward: Any, terminated: Any) -> None:
-        if obs is not None:
-            self._obs.copy_(torch.as_tensor(obs).reshape(self._obs.shape))
-        if reward is not None:
-            self._reward.copy_(torch.as_tensor(reward).reshape(self._reward.shape))
-        if terminated is not None:
-            self._terminated.copy_(torch.as_tensor(terminated).reshape(self._terminated.shape))
+        for name, value, buf in (("obs", obs, self._obs), ("reward", reward, self._reward),
+                                 ("terminated", terminated, self._terminated)):
+            if value is None:
+                continue
+            t = torch.as_tensor(value)
+            if t.numel() == buf.numel():
+                buf.copy_(t.reshape(buf.shape))
+            elif t.dim() == 0:
+                buf.copy_(t)  # one value for every network
+            else:
+                raise ValueError(f"FalconCycle {name}: expected {tuple(buf.shape)} ({buf.numel()} values), got shape {tuple(t.shape)}")
 
     def _bound(self) -> Any:
         """The numba backend's calls on these buffers, or None (the public calls serve)."""
         falcon = self.falcon
-        backend = falcon.fast_backend()
+        backend = self._fast()
         if backend is self._backend and self._block.data_ptr() == self._ptr and not falcon.any_frozen:
             return self._calls
-        if self._sarsa or falcon.any_frozen:
+        if not self._fusable or falcon.any_frozen:
             return None
         weight = falcon.art.weight
         if weight.dtype is not self.dtype or weight.device != self.device:
@@ -263,14 +302,17 @@ class FalconCycle:
                 f"this FalconCycle's buffers are {self.dtype} on {self.device} but its TDFalcon now holds {weight.dtype} on "
                 f"{weight.device} (converted after the cycle was made): make a new cycle, falcon.cycle(...)"
             )
+        q_key = self._q_key
         if self._calls is not None:
             if self._last_raw:  # the old binding's arrays hold the last update
                 self._last, self._last_raw = self._calls.update(), False
+            if self._fast_last:
+                q_key = self._calls.last_key()
             self._calls.release()
-        self._backend, self._ptr = backend, self._ptr_now()
+        self._backend, self._ptr = backend, self._block.data_ptr()
         self._calls = None if backend is None else backend.bind_stepper(
             self._state, self._obs, self._action, self._reward, self._terminated, self._mask if self._use_mask else None,
-            self._active if self._use_active else None, self._q, self._eps, self._pool_decisions)
+            self._active if self._use_active else None, self._q, self._eps, self._pool_decisions, q_key=q_key)
         return self._calls
 
     def _mask_arg(self) -> torch.Tensor | None:
@@ -279,27 +321,34 @@ class FalconCycle:
     def _active_arg(self) -> torch.Tensor | None:
         return self._active if self._use_active else None
 
-    def _check_began(self) -> None:
-        if not self._began:
-            raise RuntimeError("FalconCycle.step/learn before begin(): write the first observation and call begin() first")
+    def _q_arg(self) -> torch.Tensor | None:
+        """The Q buffer as the update's Q(state, .), unless the network changed since it was computed."""
+        key = self._calls.last_key() if (self._fast_last and self._calls is not None) else self._q_key
+        return self._q if key is not None and key == self.falcon.art.cache_key() else None
 
-    def _act(self) -> None:
-        action, q = self.falcon.act(self._obs, self._eps_arg, self._mask_arg())
+    def _act(self, act: Any) -> None:
+        action, q = act(self._obs, self._eps_arg, self._mask_arg())
         self._action.copy_(action)
         self._q.copy_(q)
+        self._state.copy_(self._obs)
+        self._fast_last = False
+        self._q_key = self.falcon.art.cache_key()
 
     def _general_step(self) -> None:
-        self._check_began()
+        if not self._began:
+            raise RuntimeError("FalconCycle.step before begin(): write the first observation and call begin() first")
         falcon, mask, active = self.falcon, self._mask_arg(), self._active_arg()
+        q = self._q_arg()
         if self._sarsa:  # the next action first: SARSA learns Q(s', a')
             next_action, next_q = falcon.act(self._obs, self._eps_arg, mask)
             self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated, active=active,
-                                       q_values=self._q, next_action=next_action)
+                                       q_values=q, next_action=next_action)
         else:
             self._last, next_action, next_q = falcon.update_and_act(
                 self._state, self._action, self._reward, self._obs, self._terminated, next_action_mask=mask, active=active,
-                q_values=self._q, epsilon=self._eps_arg)
-        self._last_raw = False
+                q_values=q, epsilon=self._eps_arg)
+        self._last_raw = self._fast_last = False
         self._action.copy_(next_action)
         self._q.copy_(next_q)
         self._state.copy_(self._obs)
+        self._q_key = falcon.art.cache_key()

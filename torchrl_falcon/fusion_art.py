@@ -384,6 +384,13 @@ class FusionART(nn.Module):
         state["_tok_view"] = None
         return state
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if "generator" in state and "_generator" not in state:  # pickled before the generator's lease (a property)
+            state = dict(state)
+            state["_generator"] = state.pop("generator")
+        state.setdefault("_lease", None)
+        super().__setstate__(state)
+
     # ------------------------------------------------------------------ the generator
     # One stream for every random draw of this module and of the TDFalcon around it (ties,
     # epsilon-greedy). A user that draws ahead in blocks (FalconStepper: its decisions take

@@ -1218,11 +1218,12 @@ if NUMBA_AVAILABLE:
         return ACTED + k_act(y_addr, ymask_addr, q_addr, aout_addr, 1, u[nl:], eps, F, T, ib)
 
     @_jit
-    def k_cycle(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, act_addr, q_addr, mode, nl, pool, pc, fo, io, eps, F, T, ib):
-        """A :class:`~torchrl_falcon.stepper.FalconStepper` call on its own buffers: mode 1 (``step``)
-        learns the transition (x, a, r, y, t) with x's Q values ``q`` (k_learn), then acts on ``y``
-        into (a, q) and copies y into x; mode 0 (``begin``) only acts and copies; mode 2 (``learn``)
-        only learns. The uniforms come from ``pool`` at the cursor ``pc[0]``, in the two calls'
+    def k_cycle(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, act_addr, qv_addr, q_addr, mode, nl, pool, pc, fo, io, eps,
+                F, T, ib):
+        """A :class:`~torchrl_falcon.cycle.FalconCycle` call on its own buffers: mode 1 (``step``)
+        learns the transition (x, a, r, y, t) with x's Q values at ``qv_addr`` (0: computed) (k_learn),
+        then acts on ``y`` into (a, q at ``q_addr``) and copies y into x; mode 0 (``begin``) only acts
+        and copies; mode 2 (``learn``) only learns. The uniforms come from ``pool`` at the cursor ``pc[0]``, in the two calls'
         order (the update's ``nl``, the act's, the exploring networks' random actions), and the
         cursor moves past the ones used; ``NEED_DRAWS`` (nothing done) when the pool may not hold
         enough. Statuses as :func:`k_step` (mode 1), :func:`k_act` (mode 0), :func:`k_learn` (2)."""
@@ -1235,7 +1236,7 @@ if NUMBA_AVAILABLE:
             return NEED_DRAWS
         acted = 0
         if mode != 0:
-            st = k_learn(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, q_addr, pool[c : c + nl], fo, io, F, T, ib)
+            st = k_learn(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, qv_addr, pool[c : c + nl], fo, io, F, T, ib)
             if st != OK:
                 return st  # NEED_GROW reruns with the same draws: the cursor has not moved
             c += nl
@@ -1261,6 +1262,7 @@ if NUMBA_AVAILABLE:
 
 # ============================================================================ the backend object
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+_HANDLE_WARNED: list[bool] = []  # bind_stepper's warning, once per process
 _CHUNK = 512  # nodes per vectorised chunk of a scan (the [5, 512] register block stays in L1)
 
 
@@ -1287,20 +1289,23 @@ def unsupported_reason(spec: FalconSpec, dtype: torch.dtype) -> str | None:
 
 class StepperCalls:
     """What :meth:`NumbaBackend.bind_stepper` returns: ``call(mode)`` (``k_cycle``'s status;
-    modes ``BEGIN``, ``STEP``, ``LEARN``), the last update's ``fo``/``io`` arrays (q, target,
-    td_error, ...; winner, resets, created, learned, clipped, overwritten: rows as
-    :class:`TDUpdate` reads them) and ``release()`` (ends the generator lease: rewinds it)."""
+    modes ``BEGIN``, ``STEP``, ``LEARN``), :meth:`update` (the last learning call's results) and
+    ``release()`` (ends the generator lease: rewinds it)."""
 
     BEGIN, STEP, LEARN = 0, 1, 2
-    __slots__ = ("call", "fo", "io", "release")
+    __slots__ = ("call", "cur", "fos", "ios", "last_key", "release")
 
-    def __init__(self, call: Any, fo: np.ndarray, io: np.ndarray, release: Any) -> None:
-        self.call, self.fo, self.io, self.release = call, fo, io, release
+    def __init__(self, call: Any, fos: tuple, ios: tuple, cur: list, release: Any, last_key: Any) -> None:
+        self.call, self.fos, self.ios, self.cur, self.release = call, fos, ios, cur, release
+        self.last_key = last_key  # () -> the module's cache key after the last call (the Q buffer's)
 
     def update(self) -> Any:
-        """The last learning call's :class:`~torchrl_falcon.td_falcon.TDUpdate` (copied: valid after later calls)."""
+        """The last learning call's :class:`~torchrl_falcon.td_falcon.TDUpdate` (copied: valid
+        after later calls). Rows as :class:`TDUpdate` reads them: ``fo`` q, target, td_error;
+        ``io`` winner, resets, created, learned, clipped."""
         cls = _LAZY_CLASS or _lazy_class()
-        return cls(self.fo.copy(), self.io.copy())
+        k = self.cur[0]
+        return cls(self.fos[k].copy(), self.ios[k].copy())
 
 
 class _Packed:
@@ -1750,16 +1755,21 @@ class NumbaBackend:
 
     def bind_stepper(self, x: torch.Tensor, y: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
                      terminated: torch.Tensor, mask: torch.Tensor | None, active: torch.Tensor | None, q: torch.Tensor,
-                     eps: np.ndarray, pool_decisions: int = 64) -> StepperCalls:
-        """The kernel calls of a :class:`~torchrl_falcon.stepper.FalconStepper` on its own buffers
+                     eps: np.ndarray, pool_decisions: int = 64, q_key: Any = None) -> StepperCalls:
+        """The kernel calls of a :class:`~torchrl_falcon.cycle.FalconCycle` on its own buffers
         (state ``x``, observation ``y``, ...: contiguous CPU tensors of this module's dtype and
-        layout, which the stepper owns and never moves). Nothing is checked per call but the
-        values (the kernels' unit-range, action and reward checks: BAD_INPUT).
+        layout, which the cycle owns and checks for moved memory at each call). Nothing else is
+        checked per call but the values (the kernels' unit-range, action, reward and mask checks:
+        BAD_INPUT). The act's Q values ``q`` are the next update's Q(x, .) unless the network
+        changed in between (the cache key moved since the last call, or since ``q_key``, the key
+        ``q`` was computed at, before the first), when the update computes them.
 
         The uniforms are drawn ``pool_decisions`` decisions at a time under a generator lease
-        (:meth:`FusionART.lease_generator`): the pool's state ``saved`` is the generator's
-        before ``pool[0]``, so a release (anyone else using the generator) rewinds it to
-        ``saved`` plus the values used, exactly where one draw per call would have left it."""
+        (:meth:`FusionART.lease_generator`). The release (anyone else using the generator) rewinds
+        it to its state before ``pool[0]`` plus the values used: where one draw per call would have
+        left it. If the generator was used meanwhile through a handle kept from before (its state is
+        not the one the pool's draw left), that user's changes are kept and a warning says the
+        decisions since the pool was drawn may differ from the one-call stream."""
         art, n, a = self.art, self.N, self.A
         nl = 2 if self.random_ties else 0
         per = nl + self.n_act
@@ -1767,20 +1777,31 @@ class NumbaBackend:
         pool_t = torch.empty(size, dtype=torch.float32)
         pool = pool_t.numpy()
         pc = np.array([size], dtype=np.int64)  # cursor: past the end (nothing drawn yet)
-        fo = np.empty((5, n), dtype=self.dt)
-        io = np.empty((6, n), dtype=np.int64)
-        held: list[Any] = [None]  # the generator state before pool[0] while the lease is held
-        addrs = (x.data_ptr(), y.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr(),
-                 0 if mask is None else mask.data_ptr(), 0 if active is None else active.data_ptr(), q.data_ptr())
-        xa, ya, aa, ra, ta, ma, acta, qa = addrs
+        # Two result pairs: a call that raises (CapacityError) leaves the last learned one intact.
+        fos = (np.zeros((5, n), dtype=self.dt), np.zeros((5, n), dtype=self.dt))
+        ios = (np.zeros((6, n), dtype=np.int64), np.zeros((6, n), dtype=np.int64))
+        cur = [0]  # the pair holding the last learning call's results
+        held: list[Any] = [None, None]  # the generator's state before pool[0] and after the pool was drawn
+        xa, ya, aa, ra, ta = x.data_ptr(), y.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr()
+        ma, acta, qa = 0 if mask is None else mask.data_ptr(), 0 if active is None else active.data_ptr(), q.data_ptr()
         scratch = torch.empty(size, dtype=torch.float32)
+        n_act = self.n_act
 
         def release(g: torch.Generator) -> None:
-            g.set_state(held[0])
-            used = int(pc[0])
-            if used:
-                scratch[:used].uniform_(generator=g)  # past exactly the values used
-            held[0] = None
+            if torch.equal(g.get_state(), held[1]):
+                g.set_state(held[0])
+                used = int(pc[0])
+                if used:
+                    scratch[:used].uniform_(generator=g)  # past exactly the values used
+            elif not _HANDLE_WARNED:
+                _HANDLE_WARNED.append(True)
+                warnings.warn(
+                    "a FalconCycle's generator was used through a handle kept from before (g = falcon.generator; "
+                    "g.manual_seed / set_state / a draw) while the cycle held pooled draws: that use is kept, and the "
+                    "cycle's decisions since its last pool draw may differ from the one-call-at-a-time stream; read "
+                    "falcon.generator at each use, or call cycle.close() before using a kept handle",
+                    RuntimeWarning, stacklevel=3)
+            held[0] = held[1] = None
             pc[0] = size
 
         def refill() -> None:
@@ -1789,31 +1810,42 @@ class NumbaBackend:
             g = art.lease_generator(release)
             held[0] = g.get_state()
             pool_t.uniform_(generator=g)
+            held[1] = g.get_state()
             pc[0] = 0
 
-        def rerun(mode: int, st: int) -> int:
+        def rerun(mode: int, st: int, qv: int, fo: np.ndarray, io: np.ndarray) -> int:
+            args = (xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pool, pc, fo, io, eps)
             while st in (NEED_DRAWS, NEED_GROW):
                 if st == NEED_DRAWS:
                     refill()
-                    st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps, self.F, self.T, self.I)
-                else:  # grows the buffers and reruns (same draws: the cursor has not moved); CAPACITY raises
-                    st = self._learning_call(k_cycle, xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps)
-            if st == CAPACITY:
-                self._learning_call(k_cycle, xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps)  # raises
+                    st = k_cycle(*args, self.F, self.T, self.I)
+                else:  # grows the buffers and reruns (same draws: the cursor has not moved)
+                    st = self._learning_call(k_cycle, *args)
+            if st == CAPACITY:  # raises; the draws are spent as by the public calls (update_and_act's for a step)
+                pc[0] += nl + (n_act if mode == 1 else 0)
+                self._learning_call(k_cycle, *args)
             return st
 
         sync = self._sync
 
+        mine: list[Any] = [q_key]  # the cache key after this binding's last call (q's, before the first)
+
         def call(mode: int) -> int:
             sync()
-            st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qa, mode, nl, pool, pc, fo, io, eps, self.F, self.T, self.I)
+            key = self._key
+            qv = qa if (key is mine[0] or key == mine[0]) else 0  # (moved memory alone keeps the key)
+            k = cur[0] ^ 1 if mode else cur[0]
+            fo, io = fos[k], ios[k]
+            st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pool, pc, fo, io, eps, self.F, self.T, self.I)
             if NEED_GROW <= st <= NEED_DRAWS:
-                st = rerun(mode, st)
+                st = rerun(mode, st, qv, fo, io)
             if mode != 0 and (st == OK or st >= ACTED):
+                cur[0] = k
                 self._key = art.mark_changed(self._key)  # raw writes: every other cache keyed on the buffers misses
+            mine[0] = self._key
             return st
 
-        return StepperCalls(call, fo, io, art.end_lease)
+        return StepperCalls(call, fos, ios, cur, art.end_lease, lambda: mine[0])
 
     def _update_args(self, tr: Transition) -> tuple | None:
         """update's inputs as the kernel reads them: (state, next state, action, reward, terminated,
