@@ -1218,8 +1218,8 @@ if NUMBA_AVAILABLE:
         return ACTED + k_act(y_addr, ymask_addr, q_addr, aout_addr, 1, u[nl:], eps, F, T, ib)
 
     @_jit
-    def k_cycle(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, act_addr, qv_addr, q_addr, mode, nl, pool, pc, fo, io, eps,
-                F, T, ib):
+    def k_cycle(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, act_addr, qv_addr, q_addr, mode, nl, pool_addr, size, pc_addr,
+                fo_addr, io_addr, eps_addr, F, T, ib):
         """A :class:`~torchrl_falcon.cycle.FalconCycle` call on its own buffers: mode 1 (``step``)
         learns the transition (x, a, r, y, t) with x's Q values at ``qv_addr`` (0: computed) (k_learn),
         then acts on ``y`` into (a, q at ``q_addr``) and copies y into x; mode 0 (``begin``) only acts
@@ -1227,9 +1227,15 @@ if NUMBA_AVAILABLE:
         order (the update's ``nl``, the act's, the exploring networks' random actions), and the
         cursor moves past the ones used; ``NEED_DRAWS`` (nothing done) when the pool may not hold
         enough. Statuses as :func:`k_step` (mode 1), :func:`k_act` (mode 0), :func:`k_learn` (2)."""
-        pool, pc, fo, io, eps, F, T, ib = _raw(pool), _raw(pc), _raw(fo), _raw(io), _raw(eps), _raw(F), _raw(T), _raw(ib)
+        F, T, ib = _raw(F), _raw(T), _raw(ib)
         ci = _v1(ib, ib, _P_CI)
         nn, na = ci[_N], ci[_A]
+        # (the cycle's own arrays by address: each array argument costs ~0.1 us to unbox)
+        pool = numba.carray(_voidptr(pool_addr), (size,), np.float32)
+        pc = numba.carray(_voidptr(pc_addr), (1,), np.int64)
+        fo = numba.carray(_voidptr(fo_addr), (5, nn), F.dtype)
+        io = numba.carray(_voidptr(io_addr), (6, nn), np.int64)
+        eps = numba.carray(_voidptr(eps_addr), (nn,), np.float32)
         n_act = nn * na + nn + (2 if ci[_TIE_RANDOM] == 1 else 0)
         c = pc[0]
         if c + nl + n_act + nn * na > pool.shape[0]:  # the most one call can use
@@ -1784,6 +1790,10 @@ class NumbaBackend:
         held: list[Any] = [None, None]  # the generator's state before pool[0] and after the pool was drawn
         xa, ya, aa, ra, ta = x.data_ptr(), y.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr()
         ma, acta, qa = 0 if mask is None else mask.data_ptr(), 0 if active is None else active.data_ptr(), q.data_ptr()
+        if not (eps.dtype == np.float32 and eps.shape == (n,) and eps.flags.c_contiguous):
+            raise ValueError(f"bind_stepper: eps must be a contiguous float32 array of {n} values")
+        pa, pca, epsa = pool.ctypes.data, pc.ctypes.data, eps.ctypes.data  # (the arrays are kept alive by this closure)
+        res = ((fos[0].ctypes.data, ios[0].ctypes.data), (fos[1].ctypes.data, ios[1].ctypes.data))
         scratch = torch.empty(size, dtype=torch.float32)
         n_act = self.n_act
 
@@ -1813,8 +1823,8 @@ class NumbaBackend:
             held[1] = g.get_state()
             pc[0] = 0
 
-        def rerun(mode: int, st: int, qv: int, fo: np.ndarray, io: np.ndarray) -> int:
-            args = (xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pool, pc, fo, io, eps)
+        def rerun(mode: int, st: int, qv: int, fo: int, io: int) -> int:
+            args = (xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pa, size, pca, fo, io, epsa)
             while st in (NEED_DRAWS, NEED_GROW):
                 if st == NEED_DRAWS:
                     refill()
@@ -1826,8 +1836,7 @@ class NumbaBackend:
                 self._learning_call(k_cycle, *args)
             return st
 
-        sync = self._sync
-
+        sync, mark = self._sync, art.mark_changed
         mine: list[Any] = [q_key]  # the cache key after this binding's last call (q's, before the first)
 
         def call(mode: int) -> int:
@@ -1835,14 +1844,14 @@ class NumbaBackend:
             key = self._key
             qv = qa if (key is mine[0] or key == mine[0]) else 0  # (moved memory alone keeps the key)
             k = cur[0] ^ 1 if mode else cur[0]
-            fo, io = fos[k], ios[k]
-            st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pool, pc, fo, io, eps, self.F, self.T, self.I)
+            fo, io = res[k]
+            st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pa, size, pca, fo, io, epsa, self.F, self.T, self.I)
             if NEED_GROW <= st <= NEED_DRAWS:
                 st = rerun(mode, st, qv, fo, io)
             if mode != 0 and (st == OK or st >= ACTED):
                 cur[0] = k
-                self._key = art.mark_changed(self._key)  # raw writes: every other cache keyed on the buffers misses
-            mine[0] = self._key
+                key = self._key = mark(key)  # raw writes: every other cache keyed on the buffers misses
+            mine[0] = key
             return st
 
         return StepperCalls(call, fos, ios, cur, art.end_lease, lambda: mine[0])
