@@ -481,8 +481,16 @@ class FusionART(nn.Module):
         Returns the new :meth:`cache_key`. ``key``: the cache key the writer read before
         writing, when its writes replaced no buffer and bumped no version counter (raw
         pointer writes): the new key is then that key with the new token (no recomputation)."""
-        value = self._new_token()
-        key = (value, *key[1:]) if key is not None and value is not None else self._buffers_key()
+        # (_new_token inlined for the raw writer's case: this runs once per learning decision)
+        tok = self._buffers["_token"]
+        view = self._tok_view
+        if key is not None and view is not None and view[0] is tok and view[1] is not None and view[2] == tok.data_ptr():
+            value = _TOKENS.getrandbits(56) | 1
+            view[1][0] = value
+            key = (value, *key[1:])
+        else:
+            value = self._new_token()
+            key = (value, *key[1:]) if key is not None and value is not None else self._buffers_key()
         if self._key_now is not None:  # inside a keyed call: its key follows
             self._key_now = key
         return key
