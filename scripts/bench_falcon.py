@@ -353,6 +353,9 @@ def bench_latency(node_counts: list[int], reps: int, artlib_on: bool, backends: 
                 extra += f", java/numba_fused x{row['java_over_fused']}, java/numba_cycle x{row['java_over_cycle']}"
             batches = ", ".join(f"{b} {row[f'{b}_batch_us']}" for b in labels)
             extra += f" (best of {rounds}, alternating); as the Java times itself (batch means): {batches} us"
+            if "numba" in backends:  # the like-for-like ratio: the Java's statistic on both sides
+                row["java_over_cycle_batch"] = round(row["java_us"] / row["numba_cycle_batch_us"], 2)
+                extra += f", java/numba_cycle (batch means) x{row['java_over_cycle_batch']}"
         print(f"latency nodes={nodes}: {parts}, naive {ref:.1f} us, naive/{backends[0]} x{ref / ours:.1f}{extra}", flush=True)
     return out
 
