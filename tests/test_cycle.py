@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from streams import STREAM_CASES, assert_same_state, assert_same_streams
 
 from torchrl_falcon import TDFalcon, TDFalconConfig
 from torchrl_falcon import kernels as K
@@ -90,38 +91,18 @@ def run_cycle(cycle: FalconCycle, steps: list[tuple]) -> list[tuple]:
     return out
 
 
-def assert_same(a: list, b: list) -> None:
-    assert len(a) == len(b)
-    for t, (x, y) in enumerate(zip(a, b, strict=True)):
-        for i, (u, v) in enumerate(zip(x, y, strict=True)):
-            assert torch.equal(u, v), (t, i, u, v)
-
-
-def assert_same_state(a: TDFalcon, b: TDFalcon) -> None:
-    assert torch.equal(a.num_nodes, b.num_nodes)
-    assert torch.equal(a.art.weight, b.art.weight)
-    assert torch.equal(a.generator.get_state(), b.generator.get_state())
-
-
-CASES = {
-    "paper, random ties": (1, torch.float32, {}),
-    "three networks": (3, torch.float32, {}),
-    "index ties, q_learning": (2, torch.float32, {"tie_break": "index", "td_rule": "q_learning"}),
-    "growth past the buffer": (2, torch.float32, {"initial_capacity": 1}),
-    "float64": (1, torch.float64, {"match_tracking": True}),
-}
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", list(STREAM_CASES))
 def test_cycle_takes_the_public_calls_decisions(backend: str, case: str) -> None:
-    n, dt, cfg = CASES[case]
+    n, dt, cfg = STREAM_CASES[case]
     steps = inputs(n, 160, dt)
     ref, net = make(backend, n, dt, **cfg), make(backend, n, dt, **cfg)
     want = reference(ref, steps, eps=0.3)
     with net.cycle(0.3, action_mask=True, active=True, pool_decisions=3) as cycle:  # a small pool: many refills
         got = run_cycle(cycle, steps)
-    assert_same(want, got)
+    assert_same_streams(want, got)
     assert_same_state(ref, net)  # the generator handed back where the one-call-at-a-time draws leave it
     assert int(net.num_nodes.sum()) > n  # it learned
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from streams import STREAM_CASES, assert_same_state, assert_same_streams
 
 from torchrl_falcon import TDFalcon, TDFalconConfig
 from torchrl_falcon import kernels as K
@@ -55,32 +56,11 @@ def drive(net: TDFalcon, fused: bool, steps: int, seed: int = 0, eps: float = 0.
     return out
 
 
-def assert_same_streams(a: list, b: list) -> None:
-    assert len(a) == len(b)
-    for t, (x, y) in enumerate(zip(a, b, strict=True)):
-        for i, (u, v) in enumerate(zip(x, y, strict=True)):
-            assert torch.equal(u, v), (t, i, u, v)
 
 
-def assert_same_state(a: TDFalcon, b: TDFalcon) -> None:
-    assert torch.equal(a.num_nodes, b.num_nodes)
-    assert torch.equal(a.art.weight, b.art.weight)
-    assert torch.equal(a.art.weight_norm, b.art.weight_norm)
-    assert torch.equal(a.generator.get_state(), b.generator.get_state())
-
-
-CASES = {
-    "paper, random ties": (1, torch.float32, {}),
-    "three networks": (3, torch.float32, {}),
-    "index ties, q_learning": (2, torch.float32, {"tie_break": "index", "td_rule": "q_learning"}),
-    "growth past the buffer": (2, torch.float32, {"initial_capacity": 1}),
-    "float64": (1, torch.float64, {"match_tracking": True}),
-}
-
-
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", list(STREAM_CASES))
 def test_fused_call_equals_update_then_act(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    n, dtype, cfg = CASES[case]
+    n, dtype, cfg = STREAM_CASES[case]
     calls = {"k_step": 0}
     k_step = K.k_step
 
