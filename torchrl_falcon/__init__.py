@@ -3,7 +3,7 @@
 The public API (everything a TorchRL loop needs)::
 
     from torchrl_falcon import FalconPolicy, FalconLoss, FalconCollector, FalconInputs
-    from torchrl_falcon import TDFalcon, TDFalconConfig, FusionART, falcon_preset
+    from torchrl_falcon import TDFalcon, TDFalconConfig, FusionART, falcon_preset, FalconCycle
     from torchrl_falcon.envs import MinefieldEnv
 
 The TorchRL-facing names (policy, loss, collector, transforms, presets) are imported on
@@ -22,6 +22,7 @@ from torchrl_falcon.td_falcon import TDFalcon, TDFalconConfig, TDUpdate
 
 if TYPE_CHECKING:
     from torchrl_falcon.collector import FalconCollector
+    from torchrl_falcon.cycle import FalconCycle
     from torchrl_falcon.objectives import FalconLoss, FalconStepper
     from torchrl_falcon.policy import FalconPolicy
     from torchrl_falcon.presets import PRESETS, falcon_preset
@@ -33,6 +34,7 @@ _LAZY = {
     "FalconLoss": "torchrl_falcon.objectives",
     "FalconStepper": "torchrl_falcon.objectives",
     "FalconCollector": "torchrl_falcon.collector",
+    "FalconCycle": "torchrl_falcon.cycle",
     "FalconInputs": "torchrl_falcon.transforms",
     "falcon_preset": "torchrl_falcon.presets",
     "PRESETS": "torchrl_falcon.presets",
@@ -43,6 +45,7 @@ __all__ = [
     "CapacityError",
     "EpsilonConfig",
     "FalconCollector",
+    "FalconCycle",
     "FalconInputs",
     "FalconLoss",
     "FalconPolicy",
