@@ -21,17 +21,23 @@ def make(backend: str, n: int = 1, dtype: torch.dtype = torch.float32, **cfg) ->
     return TDFalcon(D, A, TDFalconConfig(backend=backend, **cfg), n_networks=n, seed=5, dtype=dtype)
 
 
-def inputs(n: int, steps: int, dt: torch.dtype, seed: int = 0) -> list[tuple]:
-    """(obs, mask, reward, terminated, active) per step; an episode ends where any network terminates."""
+def inputs(n: int, steps: int, dt: torch.dtype, seed: int = 0, coarse: bool = False) -> list[tuple]:
+    """(obs, mask, reward, terminated, active) per step; an episode ends where any network terminates.
+    ``coarse``: features in {0, 0.5, 1} and rewards in {0, 1}, so choice values and Q values tie
+    (random tie-breaking then makes Q values computed twice differ: a dropped or kept Q shows)."""
     gen = torch.Generator().manual_seed(seed)
     out = []
     for t in range(steps):
         obs = torch.rand(n, D, generator=gen, dtype=dt)
+        if coarse:
+            obs = (obs * 2).round() / 2
         if t % 7 == 3:
             obs[:, :2] = 0.5  # repeated coordinates: ties and resonance with old nodes
         mask = torch.rand(n, A, generator=gen) > 0.3
         mask[:, t % A] = True
         reward = torch.rand(n, generator=gen, dtype=dt)
+        if coarse:
+            reward = reward.round()
         term = torch.rand(n, generator=gen) < 0.08
         active = torch.rand(n, generator=gen) < 0.7 if t % 5 == 0 else torch.ones(n, dtype=torch.bool)
         out.append((obs, mask, reward, term, active))
@@ -93,11 +99,12 @@ def run_cycle(cycle: FalconCycle, steps: list[tuple]) -> list[tuple]:
 
 
 
+@pytest.mark.parametrize("coarse", [False, True], ids=["continuous", "ties"])
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("case", list(STREAM_CASES))
-def test_cycle_takes_the_public_calls_decisions(backend: str, case: str) -> None:
+def test_cycle_takes_the_public_calls_decisions(backend: str, case: str, coarse: bool) -> None:
     n, dt, cfg = STREAM_CASES[case]
-    steps = inputs(n, 160, dt)
+    steps = inputs(n, 160, dt, coarse=coarse)
     ref, net = make(backend, n, dt, **cfg), make(backend, n, dt, **cfg)
     want = reference(ref, steps, eps=0.3)
     with net.cycle(0.3, action_mask=True, active=True, pool_decisions=3) as cycle:  # a small pool: many refills
@@ -278,12 +285,13 @@ def test_a_refused_act_spends_its_draws_once() -> None:
 
 
 @pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
-def test_capacity_error_keeps_the_stream_and_the_last_update() -> None:
+@pytest.mark.parametrize("pool", [1, 64])
+def test_capacity_error_keeps_the_stream_and_the_last_update(pool: int) -> None:
     from torchrl_falcon import CapacityError
 
     ref, net = make("numba", max_nodes=2), make("numba", max_nodes=2)
     steps = inputs(1, 12, torch.float32, seed=4)
-    cycle = net.cycle(0.2)
+    cycle = net.cycle(0.2, pool_decisions=pool)  # 1: the error meets a nearly empty pool
     state = steps[0][0]
     a, q = ref.act(state, 0.2)
     cycle.begin(state)
@@ -389,3 +397,43 @@ def test_a_kept_generator_handle_is_said_and_its_use_kept(monkeypatch: pytest.Mo
     with pytest.warns(RuntimeWarning, match="handle kept from before"):
         cycle.close()
     assert torch.equal(net.generator.get_state(), torch.Generator().manual_seed(123).get_state())
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_q_values_written_by_the_public_calls_are_the_bindings_next() -> None:
+    """Frozen networks for one step run the public calls; unfrozen, the next fused step takes the
+    Q values those calls left (the network did not change since), as update_and_act(q_values=q)."""
+    steps = inputs(2, 40, torch.float32, seed=16, coarse=True)
+    ref, net = make("numba", n=2), make("numba", n=2)
+    state = steps[0][0]
+    a, q = ref.act(state, 0.3)
+    cycle = net.cycle(0.3)
+    cycle.begin(state)
+    for t, (obs, _m, reward, _term, _a) in enumerate(steps[1:]):
+        if t in (20, 21):
+            for f in (ref, net):
+                f.freeze_networks([True, False] if t == 20 else None)
+        upd, a, q = ref.update_and_act(state, a, reward, obs, torch.zeros(2, dtype=torch.bool), q_values=q, epsilon=0.3)
+        cycle.step(obs, reward, False)
+        state = obs
+        assert torch.equal(cycle.action, a) and torch.equal(cycle.q_values, q), t
+        assert torch.equal(cycle.last_update.target, upd.target), t
+    cycle.close()
+    assert_same_state(ref, net)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_q_values_acted_on_are_the_next_updates_while_nothing_else_writes(backend: str) -> None:
+    """A probe value written into the Q buffer is what the next update reads as Q(state, action),
+    at every step, also right after a step that grew the node buffers (new tensors, a new key)."""
+    net = make(backend, initial_capacity=1)
+    steps = inputs(1, 40, torch.float32, seed=8)
+    cycle = net.cycle(0.2)
+    cycle.begin(steps[0][0])
+    capacities = set()
+    for obs, _m, reward, _t, _a in steps[1:]:
+        cycle.q_values[:] = 0.123
+        cycle.step(obs, reward, False)
+        assert float(cycle.last_update.q) == pytest.approx(0.123)
+        capacities.add(net.art.weight.shape[1])
+    assert len(capacities) >= 3  # the buffers grew in between

@@ -247,6 +247,8 @@ class FalconCycle:
                                        q_values=self._q_arg(), next_action=next_action)
             self._last_raw = self._fast_last = False
             self._q_key = None  # the Q buffer is the state's, not obs's: the next act replaces it
+            if self._calls is not None:
+                self._calls.adopt(None)
         self._began = False  # the episode is over: the next call is begin()
         return self._last
 
@@ -333,6 +335,8 @@ class FalconCycle:
         self._state.copy_(self._obs)
         self._fast_last = False
         self._q_key = self.falcon.art.cache_key()
+        if self._calls is not None:
+            self._calls.adopt(self._q_key)  # the binding's next update takes these Q values only at this key
 
     def _general_step(self) -> None:
         if not self._began:
@@ -352,3 +356,5 @@ class FalconCycle:
         self._q.copy_(next_q)
         self._state.copy_(self._obs)
         self._q_key = falcon.art.cache_key()
+        if self._calls is not None:
+            self._calls.adopt(self._q_key)

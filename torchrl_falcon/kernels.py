@@ -1299,11 +1299,20 @@ class StepperCalls:
     ``release()`` (ends the generator lease: rewinds it)."""
 
     BEGIN, STEP, LEARN = 0, 1, 2
-    __slots__ = ("call", "cur", "fos", "ios", "last_key", "release")
+    __slots__ = ("call", "cur", "fos", "ios", "keep", "mine", "release")
 
-    def __init__(self, call: Any, fos: tuple, ios: tuple, cur: list, release: Any, last_key: Any) -> None:
+    def __init__(self, call: Any, fos: tuple, ios: tuple, cur: list, release: Any, mine: list, keep: tuple) -> None:
         self.call, self.fos, self.ios, self.cur, self.release = call, fos, ios, cur, release
-        self.last_key = last_key  # () -> the module's cache key after the last call (the Q buffer's)
+        self.mine = mine  # [the module's cache key the Q buffer was computed at]: read and set by the cycle
+        self.keep = keep  # the arrays and tensors whose addresses the kernel calls use
+
+    def last_key(self) -> Any:
+        """The cache key the Q buffer was computed at (after the last call, or as set by :meth:`adopt`)."""
+        return self.mine[0]
+
+    def adopt(self, key: Any) -> None:
+        """The Q buffer was written elsewhere (the public calls) at cache key ``key``."""
+        self.mine[0] = key
 
     def update(self) -> Any:
         """The last learning call's :class:`~torchrl_falcon.td_falcon.TDUpdate` (copied: valid
@@ -1703,12 +1712,16 @@ class NumbaBackend:
             self.art.ensure_capacity(int(self.info[0]))
             self._sync()
         if st == CAPACITY:
-            nets = self.info[1 : 1 + int(self.info[0])].tolist()
-            raise CapacityError(
-                f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
-                "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
-            )
+            raise self._capacity_error()
         return st
+
+    def _capacity_error(self) -> CapacityError:
+        """The error of a learning kernel that returned CAPACITY (the networks are in ``info``)."""
+        nets = self.info[1 : 1 + int(self.info[0])].tolist()
+        return CapacityError(
+            f"network(s) {nets} must commit a new node but hold max_nodes={self.spec.max_nodes}; raise max_nodes, "
+            "raise vigilance-free generalization (lower rho), or set capacity_policy='freeze'"
+        )
 
     def update_and_act(self, tr: Transition, epsilon: Any, state: torch.Tensor, action_mask: torch.Tensor | None) -> Any:
         """``TDFalcon.update_and_act`` (Q-learning rules): ``update(tr)`` then ``act(state, epsilon,
@@ -1792,7 +1805,7 @@ class NumbaBackend:
         ma, acta, qa = 0 if mask is None else mask.data_ptr(), 0 if active is None else active.data_ptr(), q.data_ptr()
         if not (eps.dtype == np.float32 and eps.shape == (n,) and eps.flags.c_contiguous):
             raise ValueError(f"bind_stepper: eps must be a contiguous float32 array of {n} values")
-        pa, pca, epsa = pool.ctypes.data, pc.ctypes.data, eps.ctypes.data  # (the arrays are kept alive by this closure)
+        pa, pca, epsa = pool.ctypes.data, pc.ctypes.data, eps.ctypes.data  # (kept alive: StepperCalls.keep)
         res = ((fos[0].ctypes.data, ios[0].ctypes.data), (fos[1].ctypes.data, ios[1].ctypes.data))
         scratch = torch.empty(size, dtype=torch.float32)
         n_act = self.n_act
@@ -1831,9 +1844,9 @@ class NumbaBackend:
                     st = k_cycle(*args, self.F, self.T, self.I)
                 else:  # grows the buffers and reruns (same draws: the cursor has not moved)
                     st = self._learning_call(k_cycle, *args)
-            if st == CAPACITY:  # raises; the draws are spent as by the public calls (update_and_act's for a step)
+            if st == CAPACITY:  # the draws are spent as by the public calls (update_and_act's for a step)
                 pc[0] += nl + (n_act if mode == 1 else 0)
-                self._learning_call(k_cycle, *args)
+                raise self._capacity_error()
             return st
 
         sync, mark = self._sync, art.mark_changed
@@ -1842,7 +1855,8 @@ class NumbaBackend:
         def call(mode: int) -> int:
             sync()
             key = self._key
-            qv = qa if (key is mine[0] or key == mine[0]) else 0  # (moved memory alone keeps the key)
+            # (moved memory alone keeps the key; no key, e.g. inference tensors: the Q values are recomputed)
+            qv = qa if key is not None and (key is mine[0] or key == mine[0]) else 0
             k = cur[0] ^ 1 if mode else cur[0]
             fo, io = res[k]
             st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pa, size, pca, fo, io, epsa, self.F, self.T, self.I)
@@ -1850,11 +1864,14 @@ class NumbaBackend:
                 st = rerun(mode, st, qv, fo, io)
             if mode != 0 and (st == OK or st >= ACTED):
                 cur[0] = k
-                key = self._key = mark(key)  # raw writes: every other cache keyed on the buffers misses
+                # raw writes: every other cache keyed on the buffers misses (self._key, not the key read
+                # before the kernel: a buffer grown in between replaced the tensors and so the key)
+                key = self._key = mark(self._key)
             mine[0] = key
             return st
 
-        return StepperCalls(call, fos, ios, cur, art.end_lease, lambda: mine[0])
+        keep = (x, y, action, reward, terminated, mask, active, q, eps, pool_t, pc)  # the memory behind the addresses
+        return StepperCalls(call, fos, ios, cur, art.end_lease, mine, keep)
 
     def _update_args(self, tr: Transition) -> tuple | None:
         """update's inputs as the kernel reads them: (state, next state, action, reward, terminated,
