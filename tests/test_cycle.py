@@ -437,3 +437,24 @@ def test_the_q_values_acted_on_are_the_next_updates_while_nothing_else_writes(ba
         assert float(cycle.last_update.q) == pytest.approx(0.123)
         capacities.add(net.art.weight.shape[1])
     assert len(capacities) >= 3  # the buffers grew in between
+
+
+@pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
+def test_a_refused_step_does_not_vouch_for_stale_q_values() -> None:
+    """Another writer changes the network, then a step is refused (NaN observation): the Q
+    buffer is still the one acted on before the change, so the next step recomputes Q(state)."""
+    net = make("numba")
+    cycle = net.cycle(0.0)
+    cycle.begin(torch.full((1, D), 0.3))
+    cycle.step(torch.full((1, D), 0.6), 0.5, False)
+    other = make("numba")
+    other.update(torch.full((1, D), 0.6), cycle.action.clone(), torch.tensor([1.0]), torch.full((1, D), 0.1),
+                 torch.tensor([True]))
+    net.load_state_dict(other.state_dict())  # another writer: the cache key moves
+    cycle.q_values[:] = 0.123  # a probe: used only if the cycle still vouches for the buffer
+    bad = torch.full((1, D), 0.5)
+    bad[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        cycle.step(bad, 0.5, False)
+    cycle.step(torch.full((1, D), 0.9), 0.5, False)
+    assert float(cycle.last_update.q) != pytest.approx(0.123)

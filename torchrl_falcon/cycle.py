@@ -134,7 +134,6 @@ class FalconCycle:
         self._fast = falcon.fast_backend  # (a bound method: read once, called per decision)
         self._last: Any = None  # the last TDUpdate, or (_last_raw) the binding's arrays hold it
         self._last_raw = False
-        self._fast_last = False  # the last call ran on the binding (its last_key is the Q buffer's)
         self._q_key: Any = None  # the cache key the Q buffer was computed at (general path)
         self._began = False
 
@@ -198,8 +197,6 @@ class FalconCycle:
             self._act(self.falcon.act)
         elif calls.call(0) != 0:  # (0: OK) refused: the act's draws are spent, the torch path raises
             self._act(self.falcon.torch_backend.act)
-        else:
-            self._fast_last = True
         self._began = True
         return self._action
 
@@ -219,7 +216,7 @@ class FalconCycle:
             calls = self._bound() if self._began else None  # (before begin(): the public calls' error)
             st = -1 if calls is None else calls.call(1)
         if st == 8:  # ACTED + OK
-            self._last_raw = self._fast_last = True
+            self._last_raw = True
             return self._action
         if st == 9:  # learned; the act refused (its draws spent): the torch path's act raises
             self._last, self._last_raw = calls.update(), False
@@ -236,7 +233,7 @@ class FalconCycle:
             raise RuntimeError("FalconCycle.learn before begin(): write the first observation and call begin() first")
         calls = self._bound()
         if calls is not None and calls.call(2) == 0:
-            self._last, self._last_raw, self._fast_last = calls.update(), False, True
+            self._last, self._last_raw = calls.update(), False
         else:
             falcon = self.falcon
             next_action = None
@@ -245,7 +242,7 @@ class FalconCycle:
             self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated,
                                        next_action_mask=None if self._sarsa else self._mask_arg(), active=self._active_arg(),
                                        q_values=self._q_arg(), next_action=next_action)
-            self._last_raw = self._fast_last = False
+            self._last_raw = False
             self._q_key = None  # the Q buffer is the state's, not obs's: the next act replaces it
             if self._calls is not None:
                 self._calls.adopt(None)
@@ -308,8 +305,7 @@ class FalconCycle:
         if self._calls is not None:
             if self._last_raw:  # the old binding's arrays hold the last update
                 self._last, self._last_raw = self._calls.update(), False
-            if self._fast_last:
-                q_key = self._calls.last_key()
+            q_key = self._calls.last_key()  # (kept by adopt when the public calls wrote the Q buffer)
             self._calls.release()
         self._backend, self._ptr = backend, self._block.data_ptr()
         self._calls = None if backend is None else backend.bind_stepper(
@@ -325,7 +321,7 @@ class FalconCycle:
 
     def _q_arg(self) -> torch.Tensor | None:
         """The Q buffer as the update's Q(state, .), unless the network changed since it was computed."""
-        key = self._calls.last_key() if (self._fast_last and self._calls is not None) else self._q_key
+        key = self._q_key if self._calls is None else self._calls.last_key()  # (the binding's, kept by adopt)
         return self._q if key is not None and key == self.falcon.art.cache_key() else None
 
     def _act(self, act: Any) -> None:
@@ -333,7 +329,6 @@ class FalconCycle:
         self._action.copy_(action)
         self._q.copy_(q)
         self._state.copy_(self._obs)
-        self._fast_last = False
         self._q_key = self.falcon.art.cache_key()
         if self._calls is not None:
             self._calls.adopt(self._q_key)  # the binding's next update takes these Q values only at this key
@@ -351,7 +346,7 @@ class FalconCycle:
             self._last, next_action, next_q = falcon.update_and_act(
                 self._state, self._action, self._reward, self._obs, self._terminated, next_action_mask=mask, active=active,
                 q_values=q, epsilon=self._eps_arg)
-        self._last_raw = self._fast_last = False
+        self._last_raw = False
         self._action.copy_(next_action)
         self._q.copy_(next_q)
         self._state.copy_(self._obs)

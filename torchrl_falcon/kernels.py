@@ -1850,7 +1850,7 @@ class NumbaBackend:
             return st
 
         sync, mark = self._sync, art.mark_changed
-        mine: list[Any] = [q_key]  # the cache key after this binding's last call (q's, before the first)
+        mine: list[Any] = [q_key]  # the cache key the Q buffer was computed at (its writers: an act here, CycleCalls.adopt)
 
         def call(mode: int) -> int:
             sync()
@@ -1867,7 +1867,8 @@ class NumbaBackend:
                 # raw writes: every other cache keyed on the buffers misses (self._key, not the key read
                 # before the kernel: a buffer grown in between replaced the tensors and so the key)
                 key = self._key = mark(self._key)
-            mine[0] = key
+            if st == (ACTED if mode else OK):  # the act wrote the Q buffer, at this key
+                mine[0] = key
             return st
 
         keep = (x, y, action, reward, terminated, mask, active, q, eps, pool_t, pc)  # the memory behind the addresses
