@@ -393,7 +393,7 @@ class FusionART(nn.Module):
 
     # ------------------------------------------------------------------ the generator
     # One stream for every random draw of this module and of the TDFalcon around it (ties,
-    # epsilon-greedy). A user that draws ahead in blocks (FalconStepper: its decisions take
+    # epsilon-greedy). A user that draws ahead in blocks (FalconCycle: its decisions take
     # their uniforms from a pool, one torch call per many decisions) holds a lease: the
     # first other use of ``generator`` (any draw, a checkpoint's get_state) ends it, and the
     # release callback puts the generator where the draws made one call at a time would
@@ -451,7 +451,7 @@ class FusionART(nn.Module):
         if view[1] is not None:
             view[1][0] = value  # no torch op (a few us per decision on the numba path); the value is the key
             return value
-        tok.fill_(value)
+        tok.fill_(value)  # bumps the token's version counter
         return None
 
     def _buffers_key(self) -> tuple | None:
@@ -481,16 +481,8 @@ class FusionART(nn.Module):
         Returns the new :meth:`cache_key`. ``key``: the cache key the writer read before
         writing, when its writes replaced no buffer and bumped no version counter (raw
         pointer writes): the new key is then that key with the new token (no recomputation)."""
-        # (_new_token inlined for the raw writer's case: this runs once per learning decision)
-        tok = self._buffers["_token"]
-        view = self._tok_view
-        if key is not None and view is not None and view[0] is tok and view[1] is not None and view[2] == tok.data_ptr():
-            value = _TOKENS.getrandbits(56) | 1
-            view[1][0] = value
-            key = (value, *key[1:])
-        else:
-            value = self._new_token()
-            key = (value, *key[1:]) if key is not None and value is not None else self._buffers_key()
+        value = self._new_token()
+        key = (value, *key[1:]) if key is not None and value is not None else self._buffers_key()
         if self._key_now is not None:  # inside a keyed call: its key follows
             self._key_now = key
         return key
