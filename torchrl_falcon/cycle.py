@@ -308,7 +308,7 @@ class FalconCycle:
             q_key = self._calls.last_key()  # (kept by adopt when the public calls wrote the Q buffer)
             self._calls.release()
         self._backend, self._ptr = backend, self._block.data_ptr()
-        self._calls = None if backend is None else backend.bind_stepper(
+        self._calls = None if backend is None else backend.bind_cycle(
             self._state, self._obs, self._action, self._reward, self._terminated, self._mask if self._use_mask else None,
             self._active if self._use_active else None, self._q, self._eps, self._pool_decisions, q_key=q_key)
         return self._calls

@@ -1268,7 +1268,7 @@ if NUMBA_AVAILABLE:
 
 # ============================================================================ the backend object
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
-_HANDLE_WARNED: list[bool] = []  # bind_stepper's warning, once per process
+_HANDLE_WARNED: list[bool] = []  # bind_cycle's warning, once per process
 _CHUNK = 512  # nodes per vectorised chunk of a scan (the [5, 512] register block stays in L1)
 
 
@@ -1293,12 +1293,12 @@ def unsupported_reason(spec: FalconSpec, dtype: torch.dtype) -> str | None:
     return None
 
 
-class StepperCalls:
-    """What :meth:`NumbaBackend.bind_stepper` returns: ``call(mode)`` (``k_cycle``'s status;
-    modes ``BEGIN``, ``STEP``, ``LEARN``), :meth:`update` (the last learning call's results) and
-    ``release()`` (ends the generator lease: rewinds it)."""
+class CycleCalls:
+    """What :meth:`NumbaBackend.bind_cycle` returns: ``call(mode)`` (``k_cycle``'s status; modes
+    0 ``begin``, 1 ``step``, 2 ``learn``), :meth:`update` (the last learning call's results),
+    :meth:`last_key` / :meth:`adopt` (the cache key the Q buffer was computed at) and ``release()``
+    (ends the generator lease: rewinds it)."""
 
-    BEGIN, STEP, LEARN = 0, 1, 2
     __slots__ = ("call", "cur", "fos", "ios", "keep", "mine", "release")
 
     def __init__(self, call: Any, fos: tuple, ios: tuple, cur: list, release: Any, mine: list, keep: tuple) -> None:
@@ -1772,9 +1772,9 @@ class NumbaBackend:
             self._explore(ymaddr, chosen)
         return cls(fo, io), chosen, q
 
-    def bind_stepper(self, x: torch.Tensor, y: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
-                     terminated: torch.Tensor, mask: torch.Tensor | None, active: torch.Tensor | None, q: torch.Tensor,
-                     eps: np.ndarray, pool_decisions: int = 64, q_key: Any = None) -> StepperCalls:
+    def bind_cycle(self, x: torch.Tensor, y: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
+                   terminated: torch.Tensor, mask: torch.Tensor | None, active: torch.Tensor | None, q: torch.Tensor,
+                   eps: np.ndarray, pool_decisions: int = 64, q_key: Any = None) -> CycleCalls:
         """The kernel calls of a :class:`~torchrl_falcon.cycle.FalconCycle` on its own buffers
         (state ``x``, observation ``y``, ...: contiguous CPU tensors of this module's dtype and
         layout, which the cycle owns and checks for moved memory at each call). Nothing else is
@@ -1804,8 +1804,8 @@ class NumbaBackend:
         xa, ya, aa, ra, ta = x.data_ptr(), y.data_ptr(), action.data_ptr(), reward.data_ptr(), terminated.data_ptr()
         ma, acta, qa = 0 if mask is None else mask.data_ptr(), 0 if active is None else active.data_ptr(), q.data_ptr()
         if not (eps.dtype == np.float32 and eps.shape == (n,) and eps.flags.c_contiguous):
-            raise ValueError(f"bind_stepper: eps must be a contiguous float32 array of {n} values")
-        pa, pca, epsa = pool.ctypes.data, pc.ctypes.data, eps.ctypes.data  # (kept alive: StepperCalls.keep)
+            raise ValueError(f"bind_cycle: eps must be a contiguous float32 array of {n} values")
+        pa, pca, epsa = pool.ctypes.data, pc.ctypes.data, eps.ctypes.data  # (kept alive: CycleCalls.keep)
         res = ((fos[0].ctypes.data, ios[0].ctypes.data), (fos[1].ctypes.data, ios[1].ctypes.data))
         scratch = torch.empty(size, dtype=torch.float32)
         n_act = self.n_act
@@ -1872,7 +1872,7 @@ class NumbaBackend:
             return st
 
         keep = (x, y, action, reward, terminated, mask, active, q, eps, pool_t, pc)  # the memory behind the addresses
-        return StepperCalls(call, fos, ios, cur, art.end_lease, mine, keep)
+        return CycleCalls(call, fos, ios, cur, art.end_lease, mine, keep)
 
     def _update_args(self, tr: Transition) -> tuple | None:
         """update's inputs as the kernel reads them: (state, next state, action, reward, terminated,
