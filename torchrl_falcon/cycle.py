@@ -129,9 +129,11 @@ class FalconCycle:
         self._fusable = not falcon.spec.sarsa and falcon.config.action_selection == "per_action"
         self._sarsa = falcon.spec.sarsa
         self._backend: Any = None
-        self._calls: Any = None
+        self._calls: Any = None  # the binding (kept while the public calls serve, e.g. frozen networks)
+        self._serving: Any = None  # the binding, or None: the public calls serve (at this epoch and block)
+        self._epoch = -1  # falcon.serving_epoch at the last check
         self._ptr = -1
-        self._fast = falcon.fast_backend  # (a bound method: read once, called per decision)
+        self._fast = falcon.fast_backend  # (a bound method: read once)
         self._last: Any = None  # the last TDUpdate, or (_last_raw) the binding's arrays hold it
         self._last_raw = False
         self._q_key: Any = None  # the cache key the Q buffer was computed at (general path)
@@ -206,11 +208,10 @@ class FalconCycle:
         first. Returns :attr:`action`."""
         if obs is not None or reward is not None or terminated is not None:
             self._write(obs, reward, terminated)
-        # The binding serves while the module's backend, the buffers' memory and the frozen set are
-        # the ones it was made for (a few attribute reads: a decision costs ~10 us here).
-        calls = self._calls
-        if (calls is not None and self._began and self._fast() is self._backend and self._block.data_ptr() == self._ptr
-                and not self.falcon.any_frozen):
+        # The binding serves while the module's backend and frozen set (its serving epoch) and the
+        # buffers' memory are the ones it was checked at (two reads: a decision costs ~10 us here).
+        calls = self._serving
+        if calls is not None and self._began and self.falcon.serving_epoch == self._epoch and self._block.data_ptr() == self._ptr:
             st = calls.call(1)
         else:
             calls = self._bound() if self._began else None  # (before begin(): the public calls' error)
@@ -290,8 +291,13 @@ class FalconCycle:
     def _bound(self) -> Any:
         """The numba backend's calls on these buffers, or None (the public calls serve)."""
         falcon = self.falcon
-        backend = self._fast()
+        if falcon.serving_epoch == self._epoch and self._block.data_ptr() == self._ptr:
+            return self._serving
+        backend = self._fast()  # (building it bumps the epoch)
+        self._epoch = falcon.serving_epoch
+        self._serving = None
         if backend is self._backend and self._block.data_ptr() == self._ptr and not falcon.any_frozen:
+            self._serving = self._calls
             return self._calls
         if not self._fusable or falcon.any_frozen:
             return None
@@ -311,6 +317,7 @@ class FalconCycle:
         self._calls = None if backend is None else backend.bind_cycle(
             self._state, self._obs, self._action, self._reward, self._terminated, self._mask if self._use_mask else None,
             self._active if self._use_active else None, self._q, self._eps, self._pool_decisions, q_key=q_key)
+        self._serving = self._calls
         return self._calls
 
     def _mask_arg(self) -> torch.Tensor | None:

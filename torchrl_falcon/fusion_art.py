@@ -32,6 +32,7 @@ Design (see docs/architecture.md for the reasons):
 from __future__ import annotations
 
 import functools
+import itertools
 import os
 import random
 from collections.abc import Callable, Sequence
@@ -48,11 +49,20 @@ CapacityPolicy = Literal["error", "freeze"]
 LearningRule = Literal["fuzzy_and", "average", "mean"]
 
 
-# The token's values: a private generator (not the global ``random``, which a user may seed
-# alike in several processes), reseeded in a forked child so parent and child diverge.
-_TOKENS = random.Random()
+# The token's values: odd numbers counted from a random start (never 0, a fresh module's;
+# unique in this process, and another process's start lies elsewhere in 2^56: a start from the
+# OS's entropy, not the global ``random``, which a user may seed alike in several processes; a
+# forked child restarts). A counter, not a random draw per value: ~0.15 us less per learning
+# decision on the numba path.
+def _restart_tokens() -> None:
+    global _next_token
+    _next_token = itertools.count(random.SystemRandom().getrandbits(55) * 2 + 1, 2).__next__
+
+
+_next_token: Callable[[], int]
+_restart_tokens()
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_TOKENS.seed)
+    os.register_at_fork(after_in_child=_restart_tokens)
 
 
 def keyed(fn: Callable) -> Callable:
@@ -353,8 +363,9 @@ class FusionART(nn.Module):
     # path's state scans (``TDFalcon``) and the numba backend's node tables
     # (``kernels.NumbaBackend``) each store the :meth:`cache_key` they were built at and
     # rebuild when it differs. The key holds the identity and version counter of each node
-    # buffer and the value of a random token: an in-place change (``load_state_dict``, a
-    # manual edit) bumps a counter, ``_resize``/``_apply`` replace the tensors, this
+    # buffer, its memory's address, and the value of a token: an in-place change
+    # (``load_state_dict``, a manual edit) bumps a counter, ``share_memory_()`` (as TorchRL's
+    # multi-process collectors do) moves the memory, ``_resize``/``_apply`` replace the tensors, this
     # module's learning and every other writer (:meth:`mark_changed`: the numba backend's
     # learning) replace the token, and a whole-module copy (TorchRL weight sync writes
     # through ``.data``, also across processes through shared memory) copies the token
@@ -370,6 +381,9 @@ class FusionART(nn.Module):
         self._arange_n: torch.Tensor | None = None
         self._key_now: tuple | None = None
         self._tok_view: tuple | None = None  # (token tensor, a memoryview of it): the token's value without a torch op
+        # [the last key computed (its token view checked then)]: see mark_changed. A list: an
+        # attribute write on an nn.Module costs ~1.5 us (Module.__setattr__), an item write ~0.03.
+        self._valid_key: list[tuple | None] = [None]
         self.last_row: int | None = None  # row the last one-network commit wrote (host int)
 
     def _apply(self, fn: Any, recurse: bool = True) -> FusionART:
@@ -382,6 +396,7 @@ class FusionART(nn.Module):
         self.end_lease()
         state = dict(super().__getstate__())
         state["_tok_view"] = None
+        state["_valid_key"] = [None]  # (a new list: the original's is its own)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -442,7 +457,7 @@ class FusionART(nn.Module):
 
     def _new_token(self) -> int | None:
         """A fresh token; returns its value when written without a torch op (the version counters unchanged)."""
-        value = _TOKENS.getrandbits(56) | 1  # never 0 (a fresh module's)
+        value = _next_token()
         tok = self._buffers["_token"]
         view = self._tok_view  # (_token_view inlined: this runs once per learning decision)
         if view is None or view[0] is not tok or view[2] != tok.data_ptr():
@@ -455,8 +470,10 @@ class FusionART(nn.Module):
         return None
 
     def _buffers_key(self) -> tuple | None:
-        """Token value, identity and version of the node buffers (None: do not cache). The token's
-        own identity and version add nothing: its value is read from the current token."""
+        """Token value, then identity, version and address of each node buffer (None: do not
+        cache). The token's own identity and version add nothing: its value is read from the
+        current token. ``node_count`` (mean learning) adds its address: it is written in place
+        with the weights, whose versions and the token tell."""
         b = self._buffers  # this module's own buffer dict (nn.Module attribute lookups cost ~0.3 us each)
         tok = b["_token"]
         view = self._tok_view  # (_token_view inlined: this runs at every keyed call)
@@ -466,9 +483,14 @@ class FusionART(nn.Module):
         w, wn, c = b["weight"], b["weight_norm"], b["num_nodes"]
         mv = view[1]
         try:
-            return (mv[0] if mv is not None else int(tok), id(w), w._version, id(wn), wn._version, id(c), c._version)
+            key = (mv[0] if mv is not None else int(tok), id(w), w._version, w.data_ptr(), id(wn), wn._version,
+                   wn.data_ptr(), id(c), c._version, c.data_ptr())
         except RuntimeError:  # inference tensors have no version counter
             return None
+        if self.has_mean:
+            key += (b["node_count"].data_ptr(),)
+        self._valid_key[0] = key
+        return key
 
     def cache_key(self) -> tuple | None:
         """The key of every cache derived from the node buffers (see the notes above; None: do
@@ -480,7 +502,19 @@ class FusionART(nn.Module):
         learning, a write through ``.data``): every derived cache misses at its next use.
         Returns the new :meth:`cache_key`. ``key``: the cache key the writer read before
         writing, when its writes replaced no buffer and bumped no version counter (raw
-        pointer writes): the new key is then that key with the new token (no recomputation)."""
+        pointer writes): the new key is then that key with the new token (no recomputation).
+        The key :meth:`cache_key` returned right before those writes, with no other use of this
+        module in between, is trusted whole: the token is rewritten through the view checked when
+        that key was computed (its memory cannot have moved since), no torch call at all."""
+        valid = self._valid_key
+        if key is not None and key is valid[0]:
+            mv = self._tok_view[1]
+            if mv is not None:
+                value = mv[0] = _next_token()
+                key = valid[0] = (value, *key[1:])
+                if self._key_now is not None:
+                    self._key_now = key
+                return key
         value = self._new_token()
         key = (value, *key[1:]) if key is not None and value is not None else self._buffers_key()
         if self._key_now is not None:  # inside a keyed call: its key follows

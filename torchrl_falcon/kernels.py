@@ -1218,24 +1218,28 @@ if NUMBA_AVAILABLE:
         return ACTED + k_act(y_addr, ymask_addr, q_addr, aout_addr, 1, u[nl:], eps, F, T, ib)
 
     @_jit
-    def k_cycle(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, act_addr, qv_addr, q_addr, mode, nl, pool_addr, size, pc_addr,
-                fo_addr, io_addr, eps_addr, F, T, ib):
+    def k_cycle(arg, mode, qv_addr, k, F, T, ib):
         """A :class:`~torchrl_falcon.cycle.FalconCycle` call on its own buffers: mode 1 (``step``)
         learns the transition (x, a, r, y, t) with x's Q values at ``qv_addr`` (0: computed) (k_learn),
         then acts on ``y`` into (a, q at ``q_addr``) and copies y into x; mode 0 (``begin``) only acts
         and copies; mode 2 (``learn``) only learns. The uniforms come from ``pool`` at the cursor ``pc[0]``, in the two calls'
         order (the update's ``nl``, the act's, the exploring networks' random actions), and the
         cursor moves past the ones used; ``NEED_DRAWS`` (nothing done) when the pool may not hold
-        enough. Statuses as :func:`k_step` (mode 1), :func:`k_act` (mode 0), :func:`k_learn` (2)."""
+        enough. Statuses as :func:`k_step` (mode 1), :func:`k_act` (mode 0), :func:`k_learn` (2).
+
+        ``arg``: the cycle's addresses and sizes, fixed when it is bound (:meth:`NumbaBackend.bind_cycle`:
+        x, y, a, r, t, mask, active, q, nl, pool, its size, cursor, eps, then the two result pairs'
+        fo and io), ``k`` picking the result pair: one array, not 17 arguments (~0.4 us of unboxing)."""
         F, T, ib = _raw(F), _raw(T), _raw(ib)
         ci = _v1(ib, ib, _P_CI)
         nn, na = ci[_N], ci[_A]
-        # (the cycle's own arrays by address: each array argument costs ~0.1 us to unbox)
-        pool = numba.carray(_voidptr(pool_addr), (size,), np.float32)
-        pc = numba.carray(_voidptr(pc_addr), (1,), np.int64)
-        fo = numba.carray(_voidptr(fo_addr), (5, nn), F.dtype)
-        io = numba.carray(_voidptr(io_addr), (6, nn), np.int64)
-        eps = numba.carray(_voidptr(eps_addr), (nn,), np.float32)
+        x_addr, y_addr, a_addr, r_addr, t_addr, m_addr = arg[0], arg[1], arg[2], arg[3], arg[4], arg[5]
+        act_addr, q_addr, nl, size = arg[6], arg[7], arg[8], arg[10]
+        pool = numba.carray(_voidptr(arg[9]), (size,), np.float32)
+        pc = numba.carray(_voidptr(arg[11]), (1,), np.int64)
+        eps = numba.carray(_voidptr(arg[12]), (nn,), np.float32)
+        fo = numba.carray(_voidptr(arg[13 + 2 * k]), (5, nn), F.dtype)
+        io = numba.carray(_voidptr(arg[14 + 2 * k]), (6, nn), np.int64)
         n_act = nn * na + nn + (2 if ci[_TIE_RANDOM] == 1 else 0)
         c = pc[0]
         if c + nl + n_act + nn * na > pool.shape[0]:  # the most one call can use
@@ -1469,7 +1473,6 @@ class NumbaBackend:
         self._n_shape, self._na_numel = torch.Size([self.N]), self.N * na
         self._key: Any = None  # the FusionART cache key the node tables were built at
         self._bufs: tuple = ()
-        self._addrs: tuple = ()  # the node buffers' addresses the kernels were pointed at
         self._cap = -1
         self.n_act = self.N * na + self.N + (2 if self.random_ties else 0)  # epsilon_greedy's draws
 
@@ -1509,12 +1512,10 @@ class NumbaBackend:
         collectors do, keeps a tensor's identity and version but not its address: the kernels
         would read and write freed memory)."""
         art = self.art
-        key = art.cache_key()
+        key = art.cache_key()  # (the buffers' addresses are in it)
         if key is not None and key == self._key:
-            w, wn, c, nc = self._bufs
-            if (w.data_ptr() == self._addrs[0] and wn.data_ptr() == self._addrs[1] and c.data_ptr() == self._addrs[2]
-                    and (nc is self.nc_dummy or nc.data_ptr() == self._addrs[3])):
-                return
+            self._key = key  # (this object: the one mark_changed trusts after the kernel's writes)
+            return
         w, wn, c = art.weight, art.weight_norm, art.num_nodes
         nc = art.node_count if self.has_mean else self.nc_dummy
         self._check_buffers(w, wn, c, nc)
@@ -1522,7 +1523,6 @@ class NumbaBackend:
             self._pack(w.shape[1])
         self.pk.point(w, wn, c, nc)
         self._bufs = (w, wn, c, nc)  # the addresses above stay valid while these are referenced
-        self._addrs = tuple(int(v) for v in self.pk.I[_P_ADDR : _P_ADDR + 4])
         self.w, self.wn, self.cnt = w.detach().numpy(), wn.detach().numpy(), c.detach().numpy()
         self.meta[:] = 0  # slot valid flags, stamps, clock: the scans are stale
         build_tables(self.w, self.wn, self.cnt, self.tab, self.ci, self.chan, self.sc)
@@ -1809,6 +1809,7 @@ class NumbaBackend:
         res = ((fos[0].ctypes.data, ios[0].ctypes.data), (fos[1].ctypes.data, ios[1].ctypes.data))
         scratch = torch.empty(size, dtype=torch.float32)
         n_act = self.n_act
+        arg = np.array([xa, ya, aa, ra, ta, ma, acta, qa, nl, pa, size, pca, epsa, *res[0], *res[1]], dtype=np.int64)
 
         def release(g: torch.Generator) -> None:
             if torch.equal(g.get_state(), held[1]):
@@ -1836,8 +1837,8 @@ class NumbaBackend:
             held[1] = g.get_state()
             pc[0] = 0
 
-        def rerun(mode: int, st: int, qv: int, fo: int, io: int) -> int:
-            args = (xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pa, size, pca, fo, io, epsa)
+        def rerun(mode: int, st: int, qv: int, k: int) -> int:
+            args = (arg, mode, qv, k)
             while st in (NEED_DRAWS, NEED_GROW):
                 if st == NEED_DRAWS:
                     refill()
@@ -1858,10 +1859,9 @@ class NumbaBackend:
             # (moved memory alone keeps the key; no key, e.g. inference tensors: the Q values are recomputed)
             qv = qa if key is not None and (key is mine[0] or key == mine[0]) else 0
             k = cur[0] ^ 1 if mode else cur[0]
-            fo, io = res[k]
-            st = k_cycle(xa, ya, aa, ra, ta, ma, acta, qv, qa, mode, nl, pa, size, pca, fo, io, epsa, self.F, self.T, self.I)
+            st = k_cycle(arg, mode, qv, k, self.F, self.T, self.I)
             if NEED_GROW <= st <= NEED_DRAWS:
-                st = rerun(mode, st, qv, fo, io)
+                st = rerun(mode, st, qv, k)
             if mode != 0 and (st == OK or st >= ACTED):
                 cur[0] = k
                 # raw writes: every other cache keyed on the buffers misses (self._key, not the key read
@@ -1871,7 +1871,7 @@ class NumbaBackend:
                 mine[0] = key
             return st
 
-        keep = (x, y, action, reward, terminated, mask, active, q, eps, pool_t, pc)  # the memory behind the addresses
+        keep = (x, y, action, reward, terminated, mask, active, q, eps, pool_t, pc, arg)  # the memory behind the addresses
         return CycleCalls(call, fos, ios, cur, art.end_lease, mine, keep)
 
     def _update_args(self, tr: Transition) -> tuple | None:

@@ -381,6 +381,12 @@ class TDFalcon(nn.Module):
         self._scans: list[dict[str, Any]] = []
         self._fast = None  # rebuilt for the new device/dtype/buffers at the next call
         self._fast_checked = False
+        self.serving_epoch += 1
+
+    serving_epoch: int = 0
+    """Bumped whenever the numba backend is built or dropped and whenever :meth:`freeze_networks`
+    runs: a caller bound to the backend (``FalconCycle``) checks that its binding still serves in
+    one attribute read."""
 
     # ------------------------------------------------------------------ backend selection
     # The fused numba kernels (torchrl_falcon/kernels.py) serve a call when the backend is
@@ -421,6 +427,7 @@ class TDFalcon(nn.Module):
                 )
             return None
         self._fast = kernels.NumbaBackend(self.spec, self.art)
+        self.serving_epoch += 1
         return self._fast
 
     # ------------------------------------------------------------------ frozen networks
@@ -433,6 +440,7 @@ class TDFalcon(nn.Module):
         (``run.seeds``) freeze a seed's networks when it reaches its trial budget. Not saved
         in the state dict (the trainer sets it again from its counters after a load).
         """
+        self.serving_epoch += 1
         if frozen is None:
             self._halted = None
             return
