@@ -585,6 +585,47 @@ def test_node_buffers_moved_to_shared_memory_are_followed(how: str) -> None:
     del junk
 
 
+@pytest.mark.parametrize("name", ["weight", "weight_norm", "num_nodes", "node_count"])
+@pytest.mark.parametrize("how", ["share_memory_", "set_data"])
+def test_one_node_buffer_moved_alone_is_followed(name: str, how: str) -> None:
+    """One node buffer's memory moved alone keeps its tensor and version (``share_memory_()``; ``t.data =
+    copy``, which keeps the version counter too): the cache key holds every node buffer's address, so it
+    moves, and the kernels re-point at the new memory (they would write the freed one) and keep agreeing
+    with the torch path."""
+    a, b = pair(reward_learning="mean", rho=(0.6, 0.2, 0.0)) if name == "node_count" else pair()
+    run_pair(a, b, 30, seed=7)
+    key = a.art.cache_key()
+    t = getattr(a.art, name)
+    old, version = t.data_ptr(), t._version
+    if how == "share_memory_":
+        t.share_memory_()
+    else:
+        t.data = t.detach().clone()
+    assert t.data_ptr() != old and t._version == version and getattr(a.art, name) is t
+    assert a.art.cache_key() != key
+    junk = [torch.rand(4096) for _ in range(20)]  # reuse the freed memory
+    run_pair(a, b, 60, seed=8)
+    assert_same_nodes(a, b)
+    del junk
+
+
+def test_the_cache_key_follows_every_writer() -> None:
+    """mark_changed after raw writes gives the key with a new token, which is the current key; a torch
+    in-place write bumps a version; tokens differ between changes and are never 0."""
+    a, _ = pair()
+    art = a.art
+    k0 = art.cache_key()
+    k1 = art.mark_changed(k0)
+    assert k1 != k0 and k1 == art.cache_key() and k1[1:] == k0[1:]
+    assert int(dict(art.named_buffers())["_token"]) == k1[0] and k1[0] % 2 == 1
+    tokens = {art.mark_changed(art.cache_key())[0] for _ in range(100)}
+    assert len(tokens) == 100 and 0 not in tokens
+    k2 = art.cache_key()
+    art.weight.add_(0.0)  # an in-place torch op: the version moves, the token does not
+    k3 = art.cache_key()
+    assert k3 != k2 and k3[0] == k2[0]
+
+
 def test_node_buffers_the_kernels_were_not_built_for_are_refused() -> None:
     """A dtype changed through the FusionART itself, or counts past the buffers, are clear errors
     (the kernels read and write the buffers raw: they used to overrun or corrupt them)."""

@@ -381,9 +381,6 @@ class FusionART(nn.Module):
         self._arange_n: torch.Tensor | None = None
         self._key_now: tuple | None = None
         self._tok_view: tuple | None = None  # (token tensor, a memoryview of it): the token's value without a torch op
-        # [the last key computed (its token view checked then)]: see mark_changed. A list: an
-        # attribute write on an nn.Module costs ~1.5 us (Module.__setattr__), an item write ~0.03.
-        self._valid_key: list[tuple | None] = [None]
         self.last_row: int | None = None  # row the last one-network commit wrote (host int)
 
     def _apply(self, fn: Any, recurse: bool = True) -> FusionART:
@@ -396,7 +393,6 @@ class FusionART(nn.Module):
         self.end_lease()
         state = dict(super().__getstate__())
         state["_tok_view"] = None
-        state["_valid_key"] = [None]  # (a new list: the original's is its own)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -489,7 +485,6 @@ class FusionART(nn.Module):
             return None
         if self.has_mean:
             key += (b["node_count"].data_ptr(),)
-        self._valid_key[0] = key
         return key
 
     def cache_key(self) -> tuple | None:
@@ -502,19 +497,7 @@ class FusionART(nn.Module):
         learning, a write through ``.data``): every derived cache misses at its next use.
         Returns the new :meth:`cache_key`. ``key``: the cache key the writer read before
         writing, when its writes replaced no buffer and bumped no version counter (raw
-        pointer writes): the new key is then that key with the new token (no recomputation).
-        The key :meth:`cache_key` returned right before those writes, with no other use of this
-        module in between, is trusted whole: the token is rewritten through the view checked when
-        that key was computed (its memory cannot have moved since), no torch call at all."""
-        valid = self._valid_key
-        if key is not None and key is valid[0]:
-            mv = self._tok_view[1]
-            if mv is not None:
-                value = mv[0] = _next_token()
-                key = valid[0] = (value, *key[1:])
-                if self._key_now is not None:
-                    self._key_now = key
-                return key
+        pointer writes): the new key is then that key with the new token (no recomputation)."""
         value = self._new_token()
         key = (value, *key[1:]) if key is not None and value is not None else self._buffers_key()
         if self._key_now is not None:  # inside a keyed call: its key follows

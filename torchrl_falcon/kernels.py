@@ -1514,7 +1514,6 @@ class NumbaBackend:
         art = self.art
         key = art.cache_key()  # (the buffers' addresses are in it)
         if key is not None and key == self._key:
-            self._key = key  # (this object: the one mark_changed trusts after the kernel's writes)
             return
         w, wn, c = art.weight, art.weight_norm, art.num_nodes
         nc = art.node_count if self.has_mean else self.nc_dummy
