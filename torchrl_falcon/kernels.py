@@ -65,6 +65,7 @@ try:
     from numba import types as _nbtypes
     from numba.core import cgutils as _cgutils
     from numba.extending import intrinsic as _intrinsic
+    from numba.extending import overload as _overload
 
     NUMBA_AVAILABLE = True
     NUMBA_IMPORT_ERROR: str | None = None
@@ -83,6 +84,7 @@ NUMBA_MISSING = (
 # Status codes returned by the kernels.
 OK, BAD_INPUT, EXPLORE, NEED_GROW, CAPACITY, NEED_DRAWS = 0, 1, 2, 3, 4, 5
 ACTED = 8  # k_step: the update is done, plus the act's status
+_CYCLE_ARGS = 17  # k_cycle's fixed addresses and sizes (NumbaBackend.bind_cycle)
 
 # Plan opcodes: r[d] = min(x[a], w[a]); r[d] += min(x[a], w[a]); r[d] += r[a]; r[d] = r[a].
 _SET_MIN, _ADD_MIN, _ADD_REG, _SET_REG = 0, 1, 2, 3
@@ -1172,6 +1174,19 @@ if NUMBA_AVAILABLE:
         nc = numba.carray(_voidptr(hd[_P_ADDR + 3]), (hd[_P_ADDR + 8], hd[_P_ADDR + 9]), np.int64)
         return w, wn, cnt, nc
 
+    def _bits(F: Any) -> Any:
+        """``F``'s bits as integers of its width (int32 for float32, int64 for float64): ``T``."""
+        raise NotImplementedError  # (compiled code only: the overload below)
+
+    @_overload(_bits)
+    def _bits_impl(F: Any) -> Any:
+        it = np.int32 if F.dtype.bitwidth == 32 else np.int64
+
+        def impl(F: Any) -> Any:
+            return F.view(it)
+
+        return impl
+
     @_jit
     def _raw(a):
         """``a`` (C-contiguous) as a view with no memory owner: its views are made and dropped
@@ -1218,7 +1233,7 @@ if NUMBA_AVAILABLE:
         return ACTED + k_act(y_addr, ymask_addr, q_addr, aout_addr, 1, u[nl:], eps, F, T, ib)
 
     @_jit
-    def k_cycle(arg, mode, qv_addr, k, F, T, ib):
+    def k_cycle(arg_addr, mode, qv_addr, k, F, ib_addr, ib_len):
         """A :class:`~torchrl_falcon.cycle.FalconCycle` call on its own buffers: mode 1 (``step``)
         learns the transition (x, a, r, y, t) with x's Q values at ``qv_addr`` (0: computed) (k_learn),
         then acts on ``y`` into (a, q at ``q_addr``) and copies y into x; mode 0 (``begin``) only acts
@@ -1227,10 +1242,14 @@ if NUMBA_AVAILABLE:
         cursor moves past the ones used; ``NEED_DRAWS`` (nothing done) when the pool may not hold
         enough. Statuses as :func:`k_step` (mode 1), :func:`k_act` (mode 0), :func:`k_learn` (2).
 
-        ``arg``: the cycle's addresses and sizes, fixed when it is bound (:meth:`NumbaBackend.bind_cycle`:
+        ``arg_addr``: the cycle's addresses and sizes, fixed when it is bound (``_CYCLE_ARGS`` int64:
         x, y, a, r, t, mask, active, q, nl, pool, its size, cursor, eps, then the two result pairs'
-        fo and io), ``k`` picking the result pair: one array, not 17 arguments (~0.4 us of unboxing)."""
-        F, T, ib = _raw(F), _raw(T), _raw(ib)
+        fo and io), ``k`` picking the result pair; ``ib`` by address too, ``F`` (its dtype) the one
+        array: each array argument costs ~0.1 us to unbox, each int ~0.02."""
+        F = _raw(F)
+        T = _bits(F)
+        ib = numba.carray(_voidptr(ib_addr), (ib_len,), np.int64)
+        arg = numba.carray(_voidptr(arg_addr), (_CYCLE_ARGS,), np.int64)
         ci = _v1(ib, ib, _P_CI)
         nn, na = ci[_N], ci[_A]
         x_addr, y_addr, a_addr, r_addr, t_addr, m_addr = arg[0], arg[1], arg[2], arg[3], arg[4], arg[5]
@@ -1493,6 +1512,7 @@ class NumbaBackend:
             pk.views[i][...] = arr
         v = pk.views
         self.F, self.T, self.I = pk.F, pk.T, pk.I
+        self._fi = (pk.F, pk.I.ctypes.data, pk.I.shape[0])  # k_cycle's packed arguments
         self.pk = pk
         self.ci, self.sc = v[_P_CI], v[_P_SC]
         self.tab, self.meta, self.flags, self.info = v[_P_TAB], v[_P_META], v[_P_FLAGS], v[_P_INFO]
@@ -1809,6 +1829,8 @@ class NumbaBackend:
         scratch = torch.empty(size, dtype=torch.float32)
         n_act = self.n_act
         arg = np.array([xa, ya, aa, ra, ta, ma, acta, qa, nl, pa, size, pca, epsa, *res[0], *res[1]], dtype=np.int64)
+        assert arg.shape == (_CYCLE_ARGS,)
+        arga = arg.ctypes.data
 
         def release(g: torch.Generator) -> None:
             if torch.equal(g.get_state(), held[1]):
@@ -1837,28 +1859,30 @@ class NumbaBackend:
             pc[0] = 0
 
         def rerun(mode: int, st: int, qv: int, k: int) -> int:
-            args = (arg, mode, qv, k)
             while st in (NEED_DRAWS, NEED_GROW):
                 if st == NEED_DRAWS:
                     refill()
-                    st = k_cycle(*args, self.F, self.T, self.I)
-                else:  # grows the buffers and reruns (same draws: the cursor has not moved)
-                    st = self._learning_call(k_cycle, *args)
+                else:  # grow the buffers (as _learning_call) and rerun: same draws, the cursor has not moved
+                    art.ensure_capacity(int(self.info[0]))
+                    self._sync()
+                st = k_cycle(arga, mode, qv, k, *self._fi)
             if st == CAPACITY:  # the draws are spent as by the public calls (update_and_act's for a step)
                 pc[0] += nl + (n_act if mode == 1 else 0)
                 raise self._capacity_error()
             return st
 
-        sync, mark = self._sync, art.mark_changed
+        sync, mark, cache_key = self._sync, art.mark_changed, art.cache_key
         mine: list[Any] = [q_key]  # the cache key the Q buffer was computed at (its writers: an act here, CycleCalls.adopt)
 
         def call(mode: int) -> int:
-            sync()
+            key = cache_key()
+            if key is None or key != self._key:  # (_sync's test, inlined: one frame less per decision)
+                sync()
             key = self._key
             # (moved memory alone keeps the key; no key, e.g. inference tensors: the Q values are recomputed)
             qv = qa if key is not None and (key is mine[0] or key == mine[0]) else 0
             k = cur[0] ^ 1 if mode else cur[0]
-            st = k_cycle(arg, mode, qv, k, self.F, self.T, self.I)
+            st = k_cycle(arga, mode, qv, k, *self._fi)
             if NEED_GROW <= st <= NEED_DRAWS:
                 st = rerun(mode, st, qv, k)
             if mode != 0 and (st == OK or st >= ACTED):
