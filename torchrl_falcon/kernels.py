@@ -1236,7 +1236,7 @@ if NUMBA_AVAILABLE:
     def k_cycle(arg_addr, mode, qv_addr, k, F, ib_addr, ib_len):
         """A :class:`~torchrl_falcon.cycle.FalconCycle` call on its own buffers: mode 1 (``step``)
         learns the transition (x, a, r, y, t) with x's Q values at ``qv_addr`` (0: computed) (k_learn),
-        then acts on ``y`` into (a, q at ``q_addr``) and copies y into x; mode 0 (``begin``) only acts
+        then acts on ``y`` into (a, q at ``q_addr``) (k_act's k_decide) and copies y into x; mode 0 (``begin``) only acts
         and copies; mode 2 (``learn``) only learns. The uniforms come from ``pool`` at the cursor ``pc[0]``, in the two calls'
         order (the update's ``nl``, the act's, the exploring networks' random actions), and the
         cursor moves past the ones used; ``NEED_DRAWS`` (nothing done) when the pool may not hold
@@ -1264,8 +1264,19 @@ if NUMBA_AVAILABLE:
         if c + nl + n_act + nn * na > pool.shape[0]:  # the most one call can use
             return NEED_DRAWS
         acted = 0
+        # The views k_update and k_decide take, made once for both (k_learn and k_act each make them:
+        # ~0.3 us more per decision at small networks).
+        w, wn, cnt, nc = _nodes(F, ib)
+        tab, chan, sc, ops = _v3(F, ib, _P_TAB), _v2(F, ib, _P_CHAN), _v1(F, ib, _P_SC), _v2(ib, ib, _P_OPS)
+        po, off, src, comp = _v1(ib, ib, _P_PO), _v1(ib, ib, _P_OFF), _v1(ib, ib, _P_SRC), _v1(ib, ib, _P_COMP)
+        sx, sxe, snorm, so = _v3(F, ib, _P_SX), _v3(F, ib, _P_SXE), _v3(F, ib, _P_SNORM), _v4(F, ib, _P_SO)
+        meta, tmp, tmpi, bmx = _v1(ib, ib, _P_META), _v2(F, ib, _P_TMP), _v2(T, ib, _P_TMP), _v1(T, ib, _P_BMX)
+        pb, regs, regs1, rs = _v1(ib, ib, _P_PB).view(np.uint8), _v2(F, ib, _P_REGS), _v1(F, ib, _P_REGS1), _v1(ib, ib, _P_RS).view(np.uint64)
         if mode != 0:
-            st = k_learn(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, qv_addr, pool[c : c + nl], fo, io, F, T, ib)
+            st = k_update(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, qv_addr, pool[c : c + nl], fo, io,
+                          _v1(ib, ib, _P_INFO), w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp, _v1(F, ib, _P_BETA), nc,
+                          _v1(ib, ib, _P_FUZZY), sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, _v1(ib, ib, _P_IBUF), regs, regs1, rs,
+                          _v3(F, ib, _P_QBUF), _v1(F, ib, _P_XF))
             if st != OK:
                 return st  # NEED_GROW reruns with the same draws: the cursor has not moved
             c += nl
@@ -1273,7 +1284,8 @@ if NUMBA_AVAILABLE:
             if mode == 2:
                 return OK
             acted = ACTED
-        st = k_act(y_addr, m_addr, q_addr, a_addr, 1, pool[c : c + n_act], eps, F, T, ib)
+        st = k_decide(y_addr, m_addr, q_addr, a_addr, 1, pool[c : c + n_act], eps, _v1(ib, ib, _P_FLAGS), w, wn, cnt, tab, ci, chan,
+                      sc, ops, po, off, src, comp, sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, regs, regs1, rs)
         c += n_act  # spent, as act's draw is before its kernel runs
         pc[0] = c
         if st == BAD_INPUT:
