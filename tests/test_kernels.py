@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import faulthandler
+import sys
 import warnings
 
 import numpy as np
@@ -563,6 +565,23 @@ def test_masks_and_q_values_laid_out_networks_last_are_refused_on_both_backends(
     assert_same_nodes(a, b)
 
 
+@pytest.fixture
+def watchdog(request: pytest.FixtureRequest):
+    """Kernels on a stale address read freed memory, which can loop for ever rather than fail: end
+    the run with a traceback after 300 s instead of hanging CI (pytest-timeout is not a dependency).
+    The traceback goes to the terminal's stderr, which pytest keeps for its own faulthandler."""
+    try:
+        from _pytest.faulthandler import fault_handler_stderr_fd_key
+
+        out = request.config.stash[fault_handler_stderr_fd_key]
+    except (ImportError, KeyError):
+        out = sys.stderr
+    faulthandler.dump_traceback_later(300, exit=True, file=out)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+
+
+@pytest.mark.usefixtures("watchdog")
 @pytest.mark.parametrize("how", ["module", "tensordict"])
 def test_node_buffers_moved_to_shared_memory_are_followed(how: str) -> None:
     """share_memory_() moves a buffer's memory but keeps the tensor and its version (TorchRL's
@@ -585,6 +604,7 @@ def test_node_buffers_moved_to_shared_memory_are_followed(how: str) -> None:
     del junk
 
 
+@pytest.mark.usefixtures("watchdog")
 @pytest.mark.parametrize("name", ["weight", "weight_norm", "num_nodes", "node_count"])
 @pytest.mark.parametrize("how", ["share_memory_", "set_data"])
 def test_one_node_buffer_moved_alone_is_followed(name: str, how: str) -> None:
