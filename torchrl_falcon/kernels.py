@@ -1740,11 +1740,16 @@ class NumbaBackend:
             st = kernel(*args, self.F, self.T, self.I)  # (F, T, I re-read: growing re-packs them)
             if st != NEED_GROW:
                 break
-            self.art.ensure_capacity(int(self.info[0]))
-            self._sync()
+            self._grow()
         if st == CAPACITY:
             raise self._capacity_error()
         return st
+
+    def _grow(self) -> None:
+        """After ``NEED_GROW``: grow the node buffers to the rows the kernel asked for (in ``info``)
+        and re-point the tables at them (the kernel then reruns with the same draws)."""
+        self.art.ensure_capacity(int(self.info[0]))
+        self._sync()
 
     def _capacity_error(self) -> CapacityError:
         """The error of a learning kernel that returned CAPACITY (the networks are in ``info``)."""
@@ -1874,9 +1879,8 @@ class NumbaBackend:
             while st in (NEED_DRAWS, NEED_GROW):
                 if st == NEED_DRAWS:
                     refill()
-                else:  # grow the buffers (as _learning_call) and rerun: same draws, the cursor has not moved
-                    art.ensure_capacity(int(self.info[0]))
-                    self._sync()
+                else:  # same draws: the cursor has not moved
+                    self._grow()
                 st = k_cycle(arga, mode, qv, k, *self._fi)
             if st == CAPACITY:  # the draws are spent as by the public calls (update_and_act's for a step)
                 pc[0] += nl + (n_act if mode == 1 else 0)
