@@ -15,6 +15,8 @@ STREAM_CASES = {
     "index ties, q_learning": (2, torch.float32, {"tie_break": "index", "td_rule": "q_learning"}),
     "growth past the buffer": (2, torch.float32, {"initial_capacity": 1}),
     "float64": (1, torch.float64, {"match_tracking": True}),
+    # the state used as it is: an encoding is then the caller's own tensor (issue 27, bug A)
+    "no complement": (2, torch.float32, {"state_complement": False}),
 }
 
 

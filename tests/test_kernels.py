@@ -133,6 +133,9 @@ CONFIGS = {
     "predict_state_action_groups": {"predict_vigilance": "state_action", "state_groups": [5, 8, 1], "state_rho": [0.8, 0.3, 0.5]},
     "match_tracking": {"match_tracking": True, "rho": (0.6, 0.2, 0.5)},
     "freeze": {"max_nodes": 12, "capacity_policy": "freeze", "initial_capacity": 4, "rho": (0.8, 0.2, 0.5)},
+    # gamma_a = 0: the action channel takes no part in the choice (issue 27, bug B)
+    "no_action_choice": {"gamma": (0.5, 0.0, 0.5)},
+    "state_choice_only_no_complement": {"gamma": (1.0, 0.0, 0.0), "state_complement": False},
     "growth_gamma_reward": {"initial_capacity": 1, "gamma": (0.4, 0.4, 0.2), "alpha": (0.1, 0.01, 0.5)},
     # q_range (raw units outside, normalized in the reward field); rewards 0/.5/1 lie inside
     "q_range_q_learning": {"q_range": (-1.0, 2.0), "td_rule": "q_learning", "initial_q": 0.5, "td_alpha": 0.7},

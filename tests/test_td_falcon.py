@@ -307,3 +307,25 @@ def test_frozen_networks_learn_nothing_on_either_backend(backend: str) -> None:
     assert step().learn.learned.tolist() == [True, True, True]
     with pytest.raises(ValueError, match="expected 3 bools"):
         net.freeze_networks([True, False])
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+@pytest.mark.parametrize("vigilance", ["none", "action"])
+def test_no_action_channel_in_the_choice_still_gives_one_q_per_action(backend, vigilance):
+    # gamma_a = 0 (issue 27, bug B): eq. (1) sums the state and reward terms only, so every action
+    # picks the same winner; the torch path returned [N, 1] and then refused masks and actions > 0
+    a = TDFalcon(3, 4, TDFalconConfig(gamma=(0.5, 0.0, 0.5), predict_vigilance=vigilance, backend=backend), seed=0)
+    assert a.q_values(S.unsqueeze(0)).tolist() == [[[0.0] * 4]]  # the uncommitted node: initial_q
+    # Q(s, 2) = 0; terminal reward 1: Q_new = 0 + .5 * 1 * (1 - 0) = .5 (eq. 8), a node at (S, 2)
+    u = a.update(S, torch.tensor([2]), torch.tensor([1.0]), S2, torch.tensor([True]))
+    assert u.target.item() == pytest.approx(0.5) and u.learn.created.item()
+    # the node wins for every action (state and reward terms .5 * 3 / 3.001 + .5 * 1 / 1.001 beat
+    # the uncommitted node's .5 * 3 / 6.001 + .5 * 2 / 2.001); action vigilance then drops it
+    # for the actions other than 2 (match 0 < rho_a .2)
+    want = [0.5] * 4 if vigilance == "none" else [0.0, 0.0, 0.5, 0.0]
+    assert a.q_values(S.unsqueeze(0))[0, 0].tolist() == pytest.approx(want)
+    mask = torch.tensor([[False, False, False, True]])
+    action, q = a.act(S, 0.0, mask)
+    assert action.tolist() == [3] and q.shape == (1, 4)
+    u = a.update(S, torch.tensor([3]), torch.tensor([0.0]), S2, torch.tensor([True]), q_values=q)
+    assert u.q.item() == pytest.approx(want[3])

@@ -615,7 +615,9 @@ class TDFalcon(nn.Module):
         if key is not None and small:
             sc = {
                 "state": flat.clone(),
-                "enc": [e.reshape(n, -1, e.shape[-1]) for e in enc],
+                # Owned copies: without complement coding an encoding is a view of the caller's
+                # tensor, which the caller may overwrite before the cached state comes again.
+                "enc": [e.reshape(n, -1, e.shape[-1]).clone() for e in enc],
                 "o_s": [o.reshape(n, -1, j + 1) for o in o_s],
                 "j": j,
                 "key": key,
@@ -694,7 +696,9 @@ class TDFalcon(nn.Module):
             t = term if t is None else t + term
         if t is None:
             raise ValueError("every channel has gamma = 0; at least one channel must contribute to the choice")
-        t = art.mask_invalid(t, j)
+        # With gamma_a = 0 no term carries the action axis: every action sees the same choice
+        # values (eq. 1 without the action channel), one row per action all the same.
+        t = art.mask_invalid(t.expand(*t.shape[:-2], self.n_actions, j + 1), j)
         if self.config.predict_vigilance != "none":
             # Vigilance (eq. 4) in predict mode: a node that fails it does not answer; the
             # uncommitted node always passes, so Q falls back to initial_q.
