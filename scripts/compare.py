@@ -17,9 +17,7 @@ for a batched run) and aggregates, per config and evaluation point, over the see
 - the **interquartile mean** (IQM: the mean of the middle 50% of the seeds' values,
   ``rliable.metrics.aggregate_iqm``) of eval success and eval normalized step, with **95%
   stratified-bootstrap confidence intervals** (percentile method, runs resampled with
-  replacement; ``rliable.library.get_interval_estimates``; where rliable's bootstrap module
-  cannot be imported, the same method written out here: :func:`bootstrap_ci`, and the report
-  says so);
+  replacement; ``rliable.library.get_interval_estimates``);
 - **trials to 90% eval success**: per seed the first evaluation point with success >= 90%
   (a seed that never gets there counts as ``budget + eval.every``, reported as ``> budget``),
   IQM with its CI;
@@ -43,6 +41,7 @@ import shlex
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -65,48 +64,25 @@ MIN_SEEDS = 10  # the issue's protocol: >= 10 seeds per config
 # ============================================================================================
 
 
-def _rliable_metrics():
-    try:
-        from rliable import metrics
-    except ImportError as exc:
-        raise SystemExit(f"scripts/compare.py needs rliable (the 'stats' extra): {INSTALL_HINT} ({exc})") from exc
-    return metrics
+def _rliable() -> tuple[Any, Any]:
+    """rliable's ``metrics`` (IQM) and ``library`` (stratified bootstrap): the ``stats`` extra.
 
-
-def _rliable_library():
-    """rliable's bootstrap (``library``), or None where it cannot be imported (its ``arch``
-    dependency fails on some pandas versions); then :func:`bootstrap_ci` is used."""
+    ``library`` imports ``arch``, which fails on pandas 3 (``deprecate_kwarg``): the extra pins
+    ``pandas<3`` for it, so a failure here means an environment not installed from constraints.txt.
+    """
     try:
-        from rliable import library
-    except Exception:  # a broken transitive import (arch vs pandas 3 raises TypeError): fall back, said in the report
-        return None
-    return library
+        from rliable import library, metrics
+    except Exception as exc:  # ImportError, or arch's TypeError on pandas 3
+        raise SystemExit(
+            f"scripts/compare.py needs rliable's metrics and library (the 'stats' extra): {INSTALL_HINT} "
+            f"(importing them failed: {type(exc).__name__}: {exc})"
+        ) from exc
+    return metrics, library
 
 
 def iqm(scores: np.ndarray) -> float:
     """Interquartile mean of all values (``rliable.metrics.aggregate_iqm``: 25% trimmed mean)."""
-    return float(_rliable_metrics().aggregate_iqm(np.asarray(scores, dtype=np.float64)))
-
-
-def bootstrap_ci(scores: np.ndarray, reps: int, size: float = 0.95, seed: int = 0) -> tuple[float, float]:
-    """Stratified bootstrap percentile CI of the IQM of ``scores`` ``[runs, tasks]``.
-
-    Each replicate resamples the runs with replacement within every task (the strata), as
-    rliable's ``StratifiedBootstrap``, and takes the IQM of all its values; returns the
-    ``(lower, upper)`` percentiles of the ``size`` interval. Vectorized over replicates.
-    """
-    from scipy.stats import trim_mean
-
-    x = np.asarray(scores, dtype=np.float64)
-    if x.ndim != 2:
-        raise ValueError(f"bootstrap_ci: scores must be [runs, tasks], got shape {x.shape}")
-    runs, tasks = x.shape
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, runs, size=(reps, runs, tasks))
-    samples = x[idx, np.arange(tasks)].reshape(reps, runs * tasks)
-    stats = trim_mean(samples, 0.25, axis=1)  # rliable.metrics.aggregate_iqm per replicate
-    alpha = 100 * (1 - size) / 2
-    return float(np.percentile(stats, alpha)), float(np.percentile(stats, 100 - alpha))
+    return float(_rliable()[0].aggregate_iqm(np.asarray(scores, dtype=np.float64)))
 
 
 def interval_estimates(scores: np.ndarray, reps: int = 10000, seed: int = 0) -> dict[str, Any]:
@@ -114,16 +90,14 @@ def interval_estimates(scores: np.ndarray, reps: int = 10000, seed: int = 0) -> 
 
     Returns ``{"iqm": [P], "lo": [P], "hi": [P], "n": [P], "method": str}``.
     """
-    metrics, library = _rliable_metrics(), _rliable_library()
+    metrics, library = _rliable()
     x = np.asarray(scores, dtype=np.float64)
     if x.ndim != 2:
         raise ValueError(f"interval_estimates: scores must be [runs, points], got shape {x.shape}")
     points = x.shape[1]
     out = {"iqm": np.full(points, np.nan), "lo": np.full(points, np.nan), "hi": np.full(points, np.nan),
            "n": np.zeros(points, dtype=int)}
-    method = "rliable.library.get_interval_estimates (stratified bootstrap, percentile)" if library is not None else (
-        "stratified bootstrap, percentile (compare.bootstrap_ci; rliable's bootstrap module did not import)"
-    )
+    method = "rliable.library.get_interval_estimates (stratified bootstrap, percentile)"
     one = lambda s: np.array([metrics.aggregate_iqm(s)])  # noqa: E731
     for p in range(points):
         col = x[:, p]
@@ -136,12 +110,17 @@ def interval_estimates(scores: np.ndarray, reps: int = 10000, seed: int = 0) -> 
         if col.size == 1:
             out["lo"][p] = out["hi"][p] = out["iqm"][p]
             continue
-        if library is not None:
-            _, ci = library.get_interval_estimates({"a": s}, one, reps=reps, random_state=np.random.RandomState(seed))
-            lo, hi = ci["a"][0], ci["a"][1]
-        else:
-            lo, hi = bootstrap_ci(s, reps, seed=seed)
-        out["lo"][p], out["hi"][p] = float(np.ravel(lo)[0]), float(np.ravel(hi)[0])
+        # rliable 1.2's StratifiedBootstrap.update_indices draws from numpy's global generator
+        # (np.random.choice), not from random_state: seed that one for the call, then restore it.
+        saved = np.random.get_state()
+        np.random.seed(seed)
+        try:
+            with warnings.catch_warnings():  # arch's notice that rliable passes random_state, not seed
+                warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+                _, ci = library.get_interval_estimates({"a": s}, one, reps=reps, random_state=np.random.RandomState(seed))
+        finally:
+            np.random.set_state(saved)
+        out["lo"][p], out["hi"][p] = float(np.ravel(ci["a"][0])[0]), float(np.ravel(ci["a"][1])[0])
     out["method"] = method
     return out
 
@@ -534,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from torchrl_falcon.config import ConfigError
 
-    _rliable_metrics()  # fail before any training if the stats extra is missing
+    _rliable()  # fail before any training if the stats extra is missing (or its library does not import)
     say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     if args.seeds < 1:
         print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)

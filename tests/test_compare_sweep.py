@@ -80,25 +80,25 @@ def test_ci_brackets_the_iqm() -> None:
         assert est["lo"][p] <= est["iqm"][p] <= est["hi"][p]
         assert est["iqm"][p] == pytest.approx(compare.iqm(scores[:, p]))
     assert all(est["hi"][p] - est["lo"][p] > 0.02 for p in range(3)) and est["lo"][3] == est["hi"][3] == pytest.approx(0.8)
-    # the written-out stratified bootstrap: the IQM of resampled runs, bounded by the data
-    lo, hi = compare.bootstrap_ci(scores[:, :1], reps=4000, seed=1)
-    assert scores[:, 0].min() <= lo < compare.iqm(scores[:, 0]) < hi <= scores[:, 0].max()
-    assert compare.bootstrap_ci(scores[:, :1], reps=500, seed=1) == compare.bootstrap_ci(scores[:, :1], reps=500, seed=1)
+    # rliable's stratified bootstrap: the IQM of resampled runs, bounded by the data, seeded
+    one = compare.interval_estimates(scores[:, :1], reps=4000, seed=1)
+    assert scores[:, 0].min() <= one["lo"][0] < compare.iqm(scores[:, 0]) < one["hi"][0] <= scores[:, 0].max()
+    assert compare.interval_estimates(scores[:, :1], reps=500, seed=1) == compare.interval_estimates(scores[:, :1], reps=500, seed=1)
+    assert est["method"].startswith("rliable.library.get_interval_estimates")
     with pytest.raises(ValueError, match="runs, points"):
         compare.interval_estimates(scores[:, 0])
 
 
-def test_bootstrap_matches_rliable_where_it_imports() -> None:
-    library = compare._rliable_library()
-    if library is None:
-        pytest.skip("rliable.library does not import here (arch vs pandas); compare.py uses bootstrap_ci")
-    from rliable import metrics
+def test_the_stats_extra_gives_rliable_metrics_and_library() -> None:
+    # issue 28: rliable.library failed to import (arch 7.2 on pandas 3); the extra pins pandas < 3
+    from rliable import library, metrics
 
-    scores = np.random.default_rng(0).uniform(size=(10, 1))
-    _, ci = library.get_interval_estimates({"a": scores}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=20000,
-                                           random_state=np.random.RandomState(0))
-    lo, hi = compare.bootstrap_ci(scores, reps=20000)
-    assert lo == pytest.approx(float(ci["a"][0][0]), abs=0.02) and hi == pytest.approx(float(ci["a"][1][0]), abs=0.02)
+    # hand-computed IQM: 8 values, the middle four (3, 4, 5, 6) -> 4.5; one task of 8 runs
+    scores = np.array([[1.0], [2.0], [3.0], [4.0], [5.0], [6.0], [7.0], [8.0]])
+    point, ci = library.get_interval_estimates({"a": scores}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=2000,
+                                               random_state=np.random.RandomState(0))
+    assert float(point["a"][0]) == pytest.approx(4.5) and compare.iqm(scores) == pytest.approx(4.5)
+    assert 1.0 <= float(ci["a"][0][0]) < 4.5 < float(ci["a"][1][0]) <= 8.0
 
 
 def test_trials_to_target_per_seed_and_censored() -> None:
