@@ -19,14 +19,17 @@ run: $(VENV)/.installed
 
 # The fast set (a few minutes on 2 cores; it keeps real learning checks, e.g. the README snippet
 # reaching CliffWalking's optimum); test-slow: the tests marked slow; test-all: both.
+# The fast set runs one worker per core (pytest-xdist); the slow set runs in one process (its
+# Ray cluster tests start local clusters that must not meet). The 15 slowest tests are printed.
+PYTEST := $(PY) -m pytest -q --durations=15
+
 test: $(VENV)/.installed
-	$(PY) -m pytest -q -m "not slow"
+	$(PYTEST) -n auto -m "not slow"
 
 test-slow: $(VENV)/.installed
-	$(PY) -m pytest -q -m slow
+	$(PYTEST) -m slow
 
-test-all: $(VENV)/.installed
-	$(PY) -m pytest -q
+test-all: test test-slow
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
