@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
-import torchrl_falcon.numba_cache  # noqa: F401  (numba caches to a user folder; must precede @njit)
+import torchrl_falcon.numba_cache  # (numba caches to a user folder; must precede @njit)
 from torchrl_falcon.validation import as_bool_flags, broadcasts_to, laid_out
 
 try:
@@ -69,6 +69,7 @@ try:
 
     NUMBA_AVAILABLE = True
     NUMBA_IMPORT_ERROR: str | None = None
+    torchrl_falcon.numba_cache.notice_first_compile(__file__, "FALCON's numba kernels")
 except ImportError as _exc:  # the torch path works without numba
     NUMBA_AVAILABLE = False
     NUMBA_IMPORT_ERROR = str(_exc)

@@ -21,9 +21,10 @@ created or written, numba's defaults apply.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
-__all__ = ["cache_dir", "install"]
+__all__ = ["cache_dir", "install", "notice_first_compile"]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
@@ -79,3 +80,29 @@ def install() -> bool:
 
 
 install()
+
+
+def _source_cached(py_file: str) -> bool:
+    """Whether numba's cache folder for ``py_file`` holds an index at least as new as the file
+    (numba recompiles a function whose index predates its source)."""
+    try:
+        from numba.core import caching
+    except ImportError:
+        return True  # no numba: nothing will compile
+    base = getattr(caching, "_CacheLocator", None)
+    if base is None or not hasattr(base, "get_suitable_cache_subpath"):
+        return True  # an unknown numba layout: say nothing rather than guess
+    folder = cache_dir() / base.get_suitable_cache_subpath(py_file)
+    try:
+        source_mtime = os.stat(py_file).st_mtime
+        return any(p.stat().st_mtime >= source_mtime for p in folder.glob(f"{Path(py_file).stem}.*.nbi"))
+    except OSError:
+        return False
+
+
+def notice_first_compile(py_file: str, what: str) -> None:
+    """One line on stderr before numba compiles ``py_file``'s functions for the first time (a fresh
+    install, or an edited source), so a first run that sits still for half a minute says why."""
+    if not _source_cached(py_file):
+        print(f"torchrl_falcon: compiling {what} once (about 30 s, minutes on a loaded machine); "
+              f"later runs load them from {cache_dir()}", file=sys.stderr, flush=True)

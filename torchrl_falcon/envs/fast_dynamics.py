@@ -23,12 +23,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-import torchrl_falcon.numba_cache  # noqa: F401  (numba caches to a user folder; must precede @njit)
+import torchrl_falcon.numba_cache  # (numba caches to a user folder; must precede @njit)
 
 try:  # numba is a dependency, but the torch path must keep working without it
     import numba
 
     _IMPORT_ERROR: BaseException | None = None
+    torchrl_falcon.numba_cache.notice_first_compile(__file__, "the minefield's numba kernels")
 except ImportError as err:  # pragma: no cover - exercised only where numba is missing
     numba = None
     _IMPORT_ERROR = err
