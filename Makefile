@@ -7,7 +7,7 @@ CONFIG ?= configs/quick.yaml
 # Extras installed into .venv: CI adds "sweep" (Ray Tune, ~520 MB) so the cluster test runs.
 EXTRAS ?= dev
 
-.PHONY: run test test-slow test-all lint clean-venv
+.PHONY: run test test-slow test-all lint docs clean-venv
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,16 @@ test-slow: $(VENV)/.installed
 	$(PYTEST) -m slow
 
 test-all: test test-slow
+
+# The documentation site (docs/ + the API reference from the docstrings) into site/; --strict
+# fails on a broken link, a missing reference or a docstring the generator cannot read. The docs
+# extra is installed on first use, whatever EXTRAS the venv was made with.
+$(VENV)/.docs-installed: $(VENV)/.installed
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS),docs]"
+	touch $@
+
+docs: $(VENV)/.docs-installed
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

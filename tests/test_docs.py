@@ -31,7 +31,11 @@ from torchrl_falcon.run_guard import check_train_config
 from torchrl_falcon.train_config import TrainConfig
 from torchrl_falcon.trainer import load_train_config
 
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+#: Pages whose python blocks run in order as one script (a tutorial builds on its earlier steps).
+TUTORIALS = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs" / "tutorials").glob("*.md"))
+#: Tutorials that take more than a few seconds.
+SLOW_TUTORIALS = {"docs/tutorials/minefield_falcon_vs_dqn.md"}
 FENCE = re.compile(r"^```([\w-]*)\n(.*?)^```", re.S | re.M)
 
 #: Blocks that are not code: (file, a line of the block) -> why.
@@ -46,7 +50,12 @@ SLOW_PYTHON = {
     ("docs/training.md", "FalconCollector(env, policy, total_frames="),
 }
 #: What a python block must print: (file, a line of the block) -> a substring of its output.
-PRINTS = {("README.md", 'GymEnv("CliffWalking-v1"'): "-13."}
+PRINTS = {
+    ("README.md", 'GymEnv("CliffWalking-v1"'): "-13.",
+    ("docs/tutorials/torchrl_loop.md", "greedy return:"): "greedy return: 1.0 in 6 steps",
+    ("docs/tutorials/torchrl_loop.md", "same Q values after loading"): "same Q values after loading: True",
+    ("docs/tutorials/minefield_falcon_vs_dqn.md", 'print([t for t in events.Tags()'): "'eval/success_rate'",
+}
 #: Commands of other programs: their first word -> why they are not run.
 EXTERNAL = {"tensorboard": "TensorBoard's own viewer (a server)"}
 
@@ -80,7 +89,7 @@ BLOCKS = doc_blocks()
 
 def kind(block: Block) -> str:
     if block.lang == "python":
-        return "python"
+        return "tutorial" if block.path in TUTORIALS else "python"
     if block.lang not in ("", "bash", "sh", "shell", "console"):
         raise AssertionError(f"{block}: code block of language {block.lang!r}: teach tests/test_docs.py to check it")
     if any(block.has(k) for k in NOT_CODE):
@@ -263,6 +272,25 @@ def test_python_block_runs(block: Block, tmp_path: Path, monkeypatch: pytest.Mon
             assert expected in out, f"{block} printed {out!r}, expected {expected!r} in it"
 
 
+@pytest.mark.parametrize(
+    "page", [pytest.param(p, marks=[pytest.mark.slow] if p in SLOW_TUTORIALS else []) for p in TUTORIALS]
+)
+def test_tutorial_runs_in_order(page: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """A tutorial's python blocks, in order, in one namespace, from a directory that has the
+    repository's configs/ (the tutorials run from the repository root) and nothing else."""
+    blocks = [b for b in BLOCKS if b.path == page and kind(b) == "tutorial"]
+    assert blocks, f"{page}: no python block"
+    (tmp_path / "configs").symlink_to(ROOT / "configs")
+    monkeypatch.chdir(tmp_path)
+    namespace: dict[str, Any] = {"__name__": "__docs__"}
+    for block in blocks:
+        exec(compile(block.text, str(block), "exec"), namespace)
+        out = capsys.readouterr().out
+        for key, expected in PRINTS.items():
+            if block.has(key):
+                assert expected in out, f"{block} printed {out!r}, expected {expected!r} in it"
+
+
 # ---------------------------------------------------------------------------------- describe
 
 
@@ -292,3 +320,48 @@ def test_a_wrong_documented_command_fails(monkeypatch: pytest.MonkeyPatch) -> No
         check("make bench")
     with pytest.raises(AssertionError, match="does not know"):
         check("rm -rf runs")
+
+
+# ---------------------------------------------------------------------------------- API reference
+API_PAGES = sorted((ROOT / "docs" / "api").glob("*.md"))
+DIRECTIVE = re.compile(r"^::: ([\w.]+)$", re.M)
+
+
+def _documented(path: str) -> Any:
+    """The object behind a ``::: module.name`` directive, and whether it has its own docstring
+    (classes and functions: ``__doc__``; module-level values: a string right after the assignment,
+    the attribute docstring the site's generator reads)."""
+    import ast
+    import importlib
+    import inspect
+
+    module_name, name = path.rsplit(".", 1)
+    module = importlib.import_module(module_name)
+    obj = getattr(module, name)
+    if inspect.isclass(obj) or inspect.isfunction(obj):
+        return obj, bool(obj.__doc__ and obj.__doc__.strip())
+    tree = ast.parse(Path(inspect.getsourcefile(module)).read_text())
+    for stmt, after in zip(tree.body, tree.body[1:], strict=False):
+        targets = stmt.targets if isinstance(stmt, ast.Assign) else [stmt.target] if isinstance(stmt, ast.AnnAssign) else []
+        if any(isinstance(t, ast.Name) and t.id == name for t in targets):
+            return obj, isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)
+    return obj, False
+
+
+def test_the_api_reference_lists_every_public_name_with_a_docstring() -> None:
+    import torchrl_falcon
+    import torchrl_falcon.envs
+
+    directives = [d for page in API_PAGES for d in DIRECTIVE.findall(page.read_text())]
+    assert len(directives) == len(set(directives)), "a name documented twice"
+    documented = {}
+    for d in directives:
+        obj, has_doc = _documented(d)
+        assert has_doc, f"docs/api: {d} has no docstring of its own"
+        documented[id(obj)] = d
+    for package in (torchrl_falcon, torchrl_falcon.envs):
+        for name in package.__all__:
+            obj = getattr(package, name)
+            assert id(obj) in documented or any(d.endswith(f".{name}") for d in directives), (
+                f"{package.__name__}.{name} is public (__all__) but no docs/api page has a '::: ...{name}' entry"
+            )

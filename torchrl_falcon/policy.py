@@ -110,7 +110,10 @@ class FalconPolicy(TensorDictModuleBase):
         n_agents: agents per field (1 for a flat env).
         shared: one network for all agents.
         epsilon: exploration rate in [0, 1] (settable later: ``policy.epsilon = 0.1``).
-        observation_key, action_mask_key, action_key, action_value_key: TensorDict keys.
+        observation_key: the TensorDict key of the observation.
+        action_mask_key: the key of the feasible-action mask (None: every action is feasible).
+        action_key: the key the action is written to.
+        action_value_key: the key Q(s, .) is written to.
         acting_key: query only the agents this ``[*B, n]`` bool entry marks (see the
             module doc); needs ``shared=True``. None: every agent is queried.
         agent_dim: False for a flat env (no agent dim; ``n_agents`` must be 1).
@@ -119,10 +122,12 @@ class FalconPolicy(TensorDictModuleBase):
             ``num_envs = falcon.n_networks / (1 if shared else n_agents)``.
         action_encoding: ``"categorical"`` writes the action index, ``"one_hot"`` a one-hot
             vector (what the env's action spec expects), as ``action_dtype``.
-        mask_key, reward_key, terminated_key, truncated_key: the transition keys the loss
-            reads (None: the group's ``"mask"``, ``"reward"``, ``"terminated"``,
-            ``"truncated"``, the group being ``action_key`` without its last name; no active
-            mask for a flat env).
+        mask_key: the transition key of the per-agent active mask the loss reads (None: the
+            group's ``"mask"``, the group being ``action_key`` without its last name; no
+            active mask for a flat env).
+        reward_key: the reward key the loss reads (None: the group's ``"reward"``).
+        terminated_key: the terminated key the loss reads (None: the group's ``"terminated"``).
+        truncated_key: the truncated key the loss reads (None: the group's ``"truncated"``).
     """
 
     def __init__(

@@ -89,6 +89,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tabular": _TABULAR,
     "continuous": {**_TABULAR, "state_complement": True, "rho": (0.9, 0.2, 0.0), "td_alpha": 0.1},
 }
+"""name -> the :class:`~torchrl_falcon.td_falcon.TDFalconConfig` settings of that preset (see the module doc)."""
 
 
 def falcon_preset(name: str, **changes: Any) -> TDFalconConfig:

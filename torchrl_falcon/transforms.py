@@ -93,9 +93,10 @@ class FalconInputs(Transform):
         in_keys: the observation entries to map (default ``["observation"]``; a grouped env:
             ``[("agents", "observation")]``).
         out_keys: where to write them (default: in place).
-        low, high: explicit bounds for a Box observation: a number or one entry per dimension,
+        low: explicit lower bounds for a Box observation: a number or one entry per dimension,
             ``None`` (or nan) entries keep the spec's bound; needed for dimensions the spec
             leaves unbounded. They replace the spec's bounds where given.
+        high: explicit upper bounds, as ``low``.
         clamp: clip values outside the bounds into [0, 1] instead of raising.
     """
 

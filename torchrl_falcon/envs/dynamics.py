@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 HEADING_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
-# (d_row, d_col) per heading; row grows downwards.
+"""The eight headings, clockwise from north (the order of ``HEADING_DELTAS``)."""
 HEADING_DELTAS: tuple[tuple[int, int], ...] = (
     (-1, 0),
     (-1, 1),
@@ -69,8 +69,11 @@ HEADING_DELTAS: tuple[tuple[int, int], ...] = (
     (0, -1),
     (-1, -1),
 )
+"""``(d_row, d_col)`` of one move per heading (``HEADING_NAMES`` order); rows grow downwards."""
 N_ACTIONS = 5
+"""The five moves of section 4.1, relative to the heading (see ``ACTION_NAMES``)."""
 ACTION_NAMES: tuple[str, ...] = ("left", "front_left", "front", "front_right", "right")
+"""Action ``a``'s name: a turn of ``(a - 2) * 45`` degrees, then one cell forward."""
 N_SONARS = 5  # left, front-left, front, front-right, right: same offsets as the actions
 N_BEARINGS = 8
 
