@@ -1,6 +1,8 @@
 site_name: torchrl-falcon
 site_description: TD-FALCON, the self-organizing fusion-ART network that learns by temporal differences, as a TorchRL citizen
 docs_dir: docs
+exclude_docs: |
+  _hooks/
 site_dir: site
 strict: true
 theme:
@@ -37,6 +39,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/_hooks/sphinx_roles.py:SphinxRoles
             show_source: false
             show_root_heading: true
             show_signature_annotations: true
