@@ -36,6 +36,7 @@ from tensordict import TensorDictBase
 
 from torchrl_falcon import provenance, run_guard
 from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_falcon.checkpoint_schema import check_training_state
 from torchrl_falcon.collector import FalconCollector, any_true
 from torchrl_falcon.config import flatten_keys, load_config, save_config, to_dict
 from torchrl_falcon.envs import MinefieldConfig, MinefieldEnv, Outcome
@@ -1045,6 +1046,11 @@ class FalconTrainer:
     def load(self, path: str | os.PathLike[str]) -> None:
         """Continue from a checkpoint (raises ``CheckpointError`` with what is wrong)."""
         data = load_checkpoint(path, map_location=self.cfg.run.device, required_keys=_REQUIRED_KEYS)
+        # A valid digest proves the file is what was saved, not that it makes sense: check every
+        # entry the resume indexes before anything is restored or written (checkpoint_schema).
+        check_training_state(data, path, columns=self.metrics_columns, eval_columns=self._eval_columns(),
+                             n_seeds=self.n_seeds, gym=self.gym,
+                             collector=not self.gym and isinstance(self.collector, FalconCollector))
         run_guard.check_resume_config(data["config"], self.cfg, path)  # same run: only run.trials & co. may change
         run_guard.verify_derived_state(data["policy"], path)  # cached template norms match the templates
         try:
@@ -1071,7 +1077,7 @@ class FalconTrainer:
         elif isinstance(self.collector, FalconCollector):
             try:
                 self.collector.load_state_dict(data["collector"])
-            except (KeyError, ValueError, RuntimeError) as exc:
+            except (KeyError, ValueError, RuntimeError, TypeError, AttributeError, IndexError) as exc:
                 raise CheckpointError(f"checkpoint {path}: the env state does not fit this config ({exc})") from exc
         else:
             self._say("note: collector.kind='torchrl' cannot restore the trials in flight; they restart")
