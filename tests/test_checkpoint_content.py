@@ -9,6 +9,7 @@ provenance.json had grown, or, for ``trials = 10**9``, a run "done" with a billi
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import subprocess
@@ -33,7 +34,7 @@ TINY = tiny_minefield("epsilon.decay=0.02", trials=20, image_every=0)
 def trained(tmp_path_factory) -> Path:
     """A finished tiny run (rows at 10 and 20, checkpoint at 20)."""
     run_dir = tmp_path_factory.mktemp("content") / "run"
-    FalconTrainer(load_train_config(None, TINY), run_dir, quiet=True, stream=open(os.devnull, "w")).train()  # noqa: SIM115
+    FalconTrainer(load_train_config(None, TINY), run_dir, quiet=True, stream=io.StringIO()).train()
     return run_dir
 
 

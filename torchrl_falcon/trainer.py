@@ -1040,6 +1040,11 @@ class FalconTrainer:
         """Write the checkpoint atomically (the previous one is kept as ``.prev``)."""
         if not self.cfg.checkpoint.enabled and path is None:
             return None
+        if self.logger is not None:
+            # The events up to this checkpoint reach the disk first: a resume from it logs only
+            # later steps again, so any of them still in the writer's queue when the process is
+            # killed would be lost for good.
+            self.logger.experiment.flush()
         with run_guard.signals_deferred():  # a Ctrl-C/SIGTERM during the write waits for it
             return save_checkpoint(self.state_dict(), Path(path) if path is not None else self.checkpoint_path)
 
@@ -1100,22 +1105,40 @@ class FalconTrainer:
     def _make_logger(self):
         from torchrl.record.loggers import TensorboardLogger
 
-        # The checkpoint at step T is written after the events of step T: purge only later ones.
-        # Batched seeds log each seed's rows at its own trial count: the fastest seed's is the
-        # last step written before the checkpoint (purging from the slowest one's would drop
-        # the faster seeds' events for good: they are not logged again).
-        last = max(self.seed_trials) if self.n_seeds > 1 else self._tb_step()
-        purge = last + 1 if self.trials > 0 or self.env_steps > 0 else None
+        purge = self._purge_step() if self.trials > 0 or self.env_steps > 0 else None
 
         class _Logger(TensorboardLogger):
             """TensorboardLogger writing into the run dir; on resume, events after the checkpoint are purged."""
 
             def _create_experiment(self):
+                from tensorboard.compat.proto.event_pb2 import Event, SessionLog
                 from torch.utils.tensorboard import SummaryWriter
 
-                return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge)
+                writer = SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge)
+                # Both TensorBoard readers drop the events at and after a SessionLog.START's step,
+                # but the web UI's (plugin_event_accumulator) takes the *first* START of a run
+                # for its beginning and purges only from the second on. SummaryWriter writes a
+                # START only with purge_step, so a run gets one at step 0 when it starts (the
+                # one the UI's reader skips), and a resume one more at its purge step besides
+                # SummaryWriter's: run dirs written before this START existed purge too (a
+                # second START at the same step drops nothing more).
+                start = Event(step=0 if purge is None else purge, wall_time=time.time(),
+                              session_log=SessionLog(status=SessionLog.START))
+                writer._get_file_writer().add_event(start)
+                writer.flush()
+                return writer
 
         return _Logger(exp_name=self.run_dir.name, log_dir=str(self.run_dir.parent))
+
+    def _purge_step(self) -> int:
+        """The first TensorBoard step a resume from the current state drops (and logs again).
+
+        The checkpoint at step T is written after the events of step T: purge only later ones.
+        Batched seeds log each seed's rows at its own trial count: the fastest seed's is the
+        last step written before the checkpoint (purging from the slowest one's would drop the
+        faster seeds' events for good: they are not logged again).
+        """
+        return (max(self.seed_trials) if self.n_seeds > 1 else self._tb_step()) + 1
 
     def _log_hparams(self) -> None:
         flat = flatten_keys(to_dict(self.cfg), _hparam_value)
@@ -1130,8 +1153,12 @@ class FalconTrainer:
             metrics["hparam/eval_return"] = self.eval_rows[-1]["return"]
             if not math.isnan(self.eval_rows[-1]["success_rate"]):
                 metrics["hparam/eval_success_rate"] = self.eval_rows[-1]["success_rate"]
+        # At the step a resume purges from (one past the last checkpoint's): every start of the
+        # run (interrupted, finished, resumed when finished) logs them, and the next resume drops
+        # the earlier ones, so the run shows its hparams once, with its latest metrics.
+        step = self._purge_step()
         try:
-            self.logger.experiment.add_hparams(flat, metrics, run_name=".", global_step=self._tb_step())
+            self.logger.experiment.add_hparams(flat, metrics, run_name=".", global_step=step)
         except TypeError:  # older torch: no global_step
             self.logger.experiment.add_hparams(flat, metrics, run_name=".")
 
