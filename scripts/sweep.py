@@ -200,11 +200,13 @@ def tune_space(space: dict[str, tuple[str, list[Any]]], seeds: int) -> dict[str,
     return {"overrides": out}
 
 
-def _trial(params: dict[str, Any], base: dict[str, Any], common: list[str]) -> None:
+def _trial(params: dict[str, Any], base: dict[str, Any], common: list[str], experiment: str | None = None) -> None:
     """One Tune trial: a training run of ``base`` + ``common`` + this trial's overrides.
 
     Defined at module level and shipped by value (see ``run_sweep``); it needs only
     ``torchrl_falcon`` on the worker (the shipped working_dir) and the config *contents*.
+    ``experiment``: the Tune experiment directory inside the sweep dir; the run goes to
+    ``<experiment>/<trial dir>/run`` (see :func:`_trial_run_dir`).
     """
     import tempfile as _tempfile
 
@@ -224,7 +226,7 @@ def _trial(params: dict[str, Any], base: dict[str, Any], common: list[str]) -> N
     import torch
 
     torch.set_num_threads(cfg.run.threads)
-    run_dir = Path(tune.get_context().get_trial_dir()) / "run"
+    run_dir = _trial_run_dir(tune.get_context().get_trial_dir(), experiment)
     resume = False
     ckpt = tune.get_checkpoint()
     if ckpt is not None:  # a restored trial: continue from its last reported checkpoint
@@ -265,6 +267,29 @@ def _trial(params: dict[str, Any], base: dict[str, Any], common: list[str]) -> N
     tune.report({**{k: v for k, v in summary.items() if k not in ("success_at", "model")},
                  **{f"success_{k}": v for k, v in summary["success_at"].items()},
                  "model_value": summary["model"]["value"], "model_kind": summary["model"]["kind"], "done": True})
+
+
+def _trial_run_dir(trial_dir: str, experiment: str | None) -> Path:
+    """``<experiment>/<trial dir name>/run``: the trial's run inside the sweep dir.
+
+    ``get_trial_dir()`` is the trial's directory *on the worker*: on a reused actor, or on a node
+    other than the driver's, that is a staging copy under Ray's session temp dir
+    (``/tmp/ray/session_*/artifacts/...``), which Tune does not sync back (artifacts are off) and
+    which goes away with the session. Only its name (the trial dir name, the same in Tune's
+    experiment directory) is used. The sweep dir must be visible to every node (one machine, or
+    a shared file system: what Ray Tune asks of a local ``storage_path`` on a cluster).
+    """
+    if experiment is None:  # called outside run_sweep: Tune's own trial dir
+        return Path(trial_dir) / "run"
+    exp = Path(experiment)
+    if not exp.is_dir():
+        import socket
+
+        raise RuntimeError(
+            f"the sweep's experiment directory {exp} does not exist on node {socket.gethostname()}: a sweep on a "
+            "cluster needs its --logdir on a file system shared by every node (e.g. NFS)"
+        )
+    return exp / Path(trial_dir).name / "run"
 
 
 def _summarize(rows: list[dict[str, float]], cfg: Any, status: str, run_dir: Path, model: dict[str, Any]) -> dict[str, Any]:
@@ -325,9 +350,11 @@ def run_sweep(
         by_value = module is not None and __name__ != "__main__"
         if by_value:
             ray.cloudpickle.register_pickle_by_value(module)
-        trainable = tune.with_resources(tune.with_parameters(_trial, base=base, common=list(common)),
-                                        {"cpu": cpus_per_run})
         path = storage / name
+        # every trial's run inside the sweep dir, whichever actor or node runs it (_trial_run_dir)
+        trainable = tune.with_resources(
+            tune.with_parameters(_trial, base=base, common=list(common), experiment=str(path.resolve())),
+            {"cpu": cpus_per_run})
         if resume:
             tuner = tune.Tuner.restore(str(path), trainable=trainable, resume_unfinished=True, resume_errored=True)
         else:

@@ -256,6 +256,14 @@ def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) 
         for r in rows:
             run_dir = Path(r["run_dir"])
             assert (run_dir / "metrics.csv").is_file() and (run_dir / "summary.json").is_file()
+        # issue 27: every trial's run is in the sweep dir (one directory per trial with its run),
+        # also those on reused actors and on the second node (before: Ray's session temp dir)
+        trial_dirs = sorted(p.parent for p in out_dir.glob("tune/*/params.json"))
+        assert len(trial_dirs) == 4
+        assert sorted(Path(r["run_dir"]) for r in rows) == [d / "run" for d in trial_dirs]
+        for d in trial_dirs:
+            assert len((d / "run" / "metrics.csv").read_text().splitlines()) == 3  # header, blocks at 10 and 20
+            assert (d / "run" / "config.yaml").is_file() and (d / "run" / "checkpoints" / "checkpoint.pt").is_file()
         # each trial handed its latest checkpoint to Tune (what --resume continues a trial from)
         kept = list(out_dir.glob("tune/*/checkpoint_*/checkpoint.pt"))
         assert len(kept) == 4 and all(load_checkpoint(p)["trainer"]["trials"] in (10, 20) for p in kept)
