@@ -81,6 +81,17 @@ def _last_row_trials(data: dict) -> None:
     data["trainer"]["rows"][-1]["trials"] = 5
 
 
+def _first_carrier_entry_reshaped(data: dict) -> None:
+    carrier = data["collector"]["carrier"]
+    key = next(iter(carrier))
+    carrier[key] = torch.zeros(3, 7)
+
+
+def _policy_nodes_resized(data: dict) -> None:
+    key = next(k for k in data["policy"] if k.endswith("num_nodes"))
+    data["policy"][key] = torch.zeros(5, dtype=data["policy"][key].dtype)
+
+
 CASES = {
     # the fault campaign's findings
     "negative trials": (_set("trainer", "trials", value=-5), "trainer.trials is -5; expected an int >= 0"),
@@ -110,6 +121,11 @@ CASES = {
     "collector carrier not a dict": (_set("collector", "carrier", value=[1, 2]), "collector.carrier is a list; expected a dict"),
     "policy not a dict": (_set("policy", value=[1]), "policy is a list; expected a dict"),
     "config not a dict": (_set("config", value="yes"), "config is 'yes'; expected a dict"),
+    # what the modules' own load_state_dict refuse (their messages, on one line)
+    "carrier tensor of another shape": (_first_carrier_entry_reshaped, "the env state does not fit this config"),
+    "env positions of another shape": (_set("collector", "env", "pos", value=torch.zeros(1, 1, dtype=torch.long)),
+                                       "the env state does not fit this config"),
+    "networks of another size": (_policy_nodes_resized, "the networks do not fit this config"),
 }
 
 
@@ -147,4 +163,38 @@ def test_a_billion_trials_through_the_train_script_process(trained, tmp_path) ->
     assert proc.returncode == EXIT_CHECKPOINT, proc.stderr
     assert len(lines) == 1 and "trainer.trials is 1000000000" in lines[0], proc.stderr
     assert "done:" not in proc.stdout + proc.stderr
+    assert _snapshot(run_dir) == before
+
+
+@pytest.fixture(scope="module")
+def trained_seeds(tmp_path_factory) -> Path:
+    """A finished batched-seeds run (run.seeds = 2): per-seed counters, blocks and rows."""
+    run_dir = tmp_path_factory.mktemp("content_seeds") / "run"
+    FalconTrainer(load_train_config(None, [*TINY, "run.seeds=2", "env.num_envs=1"]), run_dir, quiet=True, stream=io.StringIO()).train()
+    return run_dir
+
+
+def _seed_block_trials(data: dict) -> None:
+    data["trainer"]["seed_blocks"][1]["trials"] = 4
+
+
+SEED_CASES = {
+    "one seed count for two seeds": (_set("trainer", "seed_trials", value=lambda v: v[:1]),
+                                     "trainer.seed_trials has 1 entries; expected 2 (one per seed)"),
+    "trials not the slowest seed's": (_set("trainer", "trials", value=5), "trainer.trials is 5, but the slowest seed has 20"),
+    "a seed's rows and block disagree": (_seed_block_trials, "trainer.seed_trials[1] is 20, but the last row is at 20 and the open block holds 4"),
+    "a row of a third seed": (_set("trainer", "rows", value=lambda rows: [*rows[:-1], {**rows[-1], "seed": 2}]),
+                              "trainer.rows[3].seed is 2; expected 0..1"),
+}
+
+
+@pytest.mark.parametrize("case", list(SEED_CASES))
+def test_inconsistent_batched_seeds_checkpoint_is_refused(trained_seeds, tmp_path, capsys, case) -> None:
+    edit, expected = SEED_CASES[case]
+    run_dir = _edited(trained_seeds, tmp_path, edit)
+    before = _snapshot(run_dir)
+    capsys.readouterr()
+    rc = train_script.main(["--resume", str(run_dir), "--quiet"])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == EXIT_CHECKPOINT and len(lines) == 1 and expected in lines[0], lines
     assert _snapshot(run_dir) == before

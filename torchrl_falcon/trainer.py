@@ -911,7 +911,7 @@ class FalconTrainer:
         try:
             self.propagation.load_state_dict(state)
         except (KeyError, ValueError, RuntimeError) as exc:
-            raise CheckpointError(f"checkpoint {path}: the propagation buffers do not fit this config ({exc!r})") from exc
+            raise CheckpointError(f"checkpoint {path}: the propagation buffers do not fit this config ({_one_line(exc)})") from exc
 
     def _pre_reset(self, env: MinefieldEnv, step_td: TensorDictBase) -> None:
         """After a step, before reset: render a field whose trial just ended, if an image is due."""
@@ -1057,11 +1057,13 @@ class FalconTrainer:
                              n_seeds=self.n_seeds, gym=self.gym,
                              collector=not self.gym and isinstance(self.collector, FalconCollector))
         run_guard.check_resume_config(data["config"], self.cfg, path)  # same run: only run.trials & co. may change
-        run_guard.verify_derived_state(data["policy"], path)  # cached template norms match the templates
         try:
+            run_guard.verify_derived_state(data["policy"], path)  # cached template norms match the templates
             self.policy.load_state_dict(data["policy"])
-        except (RuntimeError, ValueError) as exc:
-            raise CheckpointError(f"checkpoint {path}: the networks do not fit this config ({exc})") from exc
+        except CheckpointError:
+            raise
+        except (RuntimeError, ValueError, TypeError, KeyError, IndexError) as exc:  # e.g. tensors that do not broadcast
+            raise CheckpointError(f"checkpoint {path}: the networks do not fit this config ({_one_line(exc)})") from exc
         t = data["trainer"]
         self.trials, self.env_steps, self.decisions = int(t["trials"]), int(t["env_steps"]), int(t["decisions"])
         self.wall_s = float(t["wall_s"])
@@ -1083,7 +1085,7 @@ class FalconTrainer:
             try:
                 self.collector.load_state_dict(data["collector"])
             except (KeyError, ValueError, RuntimeError, TypeError, AttributeError, IndexError) as exc:
-                raise CheckpointError(f"checkpoint {path}: the env state does not fit this config ({exc})") from exc
+                raise CheckpointError(f"checkpoint {path}: the env state does not fit this config ({_one_line(exc)})") from exc
         else:
             self._say("note: collector.kind='torchrl' cannot restore the trials in flight; they restart")
         self._load_learner_state(data, path)
@@ -1261,6 +1263,13 @@ def _fmt_num(v: Any) -> str:
 def _hparam_value(v: Any) -> Any:
     """TensorBoard hparams take bool/int/float/str; anything else (lists, None) as its text."""
     return v if isinstance(v, (bool, int, float, str)) else str(v)
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's text on one line (``load_state_dict`` lists its mismatches on many):
+    scripts/train.py reports an unusable checkpoint in one line."""
+    text = "; ".join(ln.strip() for ln in str(exc).splitlines() if ln.strip())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def _as_random_state(state: Any) -> tuple:
