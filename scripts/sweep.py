@@ -30,8 +30,9 @@ path) go to the trials and the repository is shipped to every worker
 (``runtime_env={"working_dir": <repo>, "excludes": [...]}``). Output:
 ``<logdir>/<name>/sweep-<timestamp>/`` holds Tune's experiment (one directory per trial with
 its run in ``run/``, whichever actor or node ran it; on a cluster the logdir must be on a file
-system every node sees, as Ray Tune asks of a local storage path) and ``summary.csv`` / ``summary.md`` (one row per trial; a failed trial is listed with
-its error and the others are kept). Without ``--address`` a local Ray instance is started on
+system every node sees, as Ray Tune asks of a local storage path) and ``summary.csv`` /
+``summary.md`` (one row per trial; a failed trial is listed with its error and the others are
+kept). Without ``--address`` a local Ray instance is started on
 this machine's cores (``--num-cpus`` caps it); ``--address auto`` or ``HOST:PORT`` joins a
 running cluster.
 
