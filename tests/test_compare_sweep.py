@@ -223,6 +223,17 @@ def test_sweep_space_from_the_config_and_its_errors(tmp_path) -> None:
     assert not (tmp_path / "x").exists()
 
 
+def test_sweep_trial_run_dir_is_in_the_sweep_dir_whatever_the_worker_dir(tmp_path) -> None:
+    """Issue 27: a reused actor's or remote node's trial dir is a staging copy under Ray's session
+    dir; the run goes to the trial's directory in the sweep's experiment dir instead."""
+    exp = tmp_path / "sweep-1" / "tune"
+    exp.mkdir(parents=True)
+    staged = "/tmp/ray/session_2026/artifacts/2026-01-01/tune/working_dirs/_trial_ab_00001_1_seed=1"
+    assert sweep._trial_run_dir(staged, str(exp)) == exp / "_trial_ab_00001_1_seed=1" / "run"
+    with pytest.raises(RuntimeError, match="needs its --logdir on a file system shared by every node"):
+        sweep._trial_run_dir(staged, str(tmp_path / "elsewhere"))
+
+
 @pytest.mark.slow
 def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) -> None:
     """A 2-node local cluster (ray.cluster_utils.Cluster); the driver runs outside the repository,
