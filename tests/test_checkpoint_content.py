@@ -151,6 +151,7 @@ def test_sound_checkpoint_still_resumes(trained, tmp_path, capsys) -> None:
     assert load_checkpoint(run_dir / CHECKPOINT_NAME)["trainer"]["trials"] == 30
 
 
+@pytest.mark.slow  # a fresh interpreter (torch, numba cache): ~5-10 s; the in-process case above runs in `make test`
 def test_a_billion_trials_through_the_train_script_process(trained, tmp_path) -> None:
     """The reported case end to end in its own process: exit 3, one line on stderr, the run dir unchanged."""
     run_dir = _edited(trained, tmp_path, _set("trainer", "trials", value=10**9))
