@@ -115,6 +115,32 @@ def test_resuming_a_finished_run_logs_hparams_once(tmp_path, reference) -> None:
     assert len(view["_hparams_/session_start_info"]) == len(view["_hparams_/experiment"]) == 1
 
 
+def test_run_dir_from_before_the_first_start_event_purges_too(tmp_path, reference, monkeypatch) -> None:
+    """A run dir written before runs began with a START (the UI's reader saw none to skip): the
+    resume's extra START still purges in the UI's reader."""
+    from torch.utils.tensorboard.writer import FileWriter
+
+    real = FileWriter.add_event
+
+    def without_first_start(self, event, *args, **kwargs):
+        if event.HasField("session_log") and event.step == 0:
+            return None  # what the earlier code wrote: no START at a run's beginning
+        return real(self, event, *args, **kwargs)
+
+    def stop(tr: FalconTrainer) -> None:
+        if tr.trials >= 25:
+            tr.request_stop("test stop")
+
+    run_dir = tmp_path / "run"
+    with monkeypatch.context() as m:
+        m.setattr(FileWriter, "add_event", without_first_start)
+        _train(run_dir, callbacks=[stop])
+    assert "train/success_rate" in steps(run_dir, "plugin")
+    time.sleep(1.1)
+    _train(run_dir, resume=True)
+    _assert_once(run_dir, reference)
+
+
 _KILLED_RUN = r"""
 import json, os, signal, sys
 import torchrl_falcon.checkpoint as ckpt
