@@ -199,3 +199,40 @@ def test_inconsistent_batched_seeds_checkpoint_is_refused(trained_seeds, tmp_pat
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert rc == EXIT_CHECKPOINT and len(lines) == 1 and expected in lines[0], lines
     assert _snapshot(run_dir) == before
+
+
+DQN = [
+    "algo=dqn", "agents.shared=true", "collector.kind=torchrl", "dqn.hidden=[8]", "dqn.batch_size=8",
+    "dqn.buffer_size=200", "dqn.learning_starts=16", "dqn.eps_anneal=10",
+]
+
+
+@pytest.fixture(scope="module")
+def trained_dqn(tmp_path_factory) -> Path:
+    """A finished DQN run: its ``dqn`` entry (optimizer, counters, replay buffer)."""
+    from torchrl_falcon.trainer import make_trainer
+
+    run_dir = tmp_path_factory.mktemp("content_dqn") / "run"
+    make_trainer(load_train_config(None, [*TINY, *DQN]), run_dir, quiet=True, stream=io.StringIO()).train()
+    return run_dir
+
+
+DQN_CASES = {
+    "negative updates": (_set("dqn", "counters", "updates", value=-1), "dqn.counters.updates is -1; expected an int >= 0"),
+    "no counters": (_del("dqn", "counters"), "dqn lacks the entry 'counters'"),
+    "infinite update credit": (_set("dqn", "counters", "update_credit", value=float("inf")),
+                               "dqn.counters.update_credit is inf; expected a finite number"),
+    "buffer length a string": (_set("dqn", "buffer", "len", value="many"), "dqn.buffer.len is 'many'; expected an int"),
+}
+
+
+@pytest.mark.parametrize("case", list(DQN_CASES))
+def test_inconsistent_dqn_checkpoint_is_refused(trained_dqn, tmp_path, capsys, case) -> None:
+    edit, expected = DQN_CASES[case]
+    run_dir = _edited(trained_dqn, tmp_path, edit)
+    before = _snapshot(run_dir)
+    capsys.readouterr()
+    rc = train_script.main(["--resume", str(run_dir), "--quiet"])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == EXIT_CHECKPOINT and len(lines) == 1 and expected in lines[0], lines
+    assert _snapshot(run_dir) == before

@@ -25,7 +25,7 @@ import torch
 
 from torchrl_falcon.checkpoint import PREV_SUFFIX, CheckpointError, previous_path
 
-__all__ = ["check_training_state"]
+__all__ = ["check_dqn_state", "check_training_state"]
 
 
 class _Bad(Exception):
@@ -269,3 +269,51 @@ def _check(data: Mapping[str, Any], columns: Sequence[str], eval_columns: Sequen
         _count(state["iter"], "collector.iter")
         if state.get("pending") is not None and not isinstance(state["pending"], torch.Tensor):
             raise _Bad("collector.pending", f"is {_show(state['pending'])}; expected a tensor or None")
+
+
+def check_dqn_state(state: Any, path: str | os.PathLike[str], *, seeds: int = 1) -> None:
+    """Check a DQN checkpoint's ``dqn`` entry (``DQNTrainer._learner_state``) like
+    :func:`check_training_state`: counters, the replay buffer's counts, the containers the
+    modules load from. Raises :class:`CheckpointError` (one line)."""
+    try:
+        _check_dqn(state, seeds)
+    except _Bad as exc:
+        raise CheckpointError(
+            f"checkpoint {path}: {exc.entry} {exc.problem}: the content is inconsistent (written by another tool "
+            "or edited; its digest only proves it was saved so); nothing was changed; start a new run"
+        ) from exc
+
+
+def _check_dqn(state: Any, seeds: int) -> None:
+    state = _mapping(state, "dqn")
+    for key in ("loss", "optimizer", "counters"):
+        if key not in state:
+            raise _Bad("dqn", f"lacks the entry {key!r}")
+        _mapping(state[key], f"dqn.{key}")
+    c = state["counters"]
+    for key in ("updates", "eps_progress", "frames"):
+        if key not in c:
+            raise _Bad("dqn.counters", f"lacks the entry {key!r}")
+        _count(c[key], f"dqn.counters.{key}")
+    if "update_credit" not in c:
+        raise _Bad("dqn.counters", "lacks the entry 'update_credit'")
+    _number(c["update_credit"], "dqn.counters.update_credit", finite=True)
+    if "seed_eps_progress" in c:
+        progress = _list(c["seed_eps_progress"], "dqn.counters.seed_eps_progress", seeds if seeds > 1 else None)
+        for k, v in enumerate(progress):
+            _count(v, f"dqn.counters.seed_eps_progress[{k}]")
+    if c.get("hard_counter") is not None:
+        _count(c["hard_counter"], "dqn.counters.hard_counter")
+    buffer = state.get("buffer")
+    if buffer is None:
+        return
+    buffer = _mapping(buffer, "dqn.buffer")
+    counts = ("len", "cursor", "write_count") if "len" in buffer else ("rows", "cursor")  # plain / per-seed buffer
+    for key in counts:
+        if key in buffer or key != "write_count":
+            _count(buffer.get(key), f"dqn.buffer.{key}")
+    data = buffer.get("data")
+    if data is not None:
+        for k, v in _mapping(data, "dqn.buffer.data").items():
+            if not isinstance(v, torch.Tensor):
+                raise _Bad(f"dqn.buffer.data.{k}", f"is {_show(v)}; expected a tensor")

@@ -40,6 +40,7 @@ from torchrl.modules import MLP, EGreedyModule, MultiAgentMLP, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 
 from torchrl_falcon.checkpoint import CheckpointError
+from torchrl_falcon.checkpoint_schema import check_dqn_state
 from torchrl_falcon.envs import MinefieldEnv
 from torchrl_falcon.objectives import flatten_transitions
 from torchrl_falcon.train_config import DQNConfig, TrainConfig
@@ -642,6 +643,11 @@ class DQNTrainer(FalconTrainer):
         w._cursor = int(state["cursor"])
         if hasattr(w, "_write_count"):
             w._write_count = int(state["write_count"])
+
+    def _check_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
+        if data.get("dqn") is None:
+            raise CheckpointError(f"checkpoint {path}: no 'dqn' entry (written by algo: falcon?); cannot resume a DQN run from it")
+        check_dqn_state(data["dqn"], path, seeds=self.seeds)  # counters and buffer counts, before anything is restored
 
     def _load_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
         state = data.get("dqn")

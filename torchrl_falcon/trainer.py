@@ -902,6 +902,13 @@ class FalconTrainer:
             return {}
         return {"propagation": self.propagation.state_dict()}
 
+    def _check_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
+        """Check the learner's checkpoint entries before anything is restored (raise ``CheckpointError``).
+
+        FALCON's networks are checked by their own ``load_state_dict`` and
+        ``run_guard.verify_derived_state``; a learner with counters of its own checks them here.
+        """
+
     def _load_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
         if self.propagation is None:
             return
@@ -1056,6 +1063,7 @@ class FalconTrainer:
         check_training_state(data, path, columns=self.metrics_columns, eval_columns=self._eval_columns(),
                              n_seeds=self.n_seeds, gym=self.gym,
                              collector=not self.gym and isinstance(self.collector, FalconCollector))
+        self._check_learner_state(data, path)
         run_guard.check_resume_config(data["config"], self.cfg, path)  # same run: only run.trials & co. may change
         try:
             run_guard.verify_derived_state(data["policy"], path)  # cached template norms match the templates
