@@ -223,6 +223,17 @@ def test_sweep_space_from_the_config_and_its_errors(tmp_path) -> None:
     assert not (tmp_path / "x").exists()
 
 
+def test_sweep_trial_run_dir_is_in_the_sweep_dir_whatever_the_worker_dir(tmp_path) -> None:
+    """Issue 27: a reused actor's or remote node's trial dir is a staging copy under Ray's session
+    dir; the run goes to the trial's directory in the sweep's experiment dir instead."""
+    exp = tmp_path / "sweep-1" / "tune"
+    exp.mkdir(parents=True)
+    staged = "/tmp/ray/session_2026/artifacts/2026-01-01/tune/working_dirs/_trial_ab_00001_1_seed=1"
+    assert sweep._trial_run_dir(staged, str(exp)) == exp / "_trial_ab_00001_1_seed=1" / "run"
+    with pytest.raises(RuntimeError, match="needs its --logdir on a file system shared by every node"):
+        sweep._trial_run_dir(staged, str(tmp_path / "elsewhere"))
+
+
 @pytest.mark.slow
 def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) -> None:
     """A 2-node local cluster (ray.cluster_utils.Cluster); the driver runs outside the repository,
@@ -256,6 +267,14 @@ def test_sweep_2x2_on_a_two_node_ray_cluster_via_address(tmp_path, monkeypatch) 
         for r in rows:
             run_dir = Path(r["run_dir"])
             assert (run_dir / "metrics.csv").is_file() and (run_dir / "summary.json").is_file()
+        # issue 27: every trial's run is in the sweep dir (one directory per trial with its run),
+        # also those on reused actors and on the second node (before: Ray's session temp dir)
+        trial_dirs = sorted(p.parent for p in out_dir.glob("tune/*/params.json"))
+        assert len(trial_dirs) == 4
+        assert sorted(Path(r["run_dir"]) for r in rows) == [d / "run" for d in trial_dirs]
+        for d in trial_dirs:
+            assert len((d / "run" / "metrics.csv").read_text().splitlines()) == 3  # header, blocks at 10 and 20
+            assert (d / "run" / "config.yaml").is_file() and (d / "run" / "checkpoints" / "checkpoint.pt").is_file()
         # each trial handed its latest checkpoint to Tune (what --resume continues a trial from)
         kept = list(out_dir.glob("tune/*/checkpoint_*/checkpoint.pt"))
         assert len(kept) == 4 and all(load_checkpoint(p)["trainer"]["trials"] in (10, 20) for p in kept)

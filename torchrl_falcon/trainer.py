@@ -36,6 +36,7 @@ from tensordict import TensorDictBase
 
 from torchrl_falcon import provenance, run_guard
 from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_falcon.checkpoint_schema import check_training_state
 from torchrl_falcon.collector import FalconCollector, any_true
 from torchrl_falcon.config import flatten_keys, load_config, save_config, to_dict
 from torchrl_falcon.envs import MinefieldConfig, MinefieldEnv, Outcome
@@ -901,6 +902,13 @@ class FalconTrainer:
             return {}
         return {"propagation": self.propagation.state_dict()}
 
+    def _check_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
+        """Check the learner's checkpoint entries before anything is restored (raise ``CheckpointError``).
+
+        FALCON's networks are checked by their own ``load_state_dict`` and
+        ``run_guard.verify_derived_state``; a learner with counters of its own checks them here.
+        """
+
     def _load_learner_state(self, data: dict[str, Any], path: str | os.PathLike[str]) -> None:
         if self.propagation is None:
             return
@@ -910,7 +918,7 @@ class FalconTrainer:
         try:
             self.propagation.load_state_dict(state)
         except (KeyError, ValueError, RuntimeError) as exc:
-            raise CheckpointError(f"checkpoint {path}: the propagation buffers do not fit this config ({exc!r})") from exc
+            raise CheckpointError(f"checkpoint {path}: the propagation buffers do not fit this config ({_one_line(exc)})") from exc
 
     def _pre_reset(self, env: MinefieldEnv, step_td: TensorDictBase) -> None:
         """After a step, before reset: render a field whose trial just ended, if an image is due."""
@@ -1039,18 +1047,31 @@ class FalconTrainer:
         """Write the checkpoint atomically (the previous one is kept as ``.prev``)."""
         if not self.cfg.checkpoint.enabled and path is None:
             return None
+        if self.logger is not None:
+            # The events up to this checkpoint reach the disk first: a resume from it logs only
+            # later steps again, so any of them still in the writer's queue when the process is
+            # killed would be lost for good.
+            self.logger.experiment.flush()
         with run_guard.signals_deferred():  # a Ctrl-C/SIGTERM during the write waits for it
             return save_checkpoint(self.state_dict(), Path(path) if path is not None else self.checkpoint_path)
 
     def load(self, path: str | os.PathLike[str]) -> None:
         """Continue from a checkpoint (raises ``CheckpointError`` with what is wrong)."""
         data = load_checkpoint(path, map_location=self.cfg.run.device, required_keys=_REQUIRED_KEYS)
+        # A valid digest proves the file is what was saved, not that it makes sense: check every
+        # entry the resume indexes before anything is restored or written (checkpoint_schema).
+        check_training_state(data, path, columns=self.metrics_columns, eval_columns=self._eval_columns(),
+                             n_seeds=self.n_seeds, gym=self.gym,
+                             collector=not self.gym and isinstance(self.collector, FalconCollector))
+        self._check_learner_state(data, path)
         run_guard.check_resume_config(data["config"], self.cfg, path)  # same run: only run.trials & co. may change
-        run_guard.verify_derived_state(data["policy"], path)  # cached template norms match the templates
         try:
+            run_guard.verify_derived_state(data["policy"], path)  # cached template norms match the templates
             self.policy.load_state_dict(data["policy"])
-        except (RuntimeError, ValueError) as exc:
-            raise CheckpointError(f"checkpoint {path}: the networks do not fit this config ({exc})") from exc
+        except CheckpointError:
+            raise
+        except (RuntimeError, ValueError, TypeError, KeyError, IndexError) as exc:  # e.g. tensors that do not broadcast
+            raise CheckpointError(f"checkpoint {path}: the networks do not fit this config ({_one_line(exc)})") from exc
         t = data["trainer"]
         self.trials, self.env_steps, self.decisions = int(t["trials"]), int(t["env_steps"]), int(t["decisions"])
         self.wall_s = float(t["wall_s"])
@@ -1071,8 +1092,8 @@ class FalconTrainer:
         elif isinstance(self.collector, FalconCollector):
             try:
                 self.collector.load_state_dict(data["collector"])
-            except (KeyError, ValueError, RuntimeError) as exc:
-                raise CheckpointError(f"checkpoint {path}: the env state does not fit this config ({exc})") from exc
+            except (KeyError, ValueError, RuntimeError, TypeError, AttributeError, IndexError) as exc:
+                raise CheckpointError(f"checkpoint {path}: the env state does not fit this config ({_one_line(exc)})") from exc
         else:
             self._say("note: collector.kind='torchrl' cannot restore the trials in flight; they restart")
         self._load_learner_state(data, path)
@@ -1094,22 +1115,40 @@ class FalconTrainer:
     def _make_logger(self):
         from torchrl.record.loggers import TensorboardLogger
 
-        # The checkpoint at step T is written after the events of step T: purge only later ones.
-        # Batched seeds log each seed's rows at its own trial count: the fastest seed's is the
-        # last step written before the checkpoint (purging from the slowest one's would drop
-        # the faster seeds' events for good: they are not logged again).
-        last = max(self.seed_trials) if self.n_seeds > 1 else self._tb_step()
-        purge = last + 1 if self.trials > 0 or self.env_steps > 0 else None
+        purge = self._purge_step() if self.trials > 0 or self.env_steps > 0 else None
 
         class _Logger(TensorboardLogger):
             """TensorboardLogger writing into the run dir; on resume, events after the checkpoint are purged."""
 
             def _create_experiment(self):
+                from tensorboard.compat.proto.event_pb2 import Event, SessionLog
                 from torch.utils.tensorboard import SummaryWriter
 
-                return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge)
+                writer = SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge)
+                # Both TensorBoard readers drop the events at and after a SessionLog.START's step,
+                # but the web UI's (plugin_event_accumulator) takes the *first* START of a run
+                # for its beginning and purges only from the second on. SummaryWriter writes a
+                # START only with purge_step, so a run gets one at step 0 when it starts (the
+                # one the UI's reader skips), and a resume one more at its purge step besides
+                # SummaryWriter's: run dirs written before this START existed purge too (a
+                # second START at the same step drops nothing more).
+                start = Event(step=0 if purge is None else purge, wall_time=time.time(),
+                              session_log=SessionLog(status=SessionLog.START))
+                writer._get_file_writer().add_event(start)
+                writer.flush()
+                return writer
 
         return _Logger(exp_name=self.run_dir.name, log_dir=str(self.run_dir.parent))
+
+    def _purge_step(self) -> int:
+        """The first TensorBoard step a resume from the current state drops (and logs again).
+
+        The checkpoint at step T is written after the events of step T: purge only later ones.
+        Batched seeds log each seed's rows at its own trial count: the fastest seed's is the
+        last step written before the checkpoint (purging from the slowest one's would drop the
+        faster seeds' events for good: they are not logged again).
+        """
+        return (max(self.seed_trials) if self.n_seeds > 1 else self._tb_step()) + 1
 
     def _log_hparams(self) -> None:
         flat = flatten_keys(to_dict(self.cfg), _hparam_value)
@@ -1124,8 +1163,12 @@ class FalconTrainer:
             metrics["hparam/eval_return"] = self.eval_rows[-1]["return"]
             if not math.isnan(self.eval_rows[-1]["success_rate"]):
                 metrics["hparam/eval_success_rate"] = self.eval_rows[-1]["success_rate"]
+        # At the step a resume purges from (one past the last checkpoint's): every start of the
+        # run (interrupted, finished, resumed when finished) logs them, and the next resume drops
+        # the earlier ones, so the run shows its hparams once, with its latest metrics.
+        step = self._purge_step()
         try:
-            self.logger.experiment.add_hparams(flat, metrics, run_name=".", global_step=self._tb_step())
+            self.logger.experiment.add_hparams(flat, metrics, run_name=".", global_step=step)
         except TypeError:  # older torch: no global_step
             self.logger.experiment.add_hparams(flat, metrics, run_name=".")
 
@@ -1228,6 +1271,13 @@ def _fmt_num(v: Any) -> str:
 def _hparam_value(v: Any) -> Any:
     """TensorBoard hparams take bool/int/float/str; anything else (lists, None) as its text."""
     return v if isinstance(v, (bool, int, float, str)) else str(v)
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's text on one line (``load_state_dict`` lists its mismatches on many):
+    scripts/train.py reports an unusable checkpoint in one line."""
+    text = "; ".join(ln.strip() for ln in str(exc).splitlines() if ln.strip())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def _as_random_state(state: Any) -> tuple:
