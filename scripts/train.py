@@ -54,7 +54,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="override a config key, e.g. --set falcon.rho=[0.5,0.2,0.5] (repeatable)")
     p.add_argument("--logdir", help="root of the run directories (default: run.logdir, 'runs')")
     p.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint")
-    p.add_argument("--quiet", action="store_true", help="no progress bar; one log line per 100-trial block")
+    p.add_argument("--quiet", action="store_true", help="no progress bar: one line per block of logger.block_trials trials, one per greedy evaluation and a closing line")
     p.add_argument("--describe", action="store_true", help="print every config key with type, default and range, then exit")
     return p.parse_args(argv)
 

@@ -53,8 +53,10 @@ def test_gym_dqn_run_through_train_script(tmp_path, capsys) -> None:
     (run_dir,) = (tmp_path / "runs" / "fl").iterdir()
     rows = read(run_dir / "metrics.csv")
     assert tuple(rows[0]) == GYM_METRICS_COLUMNS
-    assert int(rows[-1]["env_steps"]) == 400
-    assert all(r["return"] == r["success"] for r in rows)  # FrozenLake: return 1 iff success (nan: no episode ended)
+    assert int(rows[-1]["env_steps"]) <= 400
+    # every row holds at least one finished episode: no row of nan means at the step budget (issue 28)
+    assert all(r["return"] != "nan" and r["length"] != "nan" for r in rows)
+    assert all(r["return"] == r["success"] for r in rows)  # FrozenLake: return 1 iff success
     episodes = [int(r["episodes"]) for r in rows]
     assert episodes == sorted(episodes) and all(e % 10 == 0 for e in episodes[:-1])
     ev = read(run_dir / "eval.csv")

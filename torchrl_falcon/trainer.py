@@ -492,8 +492,8 @@ class FalconTrainer:
                     self._end_seed_blocks(total)  # rows per seed
                 t_last = now
                 if self.n_seeds == 1 and (self.block.trials >= cfg.logger.block_trials or (
-                    self._finished(total) and (self.block.trials or (self.gym and self.block.env_steps))
-                )):  # gym: a last row at the step budget even if no episode ended since the previous one
+                    self._finished(total) and self.block.trials
+                )):  # a last, partial block only if an episode ended in it (no row of nan means)
                     self._end_block()
                 if self._per_seed_eval:
                     due = self._due_seeds(total)
@@ -536,19 +536,23 @@ class FalconTrainer:
             self.collector.shutdown(close_env=False)
             self._run_lock.release()  # last: the run dir is ours until every file is closed
         if status == "completed":
-            last = self.rows[-1] if self.rows else {}
-            unit = "episodes" if self.gym else "trials"
-            success = last.get("success", float("nan"))
-            seeds = ""
-            if self.n_seeds > 1 and self.rows:  # every seed's last row: the mean over seeds
-                final = {int(r["seed"]): r["success"] for r in self.rows}
-                success = sum(final.values()) / len(final)
-                seeds = f" (mean over {len(final)} seeds)"
-            self._say(
-                f"done: {self.trials} {unit} in {self.wall_s:.1f} s; last block success "
-                f"{100 * success:.1f}%{seeds}; run dir {self.run_dir}"
-            )
+            self._say(f"done: {self.trials} {'episodes' if self.gym else 'trials'} in {self.wall_s:.1f} s; "
+                      f"{self._last_block_text()}run dir {self.run_dir}")
         return TrainResult(status, self.run_dir, self.trials, self.env_steps, self.checkpoint_path, list(self.rows))
+
+    def _last_block_text(self) -> str:
+        """What the last block reached, for the closing line: its success (the mean of every seed's
+        last block with batched seeds), or its mean return where success is undefined (a gym env
+        without ``env.success_return``); empty when no block ended."""
+        if not self.rows:
+            return ""
+        last = {int(r.get("seed", 0)): r for r in self.rows}  # each seed's last row
+        seeds = f" (mean over {len(last)} seeds)" if self.n_seeds > 1 else ""
+        success = sum(r["success"] for r in last.values()) / len(last)
+        if not math.isnan(success):
+            return f"last block success {100 * success:.1f}%{seeds}; "
+        ret = sum(r.get("return", math.nan) for r in last.values()) / len(last)
+        return "" if math.isnan(ret) else f"last block return {ret:.3f}{seeds}; "
 
     @property
     def trials_per_seed(self) -> list[int]:
@@ -988,8 +992,8 @@ class FalconTrainer:
         if self.quiet:
             self._say(
                 f"episodes {row['episodes']:>6d}  steps {row['env_steps']:>8d}  return {row['return']:8.3f}  "
-                f"length {row['length']:6.1f}  success {100 * row['success']:5.1f}%  nodes {row['nodes']:7.1f}  "
-                f"eps {row['epsilon']:.3f}  {row['decisions_per_s']:7.0f} steps/s  {row['wall_s']:7.1f} s"
+                f"length {row['length']:6.1f}  " + ("" if math.isnan(row["success"]) else f"success {100 * row['success']:5.1f}%  ")
+                + f"{_nodes_text(row['nodes'])}eps {row['epsilon']:.3f}  {row['decisions_per_s']:7.0f} steps/s  {row['wall_s']:7.1f} s"
             )
         self.block = BlockStats()
 
@@ -1155,7 +1159,8 @@ class FalconTrainer:
         last = self.rows[-1] if self.rows else None
         metrics = {}
         if last is not None:
-            metrics["hparam/success_rate"] = last["success"]
+            if not math.isnan(last["success"]):  # nan: a gym env without env.success_return
+                metrics["hparam/success_rate"] = last["success"]
             if not math.isnan(last.get("normalized_step", math.nan)):
                 metrics["hparam/normalized_step"] = last["normalized_step"]
         metrics["hparam/trials"] = float(self.trials)
@@ -1199,7 +1204,7 @@ class FalconTrainer:
         return (
             f"trials {row['trials']:>6d}  success {100 * row['success']:5.1f}%  mine {100 * row['hit_mine']:5.1f}%  "
             f"collision {100 * row['collision']:5.1f}%  timeout {100 * row['timeout']:5.1f}%  "
-            f"norm_step {'  n/a' if math.isnan(ns) else f'{ns:5.3f}'}  nodes {row['nodes']:7.1f}  "
+            f"norm_step {'  n/a' if math.isnan(ns) else f'{ns:5.3f}'}  {_nodes_text(row['nodes'])}"
             f"eps {row['epsilon']:.3f}  {row['decisions_per_s']:7.0f} dec/s  {row['wall_s']:7.1f} s"
         )
 
@@ -1226,22 +1231,28 @@ class FalconTrainer:
         )
 
     def _update_bar(self, pbar) -> None:
+        """The bar's figures: the running block's success (else the last block's), the learner's,
+        the speed and the latest greedy evaluation; a figure not yet known is left out, not nan."""
         b = self.block
-        if b.trials:
-            success = b.success / b.trials
-        elif self.rows:
-            success = self.rows[-1]["success"]
-        else:
-            success = math.nan
-        dps = b.decisions / b.wall_s if b.wall_s > 0 else math.nan
+        last = self.rows[-1] if self.rows else {}
+        success = b.success / b.trials if b.trials else last.get("success", math.nan)
+        dps = b.decisions / b.wall_s if b.wall_s > 0 else last.get("decisions_per_s", math.nan)
+        shown = {"success": f"{100 * success:.1f}%", **self._bar_learner(), "dec_s": f"{dps:.0f}", "eval": self._eval_text()}
         pbar.n = self.env_steps if self.gym and self.cfg.run.env_steps else self.trials
-        pbar.set_postfix(
-            success=f"{100 * success:.1f}%",
-            **self._bar_learner(),
-            dec_s=f"{dps:.0f}",
-            refresh=False,
-        )
+        pbar.set_postfix({k: v for k, v in shown.items() if v and "nan" not in v}, refresh=False)
         pbar.refresh()
+
+    def _eval_text(self) -> str:
+        """The latest greedy evaluation for the bar: success (mean over seeds), else the mean return."""
+        if not self.eval_rows:
+            return ""
+        unit = self._eval_unit_key()
+        latest = max(r[unit] for r in self.eval_rows)
+        rows = [r for r in self.eval_rows if r[unit] == latest]
+        success = sum(r["success_rate"] for r in rows) / len(rows)
+        if not math.isnan(success):
+            return f"{100 * success:.1f}%@{latest}"
+        return f"{sum(r['return'] for r in rows) / len(rows):.3g}@{latest}"
 
     # ------------------------------------------------------------------ Ctrl-C
     def _install_sigint(self):
@@ -1259,6 +1270,11 @@ class FalconTrainer:
 # ============================================================================================
 # helpers
 # ============================================================================================
+
+
+def _nodes_text(nodes: float) -> str:
+    """The block line's node count; nothing for a learner without nodes (DQN: nan)."""
+    return "" if math.isnan(nodes) else f"nodes {nodes:7.1f}  "
 
 
 def _fmt_num(v: Any) -> str:
