@@ -606,6 +606,9 @@ def from_dict(schema_cls: type[T], data: Mapping[str, Any], *, path: str = "") -
     if not isinstance(data, Mapping):
         where = f"section {path!r}" if path else "config"
         raise ConfigError(f"{where}: expected a mapping (key: value), got {type(data).__name__} {_fmt(data)}")
+    prepare = getattr(schema_cls, "config_prepare", None)
+    if callable(prepare):  # a schema's own step on the plain data (TrainConfig: falcon.preset fills keys)
+        data = prepare(data)
     cfg = copy.deepcopy(_template(schema_cls))
     errors: list[str] = []
     _merge(cfg, schema_cls, data, path, errors, schema_cls if not path else None)

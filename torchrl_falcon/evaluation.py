@@ -116,10 +116,11 @@ class Evaluator:
     def _build(self) -> None:
         cfg = self.cfg
         if self.gym:
-            import gymnasium as gym
+            from torchrl_falcon.gym_envs import make_gymnasium_env, registered_spec
 
-            limit = cfg.eval.max_steps or cfg.env.max_episode_steps or gym.spec(cfg.env.id).max_episode_steps
-            self.envs = [gym.make(cfg.env.id, max_episode_steps=limit, **cfg.env.kwargs) for _ in range(self.episodes)]
+            # the training env's gymnasium env (env.wrappers, FlattenSpaces), with the eval time limit
+            limit = cfg.eval.max_steps or cfg.env.max_episode_steps or registered_spec(cfg.env.id).max_episode_steps
+            self.envs = [make_gymnasium_env(cfg.env, max_episode_steps=limit) for _ in range(self.episodes)]
             self.max_steps = int(limit)
             return
         from torchrl_falcon.envs import MinefieldEnv

@@ -287,7 +287,10 @@ class FalconPolicy(TensorDictModuleBase):
             config: the TD-FALCON parameters (default ``TDFalconConfig()``: the paper's).
             shared: one network for all agents (default: one per agent, the paper).
             preset: ``"tabular"`` or ``"continuous"``: a config from
-                :func:`torchrl_falcon.presets.falcon_preset` (instead of ``config``).
+                :func:`torchrl_falcon.presets.preset_for_env` (instead of ``config``): the
+                tabular state vigilance counted from the env's one-hot blocks, and a warning
+                when the input breaks the preset's assumptions (also for a ``config`` whose
+                ``preset`` attribute names one, as the trainer's ``falcon`` section).
             epsilon: exploration rate in [0, 1].
             seed: seeds the networks' generator (exploration, tie-breaks).
             networks_per_env: one set of networks per env of the batch (``per_env=True``;
@@ -307,9 +310,13 @@ class FalconPolicy(TensorDictModuleBase):
                     "FalconPolicy.from_env: pass config or preset, not both "
                     "(falcon_preset(name, **changes) gives a preset with changed fields)"
                 )
-            from torchrl_falcon.presets import falcon_preset
+            from torchrl_falcon.presets import preset_for_env
 
-            config = falcon_preset(preset)
+            config = preset_for_env(preset, env)
+        elif getattr(config, "preset", None) is not None:
+            from torchrl_falcon.presets import check_env
+
+            check_env(config.preset, config, env)
         layout = env_layout(env, **key_overrides)
         num_envs = None
         if networks_per_env:

@@ -72,7 +72,7 @@ class RunConfig:
 
 
 #: The gym-only keys of ``env`` (every other ``env`` key is :class:`MinefieldConfig`'s).
-GYM_KEYS = ("kind", "id", "kwargs", "max_episode_steps", "inputs", "obs_low", "obs_high", "obs_clamp", "success_return")
+GYM_KEYS = ("kind", "id", "kwargs", "max_episode_steps", "inputs", "obs_low", "obs_high", "obs_clamp", "success_return", "wrappers")
 #: MinefieldConfig keys that also apply to gym envs.
 _SHARED_ENV_KEYS = ("num_envs", "seed", "device")
 
@@ -102,6 +102,14 @@ class EnvConfig(MinefieldConfig):
     success_return: float | None = field(
         default=None, metadata={"help": "gym: an episode succeeds when its return >= this (null: no success rate)"}
     )
+    wrappers: list[dict[str, Any]] = field(
+        default_factory=list,
+        metadata={
+            "help": "gym: gymnasium wrappers applied in order after gymnasium.make, each {path: package.module.Wrapper, "
+            "kwargs: {...}}, e.g. [{path: gymnasium.wrappers.FlattenObservation}]; a Tuple / Dict observation is then "
+            "flattened by torchrl_falcon.gym_envs.FlattenSpaces (docs/your_env.md)"
+        },
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -128,16 +136,66 @@ class EnvConfig(MinefieldConfig):
         for name in ("obs_low", "obs_high", "obs_clamp"):
             if getattr(self, name) not in (None, False) and self.inputs != "falcon":
                 raise ValueError(f"env.{name} is set but env.inputs is {self.inputs!r}: bounds are used by inputs: falcon only")
+        if self.wrappers:
+            self._check_wrappers()
+
+    def _check_wrappers(self) -> None:
+        """Each ``env.wrappers`` entry imports and takes its kwargs: checked by building the
+        gymnasium env with them once (closed again), so a refusal is a config error at load."""
+        from torchrl_falcon.gym_envs import make_gymnasium_env, wrapper_problem
+
+        for i, entry in enumerate(self.wrappers):
+            found = wrapper_problem(i, entry)
+            if isinstance(found, str):
+                raise ValueError(found)
+        make_gymnasium_env(self).close()
 
     def minefield(self) -> MinefieldConfig:
         """The :class:`MinefieldConfig` part (what ``MinefieldEnv`` takes)."""
         return MinefieldConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(MinefieldConfig) if f.init})
 
 
+def _gym_blocks(env: Any) -> int:
+    """One-hot blocks of a gym env section's observation (0 where it cannot be built)."""
+    if not isinstance(env, dict) or env.get("kind") != "gym" or not isinstance(env.get("id"), str):
+        return 0
+    from torchrl_falcon.gym_envs import make_gymnasium_env
+    from torchrl_falcon.presets import space_blocks
+
+    try:
+        cfg = EnvConfig(**{k: v for k, v in env.items() if k in _ENV_DEFAULTS})
+        gym_env = make_gymnasium_env(cfg)
+    except Exception:  # validation reports the env's problem with its own message
+        return 0
+    try:
+        return space_blocks(gym_env.observation_space)
+    finally:
+        gym_env.close()
+
+
 _ENV_DEFAULTS: dict[str, Any] = {
     f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())  # type: ignore[misc]
     for f in dataclasses.fields(EnvConfig)
 }
+
+
+@dataclass
+class FalconSection(TDFalconConfig):
+    """The ``falcon`` section: :class:`TDFalconConfig` plus ``preset``.
+
+    ``preset`` fills every ``falcon`` key the config does not set with the preset's value
+    (:func:`torchrl_falcon.presets.preset_fields`; ``tabular``: the state vigilance counted
+    from the gym env's observation) when the config is loaded (:meth:`TrainConfig.config_prepare`),
+    so the saved ``config.yaml`` lists the values used.
+    """
+
+    preset: Literal["tabular", "continuous"] | None = field(
+        default=None,
+        metadata={
+            "help": "fill the falcon keys this config does not set from a preset (torchrl_falcon/presets.py): tabular "
+            "(one-hot states; rho[0] from the gym observation's one-hot blocks) or continuous (a Box); null: none"
+        },
+    )
 
 
 @dataclass
@@ -283,7 +341,7 @@ class TrainConfig:
     )
     run: RunConfig = field(default_factory=RunConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
-    falcon: TDFalconConfig = field(default_factory=TDFalconConfig)
+    falcon: FalconSection = field(default_factory=FalconSection)
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
     agents: AgentsConfig = field(default_factory=AgentsConfig)
     td: TDConfig = field(default_factory=TDConfig)
@@ -297,6 +355,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if type(self.env) is MinefieldConfig:  # built in code with the plain minefield config
             self.env = EnvConfig(**{f.name: getattr(self.env, f.name) for f in dataclasses.fields(MinefieldConfig) if f.init})
+        if type(self.falcon) is TDFalconConfig:  # likewise: the section has the preset key too
+            self.falcon = FalconSection(**{f.name: getattr(self.falcon, f.name) for f in dataclasses.fields(TDFalconConfig) if f.init})
         gym = self.env.kind == "gym"
         if self.run.env_steps is not None and not gym:
             raise ValueError(
@@ -327,6 +387,20 @@ class TrainConfig:
                 f"agents.complement_parts lists {missing} but env.obs_parts={self.env.obs_parts} leaves them out of the "
                 f"observation; allowed parts here: {list(self.env.included_parts)}"
             )
+
+    @classmethod
+    def config_prepare(cls, data: Any) -> Any:
+        """Plain config data before validation (``config.from_dict`` calls it): ``falcon.preset``
+        fills the falcon keys not given. Anything invalid is left for validation to report."""
+        falcon = data.get("falcon") if isinstance(data, dict) else None
+        if not isinstance(falcon, dict) or falcon.get("preset") not in ("tabular", "continuous"):
+            return data
+        from torchrl_falcon.presets import preset_fields
+
+        name = falcon["preset"]
+        blocks = _gym_blocks(data.get("env")) if name == "tabular" and "rho" not in falcon else 1
+        filled = {k: list(v) if isinstance(v, tuple) else v for k, v in preset_fields(name, one_hot_blocks=blocks or 1).items()}
+        return {**data, "falcon": {**filled, **falcon}}
 
     def _check_batched_seeds(self) -> None:
         """``run.seeds > 1``: one minefield field per seed, FALCON networks (DQN: parameters, replay) per field."""

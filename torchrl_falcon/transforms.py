@@ -13,7 +13,21 @@ TorchRL observations there and rewrites the observation spec to match:
   index with ``categorical_action_encoding=True``): one-hot, ``[*B] -> [*B, n]``;
   ``MultiCategorical``: one one-hot block per entry, concatenated;
 - an already one-hot observation (``OneHot``/``MultiOneHot``/``Binary``, GymEnv's default
-  for a ``Discrete`` space): cast to float.
+  for a ``Discrete`` space): cast to float;
+- an integer Box TorchRL calls unbounded because its bounds are the dtype's (a gymnasium
+  ``Box(0, 255, dtype=uint8)`` image becomes ``UnboundedDiscrete``): scaled by the bounds the
+  spec still carries (0 and 255); explicit ``low=`` / ``high=`` replace them. Integers wider
+  than 16 bits at their dtype's limits count as unbounded.
+
+A gymnasium ``Tuple`` / ``Dict`` observation cannot reach a transform (TorchRL's
+``GymWrapper`` fails on a ``Tuple`` at reset): wrap the gymnasium env in
+:class:`~torchrl_falcon.gym_envs.FlattenSpaces` first (``env.kind: gym`` does), which gives a
+``MultiDiscrete`` (one one-hot block per entry here) or a flat ``Box``.
+
+:attr:`FalconInputs.layout` (:class:`InputLayout`) counts what the input is made of: one-hot
+blocks, scaled Box dimensions, binary dimensions. The presets read it
+(:func:`torchrl_falcon.presets.preset_for_env`): two states of ``k`` one-hot blocks that share
+``k - 1`` of them match at ``(k - 1) / k``.
 
 A value outside the bounds raises (nothing is silently clamped) unless ``clamp=True``.
 
@@ -46,7 +60,7 @@ from torchrl.data import (
 )
 from torchrl.envs.transforms import Transform
 
-__all__ = ["FalconInputs"]
+__all__ = ["FalconInputs", "InputLayout"]
 
 NestedKey = str | tuple[str, ...]
 Bound = float | Sequence[float | None] | torch.Tensor | None
@@ -64,6 +78,35 @@ class _Map:
     span: torch.Tensor | None = None  # scale: high - low
     n: int = 0  # one_hot: categories; multi_one_hot: total width
     offsets: torch.Tensor | None = None  # multi_one_hot: first column of each entry's block
+    blocks: int = 0  # one-hot blocks of the output (per batch entry)
+    binary: bool = False  # cast of a Binary spec (bits, not one-hot blocks)
+    integer: bool = False  # scale of an integer spec (e.g. image pixels)
+
+
+@dataclass(frozen=True)
+class InputLayout:
+    """What a :class:`FalconInputs` output is made of, per batch entry (summed over its keys).
+
+    Attributes:
+        blocks: one-hot blocks (a Discrete state: 1; a MultiDiscrete / flattened Tuple of
+            ``k`` discrete values: ``k``). Without complement coding a one-hot state of
+            ``k`` blocks matches a node learned from another state at (shared blocks) / ``k``.
+        one_hot_dims: the dimensions of those blocks.
+        scaled_dims: Box dimensions scaled by their bounds; ``integer_dims`` of them from an
+            integer spec (pixels).
+        binary_dims: Binary (MultiBinary) bits, cast to float.
+    """
+
+    blocks: int = 0
+    one_hot_dims: int = 0
+    scaled_dims: int = 0
+    integer_dims: int = 0
+    binary_dims: int = 0
+
+    @property
+    def dims(self) -> int:
+        """The input width."""
+        return self.one_hot_dims + self.scaled_dims + self.binary_dims
 
 
 def _bound(value: Bound, like: torch.Tensor, name: str) -> torch.Tensor:
@@ -84,6 +127,28 @@ def _bound(value: Bound, like: torch.Tensor, name: str) -> torch.Tensor:
             f"shape {list(like.shape)} (give a number or one entry per observation dimension)"
         ) from exc
     return torch.where(torch.isnan(t), like, t)
+
+
+def _spec_bounds(spec: Bounded | Unbounded) -> tuple[torch.Tensor, torch.Tensor]:
+    """The spec's bounds (float64); +-inf where it has none.
+
+    An ``Unbounded`` integer spec still carries its dtype's range as bounds (TorchRL calls a
+    gymnasium ``Box(0, 255, uint8)`` unbounded because its bounds are the dtype's): kept for
+    8- and 16-bit dtypes, where they are the data's real range (pixels), and +-inf for wider
+    integers, whose limits are no data range.
+    """
+    space = getattr(spec, "space", None)
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    if isinstance(low, torch.Tensor) and isinstance(high, torch.Tensor):
+        low, high = low.double().expand(spec.shape), high.double().expand(spec.shape)
+        if isinstance(spec, Unbounded) and not spec.dtype.is_floating_point:
+            wide = torch.iinfo(spec.dtype).bits > 16 if spec.dtype != torch.bool else False
+            if wide:
+                info = torch.iinfo(spec.dtype)
+                low = torch.where(low <= info.min, -torch.inf, low)
+                high = torch.where(high >= info.max, torch.inf, high)
+        return low.clone(), high.clone()
+    return torch.full(spec.shape, -torch.inf, dtype=torch.float64), torch.full(spec.shape, torch.inf, dtype=torch.float64)
 
 
 class FalconInputs(Transform):
@@ -117,44 +182,81 @@ class FalconInputs(Transform):
         self.high = high
         self.clamp = bool(clamp)
         self._maps: dict[NestedKey, _Map] = {}
+        self._widths: dict[NestedKey, int] = {}  # per-entry output width (of the last dim)
 
     # ------------------------------------------------------------------ specs
     def _make_map(self, spec: TensorSpec, key: NestedKey) -> _Map:
         name = type(spec).__name__
-        if isinstance(spec, (OneHot, MultiOneHot, Binary)):
-            return _Map("cast")
+        if isinstance(spec, MultiOneHot):
+            return _Map("cast", blocks=len(spec.nvec))
+        if isinstance(spec, OneHot):
+            return _Map("cast", blocks=1)
+        if isinstance(spec, Binary):
+            return _Map("cast", binary=True)
         if isinstance(spec, MultiCategorical):
             nvec = spec.nvec.reshape(-1, spec.shape[-1])
             if not bool((nvec == nvec[0]).all()):
                 raise ValueError(f"FalconInputs: the MultiCategorical observation at {key!r} has different nvec per batch entry")
             nvec = nvec[0].long()
             offsets = torch.cumsum(nvec, 0) - nvec
-            return _Map("multi_one_hot", n=int(nvec.sum()), offsets=offsets.to(spec.device))
+            return _Map("multi_one_hot", n=int(nvec.sum()), offsets=offsets.to(spec.device), blocks=int(nvec.numel()))
         if isinstance(spec, Categorical):
-            return _Map("one_hot", n=int(spec.space.n))
+            return _Map("one_hot", n=int(spec.space.n), blocks=1)
         if isinstance(spec, (Bounded, Unbounded)):
-            like_low = spec.space.low.double() if isinstance(spec, Bounded) else torch.full(spec.shape, -torch.inf, dtype=torch.float64)
-            like_high = spec.space.high.double() if isinstance(spec, Bounded) else torch.full(spec.shape, torch.inf, dtype=torch.float64)
+            like_low, like_high = _spec_bounds(spec)
             low = _bound(self.low, like_low, "low")
             high = _bound(self.high, like_high, "high")
-            unbounded = ~torch.isfinite(low) | ~torch.isfinite(high) | (low.abs() >= _HUGE) | (high.abs() >= _HUGE)
-            if bool(unbounded.any()):
-                dims = unbounded.reshape(-1, unbounded.shape[-1]).any(0).nonzero().flatten().tolist() if unbounded.dim() else [0]
+            no_low = ~torch.isfinite(low) | (low.abs() >= _HUGE)
+            no_high = ~torch.isfinite(high) | (high.abs() >= _HUGE)
+            if bool((no_low | no_high).any()):
+                def dims(m: torch.Tensor) -> list[int]:
+                    return m.reshape(-1, m.shape[-1]).any(0).nonzero().flatten().tolist() if m.dim() else ([0] if bool(m) else [])
+
+                sides = [
+                    f"{side} in dimension(s) {dims(mask)} ({f'{arg}= leaves them unbounded (None / nan entries)' if given is not None else f'no {arg}= given'})"
+                    for side, arg, mask, given in (("below", "low", no_low, self.low), ("above", "high", no_high, self.high))
+                    if bool(mask.any())
+                ]
                 raise ValueError(
-                    f"FalconInputs: the {name} observation at {key!r} is unbounded in dimension(s) {dims} "
-                    "(no explicit bound, and the spec's is +-inf or +-float32 max), so it cannot be scaled into [0, 1]. "
-                    "Pass explicit bounds: FalconInputs(low=..., high=...) (a number or one entry per "
+                    f"FalconInputs: the {name} observation at {key!r} ({spec.dtype}) is unbounded {' and '.join(sides)}: "
+                    "the spec's bound is +-inf, +-float32 max or a wide integer's limit, so it cannot be scaled into [0, 1]. "
+                    "Pass explicit bounds on both sides: FalconInputs(low=..., high=...) (a number or one entry per "
                     "dimension; None keeps the spec's bound), and clamp=True if values may exceed them"
                 )
             if bool((high <= low).any()):
                 raise ValueError(f"FalconInputs: the bounds of {key!r} need low < high in every dimension, got low={low.tolist()} high={high.tolist()}")
             dtype = torch.get_default_dtype()
-            return _Map("scale", low=low.to(dtype), span=(high - low).to(dtype))
+            integer = not (spec.dtype.is_floating_point or spec.dtype.is_complex)
+            return _Map("scale", low=low.to(dtype), span=(high - low).to(dtype), integer=integer)
+        hint = ""
+        if type(spec).__name__.startswith("Stacked") or isinstance(spec, Composite):
+            hint = (
+                " A gymnasium Tuple or Dict observation becomes such a spec: wrap the gymnasium env in "
+                "torchrl_falcon.gym_envs.FlattenSpaces before GymWrapper, e.g. GymWrapper(FlattenSpaces("
+                "gymnasium.make(...)), categorical_action_encoding=True) (env.kind: gym does it itself; docs/your_env.md)"
+            )
         raise ValueError(
             f"FalconInputs: cannot map the {name} observation at {key!r} ({spec.dtype}, shape {list(spec.shape)}) "
             "into [0, 1]: supported are Boxes (Bounded, or Unbounded with explicit low= and high=), "
-            "Categorical / MultiCategorical (one-hot encoded) and OneHot / Binary (cast to float)"
+            "Categorical / MultiCategorical (one-hot encoded) and OneHot / Binary (cast to float)." + hint
         )
+
+    @property
+    def layout(self) -> InputLayout:
+        """What the mapped input is made of (:class:`InputLayout`); needs the env's specs."""
+        self._ensure_maps()
+        total: dict[str, int] = dict.fromkeys(("blocks", "one_hot_dims", "scaled_dims", "integer_dims", "binary_dims"), 0)
+        for key, m in self._maps.items():
+            width = int(self._widths[key])
+            total["blocks"] += m.blocks
+            if m.kind in ("one_hot", "multi_one_hot") or (m.kind == "cast" and not m.binary):
+                total["one_hot_dims"] += width
+            elif m.kind == "cast":
+                total["binary_dims"] += width
+            else:
+                total["scaled_dims"] += width
+                total["integer_dims"] += width if m.integer else 0
+        return InputLayout(**total)
 
     def _out_spec(self, spec: TensorSpec, m: _Map) -> Bounded:
         shape = spec.shape
@@ -175,7 +277,8 @@ class FalconInputs(Transform):
                 raise KeyError(f"FalconInputs: the env has no observation spec at {in_key!r}; its observation specs are {present}; pass in_keys=[...]") from None
             m = self._make_map(spec, in_key)
             maps[in_key] = m
-            observation_spec[out_key] = self._out_spec(spec, m)
+            observation_spec[out_key] = out = self._out_spec(spec, m)
+            self._widths[in_key] = out.shape[-1] if len(out.shape) else 1
         self._maps = maps
         return observation_spec
 
