@@ -216,7 +216,7 @@ def preset_warnings(name: str, config: TDFalconConfig, layout: InputLayout) -> l
                 f"falcon preset 'continuous' assumes a Box observation, but the input is {k} one-hot block(s): "
                 "use preset 'tabular'"
             )
-        elif d and (1.0 - rho) * d >= 1.0:
+        elif d and (1.0 - rho) * d >= 1.0 - 1e-9:  # 0.1 * 10 is 0.999... in floats
             out.append(
                 f"falcon preset 'continuous' with rho[0]={rho:.3g} on {d} input dimensions: a node may cover states "
                 f"that differ by up to {(1.0 - rho) * d:.3g} (L1, in [0, 1] units), i.e. in whole dimensions (pixels of "
