@@ -97,7 +97,7 @@ def test_uint8_image_keeps_its_bounds_and_scales_by_255() -> None:
 
 def test_a_wide_integer_is_unbounded_and_the_message_names_the_missing_side() -> None:
     env = _wrapped(spaces.Box(np.iinfo(np.int64).min, np.iinfo(np.int64).max, (2,), np.int64), high=10)
-    with pytest.raises(ValueError, match=r"unbounded below in dimension\(s\) \[0, 1\] \(no low= given\)") as e:
+    with pytest.raises(ValueError, match=r"unbounded in dimension\(s\) \[0, 1\] \(below \[0, 1\]: no low= given\)") as e:
         env.observation_spec  # noqa: B018
     assert "above" not in str(e.value)  # high= was given: not reported as unbounded
 

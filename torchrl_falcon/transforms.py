@@ -213,12 +213,13 @@ class FalconInputs(Transform):
                     return m.reshape(-1, m.shape[-1]).any(0).nonzero().flatten().tolist() if m.dim() else ([0] if bool(m) else [])
 
                 sides = [
-                    f"{side} in dimension(s) {dims(mask)} ({f'{arg}= leaves them unbounded (None / nan entries)' if given is not None else f'no {arg}= given'})"
+                    f"{side} {dims(mask)}: {f'{arg}= leaves them unbounded (None / nan entries)' if given is not None else f'no {arg}= given'}"
                     for side, arg, mask, given in (("below", "low", no_low, self.low), ("above", "high", no_high, self.high))
                     if bool(mask.any())
                 ]
                 raise ValueError(
-                    f"FalconInputs: the {name} observation at {key!r} ({spec.dtype}) is unbounded {' and '.join(sides)}: "
+                    f"FalconInputs: the {name} observation at {key!r} ({spec.dtype}) is unbounded in dimension(s) "
+                    f"{dims(no_low | no_high)} ({'; '.join(sides)}): "
                     "the spec's bound is +-inf, +-float32 max or a wide integer's limit, so it cannot be scaled into [0, 1]. "
                     "Pass explicit bounds on both sides: FalconInputs(low=..., high=...) (a number or one entry per "
                     "dimension; None keeps the spec's bound), and clamp=True if values may exceed them"
