@@ -46,7 +46,17 @@ SLOW_PYTHON = {
     ("docs/training.md", "FalconCollector(env, policy, total_frames="),
 }
 #: What a python block must print: (file, a line of the block) -> a substring of its output.
-PRINTS = {("README.md", 'GymEnv("CliffWalking-v1"'): "-13."}
+PRINTS = {
+    ("README.md", 'GymEnv("CliffWalking-v1"'): "-13.",
+    # docs/your_env.md: one example per observation kind, each printing what FalconInputs / the preset made of it
+    ("docs/your_env.md", "FalconInputs(low=[-2.4"): "blocks=0, one_hot_dims=0, scaled_dims=4",
+    ("docs/your_env.md", '"FrozenLake-v1", is_slippery=False'): "blocks=1, one_hot_dims=16",
+    ("docs/your_env.md", "MultiDiscrete([5, 5, 5, 4])"): "rho: (0.875, 0.2, 0.0)",
+    ("docs/your_env.md", 'FlattenSpaces(gym.make("Blackjack-v1"))'): "blocks=3, one_hot_dims=45",
+    ("docs/your_env.md", 'Path("blackjack.yaml")'): "rho: (0.8333",
+    ("docs/your_env.md", '{"row": int(s) // 12'): "rho: (0.75, 0.2, 0.0)",
+    ("docs/your_env.md", "TinyGrid-v0"): "scaled_dims=9, integer_dims=9",
+}
 #: Commands of other programs: their first word -> why they are not run.
 EXTERNAL = {"tensorboard": "TensorBoard's own viewer (a server)"}
 

@@ -281,3 +281,15 @@ def test_an_image_through_the_trainer_config(tmp_path, monkeypatch) -> None:
         assert isinstance(env.observation_spec, Composite)
     finally:
         gym.registry.pop("TinyImage-v0")
+
+
+# --------------------------------------------------------------------------- docs/your_env.md
+def test_your_env_page_has_one_example_per_observation_kind() -> None:
+    """The page's examples run in tests/test_docs.py (with the output each must print); here: every kind has one."""
+    import re
+
+    text = (ROOT / "docs" / "your_env.md").read_text(encoding="utf-8")
+    sections = dict(re.findall(r"^## (\S+)[^\n]*\n(.*?)(?=^## |\Z)", text, re.S | re.M))
+    for kind in ("Box", "Discrete", "MultiDiscrete", "Tuple", "Dict", "Image"):
+        assert kind in sections, f"docs/your_env.md has no section '## {kind} ...'"
+        assert "```python" in sections[kind] and "FalconPolicy.from_env" in sections[kind], kind
