@@ -78,6 +78,9 @@ def test_a_stacked_observation_names_the_fix() -> None:
     env = GymEnv("Blackjack-v1", categorical_action_encoding=True)
     with pytest.raises(ValueError, match=r"Stacked.*FlattenSpaces"):
         TransformedEnv(env, FalconInputs()).observation_spec  # noqa: B018
+    as_dict = GymWrapper(_Env(spaces.Dict({"a": spaces.Discrete(2), "b": spaces.Discrete(3)})), categorical_action_encoding=True)
+    with pytest.raises(KeyError, match=r"no observation spec at 'observation'.*FlattenSpaces"):
+        TransformedEnv(as_dict, FalconInputs()).observation_spec  # noqa: B018
 
 
 # --------------------------------------------------------------------------- integer images

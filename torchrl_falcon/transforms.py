@@ -275,7 +275,11 @@ class FalconInputs(Transform):
                 spec = observation_spec[in_key]
             except KeyError:
                 present = list(observation_spec.keys(include_nested=True, leaves_only=True))
-                raise KeyError(f"FalconInputs: the env has no observation spec at {in_key!r}; its observation specs are {present}; pass in_keys=[...]") from None
+                raise KeyError(
+                    f"FalconInputs: the env has no observation spec at {in_key!r}; its observation specs are {present}; "
+                    "pass in_keys=[...], or, for a gymnasium Dict observation (one spec per key), wrap the gymnasium env "
+                    "in torchrl_falcon.gym_envs.FlattenSpaces before GymWrapper (docs/your_env.md)"
+                ) from None
             m = self._make_map(spec, in_key)
             maps[in_key] = m
             observation_spec[out_key] = out = self._out_spec(spec, m)
