@@ -19,6 +19,7 @@ nav:
       - Architecture: architecture.md
       - The minefield: minefield.md
       - Training: training.md
+      - Your env: your_env.md
       - Baselines: baselines.md
   - Results:
       - Reproduction and tuning: results.md
