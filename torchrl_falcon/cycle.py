@@ -16,7 +16,8 @@ random draws in the same order, too: the numba path draws its uniforms many deci
 time under a generator lease (:meth:`FusionART.lease_generator`), and any other use of the
 generator (another call, a checkpoint) first rewinds it to where one draw per call would
 have left it. Bad values (a NaN observation, a reward outside ``q_range``, an action out of
-range, an all-false mask) raise the public calls' errors. One refinement: the Q values of the
+range, an all-false mask) raise the public calls' errors, having learned nothing and used no
+random draw (the generator is where it was). One refinement: the Q values of the
 last act are the next update's Q(state, .) unless the network changed in between (another
 writer, a ``load_state_dict``: FusionART's cache key moved), when the update computes them from
 the current network (``q_values=None``).
@@ -52,8 +53,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from torchrl_falcon.fusion_art import CapacityError
+
 if TYPE_CHECKING:
     from torchrl_falcon.td_falcon import TDFalcon, TDUpdate
+
+_REFUSALS = (ValueError, TypeError, CapacityError)  # a refused call: nothing learned, no draw kept
 
 _ALIGN = 64  # bytes: each buffer starts on its own cache line
 
@@ -197,8 +202,8 @@ class FalconCycle:
         calls = self._bound()
         if calls is None:
             self._act(self.falcon.act)
-        elif calls.call(0) != 0:  # (0: OK) refused: the act's draws are spent, the torch path raises
-            self._act(self.falcon.torch_backend.act)
+        elif calls.call(0) != 0:  # (0: OK) refused, no draw used: the public act raises (and puts its draws back)
+            self._act(self.falcon.act)
         self._began = True
         return self._action
 
@@ -219,9 +224,9 @@ class FalconCycle:
         if st == 8:  # ACTED + OK
             self._last_raw = True
             return self._action
-        if st == 9:  # learned; the act refused (its draws spent): the torch path's act raises
+        if st == 9:  # learned; the act refused (the kernel checks the act first: not expected): the public act raises
             self._last, self._last_raw = calls.update(), False
-            self._act(self.falcon.torch_backend.act)
+            self._act(self.falcon.act)
             return self._action
         self._general_step()
         return self._action
@@ -238,11 +243,17 @@ class FalconCycle:
         else:
             falcon = self.falcon
             next_action = None
-            if self._sarsa:  # SARSA's update reads Q(s', a'): the next action is drawn first, as in the two calls
-                next_action, _ = falcon.act(self._obs, self._eps_arg, self._mask_arg())
-            self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated,
-                                       next_action_mask=None if self._sarsa else self._mask_arg(), active=self._active_arg(),
-                                       q_values=self._q_arg(), next_action=next_action)
+            saved = falcon.generator.get_state() if self._sarsa else None
+            try:
+                if self._sarsa:  # SARSA's update reads Q(s', a'): the next action is drawn first, as in the two calls
+                    next_action, _ = falcon.act(self._obs, self._eps_arg, self._mask_arg())
+                self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated,
+                                           next_action_mask=None if self._sarsa else self._mask_arg(), active=self._active_arg(),
+                                           q_values=self._q_arg(), next_action=next_action)
+            except _REFUSALS:
+                if saved is not None:  # a refused update: the act's draws go back too (nothing happened)
+                    falcon.generator.set_state(saved)
+                raise
             self._last_raw = False
             self._q_key = None  # the Q buffer is the state's, not obs's: the next act replaces it
             if self._calls is not None:
@@ -346,9 +357,14 @@ class FalconCycle:
         falcon, mask, active = self.falcon, self._mask_arg(), self._active_arg()
         q = self._q_arg()
         if self._sarsa:  # the next action first: SARSA learns Q(s', a')
-            next_action, next_q = falcon.act(self._obs, self._eps_arg, mask)
-            self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated, active=active,
-                                       q_values=q, next_action=next_action)
+            saved = falcon.generator.get_state()
+            try:
+                next_action, next_q = falcon.act(self._obs, self._eps_arg, mask)
+                self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated, active=active,
+                                           q_values=q, next_action=next_action)
+            except _REFUSALS:  # a refused update: the act's draws go back too (nothing happened)
+                falcon.generator.set_state(saved)
+                raise
         else:
             self._last, next_action, next_q = falcon.update_and_act(
                 self._state, self._action, self._reward, self._obs, self._terminated, next_action_mask=mask, active=active,

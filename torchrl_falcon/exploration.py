@@ -14,7 +14,7 @@ from typing import Literal
 
 import torch
 
-from torchrl_falcon.validation import as_bool_flags, broadcasts_to
+from torchrl_falcon.validation import as_bool_flags, broadcasts_to, check_epsilon
 
 TieBreak = Literal["random", "index"]
 
@@ -60,6 +60,8 @@ def check_action_mask(mask: torch.Tensor | None, shape: torch.Size, name: str = 
     """Check a feasibility mask matches ``shape`` and leaves at least one action everywhere."""
     if mask is None:
         return None
+    if not isinstance(mask, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of bools (one per action), got {type(mask).__name__}")
     if mask.shape != shape:
         raise ValueError(f"{name} has shape {tuple(mask.shape)}, expected {tuple(shape)} (one bool per action)")
     if mask.dtype != torch.bool:
@@ -118,14 +120,7 @@ def epsilon_greedy(
     ``tie_break``: greedy ties uniformly at random (default) or the lowest action index
     (deterministic; the same random draws are made either way).
     """
-    if isinstance(epsilon, (int, float)) and not isinstance(epsilon, bool):
-        eps = torch.tensor(float(epsilon), dtype=torch.float32)
-        if not 0.0 <= eps.item() <= 1.0:  # NaN fails too
-            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
-    else:
-        eps = torch.as_tensor(epsilon, dtype=torch.float32)
-        if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
-            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+    eps = check_epsilon(epsilon)
     batch = values.shape[:-1]
     if eps.numel() == 1:
         eps = eps.reshape(())  # one value, in any layout: it must not change the action's shape

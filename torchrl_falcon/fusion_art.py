@@ -42,7 +42,19 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from torchrl_falcon.validation import as_bool_flags, check_range, check_unit_tensor, per_channel
+from torchrl_falcon.validation import (
+    MAX_NETWORKS,
+    MAX_WIDTH,
+    NETWORKS_WHY,
+    WIDTH_WHY,
+    as_bool_flags,
+    check_float_dtype,
+    check_int,
+    check_range,
+    check_seed,
+    check_unit_tensor,
+    per_channel,
+)
 
 TieBreak = Literal["random", "index"]
 CapacityPolicy = Literal["error", "freeze"]
@@ -119,6 +131,13 @@ def readout(x: torch.Tensor | None, template: torch.Tensor) -> torch.Tensor:
 
 class CapacityError(RuntimeError):
     """Raised when a network must commit a node but has reached ``max_nodes``."""
+
+
+#: Bounds on the sizes a FusionART is built with (refused with a ValueError naming the bound):
+#: the preallocated node buffer ``[n_networks, initial_capacity, total_width]``, one channel's
+#: width and the number of networks.
+#: (The width and network bounds are validation.MAX_WIDTH and MAX_NETWORKS.)
+MAX_BUFFER_BYTES = 8 * 2**30
 
 
 @dataclass
@@ -246,9 +265,21 @@ class FusionART(nn.Module):
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
-        dims = [int(d) for d in channel_dims]
-        if not dims or any(d <= 0 for d in dims):
+        try:
+            items = list(channel_dims) if not isinstance(channel_dims, (str, bytes)) else None
+        except TypeError:
+            items = None
+        if items is None:
+            raise ValueError(f"channel_dims must be a sequence of positive integer widths, got {channel_dims!r}")
+        dims = [check_int(f"channel_dims[{i}]", d, 1, MAX_WIDTH, WIDTH_WHY) for i, d in enumerate(items)]
+        if not dims:
             raise ValueError(f"channel_dims must be positive widths, got {list(channel_dims)}")
+        n_networks = check_int("n_networks", n_networks, 1, MAX_NETWORKS, NETWORKS_WHY)
+        initial_capacity = check_int("initial_capacity", initial_capacity, 1)
+        if max_nodes is not None:
+            max_nodes = check_int("max_nodes", max_nodes, 1)
+        seed = check_seed(seed)
+        dtype = check_float_dtype(dtype)
         k = len(dims)
         self.channel_dims = dims
         self.channel_names = list(channel_names) if channel_names is not None else [f"channel{i}" for i in range(k)]
@@ -312,6 +343,16 @@ class FusionART(nn.Module):
         self.validate = validate
 
         cap = initial_capacity if max_nodes is None else min(initial_capacity, max_nodes)
+        # Refused before the allocator sees it: a typo (an extra digit) would otherwise ask for
+        # tens of GB and fail, or swap, deep inside torch.
+        nbytes = n_networks * cap * self.total_width * torch.empty((), dtype=dtype).element_size()
+        if nbytes > MAX_BUFFER_BYTES:
+            raise ValueError(
+                f"the node buffer [n_networks={n_networks}, initial_capacity={cap}, total_width={self.total_width}] "
+                f"would take {nbytes / 2**30:.1f} GiB, more than the {MAX_BUFFER_BYTES // 2**30} GiB bound "
+                "(torchrl_falcon.fusion_art.MAX_BUFFER_BYTES, which keeps a mistyped size from exhausting memory); "
+                "lower initial_capacity (the buffer grows on demand), n_networks or the channel widths"
+            )
         self.register_buffer("weight", torch.ones(n_networks, cap, self.total_width, dtype=dtype, device=device))
         self.register_buffer("weight_norm", torch.zeros(n_networks, cap, k, dtype=dtype, device=device))
         self.register_buffer("num_nodes", torch.zeros(n_networks, dtype=torch.long, device=device))
@@ -337,7 +378,7 @@ class FusionART(nn.Module):
         self._lease: Callable[[torch.Generator], None] | None = None  # a block-drawing user's release (lease_generator)
         self.generator = torch.Generator()
         if seed is not None:
-            self.generator.manual_seed(int(seed))
+            self.generator.manual_seed(seed)
         # Elements of the [chunk, nodes, width] min temporary of one overlap chunk: big
         # batches are scanned in cache-sized chunks instead of one [N, B, J, w] tensor.
         self.overlap_chunk_elems = 1 << 16
@@ -985,6 +1026,39 @@ class FusionART(nn.Module):
         self._new_token()
         if self._key_now is not None:  # inside a keyed call: its key follows the new tensors
             self._key_now = self._buffers_key()
+
+    def snapshot(self) -> dict[str, Any]:
+        """A copy of everything learning and drawing change (node buffers, counts, generator) for
+        :meth:`restore`: a caller that must undo a partly done run of learning steps when a later
+        one raises (``TDFalcon.update_sequence`` is atomic)."""
+        snap: dict[str, Any] = {
+            "weight": self.weight.clone(), "weight_norm": self.weight_norm.clone(), "num_nodes": self.num_nodes.clone(),
+            "generator": self.generator.get_state(),
+        }
+        if self.has_mean:
+            snap["node_count"] = self.node_count.clone()
+        return snap
+
+    @torch.no_grad()
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Put the module back to a :meth:`snapshot` (same capacity, nodes, counts and generator).
+
+        Every cache keyed on the buffers misses afterwards (the copies bump the version counters
+        and the token is replaced), the numba backend's tables included."""
+        cap = snap["weight"].shape[1]
+        if cap != self.capacity:
+            self._resize(cap)  # a grown buffer back to the rows it had (same tensors otherwise)
+        self.weight.copy_(snap["weight"])
+        self.weight_norm.copy_(snap["weight_norm"])
+        self.num_nodes.copy_(snap["num_nodes"])
+        if self.has_mean:
+            self.node_count.copy_(snap["node_count"])
+        self._set_counts(self.num_nodes.tolist())
+        self._den = None
+        self._den_key = None
+        self.last_row = None
+        self.mark_changed()
+        self.generator.set_state(snap["generator"])
 
     @torch.no_grad()
     @keyed

@@ -701,16 +701,12 @@ if NUMBA_AVAILABLE:
         return True
 
     @_jit
-    def k_decide(x_addr, mask_addr, q_addr, a_addr, mode, u, eps, flags,
-                 w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp,
-                 sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, regs, regs1, rs):
-        """One act (mode 1: Q + epsilon-greedy) or Q only (mode 0) for one query per network."""
-        nn = ci[_N]
-        na = ci[_A]
-        x = numba.carray(_voidptr(x_addr), (nn, ci[_D]), w.dtype)
-        q = numba.carray(_voidptr(q_addr), (nn, na), w.dtype)
-        if not _check_unit(x, nn, ci[_D]):
-            return BAD_INPUT
+    def _act_ok(x_addr, mask_addr, mode, nn, d, na, like):
+        """An act's inputs as k_decide takes them: the state in [0, 1], each mask row (mode 1) with
+        an allowed action. Checked before anything is drawn or learned (a refused call does nothing)."""
+        x = numba.carray(_voidptr(x_addr), (nn, d), like.dtype)
+        if not _check_unit(x, nn, d):
+            return False
         if mode == 1 and mask_addr != 0:
             mask0 = numba.carray(_voidptr(mask_addr), (nn, na), np.uint8)
             for n in range(nn):
@@ -719,7 +715,20 @@ if NUMBA_AVAILABLE:
                     if mask0[n, a] != 0:
                         anyok = True
                 if not anyok:
-                    return BAD_INPUT
+                    return False
+        return True
+
+    @_jit
+    def k_decide(x_addr, mask_addr, q_addr, a_addr, mode, u, eps, flags,
+                 w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp,
+                 sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, regs, regs1, rs):
+        """One act (mode 1: Q + epsilon-greedy) or Q only (mode 0) for one query per network."""
+        nn = ci[_N]
+        na = ci[_A]
+        x = numba.carray(_voidptr(x_addr), (nn, ci[_D]), w.dtype)
+        q = numba.carray(_voidptr(q_addr), (nn, na), w.dtype)
+        if not _act_ok(x_addr, mask_addr, mode, nn, ci[_D], na, w):
+            return BAD_INPUT
         if ci[_TIE_RANDOM] == 1:
             k = u.shape[0]
             _seed(rs, u[k - 2], u[k - 1])
@@ -1227,6 +1236,9 @@ if NUMBA_AVAILABLE:
         Q-learning rules): ``u`` holds the update's ``nl`` draws, then the act's. Returns the
         update's status when it is not OK (nothing acted), else ``ACTED +`` the act's."""
         u, fo, io, eps, F, T, ib = _raw(u), _raw(fo), _raw(io), _raw(eps), _raw(F), _raw(T), _raw(ib)
+        ci = _v1(ib, ib, _P_CI)
+        if not _act_ok(y_addr, ymask_addr, 1, ci[_N], ci[_D], ci[_A], F):
+            return BAD_INPUT  # the act would refuse: nothing learned (the call is atomic)
         st = k_learn(x_addr, x2_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, qv_addr, u[:nl], fo, io, F, T, ib)
         if st != OK:
             return st
@@ -1272,6 +1284,8 @@ if NUMBA_AVAILABLE:
         sx, sxe, snorm, so = _v3(F, ib, _P_SX), _v3(F, ib, _P_SXE), _v3(F, ib, _P_SNORM), _v4(F, ib, _P_SO)
         meta, tmp, tmpi, bmx = _v1(ib, ib, _P_META), _v2(F, ib, _P_TMP), _v2(T, ib, _P_TMP), _v1(T, ib, _P_BMX)
         pb, regs, regs1, rs = _v1(ib, ib, _P_PB).view(np.uint8), _v2(F, ib, _P_REGS), _v1(F, ib, _P_REGS1), _v1(ib, ib, _P_RS).view(np.uint64)
+        if mode == 1 and not _act_ok(y_addr, m_addr, 1, nn, ci[_D], na, F):
+            return BAD_INPUT  # the act would refuse: nothing learned, no draw used (the call is atomic)
         if mode != 0:
             st = k_update(x_addr, y_addr, a_addr, r_addr, t_addr, m_addr, 0, act_addr, qv_addr, pool[c : c + nl], fo, io,
                           _v1(ib, ib, _P_INFO), w, wn, cnt, tab, ci, chan, sc, ops, po, off, src, comp, _v1(F, ib, _P_BETA), nc,
@@ -1286,10 +1300,10 @@ if NUMBA_AVAILABLE:
             acted = ACTED
         st = k_decide(y_addr, m_addr, q_addr, a_addr, 1, pool[c : c + n_act], eps, _v1(ib, ib, _P_FLAGS), w, wn, cnt, tab, ci, chan,
                       sc, ops, po, off, src, comp, sx, sxe, snorm, so, meta, tmp, tmpi, bmx, pb, regs, regs1, rs)
-        c += n_act  # spent, as act's draw is before its kernel runs
-        pc[0] = c
         if st == BAD_INPUT:
-            return acted + BAD_INPUT
+            return acted + BAD_INPUT  # refused: no draw used (a refused public act puts its draws back)
+        c += n_act
+        pc[0] = c
         if st == EXPLORE:
             k_explore(pool[c : c + nn * na], m_addr, a_addr, _v1(ib, ib, _P_FLAGS), nn, na)
             pc[0] = c + nn * na
@@ -1400,7 +1414,7 @@ class NumbaBackend:
 
     ``act``/``update``/``q_values`` return ``None`` where the call is not one the kernels
     take (the caller then runs the torch backend, which also raises the precise error for
-    bad input the kernels detect; the epsilon-greedy draws of such a failed act are spent).
+    bad input the kernels detect; ``TDFalcon`` puts back the draws of such a refused call).
     The node tables are rebuilt when FusionART's :meth:`cache_key` differs from the one
     they were built at. Not thread-safe (scratch buffers are shared), like the torch path's
     generator.
@@ -1765,7 +1779,8 @@ class NumbaBackend:
         the act's, as one ``torch.rand``). Returns ``(update, action, q_values)``; ``(update, None,
         None)`` when the update is done but the act is not one the kernel takes (the caller then
         acts); None when nothing was learned (the caller then runs the two calls). The act's draws
-        are made before the update runs: an update the kernel refuses or that raises has spent them."""
+        are made before the update runs; the kernel checks the act's state and mask before it learns
+        (BAD_INPUT: nothing learned), and ``TDFalcon.update_and_act`` puts the draws of a refused call back."""
         if self.sarsa:
             return None
         upd = self._update_args(tr)
@@ -1882,8 +1897,7 @@ class NumbaBackend:
                 else:  # same draws: the cursor has not moved
                     self._grow()
                 st = k_cycle(arga, mode, qv, k, *self._fi)
-            if st == CAPACITY:  # the draws are spent as by the public calls (update_and_act's for a step)
-                pc[0] += nl + (n_act if mode == 1 else 0)
+            if st == CAPACITY:  # refused: no draw used (the public calls put theirs back)
                 raise self._capacity_error()
             return st
 

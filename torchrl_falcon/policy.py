@@ -60,6 +60,7 @@ from tensordict.nn import InteractionType, TensorDictModuleBase, interaction_typ
 
 from torchrl_falcon.no_grad import no_grad
 from torchrl_falcon.td_falcon import TDFalcon, TDFalconConfig
+from torchrl_falcon.validation import as_bool_flags
 
 if TYPE_CHECKING:
     from torchrl.data import TensorSpec
@@ -465,7 +466,9 @@ class FalconPolicy(TensorDictModuleBase):
         batch = obs.shape[:-2]
         dtype = self.state_dtype
         state = self.to_networks(obs if obs.dtype is dtype else obs.to(dtype))
-        net_mask = None if mask is None else self.to_networks(mask if mask.dtype is torch.bool else mask.bool())
+        # Bools, or exact 0/1 numbers (the rule of TDFalcon.act): a float 0.5 or NaN is an error,
+        # not "nonzero, so allowed".
+        net_mask = None if mask is None else self.to_networks(mask if mask.dtype is torch.bool else as_bool_flags("action_mask", mask))
         if acting is not None:
             action, q = self._act_acting(state, net_mask, acting, epsilon)
             return self._encode(action.reshape(*batch, self.n_agents), q.reshape(*batch, self.n_agents, q.shape[-1]))

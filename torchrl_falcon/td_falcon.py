@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ from torchrl_falcon.exploration import (
     random_action,
 )
 from torchrl_falcon.fusion_art import (
+    CapacityError,
     FusionART,
     LearnResult,
     channel_match,
@@ -42,8 +44,17 @@ from torchrl_falcon.fusion_art import (
     readout,
 )
 from torchrl_falcon.validation import (
+    MAX_NETWORKS,
+    MAX_WIDTH,
+    NETWORKS_WHY,
+    WIDTH_WHY,
     as_bool_flags,
+    broadcasts_to,
+    check_epsilon,
+    check_float_dtype,
+    check_int,
     check_interval_tensor,
+    check_seed,
     check_unit_tensor,
     laid_out,
 )
@@ -55,6 +66,12 @@ TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
 STATE, ACTION, REWARD = 0, 1, 2  # indices into TDFalconConfig's (state, action, reward) tuples
 _Q_RANGE_FIX = "set falcon.q_range=[lo, hi] to cover your rewards/returns"
 _FALLBACK_WARNED: set[str] = set()  # configurations the numba kernels cannot serve, warned about once
+#: Largest ``n_actions`` (a ValueError names it): the action channel is one-hot, so each node
+#: stores ``n_actions`` values, and ``act`` scores every action.
+MAX_ACTIONS = 2**16
+#: The errors of a refused call: bad input (``ValueError`` / ``TypeError``) or a network at
+#: ``max_nodes`` (``CapacityError``). A refused call leaves the random generator where it was.
+_REFUSALS = (ValueError, TypeError, CapacityError)
 
 
 @dataclass
@@ -156,7 +173,29 @@ class TDFalconConfig:
     )
 
     def __post_init__(self) -> None:
+        for name in ("alpha", "beta", "gamma", "rho"):
+            value = getattr(self, name)
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 3:
+                raise ValueError(f"{name} must be 3 numbers (state, action, reward), got {value!r}")
+            if any(isinstance(v, bool) or not isinstance(v, numbers.Real) for v in value):
+                raise ValueError(f"{name} must be 3 numbers (state, action, reward), got {value!r}")
         self.alpha, self.beta, self.gamma, self.rho = (tuple(float(v) for v in t) for t in (self.alpha, self.beta, self.gamma, self.rho))
+        # Integers stay integers (initial_capacity=1.5 is an error, not 1), as the YAML path's schema has them.
+        self.initial_capacity = check_int("initial_capacity", self.initial_capacity, 1)
+        if self.max_nodes is not None:
+            self.max_nodes = check_int("max_nodes", self.max_nodes, 1)
+        if self.state_groups is not None:
+            if isinstance(self.state_groups, (str, bytes)) or not hasattr(self.state_groups, "__iter__"):
+                raise ValueError(f"state_groups must be a list of positive sizes, got {self.state_groups!r}")
+            self.state_groups = [check_int(f"state_groups[{i}]", g, 1) for i, g in enumerate(self.state_groups)]
+        for name in ("td_alpha", "discount", "match_tracking_eps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        for name in ("state_complement", "action_complement", "match_tracking", "state_overwrite"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if abs(sum(self.gamma) - 1.0) > 1e-6:
             raise ValueError(f"gamma must sum to 1, got {list(self.gamma)} (sum {sum(self.gamma):.6g})")
         if self.state_groups is not None:
@@ -201,6 +240,12 @@ class TDFalconConfig:
                 f"initial_q = {self.initial_q} is outside q_range [{lo:g}, {hi:g}]; set initial_q inside it "
                 "(or widen falcon.q_range)"
             )
+        # The per-key rules of the YAML path (ranges, choices, finite floats: this class's field
+        # metadata), run by the YAML path's own checker: one set of rules, whichever way the
+        # config is built (td_alpha=nan or discount=2.0 in code are refused as in a YAML file).
+        from torchrl_falcon.config import check_fields
+
+        check_fields(self, path="falcon")
         object.__setattr__(self, "_frozen", True)
 
     # Frozen once built: a TDFalcon and its backends read the config at construction (the
@@ -270,11 +315,18 @@ class TDFalcon(nn.Module):
     ) -> None:
         super().__init__()
         cfg = config if config is not None else TDFalconConfig()
-        if n_actions < 2:
-            raise ValueError(f"n_actions must be >= 2, got {n_actions}")
+        if not isinstance(cfg, TDFalconConfig):
+            raise ValueError(f"config must be a TDFalconConfig (or None: the paper's defaults), got {type(cfg).__name__}")
+        # Integers only (1.5 is an error, not 1), sizes bounded before anything is allocated.
+        state_dim = check_int("state_dim", state_dim, 1, MAX_WIDTH, WIDTH_WHY)
+        n_actions = check_int("n_actions", n_actions, 2, MAX_ACTIONS,
+                              "the one-hot action channel and a Q value per action are stored per node; more is almost surely a mistyped size")
+        n_networks = check_int("n_networks", n_networks, 1, MAX_NETWORKS, NETWORKS_WHY)
+        seed = check_seed(seed)
+        dtype = check_float_dtype(dtype)
         self.config = cfg
-        self.state_dim = int(state_dim)
-        self.n_actions = int(n_actions)
+        self.state_dim = state_dim
+        self.n_actions = n_actions
         groups = list(cfg.state_groups) if cfg.state_groups is not None else [self.state_dim]
         if sum(groups) != self.state_dim:
             raise ValueError(f"state_groups {groups} sum to {sum(groups)}, but the state has {self.state_dim} dims")
@@ -474,12 +526,21 @@ class TDFalcon(nn.Module):
         if call == "update" and self._halted is not None:
             tr = args[0]
             args = (dataclasses.replace(tr, active=self._unfrozen_active(tr.active, tr.state)),)
-        fast = self._fast if self._fast is not None else self.fast_backend()
-        if fast is not None:
-            out = getattr(fast, call)(*args)
-            if out is not None:
-                return out
-        return getattr(self.torch_backend, call)(*args)
+        # A refused call leaves the generator where it was (the numba path draws its uniforms
+        # before its kernel checks the values; the torch path draws tie keys before it checks a
+        # mask): the state is saved first (~1.5 us) and put back on a refusal, so a caught error
+        # changes no later decision.
+        saved = self.art.generator.get_state()
+        try:
+            fast = self._fast if self._fast is not None else self.fast_backend()
+            if fast is not None:
+                out = getattr(fast, call)(*args)
+                if out is not None:
+                    return out
+            return getattr(self.torch_backend, call)(*args)
+        except _REFUSALS:
+            self.art.generator.set_state(saved)
+            raise
 
     def __getstate__(self) -> dict[str, Any]:
         # Copies and pickles rebuild the numba backend (it holds views of these buffers).
@@ -1005,10 +1066,9 @@ class TDFalcon(nn.Module):
         to the next call. One fused kernel call on the numba backend (6-10 us less per decision
         than the two calls up to 1,000 nodes: docs/performance.md); the two calls elsewhere.
         Q-learning rules only: SARSA's update needs the next action before it learns (call
-        :meth:`act`, then :meth:`update` with ``next_action``). One difference on an error: an
-        update that raises (bad input, :class:`CapacityError`) has also spent the act's random
-        draws on the numba backend (they are drawn with the update's, in one call), so after such
-        an error the generator is ahead of the two calls'.
+        :meth:`act`, then :meth:`update` with ``next_action``). Atomic: the act's inputs are
+        checked before the update learns, so a call that raises (bad input, :class:`CapacityError`)
+        has learned nothing and leaves the random generator where it was.
         """
         if self.spec.sarsa:
             raise ValueError(
@@ -1020,17 +1080,45 @@ class TDFalcon(nn.Module):
             if act_mask is None:
                 act_mask = next_action_mask
         tr = Transition(state, action, reward, next_state, terminated, next_action_mask, None, active, q_values)
-        fast = self._fast if self._fast is not None else self.fast_backend()
-        if fast is not None:
-            if self._halted is not None:
-                tr = dataclasses.replace(tr, active=self._unfrozen_active(tr.active, tr.state))
-            out = fast.update_and_act(tr, epsilon, act_state, act_mask)
-            if out is not None:
-                if out[1] is None:  # learned; the act is the torch path's (which raises for bad input)
-                    return (out[0], *self.torch_backend.act(act_state, epsilon, act_mask))
-                return out
-        upd = self.update(state, action, reward, next_state, terminated, next_action_mask, active=active, q_values=q_values)
-        return (upd, *self.act(act_state, epsilon, act_mask))
+        saved = self.art.generator.get_state()  # a refused call leaves the generator as it was (see _serve)
+        try:
+            fast = self._fast if self._fast is not None else self.fast_backend()
+            if fast is not None:
+                if self._halted is not None:
+                    tr = dataclasses.replace(tr, active=self._unfrozen_active(tr.active, tr.state))
+                # (the kernel checks the act's state and mask before it learns: BAD_INPUT, nothing done)
+                out = fast.update_and_act(tr, epsilon, act_state, act_mask)
+                if out is not None:
+                    if out[1] is None:  # learned; the act is the torch path's
+                        return (out[0], *self.torch_backend.act(act_state, epsilon, act_mask))
+                    return out
+            # The two calls, the act's inputs checked first: an act that would refuse must not
+            # leave the update learned.
+            self.check_transition(tr)  # (the update's error first, as the two calls raise it)
+            self.check_act_inputs(act_state, epsilon, act_mask)
+            upd = self.update(state, action, reward, next_state, terminated, next_action_mask, active=active, q_values=q_values)
+            return (upd, *self.act(act_state, epsilon, act_mask))
+        except _REFUSALS:
+            self.art.generator.set_state(saved)
+            raise
+
+    def check_act_inputs(self, state: Any, epsilon: Any, action_mask: Any) -> None:
+        """Raise the ``ValueError`` :meth:`act` would raise for these inputs, drawing nothing:
+        a state ``[N, *batch, state_dim]`` of floats in [0, 1], ``epsilon`` in [0, 1] (a number or
+        a tensor laid out like the batch), a mask of bools (or exact 0/1) leaving an action per row."""
+        n = self.n_networks
+        if not isinstance(state, torch.Tensor) or state.dim() < 2 or state.shape[0] != n or state.shape[-1] != self.state_dim:
+            shape = tuple(state.shape) if isinstance(state, torch.Tensor) else type(state).__name__
+            raise ValueError(f"state input has shape {shape}; expected [n_networks={n}, *batch, {self.state_dim}]")
+        check_unit_tensor("state", state)
+        eps = check_epsilon(epsilon)
+        batch = state.shape[:-1]
+        if eps.numel() != 1 and not broadcasts_to(eps.shape, batch):
+            raise ValueError(
+                f"epsilon has shape {tuple(eps.shape)}, which does not broadcast to the batch shape {tuple(batch)}; "
+                "pass a float, or a tensor laid out like the query's batch (e.g. one value per network)"
+            )
+        check_action_mask(action_mask, torch.Size([*batch, self.n_actions]))
 
     def cycle(
         self,
@@ -1129,7 +1217,8 @@ class TDFalcon(nn.Module):
         """``S`` transitions per network learned in order (exact sequential semantics): ``[N, S, ...]``.
 
         Atomic: every step's inputs are validated before any step is learned, so a bad input
-        at step 2 raises with steps 0-1 not learned either.
+        at step 2 raises with steps 0-1 not learned either; a :class:`CapacityError` at a later
+        step puts the network (nodes, counts) and the random generator back as they were.
         """
         n = self.n_networks
         if not isinstance(state, torch.Tensor) or state.dim() != 3 or state.shape[0] != n or state.shape[-1] != self.state_dim:
@@ -1153,6 +1242,14 @@ class TDFalcon(nn.Module):
         ]
         for tr in transitions:
             self.check_transition(tr)
-        outs = [self._serve("update", tr) for tr in transitions]
+        # A CapacityError (or any refusal) at step k must not keep steps 0..k-1 learned: the nodes,
+        # counts and generator are put back as they were (both backends learn in these buffers).
+        snap = self.art.snapshot()
+        try:
+            outs = [self._serve("update", tr) for tr in transitions]
+        except _REFUSALS:
+            self.art.restore(snap)
+            self._scans = []  # (keyed on the buffers: they miss anyway; dropped to free them)
+            raise
         learn = LearnResult(*(torch.stack([getattr(o.learn, f) for o in outs], 1) for f in LearnResult.__dataclass_fields__))
         return TDUpdate(*(torch.stack([getattr(o, f) for o in outs], 1) for f in ("q", "target", "td_error", "clipped")), learn=learn)

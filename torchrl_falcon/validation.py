@@ -6,7 +6,9 @@ range: nothing is silently clamped (see the developers' guide, "Bad input").
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 
@@ -135,3 +137,61 @@ def _explain_unit_tensor(
     if bool(outside.any()):
         idx = tuple(int(i) for i in outside.nonzero()[0])
         raise ValueError(f"{name} has value {x[idx].item():.6g} at index {idx} outside the allowed range [{low:g}, {high:g}]; {fix}")
+
+
+# ---------------------------------------------------------------------- constructor arguments
+#: Largest seed: ``torch.Generator.manual_seed`` takes unsigned 64-bit seeds (a negative one is
+#: folded into that range, so -1 would silently be the seed 2**64 - 1).
+MAX_SEED = 2**64 - 1
+#: Size bounds of FALCON modules (a ValueError names the bound and the reason): one channel's
+#: width (a state of ``state_dim`` features) and the number of networks in one module.
+MAX_WIDTH = 2**20
+MAX_NETWORKS = 2**20
+WIDTH_WHY = "each node stores every input width; a wider channel is almost surely a mistyped size"
+NETWORKS_WHY = "each network holds its own node buffer; more is almost surely a mistyped size"
+
+
+def check_int(name: str, value: Any, low: int, high: int | None = None, why: str = "") -> int:
+    """``value`` as an ``int`` in ``low..high``: a Python or numpy integer, never a bool or a float
+    (``1.5`` is an error, not 1). ``why`` (the reason for ``high``) is appended to the message."""
+    allowed = f"an integer >= {low}" if high is None else f"an integer in {low}..{high}"
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name}={value!r} is invalid: allowed values are {allowed} (got a {type(value).__name__})")
+    if value < low or (high is not None and value > high):
+        raise ValueError(f"{name}={value!r} is invalid: allowed values are {allowed}" + (f" ({why})" if why else ""))
+    return int(value)
+
+
+def check_seed(seed: Any, name: str = "seed") -> int | None:
+    """``seed`` as an ``int`` in ``0..MAX_SEED`` (None stays None: a random seed)."""
+    if seed is None:
+        return None
+    return check_int(name, seed, 0, MAX_SEED, "torch.Generator seeds are unsigned 64-bit integers")
+
+
+def check_float_dtype(dtype: Any, name: str = "dtype") -> torch.dtype:
+    """``dtype`` must be a real floating-point ``torch.dtype`` (templates hold values in [0, 1])."""
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(
+            f"{name}={dtype!r} is invalid: allowed values are floating-point torch dtypes (torch.float32, torch.float64, ...): "
+            "the templates hold fractions in [0, 1]"
+        )
+    return dtype
+
+
+def check_epsilon(epsilon: Any) -> torch.Tensor:
+    """An exploration rate as a float32 tensor: a number or a tensor of numbers, each in [0, 1]."""
+    if isinstance(epsilon, (int, float)) and not isinstance(epsilon, bool):
+        eps = torch.tensor(float(epsilon), dtype=torch.float32)
+        if not 0.0 <= eps.item() <= 1.0:  # NaN fails too
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        return eps
+    if isinstance(epsilon, bool) or isinstance(epsilon, str) or epsilon is None:
+        raise ValueError(f"epsilon must be a number in [0, 1] or a tensor of them, got {epsilon!r}")
+    try:
+        eps = torch.as_tensor(epsilon, dtype=torch.float32)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"epsilon must be a number in [0, 1] or a tensor of them, got {epsilon!r}") from exc
+    if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+    return eps

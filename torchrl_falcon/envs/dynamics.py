@@ -117,6 +117,41 @@ def check_seed(seed: Any) -> int:
     return _check_int("seed", seed, 0, MAX_SEED)
 
 
+#: Largest ``max_steps``: the step counters, the trail rows and the ``("stats", "steps")`` spec
+#: bound stay in 32-bit range (a larger value is a mistyped size, not a trial length).
+MAX_STEPS = 2**31 - 1
+#: Largest memory (bytes) a minefield's state may need, estimated before anything is allocated
+#: (:func:`_check_memory`): a mistyped ``grid_size`` or ``num_envs`` is refused with the estimate
+#: instead of reaching the allocator (``grid_size=100000`` asked for 80 GB, ``num_envs=10**9`` 256 GB).
+MAX_ENV_BYTES = 8 * 2**30
+
+
+def _check_memory(num_envs: int, n_agents: int, grid_size: int, max_steps: int, record_trails: bool) -> None:
+    """``ValueError`` when the estimated state of these sizes exceeds :data:`MAX_ENV_BYTES`.
+
+    The estimate's terms: the sonar ray table built once (``[G*G*8, G]`` int64, 64 G^3 bytes), each
+    field's cells (a bool mine map and the float32 placement scores, 5 G^2 bytes per field), each
+    agent's state and observation (~256 bytes), and with ``record_trails`` the trails
+    (``[B, max_steps + 1, n + 1, 2]`` int64)."""
+    G, B, n = grid_size, num_envs, n_agents
+    parts = {
+        "sonar ray table (64 * grid_size**3)": 64 * G**3,
+        "fields (5 * num_envs * grid_size**2)": 5 * B * G * G,
+        "agents (256 * num_envs * n_agents)": 256 * B * n,
+        "trails (16 * num_envs * (max_steps + 1) * (n_agents + 1), record_trails=True)": 16 * B * (max_steps + 1) * (n + 1)
+        if record_trails else 0,
+    }
+    total = sum(parts.values())
+    if total > MAX_ENV_BYTES:
+        big = max(parts, key=parts.__getitem__)
+        raise ValueError(
+            f"num_envs={B}, n_agents={n}, grid_size={G}, max_steps={max_steps} would need about {total / 2**30:.3g} GiB "
+            f"(mostly the {big}: {parts[big] / 2**30:.3g} GiB), more than the {MAX_ENV_BYTES // 2**30} GiB bound "
+            "(torchrl_falcon.envs.dynamics.MAX_ENV_BYTES, which keeps a mistyped size from exhausting memory): "
+            "lower that size" + (" or set record_trails=False" if big.startswith("trails") else "")
+        )
+
+
 #: Version of :meth:`MinefieldDynamics.state_dict` (``"format"``).
 STATE_FORMAT = 1
 #: The state tensors in :meth:`MinefieldDynamics.state_dict` (lookup tables are rebuilt).
@@ -281,13 +316,14 @@ class MinefieldConfig:
         # Agents, target and mines occupy distinct cells, so they must fit.
         self.n_agents = _check_int("n_agents", self.n_agents, 1, cells - 1)
         self.n_mines = _check_int("n_mines", self.n_mines, 0, cells - 1 - self.n_agents)
-        self.max_steps = _check_int("max_steps", self.max_steps, 1)
+        self.max_steps = _check_int("max_steps", self.max_steps, 1, MAX_STEPS)
         _check_choice("task", self.task, TASKS)
         _check_choice("reward_mode", self.reward_mode, REWARD_MODES)
         _check_bool("agent_sonar", self.agent_sonar, allow_none=True)
         _check_choice("masked_action", self.masked_action, MASKED_ACTIONS)
         _check_bool("check_actions", self.check_actions)
         _check_bool("record_trails", self.record_trails)
+        _check_memory(self.num_envs, self.n_agents, self.grid_size, self.max_steps, self.record_trails)
         if self.seed is not None:
             self.seed = check_seed(self.seed)
         _check_choice("backend", self.backend, BACKENDS)

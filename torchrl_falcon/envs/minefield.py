@@ -267,6 +267,11 @@ class MinefieldEnv(EnvBase):
         return self.as_tensordict(self.snapshot(reward))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        seed = kwargs.pop("seed", None)
+        if seed is not None:
+            # EnvBase.reset passes reset(seed=...) on as a keyword: the fields placed by this
+            # reset come from that seed (as set_seed(seed) then reset()), checked as set_seed checks it.
+            self.dynamics.seed(seed)
         mask = None
         if tensordict is not None:
             reset = tensordict.get("_reset", None)
