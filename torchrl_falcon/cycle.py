@@ -200,9 +200,8 @@ class FalconCycle:
         if obs is not None:
             self._write(obs, None, None)
         calls = self._bound()
-        if calls is None:
-            self._act(self.falcon.act)
-        elif calls.call(0) != 0:  # (0: OK) refused, no draw used: the public act raises (and puts its draws back)
+        # (call(0) != 0: refused, no draw used; the public act raises and puts its own draws back)
+        if calls is None or calls.call(0) != 0:
             self._act(self.falcon.act)
         self._began = True
         return self._action

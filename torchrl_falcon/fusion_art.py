@@ -48,6 +48,7 @@ from torchrl_falcon.validation import (
     NETWORKS_WHY,
     WIDTH_WHY,
     as_bool_flags,
+    as_int,
     check_float_dtype,
     check_int,
     check_range,
@@ -274,10 +275,13 @@ class FusionART(nn.Module):
         dims = [check_int(f"channel_dims[{i}]", d, 1, MAX_WIDTH, WIDTH_WHY) for i, d in enumerate(items)]
         if not dims:
             raise ValueError(f"channel_dims must be positive widths, got {list(channel_dims)}")
-        n_networks = check_int("n_networks", n_networks, 1, MAX_NETWORKS, NETWORKS_WHY)
-        initial_capacity = check_int("initial_capacity", initial_capacity, 1)
+        # (integers only; the range checks below keep their messages)
+        n_networks = as_int("n_networks", n_networks)
+        if n_networks > MAX_NETWORKS:
+            raise ValueError(f"n_networks={n_networks} is invalid: allowed values are an integer in 1..{MAX_NETWORKS} ({NETWORKS_WHY})")
+        initial_capacity = as_int("initial_capacity", initial_capacity)
         if max_nodes is not None:
-            max_nodes = check_int("max_nodes", max_nodes, 1)
+            max_nodes = as_int("max_nodes", max_nodes)
         seed = check_seed(seed)
         dtype = check_float_dtype(dtype)
         k = len(dims)

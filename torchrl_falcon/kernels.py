@@ -1859,7 +1859,6 @@ class NumbaBackend:
         pa, pca, epsa = pool.ctypes.data, pc.ctypes.data, eps.ctypes.data  # (kept alive: CycleCalls.keep)
         res = ((fos[0].ctypes.data, ios[0].ctypes.data), (fos[1].ctypes.data, ios[1].ctypes.data))
         scratch = torch.empty(size, dtype=torch.float32)
-        n_act = self.n_act
         arg = np.array([xa, ya, aa, ra, ta, ma, acta, qa, nl, pa, size, pca, epsa, *res[0], *res[1]], dtype=np.int64)
         assert arg.shape == (_CYCLE_ARGS,)
         arga = arg.ctypes.data

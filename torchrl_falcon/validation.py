@@ -151,6 +151,13 @@ WIDTH_WHY = "each node stores every input width; a wider channel is almost surel
 NETWORKS_WHY = "each network holds its own node buffer; more is almost surely a mistyped size"
 
 
+def as_int(name: str, value: Any) -> int:
+    """``value`` as an ``int``: a Python or numpy integer, never a bool or a float (1.5 is an error, not 1)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name}={value!r} is invalid: allowed values are integers (got a {type(value).__name__})")
+    return int(value)
+
+
 def check_int(name: str, value: Any, low: int, high: int | None = None, why: str = "") -> int:
     """``value`` as an ``int`` in ``low..high``: a Python or numpy integer, never a bool or a float
     (``1.5`` is an error, not 1). ``why`` (the reason for ``high``) is appended to the message."""
@@ -186,7 +193,7 @@ def check_epsilon(epsilon: Any) -> torch.Tensor:
         if not 0.0 <= eps.item() <= 1.0:  # NaN fails too
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
         return eps
-    if isinstance(epsilon, bool) or isinstance(epsilon, str) or epsilon is None:
+    if isinstance(epsilon, (bool, str)) or epsilon is None:
         raise ValueError(f"epsilon must be a number in [0, 1] or a tensor of them, got {epsilon!r}")
     try:
         eps = torch.as_tensor(epsilon, dtype=torch.float32)
