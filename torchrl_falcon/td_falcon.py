@@ -49,6 +49,7 @@ from torchrl_falcon.validation import (
     NETWORKS_WHY,
     WIDTH_WHY,
     as_bool_flags,
+    as_int,
     broadcasts_to,
     check_epsilon,
     check_float_dtype,
@@ -319,6 +320,9 @@ class TDFalcon(nn.Module):
             raise ValueError(f"config must be a TDFalconConfig (or None: the paper's defaults), got {type(cfg).__name__}")
         # Integers only (1.5 is an error, not 1), sizes bounded before anything is allocated.
         state_dim = check_int("state_dim", state_dim, 1, MAX_WIDTH, WIDTH_WHY)
+        n_actions = as_int("n_actions", n_actions)
+        if n_actions < 2:
+            raise ValueError(f"n_actions must be >= 2, got {n_actions}")
         n_actions = check_int("n_actions", n_actions, 2, MAX_ACTIONS,
                               "the one-hot action channel and a Q value per action are stored per node; more is almost surely a mistyped size")
         n_networks = check_int("n_networks", n_networks, 1, MAX_NETWORKS, NETWORKS_WHY)
