@@ -132,7 +132,8 @@ def test_a_refused_update_learns_nothing(backend: str) -> None:
     with pytest.raises(ValueError, match="out of range"):
         net.update_and_act(good, torch.tensor([A]), torch.tensor([0.5]), good, torch.tensor([False]))
     assert int(net.num_nodes[0]) == 0
-    # (the act's draws of a refused update are spent too: documented, so the generator is not compared)
+    # a refused call puts its draws back (issue 27): the generator is where a fresh module's is
+    assert torch.equal(net.generator.get_state(), make(backend, tie_break="index").generator.get_state())
 
 
 BAD_ACTS = {
@@ -147,8 +148,8 @@ BAD_ACTS = {
 @pytest.mark.parametrize("backend", ["numba", "torch"])
 @pytest.mark.parametrize("case", list(BAD_ACTS))
 def test_a_bad_act_after_a_good_update_raises_as_the_two_calls_do(backend: str, case: str) -> None:
-    """The update is done, then the act raises the same error: nodes, templates and generator
-    (random ties) end as after update() then a raising act()."""
+    """The act's error of the two calls, raised before the update learns (atomic, issue 27): nodes,
+    templates and generator (random ties) end as a twin's that never made the call."""
     kw, match = dict(BAD_ACTS[case][0]), BAD_ACTS[case][1]
     fused, separate = make(backend, 2), make(backend, 2)
     gen = torch.Generator().manual_seed(3)
@@ -163,9 +164,11 @@ def test_a_bad_act_after_a_good_update_raises_as_the_two_calls_do(backend: str, 
         bad.setdefault("epsilon", 0.3)
         with pytest.raises((ValueError, RuntimeError), match=match):
             fused.update_and_act(*args, **bad)
-        separate.update(*args)
+        assert_same_state(fused, separate)  # nothing learned, no draw kept
         with pytest.raises((ValueError, RuntimeError), match=match):
             separate.act(bad.get("act_state", s2), bad["epsilon"], bad.get("act_mask"))
+        fused.update(*args)
+        separate.update(*args)
         assert_same_state(fused, separate)
     assert int(fused.num_nodes.min()) >= 2
 
