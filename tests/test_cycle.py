@@ -258,9 +258,10 @@ def test_frozen_networks_learn_nothing(backend: str) -> None:
 
 
 @pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
-def test_a_refused_act_spends_its_draws_once() -> None:
-    """An act the kernel refuses (NaN state; all-false mask after the update learned): the
-    torch path raises, and the generator is where the public calls leave it."""
+def test_a_refused_act_uses_no_draw() -> None:
+    """An act the kernel refuses (NaN state; an all-false mask at a terminal step): the public
+    call's error, nothing learned, and the generator is where the public calls leave it (where
+    it was: issue 27)."""
     ref, net = make("numba"), make("numba")
     bad = torch.full((1, D), 0.5)
     bad[0, 0] = float("nan")
@@ -281,7 +282,7 @@ def test_a_refused_act_spends_its_draws_once() -> None:
     with pytest.raises(ValueError, match="infeasible"):
         cycle.step(s2, 0.5, True)
     assert_same_state(ref, net)
-    assert torch.equal(cycle.last_update.q, q.gather(1, a.view(1, 1)).view(1))
+    assert cycle.last_update is None and int(net.num_nodes[0]) == 0  # the update did not learn either (atomic)
 
 
 @pytest.mark.skipif(not K.NUMBA_AVAILABLE, reason="numba not installed")
