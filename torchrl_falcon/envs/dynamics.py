@@ -323,7 +323,6 @@ class MinefieldConfig:
         _check_choice("masked_action", self.masked_action, MASKED_ACTIONS)
         _check_bool("check_actions", self.check_actions)
         _check_bool("record_trails", self.record_trails)
-        _check_memory(self.num_envs, self.n_agents, self.grid_size, self.max_steps, self.record_trails)
         if self.seed is not None:
             self.seed = check_seed(self.seed)
         _check_choice("backend", self.backend, BACKENDS)
@@ -530,6 +529,9 @@ class MinefieldDynamics:
     """
 
     def __init__(self, config: MinefieldConfig) -> None:
+        # Before any allocation (not in MinefieldConfig: a training config's own, tighter bounds,
+        # run_guard.check_train_config, report first there).
+        _check_memory(config.num_envs, config.n_agents, config.grid_size, config.max_steps, config.record_trails)
         self.config = config
         self.device = check_device(config.device)
         self.num_envs = config.num_envs
