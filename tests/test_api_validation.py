@@ -311,7 +311,18 @@ def _cycle_run(agent: TDFalcon, cycle: Any, g: torch.Generator, steps: int) -> l
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", list(CYCLE_BAD))
 def test_refused_cycle_calls_leave_generator_and_network_unchanged(backend: str, name: str) -> None:
-    agent, twin = _agent(backend), _agent(backend)
+    _check_refused_cycle_call(backend, name)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", ["step/reward-range", "step/nan-obs", "learn/reward-nan"])
+def test_refused_sarsa_cycle_calls_put_the_acts_draws_back(backend: str, name: str) -> None:
+    """SARSA's cycle acts first, then learns: a refused update puts the act's draws back too."""
+    _check_refused_cycle_call(backend, name, td_rule="bounded_sarsa")
+
+
+def _check_refused_cycle_call(backend: str, name: str, **cfg: Any) -> None:
+    agent, twin = _agent(backend, **cfg), _agent(backend, **cfg)
     cycles, gens = [], []
     for f in (agent, twin):
         c = f.cycle(epsilon=0.4, action_mask=True)
