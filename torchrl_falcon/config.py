@@ -33,7 +33,19 @@ Field metadata: ``"range": (lo, hi)`` inclusive, ``None`` open, per element on c
 tuple of ranges, one per position; ``"exclusive_low"``/``"exclusive_high": True``; ``"choices":
 (...)`` for a non-``Literal`` field; ``"help"`` (messages, :func:`describe`); ``"allow_nonfinite":
 True`` (otherwise every float must be finite: ``.inf`` trains into NaN weights or hangs loops
-counting up to it); ``"big_int": True`` (otherwise ``|value| <= 2**63 - 1``, :data:`INT_LIMIT`).
+counting up to it); ``"big_int": True`` (otherwise ``|value| <= 2**63 - 1``, :data:`INT_LIMIT`);
+``"max_len": n`` (a str or list of at most ``n`` items); ``"limit"``: why the bound is what it is
+(shown with the help in messages and :func:`describe`).
+
+A root schema can add metadata to the keys of the sections it reuses (library dataclasses whose
+own metadata states what the library accepts) with a class attribute
+``__config_metadata__ = {"falcon.q_range": {"range": (-1e9, 1e9), "limit": "..."}}``: per dotted
+key, merged over the field's own metadata (``help`` is kept, the rest replaced).
+
+Files: a config is read only from a regular file of at most :data:`MAX_FILE_BYTES`, and YAML
+(files and ``--set`` values) nests at most :data:`MAX_DEPTH` levels; each limit is a one-line
+:class:`ConfigError` (a FIFO would block for ever, ``/dev/zero`` fill the memory, 20,000 brackets
+overflow the parser's recursion).
 """
 
 from __future__ import annotations
@@ -45,6 +57,7 @@ import functools
 import math
 import os
 import re
+import stat
 import tempfile
 import types
 import typing
@@ -57,7 +70,10 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 __all__ = [
+    "MAX_DEPTH",
+    "MAX_FILE_BYTES",
     "ConfigError",
+    "NestingError",
     "apply_overrides",
     "check_fields",
     "describe",
@@ -67,6 +83,7 @@ __all__ = [
     "load_config",
     "load_yaml",
     "parse_override",
+    "read_config_text",
     "save_config",
     "split_top_level",
     "to_dict",
@@ -75,9 +92,18 @@ __all__ = [
 T = TypeVar("T")
 
 #: Field-metadata keys this module interprets (others are ignored and left to their owners).
-METADATA_KEYS = ("range", "exclusive_low", "exclusive_high", "choices", "help", "allow_nonfinite", "big_int")
+METADATA_KEYS = ("range", "exclusive_low", "exclusive_high", "choices", "help", "allow_nonfinite", "big_int", "max_len", "limit")
 #: Largest ``int`` magnitude accepted (int64) unless a field sets ``"big_int": True``.
 INT_LIMIT = 2**63 - 1
+#: Largest config file read (bytes). The repository's configs are ~1-3 KB; a 50 MB list took
+#: ~8 GB of memory in PyYAML's node tree before anything could be checked.
+MAX_FILE_BYTES = 1 << 20
+#: Deepest nesting of YAML collections (files and ``--set`` values). Configs nest 3 levels
+#: (``env.kwargs`` a few more); PyYAML's composer recurses per level and a 20,000-deep
+#: document ends in a RecursionError.
+MAX_DEPTH = 32
+#: Characters of a value echoed in a message (a 50 MB name is not worth printing).
+_ECHO = 80
 
 _MAX_LISTED_KEYS = 30
 
@@ -123,8 +149,16 @@ class _Loader(yaml.SafeLoader):
     an exponentially large document that hangs the loader with growing memory.
     """
 
+    _depth = 0
+
     def compose_node(self, parent: Any, index: Any) -> Any:
         event = self.peek_event()
+        if self._depth >= MAX_DEPTH and isinstance(event, (yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+            mark = event.start_mark
+            raise NestingError(
+                f"YAML nests deeper than {MAX_DEPTH} levels (line {mark.line + 1}, column {mark.column + 1}); "
+                "configs nest a few levels: write the value flatter"
+            )
         anchor = getattr(event, "anchor", None)
         if anchor is not None:
             what = "alias" if isinstance(event, yaml.AliasEvent) else "anchor"
@@ -136,7 +170,15 @@ class _Loader(yaml.SafeLoader):
                 "(write each value out; an alias bomb would hang the loader)",
                 event.start_mark,
             )
-        return super().compose_node(parent, index)
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+class NestingError(yaml.YAMLError):
+    """YAML nested deeper than :data:`MAX_DEPTH` (a one-line message)."""
 
 
 # add_implicit_resolver copies the parent's resolver table on first use, so SafeLoader is untouched.
@@ -303,8 +345,19 @@ def _join(path: str, name: str) -> str:
 
 
 def _help_suffix(meta: Mapping[str, Any]) -> str:
-    h = meta.get("help")
-    return f" [{h}]" if h else ""
+    parts = [str(meta[k]) for k in ("help", "limit") if meta.get(k)]
+    return f" [{'; '.join(parts)}]" if parts else ""
+
+
+def _meta(f: dataclasses.Field, key: str, extra: Mapping[str, Mapping[str, Any]]) -> Mapping[str, Any]:
+    """The metadata of field ``f`` at dotted ``key``: its own, with the root schema's additions."""
+    more = extra.get(key)
+    return {**f.metadata, **more} if more else f.metadata
+
+
+def _extra_meta(cls: type, path: str = "") -> dict[str, Mapping[str, Any]]:
+    """A root schema's ``__config_metadata__``, keyed by the dotted keys as messages name them."""
+    return {_join(path, k): v for k, v in getattr(cls, "__config_metadata__", {}).items()}
 
 
 def _choice_error(value: Any, allowed: Sequence[Any], key: str, meta: Mapping[str, Any]) -> str:
@@ -487,7 +540,10 @@ def _omega_error(tp: Any, value: Any, key: str, meta: Mapping[str, Any]) -> str:
     return f"{key}: expected {expected}, got {got}{_help_suffix(meta)}"
 
 
-def _merge(node: DictConfig, cls: type, data: Mapping[str, Any], path: str, errors: list[str], root: type | None) -> None:
+def _merge(
+    node: DictConfig, cls: type, data: Mapping[str, Any], path: str, errors: list[str], root: type | None,
+    extra: Mapping[str, Mapping[str, Any]],
+) -> None:
     """Merge plain ``data`` into the structured config ``node`` (of schema ``cls``) key by key,
     recording every problem instead of stopping at the first."""
     fields = {f.name: f for f in _fields(cls)}
@@ -500,23 +556,30 @@ def _merge(node: DictConfig, cls: type, data: Mapping[str, Any], path: str, erro
         if _is_dataclass_type(tp):
             value = to_dict(value) if isinstance(value, tp) else {} if value is None else value  # None: "falcon:" emptied
             if isinstance(value, Mapping):
-                _merge(node[name], tp, value, key, errors, root)
+                _merge(node[name], tp, value, key, errors, root, extra)
             else:
                 errors.append(f"{key}: expected {_type_name(tp)}, got {_got(value)}")
             continue
-        problems = _strict_errors(tp, value, key, f.metadata)
+        meta = _meta(f, key, extra)
+        problems = _strict_errors(tp, value, key, meta)
         if problems:
             errors.extend(problems)
             continue
         try:
             OmegaConf.update(node, name, value, merge=False)
         except (OmegaConfBaseException, ValueError, TypeError, OverflowError):
-            errors.append(_omega_error(tp, value, key, f.metadata))
+            errors.append(_omega_error(tp, value, key, meta))
 
 
 def _check_value(tp: Any, value: Any, key: str, meta: Mapping[str, Any], errors: list[str]) -> None:
-    """The per-key checks of one (converted) value: finite floats, int64, choices, range."""
-    elements = _elements(tp, value, key, meta)
+    """The per-key checks of one (converted) value: length, finite floats, int64, choices, range."""
+    max_len = meta.get("max_len")
+    if max_len is not None and isinstance(value, (str, list, tuple)) and len(value) > max_len:
+        what = "characters" if isinstance(value, str) else "items"
+        errors.append(f"{key}: value {_fmt(value)} is too long ({len(value)} {what}); allowed: at most "
+                      f"{max_len} {what}{_help_suffix(meta)}")
+        return
+    elements = _elements(tp, value, key, {k: v for k, v in meta.items() if k != "max_len"})
     if elements or isinstance(value, (list, tuple, Mapping)):
         for args in elements:
             _check_value(*args, errors)
@@ -547,15 +610,15 @@ def _check_value(tp: Any, value: Any, key: str, meta: Mapping[str, Any], errors:
                           f"{_range_text(lo, hi, ex_lo, ex_hi)}{_help_suffix(meta)}")
 
 
-def _check_all(cls: type, data: Mapping[str, Any], path: str, errors: list[str]) -> None:
+def _check_all(cls: type, data: Mapping[str, Any], path: str, errors: list[str], extra: Mapping[str, Mapping[str, Any]]) -> None:
     for f in _fields(cls):
         if f.name not in data:
             continue
         tp, value, key = _hints(cls)[f.name], data[f.name], _join(path, f.name)
         if _is_dataclass_type(tp) and isinstance(value, Mapping):
-            _check_all(tp, value, key, errors)
+            _check_all(tp, value, key, errors, extra)
         elif not (isinstance(value, str) and value == MISSING):
-            _check_value(tp, value, key, f.metadata, errors)
+            _check_value(tp, value, key, _meta(f, key, extra), errors)
 
 
 def check_fields(instance: Any, *, path: str = "") -> None:
@@ -566,12 +629,12 @@ def check_fields(instance: Any, *, path: str = "") -> None:
     builds. Raises :class:`ConfigError` listing every problem.
     """
     errors: list[str] = []
-    _check_all(type(instance), to_dict(instance), path, errors)
+    _check_all(type(instance), to_dict(instance), path, errors, _extra_meta(type(instance), path))
     if errors:
         raise ConfigError(errors)
 
 
-def _instantiate(cls: type, data: Mapping[str, Any], path: str, errors: list[str]) -> Any:
+def _instantiate(cls: type, data: Mapping[str, Any], path: str, errors: list[str], extra: Mapping[str, Mapping[str, Any]]) -> Any:
     """Build ``cls`` (and its sections) from checked plain data; ``__post_init__`` errors are
     reported naming the section. Returns None after recording an error."""
     kwargs: dict[str, Any] = {}
@@ -579,10 +642,10 @@ def _instantiate(cls: type, data: Mapping[str, Any], path: str, errors: list[str
     for f in _fields(cls):
         tp, value, key = _hints(cls)[f.name], data[f.name], _join(path, f.name)
         if _is_dataclass_type(tp):
-            value = _instantiate(tp, value, key, errors)
+            value = _instantiate(tp, value, key, errors, extra)
             ok = ok and value is not None
         elif isinstance(value, str) and value == MISSING:
-            errors.append(f"missing required key {key!r} (expected {_type_name(tp)}){_help_suffix(f.metadata)}")
+            errors.append(f"missing required key {key!r} (expected {_type_name(tp)}){_help_suffix(_meta(f, key, extra))}")
             ok = False
         kwargs[f.name] = value
     if not ok:
@@ -608,10 +671,11 @@ def from_dict(schema_cls: type[T], data: Mapping[str, Any], *, path: str = "") -
         raise ConfigError(f"{where}: expected a mapping (key: value), got {type(data).__name__} {_fmt(data)}")
     cfg = copy.deepcopy(_template(schema_cls))
     errors: list[str] = []
-    _merge(cfg, schema_cls, data, path, errors, schema_cls if not path else None)
+    extra = _extra_meta(schema_cls, path)
+    _merge(cfg, schema_cls, data, path, errors, schema_cls if not path else None, extra)
     plain = typing.cast(dict, OmegaConf.to_container(cfg, resolve=False))
-    _check_all(schema_cls, plain, path, errors)  # a value OmegaConf refused kept its (valid) default
-    out = None if errors else _instantiate(schema_cls, plain, path, errors)
+    _check_all(schema_cls, plain, path, errors, extra)  # a value OmegaConf refused kept its (valid) default
+    out = None if errors else _instantiate(schema_cls, plain, path, errors, extra)
     if errors:
         raise ConfigError(errors)
     return typing.cast(T, out)
@@ -685,18 +749,22 @@ def parse_override(s: str) -> tuple[list[str], Any]:
     The value is parsed as YAML (``1e-3``, ``true``, ``null``, ``[0.5, 0.2, 0.5]``, ``bounded_q``);
     an empty value means ``null``.
     """
+    shown = _short(repr(s), _ECHO)  # what messages echo of it: an override may be megabytes long
     if "=" not in s:
-        raise ConfigError(f"override {s!r} has no '='; expected KEY=VALUE, e.g. falcon.rho=[0.5,0.2,0.5]")
+        raise ConfigError(f"override {shown} has no '='; expected KEY=VALUE, e.g. falcon.rho=[0.5,0.2,0.5]")
     raw_key, raw_value = s.split("=", 1)
     keys = raw_key.strip().split(".")
     if not raw_key.strip() or not all(_KEY_PART_RE.match(k) for k in keys):
-        raise ConfigError(f"override {s!r}: invalid key {raw_key.strip()!r}; expected dotted names like falcon.rho")
+        raise ConfigError(f"override {shown}: invalid key {_short(repr(raw_key.strip()), _ECHO)}; expected dotted names like falcon.rho")
     try:
         return keys, (load_yaml(raw_value) if raw_value.strip() else None)
+    except NestingError as exc:
+        raise ConfigError(f"override {shown}: {exc}") from None
     except yaml.YAMLError as exc:
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(
-            f"override {s!r}: value {raw_value!r} is not valid YAML ({problem}); quote strings and write lists as [a, b, c]"
+            f"override {shown}: value {_short(repr(raw_value), _ECHO)} is not valid YAML ({problem}); "
+            "quote strings and write lists as [a, b, c]"
         ) from None
 
 
@@ -708,11 +776,11 @@ def _check_override_key(schema_cls: type, keys: list[str], text: str) -> str | N
             return None
         if name not in {f.name for f in _fields(cls)}:
             msg = _unknown_key_message(cls, ".".join(keys[:depth]), name, schema_cls, as_section=depth < len(keys) - 1)
-            return f"override {text!r}: {msg}"
+            return f"override {_short(repr(text), _ECHO)}: {msg}"
         sections = _section_types(_hints(cls)[name])
         if depth < len(keys) - 1 and not sections:
             key = ".".join(keys[: depth + 1])
-            return (f"override {text!r}: {key!r} is a value of type {_type_name(_hints(cls)[name])}, "
+            return (f"override {_short(repr(text), _ECHO)}: {key!r} is a value of type {_type_name(_hints(cls)[name])}, "
                     f"not a section; set it as {key}=VALUE")
         cls = sections[0] if sections else None
     return None
@@ -732,21 +800,72 @@ def apply_overrides(schema_cls: type, data: Mapping[str, Any], overrides: Sequen
         if err is not None:
             errors.append(err)
             continue
-        node = out
+        node, path = out, []
         for k in keys[:-1]:  # a missing or null section becomes a mapping
+            path.append(k)
+            if node.get(k) is not None and not isinstance(node[k], Mapping):
+                # The file or an earlier --set gave the section a non-mapping value: replacing it
+                # with {key: value} would hide that error and drop the section's other keys.
+                errors.append(
+                    f"override {_short(repr(text), _ECHO)}: {'.'.join(path)!r} was set to {_got(node[k])} (in the file or an "
+                    f"earlier --set), not a mapping; fix that value first (e.g. remove it, or write {'.'.join(path)}: {{...}})"
+                )
+                break
             node[k] = dict(node[k]) if isinstance(node.get(k), Mapping) else {}
             node = node[k]
-        node[keys[-1]] = value
+        else:
+            node[keys[-1]] = value
     return out, errors
 
 
-def _read_mapping(path: Path) -> dict[str, Any]:
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def read_config_text(path: str | os.PathLike[str]) -> str:
+    """The text of a config file: a regular file of at most :data:`MAX_FILE_BYTES`, UTF-8.
+
+    Opened without blocking (``O_NONBLOCK``: a FIFO without a writer would block ``open`` for
+    ever) and checked with ``fstat`` on the open descriptor, so what is read is what was
+    checked. Raises :class:`ConfigError` (one line).
+    """
+    path = Path(path)
     try:
-        data = load_yaml(path.read_text(encoding="utf-8"))
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read config file {path}: {exc}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {path} is a directory; pass a YAML file") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"config file {path} is {_file_kind(st.st_mode)}, not a regular file; pass a YAML file")
+        if st.st_size > MAX_FILE_BYTES:
+            raise ConfigError(f"config file {path} is {st.st_size} bytes; allowed: at most {MAX_FILE_BYTES} bytes (configs are a few KB)")
+        try:
+            raw = f.read(MAX_FILE_BYTES + 1)  # +1: a file that grew since fstat is still caught
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(f"config file {path} is larger than {MAX_FILE_BYTES} bytes; allowed: at most {MAX_FILE_BYTES} bytes")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"cannot read config file {path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+def _read_mapping(path: Path) -> dict[str, Any]:
+    text = read_config_text(path)
+    try:
+        data = load_yaml(text)
+    except NestingError as exc:
+        raise ConfigError(f"config file {path}: {exc}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
     if data is None:
@@ -791,13 +910,16 @@ def save_config(instance: Any, path: str | os.PathLike[str]) -> Path:
     return path
 
 
-def describe(schema_cls: type, prefix: str = "") -> str:
-    """One line per key: dotted name, type, default, range and help (for ``--help``-style output)."""
+def describe(schema_cls: type, prefix: str = "", _extra: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """One line per key: dotted name, type, default, range, length, help and the reason of the
+    bound (for ``--help``-style output)."""
+    extra = _extra_meta(schema_cls, prefix.rstrip(".")) if _extra is None else _extra
     lines: list[str] = []
     for f in _fields(schema_cls):
-        key, tp, meta = prefix + f.name, _hints(schema_cls)[f.name], f.metadata
+        key, tp = prefix + f.name, _hints(schema_cls)[f.name]
+        meta = _meta(f, key, extra)
         if _is_dataclass_type(tp):
-            lines += [f"{key}:  section {tp.__name__}", describe(tp, key + ".")]
+            lines += [f"{key}:  section {tp.__name__}", describe(tp, key + ".", extra)]
             continue
         if f.default is not dataclasses.MISSING:
             default = f"default {_fmt(_plain(f.default))}"
@@ -813,7 +935,11 @@ def describe(schema_cls: type, prefix: str = "") -> str:
             parts.append(_range_text(*rng, bool(meta.get("exclusive_low")), bool(meta.get("exclusive_high"))))
         if "choices" in meta:
             parts.append("choices " + ", ".join(repr(c) for c in meta["choices"]))
+        if meta.get("max_len") is not None:
+            parts.append(f"at most {meta['max_len']} {'characters' if _strip_none(tp) is str else 'items'}")
         if meta.get("help"):
             parts.append(str(meta["help"]))
+        if meta.get("limit"):
+            parts.append(f"bound: {meta['limit']}")
         lines.append(",  ".join(parts))
     return "\n".join(line for line in lines if line)

@@ -12,13 +12,27 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from torchrl_falcon.config import INT_LIMIT
 from torchrl_falcon.envs import MinefieldConfig
 from torchrl_falcon.exploration import EpsilonConfig
 from torchrl_falcon.td_falcon import TDFalconConfig
 
 __all__ = [
+    "MAX_BATCH",
+    "MAX_BUFFER",
+    "MAX_EPISODE_STEPS",
+    "MAX_EVAL_EPISODES",
+    "MAX_GRID",
+    "MAX_INITIAL_CAPACITY",
+    "MAX_LOOP",
+    "MAX_LR",
+    "MAX_MAX_NODES",
+    "MAX_NAME_LEN",
+    "MAX_Q",
     "MAX_SEED",
+    "MAX_SEEDS",
     "MAX_THREADS",
+    "MAX_WIDTH",
     "OBS_PARTS",
     "AgentsConfig",
     "CheckpointConfig",
@@ -39,13 +53,54 @@ MAX_SEED = 2**32 - 2
 #: Largest ``run.threads`` (``torch.set_num_threads``; beyond the cores it only slows down).
 MAX_THREADS = 1024
 
+# Upper bounds of the sizes, counts and floats of a training run (field metadata "range", the
+# reason in "limit": `scripts/train.py --describe` and every message show it). Without them a
+# value the library accepts started a run that ended in an allocator traceback, an overflow
+# or a loop Ctrl-C cannot stop (issue 27). Fixed numbers, not this machine's memory: a config
+# valid here is valid on the machine a sweep runs it on. run_guard.check_train_config adds the
+# products (cells, replay bytes, node rows) of keys that are each within bounds.
+#: ``run.seeds``: each seed is a field with its own networks (DQN: its replay buffer) in one process.
+MAX_SEEDS = 4096
+#: ``env.grid_size``: one field of ``grid_size**2`` cells is at most ``run_guard.MAX_CELLS`` (2**28).
+MAX_GRID = 2**14
+#: ``env.max_steps``, ``env.max_episode_steps``, ``eval.max_steps``: the trails tensor holds
+#: ``max_steps + 1`` positions per agent and field; an evaluation episode runs to its time
+#: limit without looking at Ctrl-C.
+MAX_EPISODE_STEPS = 2**20
+#: ``eval.episodes``: the held-out minefield fields are stepped at once (``eval.num_envs`` null).
+MAX_EVAL_EPISODES = 2**20
+#: ``dqn.batch_size``: one sampled batch of transitions per update.
+MAX_BATCH = 2**16
+#: ``dqn.buffer_size``, ``propagation.replay_size``: transitions preallocated by LazyTensorStorage.
+MAX_BUFFER = 2**24
+#: ``dqn.hidden`` widths: a 16384 x 16384 float32 layer is 1 GiB, with Adam's two moments and
+#: the target network 4 GiB.
+MAX_WIDTH = 2**14
+#: ``falcon.initial_capacity``: node rows preallocated per network (it doubles when full).
+MAX_INITIAL_CAPACITY = 2**16
+#: ``falcon.max_nodes``: committed nodes per network (node rows of float64 templates).
+MAX_MAX_NODES = 2**24
+#: ``dqn.updates_per_step``, ``propagation.passes``, ``propagation.n_step``, ``propagation.replay_k``:
+#: work done inside one env step, where Ctrl-C is only seen at the step's end.
+MAX_LOOP = 1024
+#: ``dqn.lr``: Adam's step is ~lr per weight; beyond 1 every weight jumps by more than its scale.
+MAX_LR = 1.0
+#: ``|falcon.q_range|``: Q values, rewards and TD targets are float32 in the networks; the
+#: reward field stores ``(Q - lo) / (hi - lo)``, so ``1e300`` overflowed to inf in the cast.
+MAX_Q = 1e9
+#: ``run.name``: a path component (NAME_MAX is 255 bytes) with room for the timestamp below it.
+MAX_NAME_LEN = 128
+
 #: Names of the observation parts (``MinefieldConfig.observation_parts``).
 OBS_PARTS = ("mine_sonar", "agent_sonar", "target_bearing", "target_range")
 
 
 @dataclass
 class RunConfig:
-    name: str = field(default="run", metadata={"help": "run name: output goes to <logdir>/<name>/<timestamp>/"})
+    name: str = field(
+        default="run",
+        metadata={"max_len": MAX_NAME_LEN, "help": "run name: output goes to <logdir>/<name>/<timestamp>/", "limit": "a directory name"},
+    )
     seed: int = field(default=0, metadata={"range": (0, MAX_SEED), "help": "seeds the env, the networks and every RNG"})
     trials: int = field(default=2000, metadata={"range": (1, None), "help": "trials (one field's episode) to train; gym: episodes, used when run.env_steps is null"})
     env_steps: int | None = field(
@@ -55,20 +110,27 @@ class RunConfig:
     seeds: int = field(
         default=1,
         metadata={
-            "range": (1, None),
+            "range": (1, MAX_SEEDS),
+            "limit": "one field, its networks and (DQN) replay buffer per seed, in one process",
             "help": "independent seeds trained in one process: S fields (env.num_envs = S), each with its own networks and "
             "epsilon; metrics.csv gets a seed column (docs/training.md, batched seeds)",
         },
     )
-    device: str = field(default="cpu", metadata={"help": "torch device of the networks and the env"})
+    device: str = field(default="cpu", metadata={"max_len": 64, "help": "torch device of the networks and the env"})
     threads: int = field(
         default=1, metadata={"range": (1, MAX_THREADS), "help": "torch.set_num_threads (beyond the machine's cores it only slows down)"}
     )
-    logdir: str = field(default="runs", metadata={"help": "root of the run directories (--logdir overrides)"})
+    logdir: str = field(default="runs", metadata={"max_len": 4096, "help": "root of the run directories (--logdir overrides)", "limit": "PATH_MAX"})
 
     def __post_init__(self) -> None:
-        if not self.name or any(c in self.name for c in "/\\") or self.name in (".", ".."):
-            raise ValueError(f"run.name={self.name!r} is invalid: allowed values are a non-empty name without '/' or '\\'")
+        shown = repr(self.name) if len(self.name) <= 80 else repr(self.name[:77]) + "..."
+        if not self.name or any(c in self.name for c in "/\\\0") or self.name in (".", ".."):
+            raise ValueError(f"run.name={shown} is invalid: allowed values are a non-empty name without '/', '\\' or NUL")
+        if len(self.name) > MAX_NAME_LEN or len(self.name.encode("utf-8", "surrogatepass")) > 255:
+            raise ValueError(
+                f"run.name={shown} is too long ({len(self.name)} characters): allowed at most {MAX_NAME_LEN} characters "
+                "and 255 bytes in UTF-8 (a directory name)"
+            )
 
 
 #: The gym-only keys of ``env`` (every other ``env`` key is :class:`MinefieldConfig`'s).
@@ -87,20 +149,33 @@ class EnvConfig(MinefieldConfig):
     """
 
     kind: Literal["minefield", "gym"] = field(default="minefield", metadata={"help": "minefield (the paper's env) or gym (a gymnasium env id)"})
-    id: str | None = field(default=None, metadata={"help": "gym: the gymnasium env id, e.g. FrozenLake-v1"})
+    id: str | None = field(default=None, metadata={"max_len": 256, "help": "gym: the gymnasium env id, e.g. FrozenLake-v1"})
     kwargs: dict[str, Any] = field(default_factory=dict, metadata={"help": "gym: keyword arguments of gymnasium.make, e.g. {is_slippery: false}"})
     max_episode_steps: int | None = field(
-        default=None, metadata={"range": (1, None), "help": "gym: TimeLimit in steps (null: the registered one; required if there is none)"}
+        default=None,
+        metadata={
+            "range": (1, MAX_EPISODE_STEPS),
+            "help": "gym: TimeLimit in steps (null: the registered one; required if there is none)",
+            "limit": "an evaluation episode runs to it without looking at Ctrl-C",
+        },
     )
     inputs: Literal["falcon", "raw"] = field(
         default="falcon",
         metadata={"help": "gym: falcon: discrete obs one-hot, bounded Box scaled to [0, 1] (needed by FALCON); raw: as the env gives them (Box only)"},
     )
-    obs_low: list[float] | None = field(default=None, metadata={"help": "gym, inputs falcon: Box lower bounds replacing the space's (needed for unbounded dims)"})
-    obs_high: list[float] | None = field(default=None, metadata={"help": "gym, inputs falcon: Box upper bounds replacing the space's"})
+    obs_low: list[float] | None = field(
+        default=None,
+        metadata={"range": (-MAX_Q, MAX_Q), "max_len": 4096, "help": "gym, inputs falcon: Box lower bounds replacing the space's (needed for unbounded dims)",
+                  "limit": "scaled to [0, 1] in float32"},
+    )
+    obs_high: list[float] | None = field(
+        default=None,
+        metadata={"range": (-MAX_Q, MAX_Q), "max_len": 4096, "help": "gym, inputs falcon: Box upper bounds replacing the space's",
+                  "limit": "scaled to [0, 1] in float32"},
+    )
     obs_clamp: bool = field(default=False, metadata={"help": "gym, inputs falcon: clip observations outside the bounds into [0, 1] (false: raise)"})
     success_return: float | None = field(
-        default=None, metadata={"help": "gym: an episode succeeds when its return >= this (null: no success rate)"}
+        default=None, metadata={"range": (-1e300, 1e300), "help": "gym: an episode succeeds when its return >= this (null: no success rate)"}
     )
 
     def __post_init__(self) -> None:
@@ -146,13 +221,19 @@ class EvalConfig:
 
     every: int = field(default=100, metadata={"range": (0, None), "help": "evaluate every N units (eval.unit) and at the end of a completed run; 0: never"})
     unit: Literal["trials", "env_steps"] = field(default="trials", metadata={"help": "eval.every counts trials (gym: episodes) or env steps"})
-    episodes: int = field(default=200, metadata={"range": (1, None), "help": "held-out episodes per evaluation (minefield: fields)"})
+    episodes: int = field(
+        default=200,
+        metadata={"range": (1, MAX_EVAL_EPISODES), "help": "held-out episodes per evaluation (minefield: fields)",
+                  "limit": "minefield: the fields are stepped at once (eval.num_envs null); an evaluation does not look at Ctrl-C"},
+    )
     seed: int = field(default=12345, metadata={"range": (0, None), "help": "seed of the held-out episodes: the same ones at every evaluation, for every run.seed and algo"})
     num_envs: int | None = field(
-        default=None, metadata={"range": (1, None), "help": "minefield: fields evaluated at once, in waves seeded eval.seed + wave (must divide eval.episodes; null: all at once); gym: all episodes are batched"}
+        default=None, metadata={"range": (1, MAX_EVAL_EPISODES), "help": "minefield: fields evaluated at once, in waves seeded eval.seed + wave (must divide eval.episodes; null: all at once); gym: all episodes are batched"}
     )
     max_steps: int | None = field(
-        default=None, metadata={"range": (1, None), "help": "gym: stop an eval episode after this many steps (null: the env's time limit)"}
+        default=None,
+        metadata={"range": (1, MAX_EPISODE_STEPS), "help": "gym: stop an eval episode after this many steps (null: the env's time limit)",
+                  "limit": "an evaluation episode runs to it without looking at Ctrl-C"},
     )
 
     def __post_init__(self) -> None:
@@ -211,20 +292,38 @@ class CheckpointConfig:
 class DQNConfig:
     """The TorchRL DQN baseline (``algo: dqn``; see ``docs/baselines.md``). Ignored by FALCON."""
 
-    lr: float = field(default=1e-3, metadata={"range": (0.0, None), "exclusive_low": True, "help": "Adam learning rate"})
-    hidden: list[int] = field(default_factory=lambda: [64, 64], metadata={"range": (1, None), "help": "hidden layer widths of the Q MLP (MultiAgentMLP num_cells)"})
+    lr: float = field(
+        default=1e-3,
+        metadata={"range": (0.0, MAX_LR), "exclusive_low": True, "help": "Adam learning rate",
+                  "limit": "Adam's step is ~lr per weight (1e300 failed inside Adam)"},
+    )
+    hidden: list[int] = field(
+        default_factory=lambda: [64, 64],
+        metadata={"range": (1, MAX_WIDTH), "max_len": 64, "help": "hidden layer widths of the Q MLP (MultiAgentMLP num_cells)",
+                  "limit": "a 16384 x 16384 float32 layer is 1 GiB (4 with Adam and the target net)"},
+    )
     activation: Literal["relu", "tanh"] = field(default="relu", metadata={"help": "hidden activation"})
-    batch_size: int = field(default=64, metadata={"range": (1, None), "help": "transitions per gradient update"})
-    buffer_size: int = field(default=50_000, metadata={"range": (1, None), "help": "replay capacity in transitions (LazyTensorStorage)"})
+    batch_size: int = field(
+        default=64, metadata={"range": (1, MAX_BATCH), "help": "transitions per gradient update", "limit": "one sampled batch in memory"}
+    )
+    buffer_size: int = field(
+        default=50_000,
+        metadata={"range": (1, MAX_BUFFER), "help": "replay capacity in transitions (LazyTensorStorage)",
+                  "limit": "preallocated in full at the first step"},
+    )
     learning_starts: int = field(default=500, metadata={"range": (1, None), "help": "transitions stored before the first update"})
-    updates_per_step: float = field(default=1.0, metadata={"range": (0.0, None), "help": "gradient updates per env step (fractions accumulate: 0.25 = one every 4 steps)"})
+    updates_per_step: float = field(
+        default=1.0,
+        metadata={"range": (0.0, float(MAX_LOOP)), "help": "gradient updates per env step (fractions accumulate: 0.25 = one every 4 steps)",
+                  "limit": "done inside one env step, where Ctrl-C is only seen at the step's end"},
+    )
     gamma: float = field(default=0.95, metadata={"range": (0.0, 1.0), "help": "discount (TD0 value estimator)"})
     loss: Literal["l2", "smooth_l1"] = field(default="smooth_l1", metadata={"help": "DQNLoss loss_function"})
     double_dqn: bool = field(default=True, metadata={"help": "double DQN: online net picks a', target net values it"})
     target_update: Literal["soft", "hard"] = field(default="soft", metadata={"help": "SoftUpdate (tau) or HardUpdate (hard_update_every)"})
     tau: float = field(default=0.01, metadata={"range": (0.0, 1.0), "exclusive_low": True, "help": "SoftUpdate: target <- (1-tau) target + tau online"})
     hard_update_every: int = field(default=500, metadata={"range": (1, None), "help": "HardUpdate: copy every N gradient updates"})
-    grad_clip: float = field(default=10.0, metadata={"range": (0.0, None), "help": "max gradient norm (0: no clipping)"})
+    grad_clip: float = field(default=10.0, metadata={"range": (0.0, 1e30), "help": "max gradient norm (0: no clipping)", "limit": "float32 gradients"})
     eps_init: float = field(default=1.0, metadata={"range": (0.0, 1.0), "help": "EGreedyModule epsilon at the start"})
     eps_end: float = field(default=0.05, metadata={"range": (0.0, 1.0), "help": "epsilon after annealing"})
     eps_anneal: int = field(default=500, metadata={"range": (1, None), "help": "annealing length, in eps_unit"})
@@ -253,15 +352,25 @@ class PropagationConfig:
         default=False,
         metadata={"help": "at the end of each agent's trial, re-present its transitions last to first with TD targets from the current network"},
     )
-    passes: int = field(default=1, metadata={"range": (1, None), "help": "backward_replay: backward passes over the trial"})
+    passes: int = field(
+        default=1,
+        metadata={"range": (1, MAX_LOOP), "help": "backward_replay: backward passes over the trial",
+                  "limit": "done inside one env step, where Ctrl-C is only seen at the step's end"},
+    )
     n_step: int = field(
         default=1,
-        metadata={"range": (1, None), "help": "TD target r_t + ... + g^(n-1) r_(t+n-1) + g^n max Q(s_(t+n)); learned n steps late (1: eq. 7)"},
+        metadata={"range": (1, MAX_LOOP), "limit": "n rewards summed per update, inside one env step", "help": "TD target r_t + ... + g^(n-1) r_(t+n-1) + g^n max Q(s_(t+n)); learned n steps late (1: eq. 7)"},
     )
     replay_k: int = field(
-        default=0, metadata={"range": (0, None), "help": "experience replay: re-learn k sampled transitions after each env step (0: off)"}
+        default=0,
+        metadata={"range": (0, MAX_LOOP), "help": "experience replay: re-learn k sampled transitions after each env step (0: off)",
+                  "limit": "done inside one env step, where Ctrl-C is only seen at the step's end"},
     )
-    replay_size: int = field(default=10_000, metadata={"range": (1, None), "help": "experience replay: capacity in transitions (LazyTensorStorage)"})
+    replay_size: int = field(
+        default=10_000,
+        metadata={"range": (1, MAX_BUFFER), "help": "experience replay: capacity in transitions (LazyTensorStorage)",
+                  "limit": "preallocated in full at the first step"},
+    )
 
     def __post_init__(self) -> None:
         if self.passes != 1 and not self.backward_replay:
@@ -276,8 +385,31 @@ class PropagationConfig:
         return self.backward_replay or self.n_step > 1 or self.replay_k > 0
 
 
+#: Bounds a training run adds to the keys of the library's own sections (their dataclasses
+#: state what the Python API accepts; config.py merges these over their field metadata).
+_SECTION_BOUNDS: dict[str, dict[str, Any]] = {
+    "env.num_envs": {"range": (1, 2**20), "limit": "the env's tables are per cell and field (run_guard.MAX_NUM_ENVS)"},
+    "env.grid_size": {"range": (2, MAX_GRID), "limit": "grid_size**2 cells per field, at most 2**28"},
+    "env.n_agents": {"range": (1, 2**16), "limit": "one observation, trail and (falcon.agents.shared false) network per agent"},
+    "env.n_mines": {"range": (0, 2**28), "limit": "mines occupy distinct cells (grid_size**2 - 1 - n_agents)"},
+    "env.max_steps": {"range": (1, MAX_EPISODE_STEPS), "limit": "the trails hold max_steps + 1 positions per agent and field"},
+    "env.seed": {"range": (0, INT_LIMIT), "limit": "stored as a 64-bit signed integer (int64)"},
+    "env.agent_sonar_range": {"range": (1, MAX_GRID), "limit": "at most the grid side"},
+    "falcon.q_range": {"range": (-MAX_Q, MAX_Q), "limit": "Q values are float32 in the networks (1e300 overflowed)"},
+    "falcon.initial_q": {"range": (-MAX_Q, MAX_Q)},
+    "falcon.success_threshold": {"range": (-MAX_Q, MAX_Q)},
+    "falcon.alpha": {"range": (0.0, 1e6), "exclusive_low": True, "limit": "float32 choice function"},
+    "falcon.state_groups": {"range": (1, 2**16), "max_len": 4096},
+    "falcon.state_rho": {"range": (0.0, 1.0), "max_len": 4096},
+    "falcon.initial_capacity": {"range": (1, MAX_INITIAL_CAPACITY), "limit": "node rows preallocated per network (they double when full)"},
+    "falcon.max_nodes": {"range": (1, MAX_MAX_NODES), "limit": "node rows of float64 templates per network"},
+}
+
+
 @dataclass
 class TrainConfig:
+    __config_metadata__ = _SECTION_BOUNDS
+
     algo: Literal["falcon", "dqn"] = field(
         default="falcon", metadata={"help": "learner: falcon (TD-FALCON) or dqn (TorchRL DQN baseline, section dqn)"}
     )
