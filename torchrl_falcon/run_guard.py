@@ -47,7 +47,9 @@ __all__ = [
     "EXIT_OK",
     "LOCK_NAME",
     "MAX_CELLS",
+    "MAX_NODE_ROWS",
     "MAX_NUM_ENVS",
+    "MAX_REPLAY_BYTES",
     "MAX_SEED",
     "MAX_THREADS",
     "RESUME_MUTABLE_KEYS",
@@ -78,6 +80,12 @@ LOCK_NAME = ".lock"
 #: per cell and field: beyond this a run cannot fit in memory on any machine we target).
 MAX_NUM_ENVS = 2**20
 MAX_CELLS = 2**28
+#: Largest preallocated replay storage (``dqn.buffer_size`` or ``propagation.replay_size``
+#: transitions of every field and agent, float32): 8 GiB.
+MAX_REPLAY_BYTES = 2**33
+#: Largest node rows preallocated over all FALCON networks (``falcon.initial_capacity`` times
+#: the networks: agents, or 1 shared, per seed); the templates are ~50 float64 per row.
+MAX_NODE_ROWS = 2**24
 
 #: Keys whose value may differ between a checkpoint and the run that resumes it (``--set`` at
 #: resume): how long to train, how fast, where to write and how often to report. Anything
@@ -144,11 +152,8 @@ def check_train_config(cfg: Any) -> Any:
     env = cfg.env
     if env.num_envs > MAX_NUM_ENVS:
         errors.append(f"env.num_envs: value {env.num_envs} is too large; allowed: 1 <= value <= {MAX_NUM_ENVS}")
-    elif env.num_envs * env.grid_size**2 > MAX_CELLS:
-        errors.append(
-            f"env.num_envs * env.grid_size**2 = {env.num_envs * env.grid_size**2} cells is too large "
-            f"(allowed: <= {MAX_CELLS}); lower env.num_envs or env.grid_size"
-        )
+    else:
+        errors.extend(_memory_errors(cfg))
     sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
     if sarsa and cfg.collector.kind == "torchrl":
         errors.append(
@@ -161,7 +166,7 @@ def check_train_config(cfg: Any) -> Any:
             f"falcon.state_groups {list(groups)} sum to {sum(groups)}, but the observation of this env "
             f"config has {env.obs_dim} dims ({_parts_text(env)}); make them sum to {env.obs_dim}"
         )
-    if not errors and device_ok and cfg.algo == "falcon":
+    if not errors and device_ok:
         errors.extend(_dry_build(cfg))
     if errors:
         raise ConfigError(errors)
@@ -172,24 +177,80 @@ def _parts_text(env: Any) -> str:
     return ", ".join(f"{k} {sl.stop - sl.start}" for k, sl in env.observation_parts.items())
 
 
+def _memory_errors(cfg: Any) -> list[str]:
+    """The products of keys that are each within their bounds (train_config.MAX_*) but together
+    need more memory than a run may take: cells, trails, replay storage, node rows."""
+    env, errors = cfg.env, []
+    minefield = env.kind == "minefield"
+    fields = max(env.num_envs, cfg.run.seeds)  # run.seeds > 1: one field per seed
+    cells = env.grid_size**2
+    if minefield:
+        eval_fields = cfg.eval.num_envs or cfg.eval.episodes
+        for what, n in (("env.num_envs" if cfg.run.seeds == 1 else "run.seeds", fields), ("eval.episodes (or eval.num_envs)", eval_fields)):
+            if n * cells > MAX_CELLS:
+                errors.append(f"{what} * env.grid_size**2 = {n * cells} cells is too large (allowed: <= {MAX_CELLS}); "
+                              f"lower {what.split(' ')[0]} or env.grid_size")
+            elif env.record_trails and n * env.n_agents * (env.max_steps + 1) > MAX_CELLS:
+                errors.append(f"{what} * env.n_agents * (env.max_steps + 1) = {n * env.n_agents * (env.max_steps + 1)} trail "
+                              f"positions is too large (allowed: <= {MAX_CELLS}); lower env.max_steps or set env.record_trails: false")
+        width = 2 * env.obs_dim + 8  # obs, next obs, action, reward, flags (float32)
+        if cfg.algo == "dqn":
+            replay, key = cfg.dqn.buffer_size, "dqn.buffer_size"
+        else:
+            replay, key = (cfg.propagation.replay_size if cfg.propagation.replay_k > 0 else 0), "propagation.replay_size"
+        need = replay * fields * env.n_agents * width * 4
+        if need > MAX_REPLAY_BYTES:
+            errors.append(f"{key} = {replay} transitions of {fields} field(s) x {env.n_agents} agent(s) need ~{need / 2**30:.1f} GiB "
+                          f"(allowed: <= {MAX_REPLAY_BYTES / 2**30:.0f} GiB); lower {key}")
+    if cfg.algo == "falcon":
+        networks = (1 if cfg.agents.shared else (env.n_agents if minefield else 1)) * cfg.run.seeds
+        rows = networks * cfg.falcon.initial_capacity
+        if rows > MAX_NODE_ROWS:
+            errors.append(f"falcon.initial_capacity * networks = {cfg.falcon.initial_capacity} * {networks} = {rows} node rows "
+                          f"is too large (allowed: <= {MAX_NODE_ROWS}); lower falcon.initial_capacity (it doubles when full)")
+    return errors
+
+
 def _dry_build(cfg: Any) -> list[str]:
-    """Build the env (one field), the networks and the collector; report what they refuse."""
+    """Build the env (one field, one seed), the learner and the collector; report what they refuse.
+
+    Every learner (FALCON: policy, loss; DQN: Q network, loss, Adam, replay buffer) on every
+    env kind, so a config that cannot run is refused before its run directory exists.
+    """
     from torchrl_falcon import trainer as _trainer
 
-    small = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=1))
+    small = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=1), run=dataclasses.replace(cfg.run, seeds=1))
+    env = None
     try:
         env = _trainer.make_env(small)
-        policy = _trainer.make_policy(small, env)
-        _trainer.make_loss(small, policy)
-        _trainer.make_collector(small, env, policy).shutdown(close_env=True)
-    except (ValueError, TypeError) as exc:
-        return [f"config cannot be built: {_first_line(exc)}"]
+        if cfg.algo == "dqn":
+            from torchrl_falcon import dqn as _dqn
+
+            make = _dqn.make_flat_dqn_policy if cfg.env.kind == "gym" else _dqn.make_dqn_policy
+            qnet, policy, _ = make(small, env)
+            loss, _ = _dqn.make_dqn_loss(small, qnet)
+            torch.optim.Adam(loss.parameters(), lr=cfg.dqn.lr)
+            collector = _trainer.make_collector(small, env, policy)
+        else:
+            policy = _trainer.make_policy(small, env)
+            _trainer.make_loss(small, policy)
+            collector = _trainer.make_collector(small, env, policy)
+        collector.shutdown(close_env=True)
+        env = None
+    except Exception as exc:  # whatever a builder refuses: the config cannot run (the message says what)
+        kind = "" if isinstance(exc, (ValueError, TypeError)) else f"{type(exc).__name__}: "
+        return [f"config cannot be built: {kind}{_first_line(exc)}"]
+    finally:
+        if env is not None:
+            with contextlib.suppress(Exception):
+                env.close()
     return []
 
 
-def _first_line(exc: BaseException) -> str:
+def _first_line(exc: BaseException, n: int = 300) -> str:
     text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+    line = text.splitlines()[0] if text else type(exc).__name__
+    return line if len(line) <= n else line[: n - 3] + "..."
 
 
 # ============================================================================================
