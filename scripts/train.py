@@ -14,7 +14,8 @@ with status 130.
 
 Exit status: 0 done, 1 internal error (a bug: traceback), 2 config error, 3 unusable
 checkpoint, 4 I/O error (read-only, disk full, a path that is a file), 5 the run directory is
-in use by another process, 130 interrupted (checkpoint saved). See docs/training.md,
+in use by another process, 6 the networks reached falcon.max_nodes with capacity_policy
+error (checkpoint saved), 130 interrupted (checkpoint saved). See docs/training.md,
 "Reliability".
 """
 
@@ -29,7 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl_falcon.checkpoint import CheckpointError
 from torchrl_falcon.config import ConfigError, describe
+from torchrl_falcon.fusion_art import CapacityError
 from torchrl_falcon.run_guard import (
+    EXIT_CAPACITY,
     EXIT_CHECKPOINT,
     EXIT_CONFIG,
     EXIT_INTERNAL,
@@ -44,7 +47,7 @@ from torchrl_falcon.run_guard import (
 from torchrl_falcon.train_config import TrainConfig
 
 EXIT_ERROR = EXIT_INTERNAL  # the name before distinct codes existed
-__all__ = ["EXIT_CHECKPOINT", "EXIT_CONFIG", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_IO", "EXIT_LOCKED", "EXIT_OK", "main"]
+__all__ = ["EXIT_CAPACITY", "EXIT_CHECKPOINT", "EXIT_CONFIG", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_IO", "EXIT_LOCKED", "EXIT_OK", "main"]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -101,6 +104,7 @@ def _main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
 
+    trainer = None
     try:
         if args.resume is not None:
             trainer = make_trainer(cfg, args.resume, resume=True, quiet=args.quiet)
@@ -113,6 +117,12 @@ def _main(argv: list[str] | None = None) -> int:
             print(f"run dir: {run_dir}", file=sys.stderr)
             trainer = make_trainer(cfg, run_dir, quiet=args.quiet)
         result = trainer.train()
+    except CapacityError as exc:  # falcon.max_nodes reached: the trainer saved a checkpoint first
+        saved = trainer is not None and cfg.checkpoint.enabled
+        where = f" at trial {trainer.trials}; the networks so far are in {trainer.checkpoint_path}" if saved else ""
+        print(f"error: {_first_line(exc)} (falcon.max_nodes={cfg.falcon.max_nodes}, falcon.capacity_policy='error')"
+              f"{where}; start a new run with a larger falcon.max_nodes (it cannot change at --resume)", file=sys.stderr)
+        return EXIT_CAPACITY
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CHECKPOINT
@@ -127,6 +137,11 @@ def _main(argv: list[str] | None = None) -> int:
               "checkpoint (if any) is kept: continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
     return EXIT_OK if result.status == "completed" else EXIT_INTERRUPTED
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 if __name__ == "__main__":

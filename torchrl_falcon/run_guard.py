@@ -38,6 +38,7 @@ from torchrl_falcon.config import ConfigError, flatten_keys, to_dict
 from torchrl_falcon.train_config import MAX_SEED, MAX_THREADS
 
 __all__ = [
+    "EXIT_CAPACITY",
     "EXIT_CHECKPOINT",
     "EXIT_CONFIG",
     "EXIT_INTERNAL",
@@ -73,6 +74,7 @@ EXIT_CONFIG = 2  # invalid config / arguments: nothing was written
 EXIT_CHECKPOINT = 3  # the checkpoint to resume from is unusable (corrupt, tampered, mismatched)
 EXIT_IO = 4  # a file could not be written/read (read-only, disk full, path is a file)
 EXIT_LOCKED = 5  # another process is running this run directory
+EXIT_CAPACITY = 6  # FALCON networks reached falcon.max_nodes (capacity_policy 'error'): checkpoint saved
 EXIT_INTERRUPTED = 130  # stopped by SIGINT/SIGTERM after saving a checkpoint (128 + SIGINT)
 
 LOCK_NAME = ".lock"

@@ -39,6 +39,7 @@ from torchrl_falcon.checkpoint import CheckpointError, load_checkpoint, save_che
 from torchrl_falcon.collector import FalconCollector, any_true
 from torchrl_falcon.config import flatten_keys, load_config, save_config, to_dict
 from torchrl_falcon.envs import MinefieldConfig, MinefieldEnv, Outcome
+from torchrl_falcon.fusion_art import CapacityError
 from torchrl_falcon.objectives import FalconLoss, flatten_transitions
 from torchrl_falcon.policy import FalconPolicy
 from torchrl_falcon.train_config import TrainConfig
@@ -516,6 +517,11 @@ class FalconTrainer:
             elif self.evaluator is not None and self._eval_point() not in {r[self._eval_unit_key()] for r in self.eval_rows}:
                 self.evaluate()  # a completed run ends with an evaluation
             self.save()
+        except CapacityError:
+            # falcon.max_nodes reached (capacity_policy error): keep what was learned; the
+            # failed step's learning may be partial, so this is a record, not a resume point.
+            self.save()
+            raise
         except _StopRequested:
             status = "interrupted"
             self.save()
