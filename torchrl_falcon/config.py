@@ -842,10 +842,11 @@ def read_config_text(path: str | os.PathLike[str]) -> str:
         raise ConfigError(f"config file {path} is a directory; pass a YAML file") from None
     except OSError as exc:
         raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise ConfigError(f"config file {path} is {_file_kind(st.st_mode)}, not a regular file; pass a YAML file")
     with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise ConfigError(f"config file {path} is {_file_kind(st.st_mode)}, not a regular file; pass a YAML file")
         if st.st_size > MAX_FILE_BYTES:
             raise ConfigError(f"config file {path} is {st.st_size} bytes; allowed: at most {MAX_FILE_BYTES} bytes (configs are a few KB)")
         try:
