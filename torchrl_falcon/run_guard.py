@@ -34,7 +34,7 @@ from typing import Any, ClassVar
 import torch
 
 from torchrl_falcon.checkpoint import CheckpointError
-from torchrl_falcon.config import ConfigError, flatten_keys, to_dict
+from torchrl_falcon.config import ConfigError, check_fields, flatten_keys, to_dict
 from torchrl_falcon.train_config import MAX_SEED, MAX_THREADS
 
 __all__ = [
@@ -127,6 +127,10 @@ def check_train_config(cfg: Any) -> Any:
     built (built once with one field, on the CPU objects only, nothing written).
     """
     errors: list[str] = []
+    try:  # the per-key bounds also for a config built in code (load_config has checked them already)
+        check_fields(cfg)
+    except ConfigError as exc:
+        raise ConfigError(exc.errors) from None
     device_ok = True
     try:
         dev = torch.device(cfg.run.device)
