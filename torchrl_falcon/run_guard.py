@@ -119,12 +119,14 @@ class RunLockedError(RuntimeError):
 def check_train_config(cfg: Any) -> Any:
     """Check cross-key combinations and bounds of a ``TrainConfig``; return it unchanged.
 
-    Raises :class:`~torchrl_falcon.config.ConfigError` listing every problem: a device torch
-    cannot parse or that is not available, fields beyond the bounds above (the per-key bounds,
-    ``run.seed <= MAX_SEED`` and ``run.threads <= MAX_THREADS`` among them, are field metadata
-    ranges, checked when the config is built), SARSA with ``collector.kind='torchrl'``, ``falcon.state_groups`` not summing to the
-    observation width, and anything else the env, the networks or the collector refuse when
-    built (built once with one field, on the CPU objects only, nothing written).
+    Raises :class:`~torchrl_falcon.config.ConfigError` listing every problem: the per-key
+    bounds of the field metadata (``train_config.MAX_*``, ``run.seed <= MAX_SEED``,
+    ``run.threads <= MAX_THREADS`` among them; checked again here for a config built in code),
+    a device torch cannot parse or that is not available, products of keys beyond what a run
+    may allocate (:func:`_memory_errors`), SARSA with ``collector.kind='torchrl'``,
+    ``falcon.state_groups`` not summing to the observation width, and anything else the env,
+    the learner (FALCON or DQN) or the collector refuse when built (once, with one field and
+    one seed, nothing written).
     """
     errors: list[str] = []
     try:  # the per-key bounds also for a config built in code (load_config has checked them already)
