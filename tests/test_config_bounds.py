@@ -355,9 +355,14 @@ def _base(key: str) -> list[str]:
     ):
         base = ["env.kind=gym", "env.id=FrozenLake-v1", "run.trials=2", "eval.episodes=2", "eval.every=0",
                 "logger.tensorboard=false", "checkpoint.every_trials=0", "logger.block_trials=1"]
-        if name in ("obs_low", "obs_high"):
-            base += ["env.id=MountainCar-v0"]
+        if name in ("obs_low", "obs_high"):  # configs/gym/cartpole_falcon.yaml's bounds and reward units
+            base += ["env.id=CartPole-v1", "env.obs_clamp=true", "falcon.q_range=[0.0, 20.0]",
+                     *(f"{k}=[{', '.join(map(str, v))}]" for k, v in _GYM_LISTS.items())]
     return base
+
+
+#: Defaults of the sweep's list keys whose schema default is null.
+_GYM_LISTS = {"env.obs_low": [-2.4, -3.0, -0.21, -3.5], "env.obs_high": [2.4, 3.0, 0.21, 3.5]}
 
 
 def sweep_cases() -> list[tuple[str, list[str]]]:
@@ -368,8 +373,8 @@ def sweep_cases() -> list[tuple[str, list[str]]]:
             if n is None:
                 cases.append((f"{key}={lit}", [*_base(key), f"{key}={lit}"]))
             else:
-                values = list(default) if n > 0 else [0]
-                for i in range(max(n, 1)):
+                values = list(default) if n > 0 else _GYM_LISTS.get(key, [0])
+                for i in range(len(values)):
                     vals = [_literal(x, tp) if isinstance(x, (int, float)) else str(x) for x in values]
                     vals[i] = lit
                     text = f"{key}=[{', '.join(vals)}]"
@@ -431,7 +436,7 @@ def test_sweep_every_numeric_key_is_exit_0_or_2_never_1_never_a_hang(tmp_path: P
         accepted.append((name, overrides))
     assert refused > len(cases) // 2 and accepted
     # a small subprocess sample of refused values: the real script, its exit code, nothing created
-    for key in ("falcon.q_range=[1e300, 1.0]", "dqn.lr=1e300", "propagation.n_step=1000000000000000"):
+    for key in ("falcon.q_range=[1e+300, 1.0]", "dqn.lr=1e+300", "propagation.n_step=1000000000000000"):
         (overrides,) = [o for n, o in cases if n == key]
         args = [a for o in overrides for a in ("--set", o)]
         proc = run_train("--config", str(base_cfg), *args, "--logdir", str(tmp_path / "sample"), timeout=120)
