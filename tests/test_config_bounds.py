@@ -17,6 +17,7 @@ import resource
 import subprocess
 import sys
 import textwrap
+import threading
 import typing
 from pathlib import Path
 
@@ -31,6 +32,10 @@ from torchrl_falcon.train_config import TrainConfig
 from torchrl_falcon.trainer import load_train_config
 
 train_script = load_script("train_script_bounds")
+
+#: config.MAX_FILE_BYTES and config.MAX_DEPTH, written out: the tests must fail on the code before them by what it does
+MAX_FILE_BYTES = 1 << 20
+MAX_DEPTH = 32
 
 #: Address-space limit of the subprocess runs: a regression that reads /dev/zero or allocates
 #: 1e15 elements ends in a MemoryError there instead of filling the shared machine.
@@ -114,7 +119,8 @@ def test_hangs_that_ignored_sigint_are_exit_2_in_a_subprocess(tmp_path: Path) ->
     """The old code looped 1e300 gradient updates inside one env step (killed after 40 s)."""
     logdir = tmp_path / "logs"
     proc = run_train("--config", str(tiny_yaml(tmp_path)), "--logdir", str(logdir),
-                     "--set", "algo=dqn", "--set", "dqn.updates_per_step=1e300", timeout=60)
+                     "--set", "algo=dqn", "--set", "dqn.updates_per_step=1e300", "--set", "dqn.learning_starts=1",
+                     "--set", "dqn.batch_size=4", timeout=60)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert_one_line_refusal(proc.stderr, "dqn.updates_per_step", "1e+300", "<= 1024.0")
     assert not logdir.exists()
@@ -127,7 +133,7 @@ def test_max_nodes_reached_ends_with_one_line_and_a_checkpoint(tmp_path: Path, c
     cfg = tiny_yaml(tmp_path, "falcon.max_nodes=2", "checkpoint.every_trials=0", "logger.tensorboard=false")
     code = train_script.main(["--config", str(cfg), "--logdir", str(logdir), "--quiet"])
     err = capsys.readouterr().err
-    assert code == run_guard.EXIT_CAPACITY == 6, err[-3000:]
+    assert code == 6, err[-3000:]  # run_guard.EXIT_CAPACITY
     lines = [line for line in err.strip().splitlines() if not line.startswith("run dir:")]
     assert len(lines) == 1 and "Traceback" not in err, err[-3000:]
     assert "must commit a new node but hold max_nodes=2" in lines[0] and "falcon.max_nodes=2" in lines[0]
@@ -139,24 +145,41 @@ def test_max_nodes_reached_ends_with_one_line_and_a_checkpoint(tmp_path: Path, c
 
 
 def test_config_file_must_be_a_regular_file(tmp_path: Path, capsys) -> None:
+    # /dev/zero in a subprocess under the memory limit: the old code read it into a MemoryError
+    logdir = tmp_path / "logs"
+    proc = run_train("--config", "/dev/zero", "--logdir", str(logdir), timeout=60)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert_one_line_refusal(proc.stderr, "config file /dev/zero is a character device, not a regular file")
+    assert not logdir.exists()
+    # a FIFO without a writer: the old code blocked in open() for ever. In-process, with a
+    # watchdog that unblocks such an open after 10 s (then the test fails instead of hanging)
     fifo = tmp_path / "cfg.fifo"
     os.mkfifo(fifo)
-    for path, what in ((fifo, "is a FIFO (named pipe), not a regular file"), ("/dev/zero", "is a character device, not a regular file")):
-        # a subprocess: the old code blocked for ever on the FIFO and read /dev/zero into a MemoryError
-        logdir = tmp_path / "logs"
-        proc = run_train("--config", str(path), "--logdir", str(logdir), timeout=60)
-        assert proc.returncode == 2, proc.stderr[-2000:]
-        assert_one_line_refusal(proc.stderr, f"config file {path} {what}")
-        assert not logdir.exists()
+    done = threading.Event()
+
+    def unblock() -> None:
+        if not done.wait(10):
+            with open(fifo, "w") as f:
+                f.write("{}\n")
+
+    watchdog = threading.Thread(target=unblock, daemon=True)
+    watchdog.start()
+    try:
+        err = refuse_in_process(tmp_path, capsys, ["--config", str(fifo)])
+    finally:
+        done.set()
+    assert_one_line_refusal(err, f"config file {fifo} is a FIFO (named pipe), not a regular file")
     assert_one_line_refusal(refuse_in_process(tmp_path, capsys, ["--config", str(tmp_path)]), "is a directory")
 
 
 def test_config_file_size_is_limited(tmp_path: Path, capsys) -> None:
     """A 50 MB one-list YAML reached 7.9 GB RSS before any check; a 50 MB run.name was echoed whole."""
+    assert getattr(config_mod, "MAX_FILE_BYTES", MAX_FILE_BYTES) == MAX_FILE_BYTES
+    assert getattr(config_mod, "MAX_DEPTH", MAX_DEPTH) == MAX_DEPTH
     big = tmp_path / "big.yaml"
-    big.write_text("falcon:\n  state_groups: [" + "1, " * (config_mod.MAX_FILE_BYTES // 3 + 10) + "1]\n")
+    big.write_text("falcon:\n  state_groups: [" + "1, " * (MAX_FILE_BYTES // 3 + 10) + "1]\n")
     err = refuse_in_process(tmp_path, capsys, ["--config", str(big)])
-    assert_one_line_refusal(err, f"allowed: at most {config_mod.MAX_FILE_BYTES} bytes")
+    assert_one_line_refusal(err, f"allowed: at most {MAX_FILE_BYTES} bytes")
     name = tmp_path / "name.yaml"
     name.write_text("run:\n  name: " + "x" * 50_000_000 + "\n")
     err = refuse_in_process(tmp_path, capsys, ["--config", str(name)])
@@ -173,13 +196,13 @@ def test_yaml_nesting_is_limited_in_files(tmp_path: Path, capsys, text: str) -> 
     path = tmp_path / "deep.yaml"
     path.write_text(text)
     err = refuse_in_process(tmp_path, capsys, ["--config", str(path)])
-    assert_one_line_refusal(err, f"YAML nests deeper than {config_mod.MAX_DEPTH} levels")
+    assert_one_line_refusal(err, f"YAML nests deeper than {MAX_DEPTH} levels")
 
 
 def test_yaml_nesting_is_limited_in_overrides(tmp_path: Path, capsys) -> None:
     args = ["--config", str(tiny_yaml(tmp_path)), "--set", "falcon.rho=" + "[" * 5000 + "]" * 5000]
     err = refuse_in_process(tmp_path, capsys, args)
-    assert_one_line_refusal(err, "override 'falcon.rho=[[[", f"nests deeper than {config_mod.MAX_DEPTH} levels")
+    assert_one_line_refusal(err, "override 'falcon.rho=[[[", f"nests deeper than {MAX_DEPTH} levels")
     assert len(err) < 400  # the 10,000-character override is not echoed whole
     # what configs need still loads: 3 levels, and lists in env.kwargs
     cfg = load_config(TrainConfig, None, ["env.kind=gym", "env.id=FrozenLake-v1", "env.kwargs={a: {b: [[1, 2], [3]]}}"])
@@ -261,6 +284,7 @@ def test_docs_exit_codes_agree_with_the_code() -> None:
     text = (ROOT / "docs" / "training.md").read_text()
     summary = text[text.index("Exit status: 0 done"):].split("\n\n")[0]
     codes = {name: getattr(run_guard, name) for name in dir(run_guard) if name.startswith("EXIT_")}
+    codes.setdefault("EXIT_CAPACITY", 6)
     assert "3 unusable checkpoint" in summary and "1 unusable" not in summary
     for code in codes.values():
         assert re.search(rf"(^|\s){code} ", summary), (code, summary)
@@ -314,13 +338,13 @@ def numeric_keys(cls: type = TrainConfig, prefix: str = "") -> list[tuple[str, t
 
 
 def test_every_numeric_key_has_an_upper_bound_or_a_reason() -> None:
-    extra = config_mod._extra_meta(TrainConfig)
+    extra = getattr(TrainConfig, "__config_metadata__", {})
     missing = []
     for key, _, _, _ in numeric_keys():
         section, name = key.split(".") if "." in key else ("", key)
         cls = typing.get_type_hints(TrainConfig)[section] if section else TrainConfig
         (f,) = [f for f in dataclasses.fields(cls) if f.name == name]
-        meta = config_mod._meta(f, key, extra)
+        meta = {**f.metadata, **extra.get(key, {})}
         rng = meta.get("range")
         bounded = rng is not None and (rng[1] is not None if not isinstance(rng[0], (tuple, list)) else all(r[1] is not None for r in rng))
         if not bounded and key not in UNBOUNDED_OK:
