@@ -311,7 +311,6 @@ UNBOUNDED_OK = {
     "dqn.learning_starts": "<= dqn.buffer_size",
     "dqn.hard_update_every": "a period",
     "dqn.eps_anneal": "an annealing length",
-    "env.n_agents": "<= grid_size**2 - 1",
 }
 
 

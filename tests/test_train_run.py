@@ -36,7 +36,7 @@ def write(tmp_path: Path, text: str) -> Path:
         ("run:\n  trials: ten\n", [], ["run.trials", "expected int", "'ten'"]),
         ("falcon:\n  td_alpha: 1.5\n", [], ["falcon.td_alpha", "1.5", "0.0 <= value <= 1.0"]),
         ("{}\n", ["falcon.td_rule=bounded_qq"], ["falcon.td_rule", "did you mean 'bounded_q'"]),
-        ("env:\n  n_agents: 0\n", [], ["env.n_agents: value 0 is out of range", "allowed: value >= 1"]),
+        ("env:\n  n_agents: 0\n", [], ["env.n_agents: value 0 is out of range", "allowed: 1 <= value <= 65536"]),
         ("{}\n", ["logger.block_trial=10"], ["did you mean 'logger.block_trials'"]),
     ],
 )

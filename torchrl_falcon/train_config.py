@@ -390,7 +390,7 @@ class PropagationConfig:
 _SECTION_BOUNDS: dict[str, dict[str, Any]] = {
     "env.num_envs": {"range": (1, 2**20), "limit": "the env's tables are per cell and field (run_guard.MAX_NUM_ENVS)"},
     "env.grid_size": {"range": (2, MAX_GRID), "limit": "grid_size**2 cells per field, at most 2**28"},
-    "env.n_agents": {"range": (1, 2**16), "limit": "one observation, trail and (falcon.agents.shared false) network per agent"},
+    "env.n_agents": {"range": (1, 2**16), "limit": "one observation, trail and (agents.shared false) network per agent"},
     "env.n_mines": {"range": (0, 2**28), "limit": "mines occupy distinct cells (grid_size**2 - 1 - n_agents)"},
     "env.max_steps": {"range": (1, MAX_EPISODE_STEPS), "limit": "the trails hold max_steps + 1 positions per agent and field"},
     "env.seed": {"range": (0, INT_LIMIT), "limit": "stored as a 64-bit signed integer (int64)"},
