@@ -115,6 +115,15 @@ def test_values_that_broke_the_run_later_are_refused_up_front(tmp_path: Path, ca
     assert_one_line_refusal(refuse_in_process(tmp_path, capsys, args), key, value, bound)
 
 
+@pytest.mark.parametrize("q_range", ["[0.0, 1e-300]", "[999999999.0, 1000000000.0]"])
+def test_q_range_too_narrow_for_float32_is_refused(tmp_path: Path, capsys, q_range: str) -> None:
+    """The other end of q_range=[0, 1e300]: a span float32 cannot hold made NaN Q values and
+    then a masked-action ValueError (exit 1) in the first trial."""
+    with pytest.raises(ConfigError, match=r"falcon.q_range \[.*\] is too narrow: allowed hi - lo >= 1e-06 \* max\(1, \|lo\|, \|hi\|\)"):
+        check_train_config(load_train_config(tiny_yaml(tmp_path), [f"falcon.q_range={q_range}", f"falcon.initial_q={q_range[1:].split(',')[0]}"]))
+    check_train_config(load_train_config(tiny_yaml(tmp_path), ["falcon.q_range=[0.0, 1e-6]"]))  # the narrowest allowed
+
+
 def test_hangs_that_ignored_sigint_are_exit_2_in_a_subprocess(tmp_path: Path) -> None:
     """The old code looped 1e300 gradient updates inside one env step (killed after 40 s)."""
     logdir = tmp_path / "logs"

@@ -53,6 +53,7 @@ __all__ = [
     "MAX_REPLAY_BYTES",
     "MAX_SEED",
     "MAX_THREADS",
+    "MIN_Q_SPAN",
     "RESUME_MUTABLE_KEYS",
     "CheckpointMismatchError",
     "RunLock",
@@ -88,6 +89,8 @@ MAX_REPLAY_BYTES = 2**33
 #: Largest node rows preallocated over all FALCON networks (``falcon.initial_capacity`` times
 #: the networks: agents, or 1 shared, per seed); the templates are ~50 float64 per row.
 MAX_NODE_ROWS = 2**24
+#: Narrowest ``falcon.q_range`` span, relative to its magnitude (float32 Q values: ~7 digits).
+MIN_Q_SPAN = 1e-6
 
 #: Keys whose value may differ between a checkpoint and the run that resumes it (``--set`` at
 #: resume): how long to train, how fast, where to write and how often to report. Anything
@@ -162,6 +165,15 @@ def check_train_config(cfg: Any) -> Any:
         errors.append(f"env.num_envs: value {env.num_envs} is too large; allowed: 1 <= value <= {MAX_NUM_ENVS}")
     else:
         errors.extend(_memory_errors(cfg))
+    lo, hi = cfg.falcon.q_range
+    if cfg.algo == "falcon" and hi - lo < MIN_Q_SPAN * max(1.0, abs(lo), abs(hi)):
+        # The reward field stores (Q - lo) / (hi - lo) in float32 (~7 digits): a narrower span
+        # casts lo and hi to one number and the division makes NaN Q values (a span of 1e-300
+        # chose masked actions).
+        errors.append(
+            f"falcon.q_range [{lo!r}, {hi!r}] is too narrow: allowed hi - lo >= {MIN_Q_SPAN} * max(1, |lo|, |hi|) "
+            "(float32 Q values); widen it to cover your rewards/returns"
+        )
     sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
     if sarsa and cfg.collector.kind == "torchrl":
         errors.append(
