@@ -9,9 +9,12 @@ EXTRAS ?= dev
 
 .PHONY: run test test-slow test-all lint docs clean-venv
 
+# Set-up: the venv, then the numba kernels compiled once into the user cache (1-3 min on a
+# fresh clone), so that neither the first run nor the test suite sits through the compile.
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
+	$(PY) -m torchrl_falcon.warmup
 	touch $@
 
 run: $(VENV)/.installed
