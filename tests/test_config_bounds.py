@@ -222,17 +222,19 @@ def test_yaml_nesting_is_limited_in_overrides(tmp_path: Path, capsys) -> None:
 
 
 def test_dqn_env_that_cannot_be_built_is_refused_before_the_run_dir(tmp_path: Path, capsys) -> None:
-    """Blackjack's Tuple observation: the dry build ran only for algo falcon, so a DQN run
-    created its directory and then failed with a traceback (exit 1)."""
-    path = tmp_path / "bj.yaml"
+    """An env the inputs cannot be made for (CartPole's unbounded velocities without
+    env.obs_low/obs_high; the issue's case, Blackjack's Tuple observation, is flattened now): the
+    dry build ran only for algo falcon, so a DQN run created its directory and then failed with a
+    traceback (exit 1)."""
+    path = tmp_path / "cp.yaml"
     path.write_text(textwrap.dedent("""\
         algo: dqn
-        run: {name: bj, trials: 2}
-        env: {kind: gym, id: Blackjack-v1, max_episode_steps: 50}
+        run: {name: cp, trials: 2}
+        env: {kind: gym, id: CartPole-v1}
         logger: {tensorboard: false}
     """))
     err = refuse_in_process(tmp_path, capsys, ["--config", str(path)])
-    assert_one_line_refusal(err, "config cannot be built", "Blackjack-v1", "FalconInputs: cannot map")
+    assert_one_line_refusal(err, "config cannot be built", "CartPole-v1", "FalconInputs", "unbounded")
 
 
 def test_dry_build_covers_dqn_learner(monkeypatch) -> None:
