@@ -129,10 +129,8 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
-def test_inconsistent_checkpoint_is_refused_with_one_line_and_nothing_changed(trained, tmp_path, capsys, case) -> None:
-    edit, expected = CASES[case]
-    run_dir = _edited(trained, tmp_path, edit)
+def assert_resume_refused(run_dir: Path, capsys, expected: str) -> None:
+    """``--resume`` of ``run_dir`` exits 3 with one line naming ``expected``, the run dir unchanged."""
     before = _snapshot(run_dir)
     capsys.readouterr()
     rc = train_script.main(["--resume", str(run_dir), "--quiet"])
@@ -142,6 +140,12 @@ def test_inconsistent_checkpoint_is_refused_with_one_line_and_nothing_changed(tr
     assert len(lines) == 1 and lines[0].startswith(f"error: checkpoint {run_dir / CHECKPOINT_NAME}: "), err
     assert expected in lines[0], err
     assert _snapshot(run_dir) == before  # no .metrics.csv.tmp, provenance.json not appended, metrics.csv as it was
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_inconsistent_checkpoint_is_refused_with_one_line_and_nothing_changed(trained, tmp_path, capsys, case) -> None:
+    edit, expected = CASES[case]
+    assert_resume_refused(_edited(trained, tmp_path, edit), capsys, expected)
 
 
 def test_sound_checkpoint_still_resumes(trained, tmp_path, capsys) -> None:
@@ -192,13 +196,7 @@ SEED_CASES = {
 @pytest.mark.parametrize("case", list(SEED_CASES))
 def test_inconsistent_batched_seeds_checkpoint_is_refused(trained_seeds, tmp_path, capsys, case) -> None:
     edit, expected = SEED_CASES[case]
-    run_dir = _edited(trained_seeds, tmp_path, edit)
-    before = _snapshot(run_dir)
-    capsys.readouterr()
-    rc = train_script.main(["--resume", str(run_dir), "--quiet"])
-    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert rc == EXIT_CHECKPOINT and len(lines) == 1 and expected in lines[0], lines
-    assert _snapshot(run_dir) == before
+    assert_resume_refused(_edited(trained_seeds, tmp_path, edit), capsys, expected)
 
 
 DQN = [
@@ -229,10 +227,4 @@ DQN_CASES = {
 @pytest.mark.parametrize("case", list(DQN_CASES))
 def test_inconsistent_dqn_checkpoint_is_refused(trained_dqn, tmp_path, capsys, case) -> None:
     edit, expected = DQN_CASES[case]
-    run_dir = _edited(trained_dqn, tmp_path, edit)
-    before = _snapshot(run_dir)
-    capsys.readouterr()
-    rc = train_script.main(["--resume", str(run_dir), "--quiet"])
-    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert rc == EXIT_CHECKPOINT and len(lines) == 1 and expected in lines[0], lines
-    assert _snapshot(run_dir) == before
+    assert_resume_refused(_edited(trained_dqn, tmp_path, edit), capsys, expected)
