@@ -25,6 +25,24 @@ class EpsilonConfig:
     ``linear``: eps(t) = max(floor, initial - decay * t); ``exponential``:
     eps(t) = max(floor, initial * (1 - decay) ** t); ``constant``: eps = initial.
     ``t`` counts completed trials.
+
+    Args:
+        initial: epsilon at trial 0, in [0, 1] (the minefield's 0.6).
+        decay: the decay per completed trial, in [0, 1]: subtracted (``linear``) or the
+            fraction lost (``exponential``); unused by ``constant``.
+        floor: the lowest epsilon, in [0, initial].
+        schedule: ``"linear"``, ``"exponential"`` or ``"constant"``.
+
+    Raises:
+        ValueError: ``floor`` above ``initial``, or an unknown ``schedule``.
+
+    Examples:
+        >>> from torchrl_falcon import EpsilonConfig
+        >>> eps = EpsilonConfig(initial=0.6, decay=0.002)  # the paper's linear decay
+        >>> [round(eps.value(t), 6) for t in (0, 100, 1000)]
+        [0.6, 0.4, 0.0]
+        >>> EpsilonConfig(initial=0.5, decay=0.5, floor=0.1, schedule="exponential").value(2)
+        0.125
     """
 
     initial: float = field(default=0.6, metadata={"range": (0.0, 1.0), "help": "epsilon at trial 0"})
@@ -81,7 +99,25 @@ def masked_argmax(
 ) -> torch.Tensor:
     """Argmax over the last dim among feasible entries; ties uniformly at random, or the
     lowest index with ``tie_break="index"`` (the keys are drawn either way, so the random
-    stream does not depend on the tie-break rule)."""
+    stream does not depend on the tie-break rule).
+
+    Args:
+        values: the values ``[..., A]``; the argmax runs over the last dim.
+        mask: the feasible entries, bool ``[..., A]`` (None: all feasible).
+        generator: the generator of the tie-breaking keys (None: torch's default one).
+        tie_break: ``"random"`` (uniform among the maxima) or ``"index"`` (the lowest).
+
+    Returns:
+        The chosen index per row, int64 ``[...]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon import masked_argmax
+        >>> values = torch.tensor([[0.1, 0.9, 0.9], [0.5, 0.2, 0.7]])
+        >>> mask = torch.tensor([[True, True, True], [True, True, False]])
+        >>> masked_argmax(values, mask, tie_break="index")  # row 1: 0.7 is infeasible
+        tensor([1, 0])
+    """
     if mask is not None:
         values = values.masked_fill(~mask, float("-inf"))
     is_max = values == values.max(-1, keepdim=True).values
@@ -119,6 +155,35 @@ def epsilon_greedy(
     ``mask_checked=True``: the caller already ran :func:`check_action_mask` on ``mask``.
     ``tie_break``: greedy ties uniformly at random (default) or the lowest action index
     (deterministic; the same random draws are made either way).
+
+    Args:
+        values: the action values ``[..., A]`` (e.g. Q(s, .)).
+        epsilon: the exploration probability in [0, 1]: a number, or a tensor that
+            broadcasts to the batch ``[...]`` (e.g. one value per network).
+        mask: the feasible actions, bool ``[..., A]`` (None: all feasible); every row must
+            leave one.
+        generator: the generator of the random draws (None: torch's default one).
+        mask_checked: skip the mask check (the caller ran it).
+        tie_break: ``"random"`` or ``"index"``.
+
+    Returns:
+        ``(action, explored)``: int64 ``[...]`` actions and bool ``[...]``, True where the
+        action was drawn at random.
+
+    Raises:
+        ValueError: ``epsilon`` outside [0, 1] or not broadcasting to the batch, or a bad
+            mask (wrong shape, a row with no feasible action).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon import epsilon_greedy
+        >>> q = torch.tensor([[0.2, 0.8, 0.5], [0.9, 0.1, 0.3]])
+        >>> epsilon_greedy(q, 0.0)  # greedy
+        (tensor([1, 0]), tensor([False, False]))
+        >>> mask = torch.tensor([[True, False, True], [False, True, True]])
+        >>> action, explored = epsilon_greedy(q, 1.0, mask, torch.Generator().manual_seed(0))
+        >>> explored, bool(mask.gather(1, action[:, None]).all())  # random, but feasible
+        (tensor([True, True]), True)
     """
     eps = check_epsilon(epsilon)
     batch = values.shape[:-1]

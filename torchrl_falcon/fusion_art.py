@@ -131,7 +131,21 @@ def readout(x: torch.Tensor | None, template: torch.Tensor) -> torch.Tensor:
 
 
 class CapacityError(RuntimeError):
-    """Raised when a network must commit a node but has reached ``max_nodes``."""
+    """Raised when a network must commit a node but has reached ``max_nodes``.
+
+    Only under ``capacity_policy="error"`` (the default); ``"freeze"`` learns nothing instead.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon import FusionART
+        >>> art = FusionART([1], rho=1.0, max_nodes=1, seed=0)
+        >>> art.learn([torch.tensor([[0.3]])]).created
+        tensor([True])
+        >>> art.learn([torch.tensor([[0.7]])])  # needs a second node
+        Traceback (most recent call last):
+            ...
+        torchrl_falcon.fusion_art.CapacityError: network(s) [0] must commit a new node but hold max_nodes=1; ...
+    """
 
 
 #: Bounds on the sizes a FusionART is built with (refused with a ValueError naming the bound):
@@ -151,6 +165,17 @@ class Prediction:
         committed: ``[N, *batch]`` bool, False where the uncommitted node won.
         readout: per channel, ``[N, *batch, width_k]`` = x_k ^ w_Jk (eq. 3).
         choice: ``[N, *batch]`` the winner's choice value T_J.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon import FusionART
+        >>> art = FusionART([2, 1], rho=[0.9, 0.0], complement=[True, False], seed=0)
+        >>> _ = art.learn([torch.tensor([[0.2, 0.8]]), torch.tensor([[0.7]])])
+        >>> p = art.predict([torch.tensor([[0.2, 0.8]]), None])  # reward channel not presented
+        >>> p.winner, p.committed
+        (tensor([0]), tensor([True]))
+        >>> p.readout[1]  # the winner's reward template, read out
+        tensor([[0.7000]])
     """
 
     winner: torch.Tensor
@@ -169,6 +194,13 @@ class LearnResult:
         learned: ``[N]`` bool, some node learned (False for inactive networks, and under
             ``capacity_policy="freeze"`` when the network was full and nothing resonated).
         resets: ``[N]`` number of mismatch resets before resonance.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon import FusionART
+        >>> art = FusionART([2], rho=0.9, complement=True, seed=0)
+        >>> art.learn([torch.tensor([[0.2, 0.8]])])
+        LearnResult(winner=tensor([0]), created=tensor([True]), learned=tensor([True]), resets=tensor([0]))
     """
 
     winner: torch.Tensor
@@ -233,7 +265,27 @@ class FusionART(nn.Module):
             the paper's search.
         tie_break: ``"random"`` (default) or ``"index"`` (lowest node index).
         seed: seed of the module's generator (tie-breaking).
+        match_tracking_channel: the channel whose vigilance match tracking raises.
+        match_tracking_eps: how far above the match the raised vigilance goes.
         validate: check every input is finite and in [0, 1] (raises ValueError).
+        dtype: the floating dtype of the templates.
+        device: the device of the templates (None: torch's default).
+
+    Raises:
+        ValueError: a parameter out of its range or with the wrong number of entries (the
+            message names it), or a buffer beyond the size bounds.
+
+    Examples:
+        A state channel of 2 dims (complement-coded) and a 1-dim reward channel:
+
+        >>> import torch
+        >>> from torchrl_falcon import FusionART
+        >>> art = FusionART([2, 1], rho=[0.9, 0.0], complement=[True, False], seed=0)
+        >>> art.widths, art.num_nodes  # complement coding doubles the state channel
+        ((4, 1), tensor([0]))
+        >>> _ = art.learn([torch.tensor([[0.2, 0.8]]), torch.tensor([[0.7]])])
+        >>> art.predict([torch.tensor([[0.2, 0.8]]), None]).readout[1]
+        tensor([[0.7000]])
     """
 
     weight: torch.Tensor
@@ -806,6 +858,28 @@ class FusionART(nn.Module):
 
         Channels given as ``None`` are not presented (all-ones N); every committed node and
         the uncommitted node compete.
+
+        Args:
+            inputs: one raw input per channel, ``[N, *batch, dim_k]`` in [0, 1]; ``None``
+                for a channel not presented (its readout is then the winner's template).
+
+        Returns:
+            The :class:`Prediction` (winner, committed, readout per channel, choice).
+
+        Raises:
+            ValueError: an input of the wrong shape, or (``validate``) outside [0, 1].
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import FusionART
+            >>> art = FusionART([2], rho=0.9, complement=True, seed=0)
+            >>> _ = art.learn([torch.tensor([[0.2, 0.8]])])
+            >>> _ = art.learn([torch.tensor([[0.9, 0.1]])])
+            >>> p = art.predict([torch.tensor([[[0.2, 0.8], [0.85, 0.1]]])])  # a batch of 2
+            >>> p.winner, p.committed
+            (tensor([[0, 1]]), tensor([[True, True]]))
+            >>> p.readout[0].shape  # [N, batch, complement-coded width]
+            torch.Size([1, 2, 4])
         """
         enc = self.encode_all(inputs)
         j = self.sync_counts()
@@ -1071,6 +1145,30 @@ class FusionART(nn.Module):
 
         Choice over all channels (1), search with vigilance and mismatch reset (2, 4),
         template learning (5). ``active`` ``[N]`` bool selects the networks that learn.
+
+        Args:
+            inputs: one raw (not complement-coded) input per channel, ``[N, dim_k]`` in
+                [0, 1]; ``None`` for a channel not presented.
+            active: bool ``[N]``, the networks that learn (None: all).
+
+        Returns:
+            The :class:`LearnResult` (``[N]`` tensors: winner, created, learned, resets).
+
+        Raises:
+            ValueError: an input of the wrong shape, or (``validate``) outside [0, 1].
+            CapacityError: a network must commit a node beyond ``max_nodes``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import FusionART
+            >>> art = FusionART([2], rho=0.9, complement=True, seed=0)
+            >>> art.learn([torch.tensor([[0.2, 0.8]])]).created  # the first node
+            tensor([True])
+            >>> art.learn([torch.tensor([[0.25, 0.8]])]).winner  # close: node 0 learns it
+            tensor([0])
+            >>> r = art.learn([torch.tensor([[0.9, 0.1]])])  # far: a new node
+            >>> r.winner, r.created, art.num_nodes
+            (tensor([1]), tensor([True]), tensor([2]))
         """
         enc = self.encode_all(inputs)
         if enc[0].dim() != 2:
