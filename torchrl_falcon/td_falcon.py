@@ -79,7 +79,74 @@ _REFUSALS = (ValueError, TypeError, CapacityError)
 class TDFalconConfig:
     """TD-FALCON parameters; defaults are the paper's minefield values (section 4.1).
 
-    Channel order in the 3-tuples: (state, action, reward).
+    Channel order in the 3-tuples: (state, action, reward). Construction validates every
+    field (a ``ValueError`` names it), and the config is frozen once built (make a changed
+    copy with ``dataclasses.replace``). ``docs/training.md`` lists the same fields as the
+    trainer's ``falcon`` section.
+
+    Args:
+        alpha: choice parameters alpha > 0 (eq. 1).
+        beta: learning rates in [0, 1] (eq. 5).
+        gamma: contribution parameters in [0, 1] (eq. 1), summing to 1.
+        rho: vigilance parameters in [0, 1] (eq. 4).
+        state_complement: complement-code the state (s, 1 - s).
+        action_complement: complement-code the one-hot action.
+        td_rule: ``"q_learning"`` (eq. 7), ``"sarsa"``, ``"bounded_q"`` or
+            ``"bounded_sarsa"`` (eq. 8).
+        td_alpha: the TD learning rate in [0, 1] (eq. 6).
+        discount: the discount gamma in [0, 1] (eq. 7).
+        initial_q: Q of the uncommitted node, in ``q_range`` units (paper: 0).
+        q_range: ``(lo, hi)``, the units of rewards, Q values, ``initial_q`` and TD targets
+            (beyond the paper; default the paper's [0, 1]); the reward field stores
+            (Q - lo) / (hi - lo).
+        q_readout: Q from the reward template: ``"lower"`` (w_r, the paper) or
+            ``"midpoint"`` (the box midpoint).
+        reward_learning: reward template learning: ``"fuzzy_and"`` (eq. 5, the paper),
+            ``"overwrite"`` ((1 - beta_r) w + beta_r (Q, 1 - Q)) or ``"mean"`` (the running
+            mean of the TD targets the node learned; beyond the paper).
+        reward_lr: ``reward_learning="mean"`` only: the floor of the step 1 / n_j in [0, 1]
+            (0: the exact mean).
+        predict_vigilance: when predicting Q, nodes failing these channels' vigilance do
+            not compete: ``"none"`` (the paper), ``"action"`` or ``"state_action"``.
+        failure_target: a terminal transition whose reward is below its TD target learns
+            the eqs. 6-8 target (``"td"``, the paper) or the reward itself (``"reward"``).
+        success_target: a terminal transition whose reward is at least
+            ``success_threshold`` learns the TD target (``"td"``) or the reward (``"reward"``).
+        success_threshold: the reward from which a terminal transition is a success
+            (``q_range`` units; None: ``q_range``'s hi).
+        state_overwrite: in the learning search, overwrite (instead of reset) a node whose
+            state match is exactly 1 but that fails another channel's vigilance (beyond the
+            paper, issue 15).
+        match_tracking: raise the state vigilance on a reset (off in the paper).
+        match_tracking_eps: how far above the match the raised vigilance goes.
+        state_groups: split the state into consecutive channels of these sizes, each with
+            its own vigilance (beyond the paper; None: one state channel).
+        state_rho: the vigilance of each state group (None: ``rho[0]`` for each).
+        action_selection: ``"per_action"`` (epsilon-greedy over Q(s, .)) or
+            ``"direct_access"`` (the action read from one resonance search).
+        tie_break: greedy and node ties: ``"random"`` or ``"index"`` (the lowest).
+        initial_capacity: nodes preallocated per network (the buffer doubles when full).
+        max_nodes: a cap on the committed nodes per network (None: no cap).
+        capacity_policy: at ``max_nodes``: ``"error"`` (raise :class:`CapacityError`) or
+            ``"freeze"`` (commit nothing more).
+        backend: ``"auto"``, ``"torch"`` or ``"numba"`` (fused CPU kernels); ``"auto"`` is
+            numba when it imports, on CPU float32/float64, else torch.
+
+    Raises:
+        ValueError: a field out of its range or choices (the message names it).
+
+    Examples:
+        >>> import dataclasses
+        >>> from torchrl_falcon import TDFalconConfig
+        >>> cfg = TDFalconConfig(td_rule="q_learning", discount=0.9)
+        >>> cfg.rho, cfg.td_rule, cfg.discount  # rho: the paper's minefield values
+        ((0.5, 0.2, 0.5), 'q_learning', 0.9)
+        >>> dataclasses.replace(cfg, td_alpha=0.2).td_alpha  # a changed copy
+        0.2
+        >>> TDFalconConfig(gamma=(0.5, 0.6, 0.0))
+        Traceback (most recent call last):
+            ...
+        ValueError: gamma must sum to 1, got [0.5, 0.6, 0.0] (sum 1.1)
     """
 
     alpha: tuple[float, float, float] = field(
@@ -265,7 +332,29 @@ class TDFalconConfig:
 
 @dataclass
 class TDUpdate:
-    """What one TD-FALCON update did, per network (``[N]`` tensors, or ``[N, S]`` for sequences)."""
+    """What one TD-FALCON update did, per network (``[N]`` tensors, or ``[N, S]`` for sequences).
+
+    Returned by :meth:`TDFalcon.update`, :meth:`TDFalcon.update_and_act`,
+    :meth:`TDFalcon.update_sequence` and :meth:`FalconCycle.learn`.
+
+    Attributes:
+        q: Q(s, a) before the update.
+        target: Q_new, the TD target presented to the reward field (eqs. 6-8).
+        td_error: r + discount * Q(s', .) - Q(s, a), 0 where inactive.
+        clipped: bool, Q_new fell outside ``q_range`` and was clipped into it.
+        learn: the fusion-ART :class:`LearnResult` of the presentation.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon import TDFalcon
+        >>> falcon = TDFalcon(state_dim=2, n_actions=3, seed=0)
+        >>> s, s2 = torch.tensor([[0.2, 0.8]]), torch.tensor([[0.3, 0.7]])
+        >>> upd = falcon.update(s, torch.tensor([1]), torch.tensor([1.0]), s2, torch.tensor([True]))
+        >>> upd.q, upd.target, upd.td_error  # bounded Q (eq. 8): 0 + 0.5 * 1 * (1 - 0)
+        (tensor([0.]), tensor([0.5000]), tensor([1.]))
+        >>> upd.learn.created, upd.totals()
+        (tensor([True]), (1.0, 1, 1, 0))
+    """
 
     q: torch.Tensor  # Q(s, a) before the update
     target: torch.Tensor  # Q_new presented to the reward field
@@ -300,6 +389,38 @@ class TDFalcon(nn.Module):
 
     All methods take a leading network dim: states are ``[N, *batch, state_dim]``.
     With ``n_networks=1`` use ``state.unsqueeze(0)``.
+
+    Args:
+        state_dim: the width of the state (features in [0, 1]).
+        n_actions: the number of discrete actions (>= 2).
+        config: the parameters (None: ``TDFalconConfig()``, the paper's).
+        n_networks: independent networks held (the leading dim ``N`` of every input).
+        state_complement_mask: per state dim, complement-code it (None: the config's
+            ``state_complement`` for every dim).
+        seed: seed of the module's generator (exploration, tie-breaks); None: a random one.
+        device: the device of the networks (None: torch's default).
+        dtype: the floating dtype of the templates.
+
+    Raises:
+        ValueError: a size out of its bounds, a config that is not a ``TDFalconConfig`` or
+            ``state_groups`` that do not sum to ``state_dim``.
+        ImportError: ``backend="numba"`` without numba.
+
+    Examples:
+        One network, 2 state features, 3 actions: learn one transition, then act greedily.
+
+        >>> import torch
+        >>> from torchrl_falcon import TDFalcon, TDFalconConfig
+        >>> falcon = TDFalcon(state_dim=2, n_actions=3, seed=0)
+        >>> s, s2 = torch.tensor([[0.2, 0.8]]), torch.tensor([[0.3, 0.7]])  # [N=1, state_dim]
+        >>> action, q = falcon.act(s)  # no node yet: every Q is the uncommitted node's 0
+        >>> q
+        tensor([[0., 0., 0.]])
+        >>> _ = falcon.update(s, action, torch.tensor([1.0]), s2, torch.tensor([True]))
+        >>> falcon.num_nodes
+        tensor([1])
+        >>> falcon.q_values(s)  # the paper's predict_vigilance="none": the node answers every action
+        tensor([[0.5000, 0.5000, 0.5000]])
     """
 
     def __init__(
@@ -724,6 +845,25 @@ class TDFalcon(nn.Module):
 
         Runs the fused kernel when the backend allows (see the backend notes), else
         :meth:`_q_values_torch`.
+
+        Args:
+            state: ``[N, *batch, state_dim]`` features in [0, 1].
+
+        Returns:
+            Q(s, .) ``[N, *batch, n_actions]`` in ``q_range`` units.
+
+        Raises:
+            ValueError: a state of the wrong shape or outside [0, 1].
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import TDFalcon, TDFalconConfig
+            >>> falcon = TDFalcon(2, 3, TDFalconConfig(predict_vigilance="action"), seed=0)
+            >>> s = torch.tensor([[0.2, 0.8]])
+            >>> _ = falcon.update(s, torch.tensor([1]), torch.tensor([1.0]), s, torch.tensor([True]))
+            >>> falcon.q_values(torch.tensor([[[0.2, 0.8], [0.9, 0.1]]]))  # a batch of 2 states
+            tensor([[[0.0000, 0.5000, 0.0000],
+                     [0.0000, 0.5000, 0.0000]]])
         """
         return self._serve("q_values", state)
 
@@ -840,6 +980,32 @@ class TDFalcon(nn.Module):
         One query per network runs as one fused kernel call when the backend allows
         (same epsilon-greedy draws as the torch path); ``direct_access`` always runs on
         the torch path.
+
+        Args:
+            state: ``[N, *batch, state_dim]`` features in [0, 1].
+            epsilon: the exploration rate in [0, 1]: a number or a tensor that broadcasts
+                to the batch ``[N, *batch]`` (e.g. one value per network).
+            action_mask: the feasible actions, bool ``[N, *batch, n_actions]`` (None: all).
+
+        Returns:
+            ``(action, q_values)``: int64 ``[N, *batch]`` and ``[N, *batch, n_actions]``
+            (Q(s, .), in ``q_range`` units).
+
+        Raises:
+            ValueError: a state of the wrong shape or outside [0, 1], a bad epsilon or mask.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import TDFalcon, TDFalconConfig
+            >>> falcon = TDFalcon(2, 3, TDFalconConfig(predict_vigilance="action"), seed=0)
+            >>> s = torch.tensor([[0.2, 0.8]])
+            >>> _ = falcon.update(s, torch.tensor([1]), torch.tensor([1.0]), s, torch.tensor([True]))
+            >>> falcon.act(s)  # greedy: action 1 learned Q = 0.5
+            (tensor([1]), tensor([[0.0000, 0.5000, 0.0000]]))
+            >>> falcon.act(s, action_mask=torch.tensor([[True, False, True]]))[0]  # a 0-2 tie, seeded
+            tensor([0])
+            >>> falcon.act(torch.rand(1, 4, 2, generator=torch.Generator().manual_seed(0)))[0].shape
+            torch.Size([1, 4])
         """
         return self._serve("act", state, epsilon, action_mask)
 
@@ -1043,6 +1209,35 @@ class TDFalcon(nn.Module):
         ``q_values`` ``[N, n_actions]``: Q(s, .) as computed when acting; pass it when the
         network has not learned since (the paper's cycle), to skip recomputing it.
         One fused kernel call when the backend allows (see the backend notes).
+
+        Args:
+            state: the states s, ``[N, state_dim]`` in [0, 1].
+            action: the actions taken at s, int ``[N]``.
+            reward: the rewards r, ``[N]`` in ``q_range``.
+            next_state: the states s' reached, ``[N, state_dim]``.
+            terminated: bool ``[N]``, s' is terminal (no bootstrap).
+            next_action_mask: the feasible actions at s', bool ``[N, n_actions]`` (None: all).
+            next_action: the next actions a', int ``[N]`` (the SARSA rules need them).
+            active: bool ``[N]``, the networks that learn (None: all).
+            q_values: Q(s, .) ``[N, n_actions]`` from acting at s (None: recomputed).
+
+        Returns:
+            The :class:`TDUpdate` (``[N]`` tensors: q, target, td_error, clipped, learn).
+
+        Raises:
+            ValueError: an input of the wrong shape or out of its range (the message names it).
+            CapacityError: a network must commit a node beyond ``max_nodes``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import TDFalcon
+            >>> falcon = TDFalcon(state_dim=2, n_actions=3, seed=0)
+            >>> s, s2 = torch.tensor([[0.2, 0.8]]), torch.tensor([[0.3, 0.7]])
+            >>> upd = falcon.update(s, torch.tensor([1]), torch.tensor([1.0]), s2, torch.tensor([True]))
+            >>> upd.target, upd.learn.created  # bounded Q: 0 + 0.5 * (1 - 0) * (1 - 0)
+            (tensor([0.5000]), tensor([True]))
+            >>> falcon.update(s, torch.tensor([1]), torch.tensor([1.0]), s2, torch.tensor([True])).target
+            tensor([0.6250])
         """
         return self._serve("update", Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values))
 
@@ -1077,6 +1272,38 @@ class TDFalcon(nn.Module):
         :meth:`act`, then :meth:`update` with ``next_action``). Atomic: the act's inputs are
         checked before the update learns, so a call that raises (bad input, :class:`CapacityError`)
         has learned nothing and leaves the random generator where it was.
+
+        Args:
+            state: the states s, ``[N, state_dim]``.
+            action: the actions taken at s, int ``[N]``.
+            reward: the rewards r, ``[N]``.
+            next_state: the states s' reached, ``[N, state_dim]``.
+            terminated: bool ``[N]``, s' is terminal.
+            next_action_mask: the feasible actions at s', bool ``[N, n_actions]`` (None: all).
+            active: bool ``[N]``, the networks that learn (None: all).
+            q_values: Q(s, .) from the act at s (None: recomputed).
+            epsilon: the exploration rate of the act.
+            act_state: where to act (None: ``next_state``), e.g. the reset state.
+            act_mask: the feasible actions at ``act_state`` (None: see above).
+
+        Returns:
+            ``(update, action, q_values)``: the :class:`TDUpdate`, the next actions
+            ``[N]`` and their Q values ``[N, n_actions]``.
+
+        Raises:
+            ValueError: bad input (as :meth:`update` and :meth:`act`), or a SARSA ``td_rule``.
+            CapacityError: a network must commit a node beyond ``max_nodes``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import TDFalcon
+            >>> falcon = TDFalcon(state_dim=2, n_actions=3, seed=0)
+            >>> s, s2 = torch.tensor([[0.2, 0.8]]), torch.tensor([[0.3, 0.7]])
+            >>> action, q = falcon.act(s)
+            >>> upd, action, q = falcon.update_and_act(
+            ...     s, action, torch.tensor([1.0]), s2, torch.tensor([False]), q_values=q)
+            >>> upd.target, action, q  # learned s -> s2, then acted at s2
+            (tensor([0.5000]), tensor([1]), tensor([[0.5000, 0.5000, 0.5000]]))
         """
         if self.spec.sarsa:
             raise ValueError(
@@ -1138,7 +1365,29 @@ class TDFalcon(nn.Module):
     ) -> FalconCycle:
         """The sense-act-learn cycle on buffers it owns (:class:`~torchrl_falcon.cycle.FalconCycle`):
         one call per decision, the decisions of :meth:`update_and_act`, at about a third of its
-        cost at small networks on the numba backend."""
+        cost at small networks on the numba backend.
+
+        Args:
+            epsilon: the exploration rate: one number, or one per network.
+            action_mask: the cycle keeps a ``mask`` buffer (feasible actions at ``obs``).
+            active: the cycle keeps an ``active`` buffer (the networks that learn).
+            pool_decisions: decisions per random draw on the numba backend.
+
+        Returns:
+            A new :class:`~torchrl_falcon.cycle.FalconCycle` bound to this module.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import TDFalcon
+            >>> falcon = TDFalcon(state_dim=2, n_actions=3, seed=0)
+            >>> with falcon.cycle(epsilon=0.0) as cycle:
+            ...     cycle.obs[0] = torch.tensor([0.2, 0.8])
+            ...     first = cycle.begin()  # act at obs
+            ...     second = cycle.step(obs=[[0.3, 0.7]], reward=[0.5], terminated=[False])
+            ...     last = cycle.learn(obs=[[0.4, 0.6]], reward=[1.0], terminated=[True])
+            >>> first, second, last.target, falcon.num_nodes
+            (tensor([1]), tensor([1]), tensor([0.5312]), tensor([1]))
+        """
         from torchrl_falcon.cycle import FalconCycle
 
         return FalconCycle(self, epsilon, action_mask=action_mask, active=active, pool_decisions=pool_decisions)
@@ -1227,6 +1476,35 @@ class TDFalcon(nn.Module):
         Atomic: every step's inputs are validated before any step is learned, so a bad input
         at step 2 raises with steps 0-1 not learned either; a :class:`CapacityError` at a later
         step puts the network (nodes, counts) and the random generator back as they were.
+
+        Args:
+            state: the states, ``[N, S, state_dim]``.
+            action: the actions, int ``[N, S]``.
+            reward: the rewards, ``[N, S]``.
+            next_state: the states reached, ``[N, S, state_dim]``.
+            terminated: bool ``[N, S]``.
+            next_action_mask: the feasible actions at each next state, bool
+                ``[N, S, n_actions]`` (None: all).
+            next_action: the next actions, int ``[N, S]`` (the SARSA rules).
+            active: bool ``[N, S]``, the transitions that are learned (None: all).
+
+        Returns:
+            The :class:`TDUpdate` of every step (``[N, S]`` tensors).
+
+        Raises:
+            ValueError: an input of the wrong shape or range (nothing is learned).
+            CapacityError: a network must commit a node beyond ``max_nodes`` (nothing kept).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_falcon import TDFalcon
+            >>> falcon = TDFalcon(state_dim=2, n_actions=3, seed=0)
+            >>> state = torch.tensor([[[0.2, 0.8], [0.3, 0.7]]])  # N=1, S=2
+            >>> next_state = torch.tensor([[[0.3, 0.7], [0.4, 0.6]]])
+            >>> upd = falcon.update_sequence(state, torch.tensor([[1, 2]]), torch.tensor([[0.0, 1.0]]),
+            ...                              next_state, torch.tensor([[False, True]]))
+            >>> upd.target, upd.learn.created, falcon.num_nodes
+            (tensor([[0.0000, 0.5000]]), tensor([[True, True]]), tensor([2]))
         """
         n = self.n_networks
         if not isinstance(state, torch.Tensor) or state.dim() != 3 or state.shape[0] != n or state.shape[-1] != self.state_dim:
