@@ -92,6 +92,35 @@ class FalconCycle:
     generator back at its next other use through ``falcon.generator`` (keep no handle of it
     across cycle calls), or now with :meth:`close` or at the end of a ``with`` block. A cycle
     is bound to its module's memory: it cannot be copied or pickled (make a new one).
+
+    Args:
+        falcon: the :class:`~torchrl_falcon.td_falcon.TDFalcon` that acts and learns.
+        epsilon: the exploration rate in [0, 1]: one number, or one per network.
+        action_mask: keep a ``mask`` buffer (the feasible actions at ``obs``).
+        active: keep an ``active`` buffer (the networks that learn).
+        pool_decisions: decisions per random draw on the numba backend (a positive int).
+
+    Raises:
+        ValueError: a bad ``epsilon`` or ``pool_decisions``.
+
+    Examples:
+        Two networks, each its own stream; one episode of two decisions:
+
+        >>> import torch
+        >>> from torchrl_falcon import FalconCycle, TDFalcon
+        >>> falcon = TDFalcon(state_dim=2, n_actions=3, n_networks=2, seed=0)
+        >>> cycle = FalconCycle(falcon, epsilon=0.0)
+        >>> cycle.obs.shape, cycle.reward.shape, cycle.q_values.shape
+        (torch.Size([2, 2]), torch.Size([2]), torch.Size([2, 3]))
+        >>> cycle.obs[:] = torch.tensor([[0.2, 0.8], [0.6, 0.4]])
+        >>> cycle.begin()  # act at obs: the actions (the cycle's action buffer)
+        tensor([1, 2])
+        >>> cycle.obs[:] = torch.tensor([[0.3, 0.7], [0.5, 0.5]])
+        >>> cycle.reward[:], cycle.terminated[:] = torch.tensor([1.0, 0.0]), True
+        >>> update = cycle.learn()  # the episode's last transition
+        >>> update.target, falcon.num_nodes
+        (tensor([0.5000, 0.0000]), tensor([1, 1]))
+        >>> cycle.close()
     """
 
     def __init__(
