@@ -92,7 +92,17 @@ AUTO_NUMBA_MAX_ENVS: int | None = None
 
 
 class Outcome(IntEnum):
-    """Per-agent outcome codes written to ``("stats", "outcome")``."""
+    """Per-agent outcome codes written to ``("stats", "outcome")``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon.envs import Outcome
+        >>> Outcome(4), int(Outcome.MINE)
+        (<Outcome.TIMEOUT: 4>, 2)
+        >>> outcome = torch.tensor([[1, 2], [0, 4]])  # a ("stats", "outcome") [B, n] entry
+        >>> (outcome == Outcome.SUCCESS).sum().item()
+        1
+    """
 
     RUNNING = 0  #: still active (or the field has not been reset yet)
     SUCCESS = 1  #: reached the target (navigation) / captured the prey (pursuit)
@@ -264,6 +274,20 @@ class MinefieldConfig:
             Listing ``"agent_sonar"`` turns the agent sonars on (``agent_sonar`` must not be
             False); leaving it out turns them off (``agent_sonar`` must not be True). The
             Java simulator's state is ``["mine_sonar", "target_bearing"]`` (no range).
+
+    Raises:
+        ValueError: a field out of its range or choices (the message names the field, the
+            value and what is allowed).
+
+    Examples:
+        >>> from torchrl_falcon.envs import MinefieldConfig
+        >>> cfg = MinefieldConfig(n_agents=2, grid_size=8)
+        >>> cfg.n_agents, cfg.grid_size, cfg.n_mines, cfg.max_steps, cfg.task  # the rest: the paper's
+        (2, 8, 10, 30, 'navigation')
+        >>> MinefieldConfig(n_agents=0)
+        Traceback (most recent call last):
+            ...
+        ValueError: n_agents=0 is invalid: allowed values are an integer in 1..255
     """
 
     # The metadata feeds the YAML loader (torchrl_falcon.config): ranges and help text in its
@@ -473,6 +497,20 @@ def observation_parts(agent_sonar: bool, include: tuple[str, ...] | list[str] | 
 
     ``include`` (default: all) keeps only those parts, in this order; ``agent_sonar``
     decides whether the agent sonars are among them.
+
+    Args:
+        agent_sonar: include the 5 agent sonars.
+        include: the parts to keep, names of :data:`PART_NAMES` (None: all).
+
+    Returns:
+        Each part's name -> its slice of the observation vector, in layout order.
+
+    Examples:
+        >>> from torchrl_falcon.envs import observation_parts
+        >>> observation_parts(agent_sonar=False)
+        {'mine_sonar': slice(0, 5, None), 'target_bearing': slice(5, 13, None), 'target_range': slice(13, 14, None)}
+        >>> observation_parts(agent_sonar=True, include=["mine_sonar", "agent_sonar"])
+        {'mine_sonar': slice(0, 5, None), 'agent_sonar': slice(5, 10, None)}
     """
     parts: dict[str, slice] = {}
     start = 0
@@ -529,6 +567,24 @@ class MinefieldDynamics:
     :func:`resolve_backend`) says who runs step, reset, action mask and action
     checks; both give identical tensors and the same random stream. The numba
     kernels work on numpy views of these same CPU tensors.
+
+    Args:
+        config: the :class:`MinefieldConfig` (sizes, task, rewards, seed, backend).
+
+    Raises:
+        ValueError: a configuration whose state would not fit in memory (the message
+            names the sizes).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon.envs import MinefieldConfig, MinefieldDynamics
+        >>> dyn = MinefieldDynamics(MinefieldConfig(num_envs=2, n_agents=1, grid_size=8, n_mines=3, seed=0))
+        >>> dyn.reset()
+        >>> dyn.pos.shape, dyn.obs.shape, dyn.action_mask().shape  # [B, n, 2], [B, n, D], [B, n, 5]
+        (torch.Size([2, 1, 2]), torch.Size([2, 1, 14]), torch.Size([2, 1, 5]))
+        >>> reward = dyn.step(torch.zeros(2, 1, dtype=torch.long))  # action 0 ("left") everywhere
+        >>> reward.shape, dyn.steps.tolist()
+        (torch.Size([2, 1]), [[1], [1]])
     """
 
     def __init__(self, config: MinefieldConfig) -> None:

@@ -30,7 +30,22 @@ __all__ = ["MinefieldEnv", "masked_random_action"]
 def masked_random_action(
     action_mask: torch.Tensor, generator: torch.Generator | None = None
 ) -> torch.Tensor:
-    """Uniformly random allowed action per agent: ``[..., 5]`` bool mask -> ``[...]`` int64."""
+    """Uniformly random allowed action per agent: ``[..., 5]`` bool mask -> ``[...]`` int64.
+
+    Args:
+        action_mask: the allowed actions, bool ``[..., 5]`` (every row must allow one).
+        generator: the generator of the draws (None: torch's default one).
+
+    Returns:
+        One allowed action per row, int64 ``[...]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon.envs import masked_random_action
+        >>> mask = torch.tensor([[True, False, False, True, False], [False, False, True, False, False]])
+        >>> masked_random_action(mask, torch.Generator().manual_seed(0))
+        tensor([0, 2])
+    """
     scores = torch.rand(action_mask.shape, generator=generator).to(action_mask.device)
     return torch.where(action_mask, scores, torch.full_like(scores, -1.0)).argmax(-1)
 
@@ -58,6 +73,24 @@ class MinefieldEnv(EnvBase):
     paper's defaults) plus keyword overrides of its fields (see there and
     ``docs/minefield.md``): ``MinefieldEnv(num_envs=8, n_agents=4, seed=0)``,
     ``MinefieldEnv(cfg, seed=1)``. Unknown names raise ``ValueError`` with a did-you-mean.
+
+    Args:
+        config: a :class:`MinefieldConfig`, a mapping of its field names, or None (the
+            paper's defaults).
+        **overrides: :class:`MinefieldConfig` fields that replace the config's.
+
+    Raises:
+        ValueError: an unknown field name or a field out of its range (the message names it).
+
+    Examples:
+        >>> from torchrl_falcon.envs import MinefieldEnv
+        >>> env = MinefieldEnv(num_envs=2, n_agents=2, grid_size=8, n_mines=3, seed=0)
+        >>> td = env.reset()
+        >>> env.batch_size, td["agents", "observation"].shape, td["agents", "action_mask"].shape
+        (torch.Size([2]), torch.Size([2, 2, 19]), torch.Size([2, 2, 5]))
+        >>> td = env.rand_step(td)
+        >>> td["next", "agents", "reward"].shape
+        torch.Size([2, 2, 1])
     """
 
     def __init__(self, config: MinefieldConfig | Mapping[str, Any] | None = None, **overrides: Any) -> None:

@@ -42,6 +42,26 @@ class MinefieldAECEnv(OneFieldEnv, AECEnv):
     Keyword arguments are :class:`MinefieldConfig` fields except ``num_envs`` (always 1)
     and ``move_order`` (always ``"sequential"``), plus ``render_mode`` in
     ``{None, "rgb_array", "ansi"}``.
+
+    Args:
+        render_mode: ``None``, ``"rgb_array"`` (:func:`render_rgb`) or ``"ansi"``
+            (:func:`render_text`).
+        **kwargs: :class:`MinefieldConfig` fields except ``num_envs`` and ``move_order``.
+
+    Raises:
+        ValueError: an unknown field, a field out of range, ``num_envs``, a
+            ``move_order`` other than ``"sequential"`` or a bad ``render_mode``.
+
+    Examples:
+        >>> from torchrl_falcon.envs import MinefieldAECEnv
+        >>> env = MinefieldAECEnv(n_agents=2, grid_size=8, n_mines=3, seed=0)
+        >>> env.reset(seed=0)
+        >>> env.agent_selection, env.observe("agent_0")["observation"].shape
+        ('agent_0', (19,))
+        >>> obs, reward, terminated, truncated, info = env.last()
+        >>> env.step(int(obs["action_mask"].argmax()))  # agent_0 moves
+        >>> env.agent_selection  # the other agent's turn
+        'agent_1'
     """
 
     metadata: ClassVar[dict[str, Any]] = {

@@ -172,6 +172,27 @@ class MinefieldParallelEnv(OneFieldEnv, ParallelEnv):
 
     Keyword arguments are :class:`MinefieldConfig` fields except ``num_envs``
     (always 1), plus ``render_mode`` in ``{None, "rgb_array", "ansi"}``.
+
+    Args:
+        render_mode: ``None``, ``"rgb_array"`` (:func:`render_rgb`) or ``"ansi"``
+            (:func:`render_text`).
+        **kwargs: :class:`MinefieldConfig` fields except ``num_envs``.
+
+    Raises:
+        ValueError: an unknown field, a field out of range, ``num_envs`` or a bad
+            ``render_mode``.
+
+    Examples:
+        >>> from torchrl_falcon.envs import MinefieldParallelEnv
+        >>> env = MinefieldParallelEnv(n_agents=2, grid_size=8, n_mines=3, seed=0)
+        >>> obs, infos = env.reset(seed=0)
+        >>> env.agents, obs["agent_0"]["observation"].shape, obs["agent_0"]["action_mask"]
+        (['agent_0', 'agent_1'], (19,), array([1, 1, 1, 1, 1], dtype=int8))
+        >>> infos["agent_0"]
+        {'outcome': 0, 'steps': 0, 'start_dist': 4, 'acting': True}
+        >>> obs, rewards, terminations, truncations, infos = env.step({a: 2 for a in env.agents})
+        >>> sorted(rewards), terminations
+        (['agent_0', 'agent_1'], {'agent_0': False, 'agent_1': False})
     """
 
     metadata: ClassVar[dict[str, Any]] = {

@@ -92,6 +92,25 @@ def render_rgb(dyn: MinefieldDynamics, index: int = 0, cell: int = 12) -> np.nda
     path in light green), each agent's trail of the current trial (a line in its
     colour), active agents as discs with a black heading tick from the centre,
     and done agents as a cross in their colour.
+
+    Args:
+        dyn: the fields' :class:`MinefieldDynamics` (e.g. ``env.dynamics``).
+        index: which field of the batch.
+        cell: the side of one cell in pixels (>= 4).
+
+    Returns:
+        The frame, uint8 ``[G*cell+1, G*cell+1, 3]``.
+
+    Raises:
+        ValueError: an ``index`` outside the batch, or ``cell`` below 4.
+
+    Examples:
+        >>> from torchrl_falcon.envs import MinefieldEnv, render_rgb
+        >>> env = MinefieldEnv(grid_size=8, n_mines=3, seed=0)
+        >>> _ = env.reset()
+        >>> frame = render_rgb(env.dynamics, cell=12)
+        >>> frame.shape, frame.dtype
+        ((97, 97, 3), dtype('uint8'))
     """
     index = _check_index(dyn, index)
     if not isinstance(cell, int) or cell < 4:
@@ -151,6 +170,27 @@ def render_text(dyn: MinefieldDynamics, index: int = 0) -> str:
     ``.`` empty, ``*`` mine, ``T`` target, ``:`` trail of the current trial,
     ``0-9a-z`` active agents (by index), ``x`` a done agent off the target.
     A legend line per agent gives its cell, heading and outcome.
+
+    Args:
+        dyn: the fields' :class:`MinefieldDynamics` (e.g. ``env.dynamics``).
+        index: which field of the batch.
+
+    Returns:
+        The view: a header line, the bordered grid, one legend line per agent.
+
+    Raises:
+        ValueError: an ``index`` outside the batch.
+
+    Examples:
+        >>> from torchrl_falcon.envs import MinefieldEnv, render_text
+        >>> env = MinefieldEnv(grid_size=8, n_mines=3, seed=0)
+        >>> _ = env.reset()
+        >>> print(render_text(env.dynamics))
+        field 0  step 0/30  task navigation
+        +--------+
+        ...
+        +--------+
+        0: cell ... heading ...  running
     """
     index = _check_index(dyn, index)
     s = _snapshot(dyn, index)
