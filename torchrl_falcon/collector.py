@@ -281,6 +281,21 @@ class FalconCollector(BaseCollector):
         fast: use the tensor-level fast path (see the module doc) when the env and the
             policy offer it; if they do not, a one-time ``RuntimeWarning`` says why and the
             generic path runs. False (default): the generic path, which yields TensorDicts.
+
+    Examples:
+        >>> from torchrl_falcon import FalconCollector, FalconLoss, FalconPolicy
+        >>> from torchrl_falcon.envs import MinefieldEnv
+        >>> env = MinefieldEnv(num_envs=2, n_agents=2, grid_size=8, n_mines=3, seed=0)
+        >>> policy = FalconPolicy.from_env(env, epsilon=0.1, seed=0)
+        >>> loss = FalconLoss(policy)
+        >>> sizes = []
+        >>> for batch in FalconCollector(env, policy, total_frames=8):  # 4 steps of 2 envs
+        ...     metrics = loss(batch)  # learn each step in place
+        ...     sizes.append(tuple(batch.batch_size))
+        >>> sizes
+        [(2,), (2,), (2,), (2,)]
+        >>> batch["next", "agents", "reward"].shape
+        torch.Size([2, 2, 1])
     """
 
     def __init__(

@@ -510,6 +510,19 @@ class FalconStepper(OptimizationStepper):
     Use ``Trainer(..., loss_module=FalconLoss(policy), optimizer=None,
     optimization_stepper=FalconStepper())``. Returns the scalar metrics (the per-network
     ``num_nodes`` vector is dropped so the Trainer can average and log them).
+
+    Examples:
+        ``step`` reads the trainer's ``loss_module`` (a stand-in trainer here):
+
+        >>> from types import SimpleNamespace
+        >>> from torchrl_falcon import FalconCollector, FalconLoss, FalconPolicy, FalconStepper
+        >>> from torchrl_falcon.envs import MinefieldEnv
+        >>> env = MinefieldEnv(num_envs=2, n_agents=2, grid_size=8, n_mines=3, seed=0)
+        >>> policy = FalconPolicy.from_env(env, seed=0)
+        >>> trainer = SimpleNamespace(loss_module=FalconLoss(policy))
+        >>> metrics = FalconStepper().step(trainer, next(iter(FalconCollector(env, policy, total_frames=2))))
+        >>> sorted(metrics.keys())  # scalars only: no num_nodes
+        ['nodes_created', 'num_nodes_mean', 'num_updates', 'q', 'q_clipped', 'resets', 'target', 'td_error', 'td_error_abs']
     """
 
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:

@@ -129,6 +129,25 @@ class FalconPolicy(TensorDictModuleBase):
         reward_key: the reward key the loss reads (None: the group's ``"reward"``).
         terminated_key: the terminated key the loss reads (None: the group's ``"terminated"``).
         truncated_key: the truncated key the loss reads (None: the group's ``"truncated"``).
+        action_dtype: the dtype of the written action.
+
+    Raises:
+        ValueError: sizes or options that do not fit together (the message says which).
+
+    Examples:
+        Usually built by :meth:`from_env` or :meth:`build`; here two agents of one network
+        each, the observations ``[batch, agents, state_dim]``:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_falcon import FalconPolicy, TDFalcon
+        >>> falcon = TDFalcon(state_dim=4, n_actions=3, n_networks=2, seed=0)
+        >>> policy = FalconPolicy(falcon, n_agents=2, action_mask_key=None)
+        >>> policy.in_keys, policy.out_keys
+        ([('agents', 'observation')], [('agents', 'action'), ('agents', 'action_value')])
+        >>> td = policy(TensorDict({("agents", "observation"): torch.full((5, 2, 4), 0.5)}, batch_size=[5]))
+        >>> td["agents", "action"].shape, td["agents", "action_value"].shape
+        (torch.Size([5, 2]), torch.Size([5, 2, 3]))
     """
 
     def __init__(
@@ -255,6 +274,35 @@ class FalconPolicy(TensorDictModuleBase):
 
         ``num_envs``: one set of networks per env (``per_env=True``, see the module doc):
         ``num_envs * n_agents`` networks, or ``num_envs`` if ``shared``.
+
+        Args:
+            state_dim: the width of one agent's observation (features in [0, 1]).
+            n_actions: the number of discrete actions.
+            n_agents: agents per field (1 for a flat env).
+            config: the TD-FALCON parameters (None: the paper's).
+            shared: one network for all agents.
+            epsilon: exploration rate in [0, 1].
+            state_complement_mask: per state dim, complement-code it (None: the config's).
+            seed: seeds the networks' generator.
+            device: the networks' device.
+            num_envs: one set of networks per env (None: one set for all envs).
+            **keys: the keyword arguments of :class:`FalconPolicy` (keys, ``agent_dim``, ...).
+
+        Returns:
+            The policy, its :class:`TDFalcon` at ``policy.falcon``.
+
+        Raises:
+            ValueError: a bad size, ``num_envs`` or option (the message names it).
+
+        Examples:
+            >>> from torchrl_falcon import FalconPolicy
+            >>> policy = FalconPolicy.build(state_dim=4, n_actions=3, n_agents=2, seed=0)
+            >>> policy.falcon.n_networks, policy.in_keys
+            (2, [('agents', 'observation'), ('agents', 'action_mask')])
+            >>> FalconPolicy.build(4, 3, n_agents=2, shared=True).falcon.n_networks
+            1
+            >>> FalconPolicy.build(4, 3, n_agents=2, num_envs=8).falcon.n_networks  # per env and agent
+            16
         """
         if num_envs is not None and (not isinstance(num_envs, int) or num_envs < 1):
             raise ValueError(f"FalconPolicy.build: num_envs must be a positive int (networks per env) or None, got {num_envs!r}")
@@ -309,6 +357,21 @@ class FalconPolicy(TensorDictModuleBase):
             ValueError: an action spec the policy cannot write (continuous, MultiDiscrete,
                 Binary, a shape that is not one action per agent), several action keys, or an
                 observation that is not a float vector in [0, 1].
+
+        Returns:
+            The policy, sized and keyed for ``env``.
+
+        Examples:
+            >>> from torchrl_falcon import FalconPolicy
+            >>> from torchrl_falcon.envs import MinefieldEnv
+            >>> env = MinefieldEnv(num_envs=2, n_agents=2, grid_size=8, n_mines=3, seed=0)
+            >>> policy = FalconPolicy.from_env(env, epsilon=0.1, seed=0)
+            >>> policy.falcon.n_networks, policy.falcon.state_dim, policy.falcon.n_actions
+            (2, 19, 5)
+            >>> policy.in_keys
+            [('agents', 'observation'), ('agents', 'action_mask')]
+            >>> policy(env.reset())["agents", "action"].shape  # [num_envs, n_agents]
+            torch.Size([2, 2])
         """
         if preset is not None:
             if config is not None:

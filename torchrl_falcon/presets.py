@@ -163,6 +163,23 @@ def falcon_preset(name: str, *, one_hot_blocks: int = 1, **changes: Any) -> TDFa
     Raises:
         ValueError: an unknown preset (the message lists the presets).
         TypeError: a change that is not a ``TDFalconConfig`` field.
+
+    Args:
+        name: the preset, a key of :data:`PRESETS` (``"tabular"``, ``"continuous"``).
+        one_hot_blocks: ``"tabular"`` only: the one-hot blocks of the state.
+        **changes: ``TDFalconConfig`` fields that replace the preset's.
+
+    Returns:
+        The config.
+
+    Examples:
+        >>> from torchrl_falcon import falcon_preset
+        >>> falcon_preset("tabular").rho, falcon_preset("continuous").rho
+        ((0.5, 0.2, 0.0), (0.9, 0.2, 0.0))
+        >>> falcon_preset("tabular", one_hot_blocks=3).rho[0]  # Blackjack's 3 blocks
+        0.8333333333333334
+        >>> falcon_preset("tabular", discount=0.9).discount
+        0.9
     """
     fields_ = preset_fields(name, one_hot_blocks=one_hot_blocks)
     unknown = sorted(set(changes) - set(TDFalconConfig.__dataclass_fields__))
