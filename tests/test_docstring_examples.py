@@ -86,3 +86,44 @@ def test_docstring_examples_run(name: str, obj: Any) -> None:
     result = runner.summarize(verbose=False)
     assert result.failed == 0, f"{result.failed} of {result.attempted} examples of {name} failed:\n" + "".join(out)
     assert result.attempted >= 1
+
+
+ARG_SECTION = re.compile(r"^( *)(?:Args|Attributes):\n((?:\1    .*\n| *\n)*)", re.M)
+
+
+def documented_parameters(doc: str) -> set[str]:
+    """The names of the ``Args:``/``Attributes:`` entries of a (dedented) Google-style docstring."""
+    names: set[str] = set()
+    for section in ARG_SECTION.finditer(doc + "\n"):
+        entry = re.compile(rf"^{section.group(1)}    \*{{0,2}}(\w+)(?: \([^)]*\))?:", re.M)
+        names.update(entry.findall(section.group(2)))
+    return names
+
+
+def parameter_owners() -> list[tuple[str, Any, Any]]:
+    """(name, the object whose docstring documents them, the callable whose parameters they are)."""
+    owners = []
+    for name, obj in OBJECTS:
+        if inspect.isfunction(obj):
+            owners.append((name, obj, obj))
+        elif obj.__init__ is not object.__init__ and not issubclass(obj, (BaseException, int)):
+            owners.append((name, obj, obj.__init__))  # a class documents its constructor's parameters
+        owners += [(f"{name}.{m}", getattr(obj, m), getattr(obj, m)) for m in METHODS.get(name.rsplit(".", 1)[1], ())]
+    return owners
+
+
+OWNERS = parameter_owners()
+
+
+def test_documented_parameters_parse() -> None:
+    """The entry parser reads one name per entry, ``*args``/``**kwargs`` and typed entries included."""
+    doc = "Intro.\n\nArgs:\n    state: the state,\n        continued.\n    x (int): typed.\n    **kw: more.\n\nReturns:\n    y: not an arg.\n"
+    assert documented_parameters(doc) == {"state", "x", "kw"}
+
+
+@pytest.mark.parametrize(("name", "doc_obj", "fn"), OWNERS, ids=[n for n, _, _ in OWNERS])
+def test_every_parameter_is_documented(name: str, doc_obj: Any, fn: Any) -> None:
+    """Each parameter of a public function, method or constructor has its own ``Args:`` entry."""
+    params = [p for p in inspect.signature(fn).parameters if p not in ("self", "cls")]
+    missing = [p for p in params if p not in documented_parameters(inspect.getdoc(doc_obj) or "")]
+    assert not missing, f"{name}: parameters without an Args: entry in its docstring: {missing}"
