@@ -35,6 +35,7 @@ from torchrl_falcon.run_guard import (
     EXIT_CAPACITY,
     EXIT_CHECKPOINT,
     EXIT_CONFIG,
+    EXIT_DATA,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_IO,
@@ -45,9 +46,10 @@ from torchrl_falcon.run_guard import (
     io_error_message,
 )
 from torchrl_falcon.train_config import TrainConfig
+from torchrl_falcon.validation import OutOfRangeError
 
 EXIT_ERROR = EXIT_INTERNAL  # the name before distinct codes existed
-__all__ = ["EXIT_CAPACITY", "EXIT_CHECKPOINT", "EXIT_CONFIG", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_IO", "EXIT_LOCKED", "EXIT_OK", "main"]
+__all__ = ["EXIT_CAPACITY", "EXIT_CHECKPOINT", "EXIT_CONFIG", "EXIT_DATA", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_IO", "EXIT_LOCKED", "EXIT_OK", "main"]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -123,6 +125,10 @@ def _main(argv: list[str] | None = None) -> int:
         print(f"error: {_first_line(exc)} (falcon.max_nodes={cfg.falcon.max_nodes}, falcon.capacity_policy='error')"
               f"{where}; start a new run with a larger falcon.max_nodes (it cannot change at --resume)", file=sys.stderr)
         return EXIT_CAPACITY
+    except OutOfRangeError as exc:  # the env's data, not the code: one line naming what to change
+        print(f"error: the env produced a value this config does not cover: {_first_line(exc)}; the run dir keeps "
+              "what was written before that step (the last periodic checkpoint included)", file=sys.stderr)
+        return EXIT_DATA
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CHECKPOINT

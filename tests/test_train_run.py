@@ -245,3 +245,14 @@ def test_provenance_names_the_commit_and_refuses_a_corrupt_file(tmp_path) -> Non
     (run_dir / provenance.PROVENANCE_NAME).write_text("{not json")
     with pytest.raises(ValueError, match=r"provenance\.json is not valid JSON"):
         provenance.read(run_dir)
+
+
+def test_env_data_outside_the_config_is_exit_7_with_one_line(tmp_path, capsys) -> None:
+    """MountainCar pays -1 per step: outside the default falcon.q_range [0, 1]. Found only once the
+    env runs; it was a traceback and exit 1 ("internal error"), it is one line naming the key."""
+    cfg = write(tmp_path, "run: {name: mc, trials: 3}\nenv: {kind: gym, id: MountainCar-v0}\nlogger: {tensorboard: false}\n")
+    rc = train_script.main(["--config", str(cfg), "--logdir", str(tmp_path / "runs"), "--quiet"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+    assert rc == train_script.EXIT_DATA == 7
+    assert len(err) == 1 and "reward has value -1" in err[0] and "falcon.q_range" in err[0], err
+    assert "internal error" not in err[0]

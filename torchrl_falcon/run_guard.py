@@ -76,6 +76,7 @@ EXIT_CHECKPOINT = 3  # the checkpoint to resume from is unusable (corrupt, tampe
 EXIT_IO = 4  # a file could not be written/read (read-only, disk full, path is a file)
 EXIT_LOCKED = 5  # another process is running this run directory
 EXIT_CAPACITY = 6  # FALCON networks reached falcon.max_nodes (capacity_policy 'error'): checkpoint saved
+EXIT_DATA = 7  # the env gave a value the config does not cover (a reward outside falcon.q_range, a NaN)
 EXIT_INTERRUPTED = 130  # stopped by SIGINT/SIGTERM after saving a checkpoint (128 + SIGINT)
 
 LOCK_NAME = ".lock"

@@ -121,6 +121,13 @@ def as_bool_flags(name: str, x: torch.Tensor) -> torch.Tensor:
     return x.bool()
 
 
+class OutOfRangeError(ValueError):
+    """A value outside the range FALCON declares for it: an input outside [0, 1], a reward or Q
+    value outside ``q_range``, a non-finite number. Raised by the input checks, so that a caller
+    can tell data that does not fit the configuration (``scripts/train.py``: exit 7, one line)
+    from a bug."""
+
+
 def _explain_unit_tensor(
     name: str, x: torch.Tensor, low: float = 0.0, high: float = 1.0,
     fix: str = "scale the input into [0, 1] before presenting it (nothing is clamped for you)",
@@ -129,14 +136,14 @@ def _explain_unit_tensor(
     finite = torch.isfinite(x)
     if not bool(finite.all()):
         idx = tuple(int(i) for i in (~finite).nonzero()[0])
-        raise ValueError(
+        raise OutOfRangeError(
             f"{name} contains a non-finite value ({x[idx].item()}) at index {idx}; "
             f"FALCON inputs must be finite values in [{low:g}, {high:g}]"
         )
     outside = (x < low) | (x > high)
     if bool(outside.any()):
         idx = tuple(int(i) for i in outside.nonzero()[0])
-        raise ValueError(f"{name} has value {x[idx].item():.6g} at index {idx} outside the allowed range [{low:g}, {high:g}]; {fix}")
+        raise OutOfRangeError(f"{name} has value {x[idx].item():.6g} at index {idx} outside the allowed range [{low:g}, {high:g}]; {fix}")
 
 
 # ---------------------------------------------------------------------- constructor arguments
