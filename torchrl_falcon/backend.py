@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 
+from torchrl_falcon.rules import TDRule, get_rule
+
 if TYPE_CHECKING:
     from torchrl_falcon.td_falcon import TDFalcon, TDUpdate
 
@@ -57,7 +59,7 @@ class FalconSpec:
     exact_overwrite: bool  # state_overwrite (issue 15)
     max_nodes: int | None
     capacity_policy: str
-    td_rule: str
+    td_rule: str  # a name in torchrl_falcon.rules.RULES (the spec stays plain data: ``rule`` looks it up)
     td_alpha: float  # eq. (6)
     discount: float  # eq. (7)
     initial_q: float
@@ -96,8 +98,9 @@ class FalconSpec:
         return self.q_range[1] - self.q_range[0]
 
     @property
-    def sarsa(self) -> bool:
-        return self.td_rule.endswith("sarsa")
+    def rule(self) -> TDRule:
+        """The TD rule object of ``td_rule`` (:func:`torchrl_falcon.rules.get_rule`)."""
+        return get_rule(self.td_rule)
 
 
 @dataclass(slots=True)
@@ -107,7 +110,8 @@ class Transition:
     ``state``/``next_state`` ``[N, state_dim]``; ``action``/``reward``/``terminated``
     ``[N]``; ``next_action_mask`` ``[N, n_actions]``; ``next_action`` ``[N]`` (SARSA);
     ``active`` ``[N]`` bool; ``q_values`` ``[N, n_actions]``: Q(s, .) as computed when
-    acting. Built as given; ``TDFalcon.check_transition`` validates it (the torch backend
+    acting; ``next_epsilon``: the policy's exploration rate at s' (a number or ``[N]``; the
+    rules with ``needs_policy``). Built as given; ``TDFalcon.check_transition`` validates it (the torch backend
     does so before learning; the numba kernels check the values themselves and hand bad
     input to the torch backend, which raises).
     """
@@ -121,6 +125,7 @@ class Transition:
     next_action: torch.Tensor | None = None
     active: torch.Tensor | None = None
     q_values: torch.Tensor | None = None
+    next_epsilon: float | torch.Tensor | None = None
 
 
 class FalconBackend(Protocol):

@@ -160,8 +160,11 @@ class FalconCycle:
         per_decision = n * a + n + 2 + 2
         self._pool_decisions = max(1, min(pool_decisions, (1 << 20) // per_decision))
         # The fused call: Q-learning rules (SARSA learns Q(s', a'): act first) and epsilon-greedy per action.
-        self._fusable = not falcon.spec.sarsa and falcon.config.action_selection == "per_action"
-        self._sarsa = falcon.spec.sarsa
+        # (A rule the kernels lack has no numba backend, so never a binding: the public calls serve it.)
+        rule = falcon.rule
+        self._fusable = not rule.needs_next_action and falcon.config.action_selection == "per_action"
+        self._sarsa = rule.needs_next_action
+        self._policy_rule = rule.needs_policy  # the update reads the policy's epsilon at s' (expected SARSA)
         self._backend: Any = None
         self._calls: Any = None  # the binding (kept while the public calls serve, e.g. frozen networks)
         self._serving: Any = None  # the binding, or None: the public calls serve (at this epoch and block)
@@ -277,7 +280,8 @@ class FalconCycle:
                     next_action, _ = falcon.act(self._obs, self._eps_arg, self._mask_arg())
                 self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated,
                                            next_action_mask=None if self._sarsa else self._mask_arg(), active=self._active_arg(),
-                                           q_values=self._q_arg(), next_action=next_action)
+                                           q_values=self._q_arg(), next_action=next_action,
+                                           next_epsilon=self._eps_arg if self._policy_rule else None)
             except _REFUSALS:
                 if saved is not None:  # a refused update: the act's draws go back too (nothing happened)
                     falcon.generator.set_state(saved)

@@ -1320,6 +1320,14 @@ if NUMBA_AVAILABLE:
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 _HANDLE_WARNED: list[bool] = []  # bind_cycle's warning, once per process
 _CHUNK = 512  # nodes per vectorised chunk of a scan (the [5, 512] register block stays in L1)
+#: The TD rules the kernels implement, by name (torchrl_falcon/rules.py): the kernels' two flags
+#: (bounded: eq. 8's (1 - Q) factor; sarsa: V(s') = Q(s', a') of the next action, else the max over
+#: the feasible actions). A rule not named here (e.g. ``expected_sarsa``) is never run by the kernels:
+#: :func:`unsupported_reason` names it and the torch path serves it.
+_KERNEL_RULES: dict[str, tuple[bool, bool]] = {
+    "q_learning": (False, False), "bounded_q": (True, False), "sarsa": (False, True), "bounded_sarsa": (True, True),
+}
+IMPLEMENTED_RULES: frozenset[str] = frozenset(_KERNEL_RULES)
 
 
 def unsupported_reason(spec: FalconSpec, dtype: torch.dtype) -> str | None:
@@ -1331,6 +1339,8 @@ def unsupported_reason(spec: FalconSpec, dtype: torch.dtype) -> str | None:
         return NUMBA_MISSING.format(err=NUMBA_IMPORT_ERROR)
     if dtype not in _NP_DTYPES:
         return f"dtype {dtype} (the kernels take float32 and float64)"
+    if spec.td_rule not in IMPLEMENTED_RULES:
+        return f"td_rule={spec.td_rule!r} (the kernels implement {', '.join(sorted(IMPLEMENTED_RULES))})"
     if spec.action_complemented:
         # The kernels read |e_a ^ w_j| as w_ja, exact only for a plain one-hot action.
         return "action_complement=True"
@@ -1479,8 +1489,7 @@ class NumbaBackend:
         ci[_MT] = spec.match_tracking
         ci[_PV] = {"none": 0, "action": 1, "state_action": 2}[spec.predict_vigilance]
         ci[_QMID] = spec.q_readout == "midpoint"
-        ci[_BOUNDED] = spec.td_rule.startswith("bounded")
-        ci[_SARSA] = spec.sarsa
+        ci[_BOUNDED], ci[_SARSA] = _KERNEL_RULES[spec.td_rule]  # (unsupported_reason refused any other rule)
         ci[_FAILR] = spec.failure_target == "reward"
         ci[_QSCALED] = spec.q_scaled
         ci[_MEAN] = self.has_mean
@@ -1504,7 +1513,7 @@ class NumbaBackend:
                         _P_SRC: np.asarray(src, dtype=np.int64), _P_COMP: np.asarray(comp, dtype=np.int64), _P_FUZZY: fuzzy}
         self.ci, self.sc = ci, sc
         self.random_ties = spec.tie_break == "random"
-        self.sarsa = spec.sarsa
+        self.sarsa = bool(ci[_SARSA])
         self.nc_dummy = np.zeros((1, 1), dtype=np.int64)  # "mean" learning's per-node counts, when there are none
         self._draws: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
         self._protos: dict[Any, tuple[torch.Tensor, torch.Tensor]] = {}  # act's output shapes (q, action)

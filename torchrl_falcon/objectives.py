@@ -2,8 +2,8 @@
 
 ``FalconLoss(policy)(batch)`` takes a batch of transitions (root: s, a, active mask;
 ``"next"``: r, s', terminated/truncated, next action mask), computes the TD target of the
-configured rule (``TDFalconConfig.td_rule``: Q-learning eq. 7, SARSA, or the bounded forms
-eq. 8) and applies ART learning *in place* on the policy's :class:`TDFalcon`. It returns a
+configured rule (``TDFalconConfig.td_rule``, a :mod:`torchrl_falcon.rules` rule: Q-learning
+eq. 7, SARSA, expected SARSA, or the bounded forms eq. 8) and applies ART learning *in place* on the policy's :class:`TDFalcon`. It returns a
 TensorDict of metrics and no ``loss_*`` key: there is nothing to back-propagate.
 
 Semantics:
@@ -19,7 +19,8 @@ Semantics:
   bootstraps from s' by default; ``bootstrap_on_truncation=False`` treats it as terminal.
 - The max over next actions honours ``("next", action_mask_key)``; the SARSA rules need
   the next action at ``("next", action_key)`` (``FalconCollector`` writes it with
-  ``next_action=True``).
+  ``next_action=True``); expected SARSA reads the policy's current epsilon
+  (:meth:`FalconLoss.next_epsilon`).
 - Keys (the examples are the minefield's) come from the policy; a flat env (one agent
   without the agent dim) and one-hot actions are handled as the policy writes them.
 
@@ -214,8 +215,23 @@ class FalconLoss(LossModule):
 
     @property
     def needs_next_action(self) -> bool:
-        """The SARSA rules bootstrap from the next action actually taken."""
-        return self.falcon.config.td_rule.endswith("sarsa")
+        """The rule (SARSA) bootstraps from the next action actually taken (``TDRule.needs_next_action``)."""
+        return self.falcon.rule.needs_next_action
+
+    def next_epsilon(self) -> float | torch.Tensor | None:
+        """The policy's exploration rate per network, for a rule that reads the policy at s'
+        (``TDRule.needs_policy``: expected SARSA); None for the others.
+
+        The policy's current epsilon (a float, or one per network with ``per_env``): the
+        trainer sets it before each step, so it is the rate the policy acts with at s'.
+        """
+        policy = self.policy
+        if not policy.falcon.rule.needs_policy:
+            return None
+        if not policy.per_env:
+            return policy.epsilon
+        e = policy.epsilons  # [num_envs]: one network per env (shared), else n_agents per env
+        return e if policy.shared else e.repeat_interleave(policy.n_agents)
 
     def _net(self, x: torch.Tensor) -> torch.Tensor:
         """``[M, n, ...]`` agent layout -> ``[N, S, ...]`` network layout (S = M or M * n)."""
@@ -343,7 +359,7 @@ class FalconLoss(LossModule):
 
             out = self.falcon.update(
                 mover(state), mover(action).long(), mover(reward), mover(next_state), mover(terminal),
-                mover(next_mask), mover(next_action), mover(active),
+                mover(next_mask), mover(next_action), mover(active), next_epsilon=self.next_epsilon(),
             )
             self._set_last(out, True)
             return out
@@ -364,6 +380,7 @@ class FalconLoss(LossModule):
 
             out = self.falcon.update(
                 at(state), at(action).long(), at(reward), at(next_state), at(terminal), at(next_mask), at(next_action), at(active),
+                next_epsilon=self.next_epsilon(),
             )
             self._set_last(out, True)
             return out
@@ -377,7 +394,7 @@ class FalconLoss(LossModule):
                 pick(x) for x in (state, next_state, action, reward, terminal, active, next_mask, next_action)
             )
         out = self.falcon.update_sequence(
-            state, action.long(), reward, next_state, terminal, next_mask, next_action, active
+            state, action.long(), reward, next_state, terminal, next_mask, next_action, active, next_epsilon=self.next_epsilon()
         )
         self._set_last(out, False)
         return out
@@ -415,7 +432,7 @@ class FalconLoss(LossModule):
         out = falcon.update(
             _cast(state, dtype), _cast(action.reshape(n), torch.long), _cast(per_net(reward, n, keys.reward), dtype),
             _cast(next_state, dtype), terminal, None if mask is None else _cast(mask, torch.bool),
-            None if next_action is None else next_action.reshape(n), active,
+            None if next_action is None else next_action.reshape(n), active, next_epsilon=self.next_epsilon(),
         )
         self._set_last(out, True)
         return out

@@ -174,7 +174,7 @@ def check_train_config(cfg: Any) -> Any:
             f"falcon.q_range [{lo!r}, {hi!r}] is too narrow: allowed hi - lo >= {MIN_Q_SPAN} * max(1, |lo|, |hi|) "
             "(float32 Q values); widen it to cover your rewards/returns"
         )
-    sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
+    sarsa = cfg.algo == "falcon" and cfg.falcon.rule.needs_next_action
     if sarsa and cfg.collector.kind == "torchrl":
         errors.append(
             f"collector.kind='torchrl' cannot provide the next action that falcon.td_rule="

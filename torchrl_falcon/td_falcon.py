@@ -43,6 +43,7 @@ from torchrl_falcon.fusion_art import (
     keyed,
     readout,
 )
+from torchrl_falcon.rules import RULE_NAMES, TDRule, get_rule
 from torchrl_falcon.validation import (
     MAX_NETWORKS,
     MAX_WIDTH,
@@ -63,7 +64,6 @@ from torchrl_falcon.validation import (
 if TYPE_CHECKING:
     from torchrl_falcon.cycle import FalconCycle
 
-TDRule = Literal["q_learning", "sarsa", "bounded_q", "bounded_sarsa"]
 STATE, ACTION, REWARD = 0, 1, 2  # indices into TDFalconConfig's (state, action, reward) tuples
 _Q_RANGE_FIX = "set falcon.q_range=[lo, hi] to cover your rewards/returns"
 _FALLBACK_WARNED: set[str] = set()  # configurations the numba kernels cannot serve, warned about once
@@ -91,8 +91,8 @@ class TDFalconConfig:
         rho: vigilance parameters in [0, 1] (eq. 4).
         state_complement: complement-code the state (s, 1 - s).
         action_complement: complement-code the one-hot action.
-        td_rule: ``"q_learning"`` (eq. 7), ``"sarsa"``, ``"bounded_q"`` or
-            ``"bounded_sarsa"`` (eq. 8).
+        td_rule: a name in :data:`torchrl_falcon.rules.RULES`: ``"q_learning"`` (eq. 7),
+            ``"sarsa"``, ``"bounded_q"``, ``"bounded_sarsa"`` (eq. 8) or ``"expected_sarsa"``.
         td_alpha: the TD learning rate in [0, 1] (eq. 6).
         discount: the discount gamma in [0, 1] (eq. 7).
         initial_q: Q of the uncommitted node, in ``q_range`` units (paper: 0).
@@ -157,7 +157,14 @@ class TDFalconConfig:
     rho: tuple[float, float, float] = field(default=(0.5, 0.2, 0.5), metadata={"range": (0.0, 1.0), "help": "vigilance (eq. 4)"})
     state_complement: bool = field(default=True, metadata={"help": "complement-code the state (s, 1 - s)"})
     action_complement: bool = field(default=False, metadata={"help": "complement-code the one-hot action"})
-    td_rule: TDRule = field(default="bounded_q", metadata={"help": "eq. 7 (q_learning), SARSA, eq. 8 (bounded_*)"})
+    td_rule: str = field(
+        default="bounded_q",
+        metadata={
+            "choices": RULE_NAMES,  # the registry's names (a live view: torchrl_falcon/rules.py)
+            "help": "eq. 7 (q_learning), SARSA, eq. 8 (bounded_*), expected_sarsa (the epsilon-greedy policy's expected "
+            "Q(s', .)); torchrl_falcon/rules.py",
+        },
+    )
     td_alpha: float = field(default=0.5, metadata={"range": (0.0, 1.0), "help": "TD learning rate (eq. 6)"})
     discount: float = field(default=0.95, metadata={"range": (0.0, 1.0), "help": "discount gamma (eq. 7)"})
     initial_q: float = field(default=0.0, metadata={"help": "Q of the uncommitted node, in q_range units (paper: 0)"})
@@ -275,9 +282,7 @@ class TDFalconConfig:
             n_groups = len(self.state_groups) if self.state_groups is not None else 1
             if len(self.state_rho) != n_groups:
                 raise ValueError(f"state_rho needs one vigilance per state group ({n_groups}), got {self.state_rho}")
-        valid = ("q_learning", "sarsa", "bounded_q", "bounded_sarsa")
-        if self.td_rule not in valid:
-            raise ValueError(f"td_rule must be one of {valid}, got {self.td_rule!r}")
+        get_rule(self.td_rule)  # a ValueError naming the registered rules
         if self.reward_learning not in ("fuzzy_and", "overwrite", "mean"):
             raise ValueError(f"reward_learning must be 'fuzzy_and', 'overwrite' or 'mean', got {self.reward_learning!r}")
         self.reward_lr = float(self.reward_lr)
@@ -328,6 +333,11 @@ class TDFalconConfig:
 
     def __delattr__(self, name: str) -> None:
         raise AttributeError(f"TDFalconConfig is frozen once built; {name} cannot be deleted")
+
+    @property
+    def rule(self) -> TDRule:
+        """The :class:`~torchrl_falcon.rules.TDRule` named by ``td_rule`` (what it needs, its bound)."""
+        return get_rule(self.td_rule)
 
 
 @dataclass
@@ -380,7 +390,7 @@ class TDUpdate:
 
 _FROZEN_FALCON = frozenset({
     "config", "spec", "art", "state_dim", "n_actions", "state_groups", "action_channel", "reward_channel",
-    "success_threshold", "torch_backend",
+    "success_threshold", "torch_backend", "rule",
 })  # TDFalcon attributes fixed at construction
 
 
@@ -522,6 +532,7 @@ class TDFalcon(nn.Module):
             failure_target=cfg.failure_target, success_target=cfg.success_target, success_threshold=self.success_threshold,
             action_selection=cfg.action_selection, action_complemented=self._action_complemented, action_norm=self._action_norm,
         )
+        self.rule: TDRule = get_rule(cfg.td_rule)  # the TD rule object (torchrl_falcon/rules.py): eqs. 6-8
         self.torch_backend = TorchBackend(self)
         self._frozen = True
         self._halted: tuple[bool, ...] | None = None  # freeze_networks: networks that learn nothing
@@ -1057,8 +1068,9 @@ class TDFalcon(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Q_new from eqs. (6)-(8); returns ``(q_new, td_error, clipped)``.
 
-        ``next_value`` is max_a' Q(s', a') (Q-learning, eq. 7) or Q(s', a') of the next
-        chosen action (SARSA); it is ignored where ``terminated``. Everything is in
+        ``next_value`` is the rule's V(s') (:meth:`TDRule.next_value
+        <torchrl_falcon.rules.TDRule.next_value>`: max_a' Q(s', a') for Q-learning, eq. 7;
+        Q(s', a') of the next chosen action for SARSA; ...); it is ignored where ``terminated``. Everything is in
         ``q_range`` units ([lo, hi], default [0, 1]): eq. (7) in raw units (a terminal
         bootstrap is a raw 0), eq. (8)'s factor ``1 - Q`` with the normalized
         (Q - lo) / (hi - lo). The reward field holds [lo, hi]: a Q_new outside it (possible
@@ -1066,13 +1078,10 @@ class TDFalcon(nn.Module):
         silently.
         """
         cfg = self.config
-        bootstrap = torch.where(terminated.bool(), torch.zeros_like(next_value), cfg.discount * next_value)
-        td_error = reward + bootstrap - q  # eq. (7)
-        delta = cfg.td_alpha * td_error  # eq. (6)
-        if cfg.td_rule.startswith("bounded"):
-            qn = (q - self._q_lo) * self._q_inv if self._q_scaled else q
-            delta = delta * (1.0 - qn)  # eq. (8)
-        q_new = q + delta
+        q_new, td_error = self.rule.target(  # eqs. (6)-(8), the rule's own (torchrl_falcon/rules.py)
+            q, reward, next_value, terminated, discount=cfg.discount, td_alpha=cfg.td_alpha,
+            q_lo=self._q_lo if self._q_scaled else 0.0, q_inv=self._q_inv if self._q_scaled else 1.0,
+        )
         lo, hi = self._q_lo, self._q_hi
         clipped = (q_new < lo) | (q_new > hi)
         q_new = q_new.clamp(lo, hi)
@@ -1151,6 +1160,8 @@ class TDFalcon(nn.Module):
         lead = torch.Size([n])
         state, action, reward, next_state, terminated = tr.state, tr.action, tr.reward, tr.next_state, tr.terminated
         next_action_mask, next_action, active, q_values = tr.next_action_mask, tr.next_action, tr.active, tr.q_values
+        next_epsilon = tr.next_epsilon
+        rule = self.rule
         for name, x in (("state", state), ("next_state", next_state)):
             if not isinstance(x, torch.Tensor) or x.dim() < 2 or x.shape[0] != n or x.shape[-1] != self.state_dim \
                     or x.numel() != n * self.state_dim:
@@ -1170,9 +1181,9 @@ class TDFalcon(nn.Module):
         terminated = as_bool_flags("terminated", self._check_shape("terminated", terminated, (n,)))
         if active is not None:
             active = as_bool_flags("active", self._check_shape("active", active, (n,)))
-        if self.config.td_rule.endswith("sarsa"):
+        if rule.needs_next_action:
             if next_action is None:
-                raise ValueError(f"td_rule={self.config.td_rule!r} needs next_action (the action taken in s')")
+                raise ValueError(f"td_rule={rule.name!r} needs next_action (the action taken in s')")
             next_action = self._check_action(self._check_shape("next_action", next_action, (n,)), lead, "next_action")
         elif next_action_mask is not None:
             next_action_mask = as_bool_flags("next_action_mask", self._check_shape("next_action_mask", next_action_mask, (n, a)))
@@ -1187,7 +1198,29 @@ class TDFalcon(nn.Module):
                 "q_values", q_values, self._q_lo, self._q_hi,
                 "pass the Q values act() returned for this state (in q_range units), or None to recompute them",
             )
-        return Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values)
+        if rule.needs_policy:
+            next_epsilon = self._check_next_epsilon(next_epsilon, dt)
+        return Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values, next_epsilon)
+
+    def _check_next_epsilon(self, eps: Any, dt: torch.dtype) -> torch.Tensor:
+        """``next_epsilon`` as ``[N]`` in the weights' dtype: a number, or one per network, in [0, 1]."""
+        n = self.n_networks
+        if eps is None:
+            raise ValueError(
+                f"td_rule={self.rule.name!r} needs next_epsilon (the exploration rate of the policy acting at s', "
+                "a number or one per network): pass update(..., next_epsilon=policy's epsilon)"
+            )
+        try:
+            t = check_epsilon(eps)
+        except ValueError as exc:
+            raise ValueError(f"next_epsilon: {exc}") from None
+        if isinstance(eps, numbers.Real):  # a number keeps its precision in a float64 network
+            t = torch.tensor(float(eps), dtype=dt)
+        if t.numel() == 1:
+            return t.reshape(()).to(device=self.art.weight.device, dtype=dt).expand(n)
+        if t.numel() != n:
+            raise ValueError(f"next_epsilon has shape {tuple(t.shape)}; expected a number or one per network [n_networks={n}]")
+        return t.reshape(n).to(device=self.art.weight.device, dtype=dt)
 
     def update(
         self,
@@ -1200,6 +1233,7 @@ class TDFalcon(nn.Module):
         next_action: torch.Tensor | None = None,
         active: torch.Tensor | None = None,
         q_values: torch.Tensor | None = None,
+        next_epsilon: float | torch.Tensor | None = None,
     ) -> TDUpdate:
         """One sense-act-learn update per network (steps 5-6 of Table 1): tensors ``[N, ...]``.
 
@@ -1220,6 +1254,8 @@ class TDFalcon(nn.Module):
             next_action: the next actions a', int ``[N]`` (the SARSA rules need them).
             active: bool ``[N]``, the networks that learn (None: all).
             q_values: Q(s, .) ``[N, n_actions]`` from acting at s (None: recomputed).
+            next_epsilon: the exploration rate of the policy acting at s' (a number or one
+                per network; the rules with ``needs_policy``, e.g. ``expected_sarsa``, need it).
 
         Returns:
             The :class:`TDUpdate` (``[N]`` tensors: q, target, td_error, clipped, learn).
@@ -1239,7 +1275,8 @@ class TDFalcon(nn.Module):
             >>> falcon.update(s, torch.tensor([1]), torch.tensor([1.0]), s2, torch.tensor([True])).target
             tensor([0.6250])
         """
-        return self._serve("update", Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values))
+        return self._serve("update", Transition(state, action, reward, next_state, terminated, next_action_mask, next_action, active, q_values,
+                                                next_epsilon))
 
     def update_and_act(
         self,
@@ -1305,7 +1342,7 @@ class TDFalcon(nn.Module):
             >>> upd.target, action, q  # learned s -> s2, then acted at s2
             (tensor([0.5000]), tensor([1]), tensor([[0.5000, 0.5000, 0.5000]]))
         """
-        if self.spec.sarsa:
+        if self.rule.needs_next_action:
             raise ValueError(
                 f"update_and_act runs the update before the act, but td_rule={self.config.td_rule!r} needs the next action "
                 "to update: call act(next_state) first, then update(..., next_action=...)"
@@ -1314,7 +1351,9 @@ class TDFalcon(nn.Module):
             act_state = next_state
             if act_mask is None:
                 act_mask = next_action_mask
-        tr = Transition(state, action, reward, next_state, terminated, next_action_mask, None, active, q_values)
+        # The act's epsilon is the policy's at s': what a rule that reads the policy needs.
+        next_epsilon = epsilon if self.rule.needs_policy else None
+        tr = Transition(state, action, reward, next_state, terminated, next_action_mask, None, active, q_values, next_epsilon)
         saved = self.art.generator.get_state()  # a refused call leaves the generator as it was (see _serve)
         try:
             fast = self._fast if self._fast is not None else self.fast_backend()
@@ -1331,7 +1370,8 @@ class TDFalcon(nn.Module):
             # leave the update learned.
             self.check_transition(tr)  # (the update's error first, as the two calls raise it)
             self.check_act_inputs(act_state, epsilon, act_mask)
-            upd = self.update(state, action, reward, next_state, terminated, next_action_mask, active=active, q_values=q_values)
+            upd = self.update(state, action, reward, next_state, terminated, next_action_mask, active=active, q_values=q_values,
+                              next_epsilon=next_epsilon)
             return (upd, *self.act(act_state, epsilon, act_mask))
         except _REFUSALS:
             self.art.generator.set_state(saved)
@@ -1401,6 +1441,7 @@ class TDFalcon(nn.Module):
         tr = self.check_transition(tr, check_states=False)
         state, action, reward, next_state, terminated = tr.state, tr.action, tr.reward, tr.next_state, tr.terminated
         next_action_mask, next_action, active, q_values = tr.next_action_mask, tr.next_action, tr.active, tr.q_values
+        rule = self.rule
         # The state's scan is usually cached from acting on it; the next state's scan is
         # kept for the next decision (see the cache notes).
         enc, o_s, j = self._state_scan(state.reshape(n, 1, -1))
@@ -1408,14 +1449,10 @@ class TDFalcon(nn.Module):
         q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         enc_next, o_next, j_next = self._state_scan(next_state.reshape(n, 1, -1))
         q_next = self._q_from_scan(enc_next, o_next, j_next).squeeze(1)
-        if self.config.td_rule.endswith("sarsa"):
-            next_value = q_next.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
-        else:
-            if next_action_mask is not None:
-                # A terminal next state needs no feasible action: its value is not used.
-                next_action_mask = next_action_mask | terminated.unsqueeze(-1)  # checked in _check_update
-                q_next = q_next.masked_fill(~next_action_mask, float("-inf"))
-            next_value = q_next.amax(-1)
+        if next_action_mask is not None and not rule.needs_next_action:
+            # A terminal next state needs no feasible action: its value is not used.
+            next_action_mask = next_action_mask | terminated.unsqueeze(-1)  # checked in check_transition
+        next_value = rule.next_value(q_next, mask=next_action_mask, next_action=next_action, epsilon=tr.next_epsilon)
         q_new, td_error, clipped = self.td_target(q, reward, next_value, terminated)
         result = self._learn_scanned(enc, o_s, j, action, q_new, active)
         if active is None and art.max_nodes is None:  # every network learned
@@ -1470,6 +1507,7 @@ class TDFalcon(nn.Module):
         next_action_mask: torch.Tensor | None = None,
         next_action: torch.Tensor | None = None,
         active: torch.Tensor | None = None,
+        next_epsilon: float | torch.Tensor | None = None,
     ) -> TDUpdate:
         """``S`` transitions per network learned in order (exact sequential semantics): ``[N, S, ...]``.
 
@@ -1487,6 +1525,8 @@ class TDFalcon(nn.Module):
                 ``[N, S, n_actions]`` (None: all).
             next_action: the next actions, int ``[N, S]`` (the SARSA rules).
             active: bool ``[N, S]``, the transitions that are learned (None: all).
+            next_epsilon: the exploration rate of the policy at each next state (the rules
+                with ``needs_policy``): a number, one per network ``[N]``, or ``[N, S]``.
 
         Returns:
             The :class:`TDUpdate` of every step (``[N, S]`` tensors).
@@ -1521,9 +1561,24 @@ class TDFalcon(nn.Module):
         def pick(x: torch.Tensor | None, s: int) -> torch.Tensor | None:
             return None if x is None else x[:, s]
 
+        eps_steps: list[Any] = [None] * steps
+        if next_epsilon is not None and not isinstance(next_epsilon, numbers.Real):
+            try:
+                eps = check_epsilon(next_epsilon)
+            except ValueError as exc:
+                raise ValueError(f"next_epsilon: {exc}") from None
+            if eps.numel() == n * steps and eps.numel() != n:
+                eps_steps = [eps.reshape(n, steps)[:, s] for s in range(steps)]
+            elif eps.numel() in (1, n):  # one rate for every step (checked per step)
+                eps_steps = [eps] * steps
+            else:
+                raise ValueError(f"next_epsilon has shape {tuple(eps.shape)}; expected a number, [n_networks={n}] or "
+                                 f"[n_networks={n}, steps={steps}]")
+        elif next_epsilon is not None:
+            eps_steps = [next_epsilon] * steps
         transitions = [
             Transition(state[:, s], action[:, s], reward[:, s], next_state[:, s], terminated[:, s],
-                       pick(next_action_mask, s), pick(next_action, s), pick(active, s))
+                       pick(next_action_mask, s), pick(next_action, s), pick(active, s), None, eps_steps[s])
             for s in range(steps)
         ]
         for tr in transitions:

@@ -166,7 +166,7 @@ def make_policy(cfg: TrainConfig, env: MinefieldEnv) -> FalconPolicy:
             raise NotImplementedError("algo: falcon on env.kind: gym needs FalconPolicy.from_env (branch api); use algo: dqn meanwhile")
         return FalconPolicy.from_env(env, cfg.falcon, epsilon=cfg.epsilon.value(0), seed=cfg.run.seed + 1)
     sequential = bool(getattr(getattr(env, "dynamics", None), "sequential", False))
-    turn_only = sequential and cfg.agents.shared and env.n_agents > 1 and not cfg.falcon.td_rule.endswith("sarsa")
+    turn_only = sequential and cfg.agents.shared and env.n_agents > 1 and not cfg.falcon.rule.needs_next_action
     return FalconPolicy.build(
         env.obs_dim,
         int(env.full_action_spec["agents", "action"].space.n),
@@ -198,7 +198,7 @@ def make_collector(
     no TensorDict per step, same results; it warns once if it cannot run). Gym envs and DQN
     run the generic path (their env or policy has no tensor-level protocol).
     """
-    sarsa = cfg.algo == "falcon" and cfg.falcon.td_rule.endswith("sarsa")
+    sarsa = cfg.algo == "falcon" and cfg.falcon.rule.needs_next_action
     if cfg.env.kind == "gym":  # flat keys; no trail images
         return FalconCollector(env, policy, next_action=sarsa)  # the action key from the policy (flat: "action")
     if cfg.collector.kind == "falcon":

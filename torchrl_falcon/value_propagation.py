@@ -12,9 +12,10 @@ on) and adds, each option off by default (``PropagationConfig``):
   reaches the first state in one pass: with ``td_alpha = 1`` and eq. (7) the first state of a
   3-step trial ending in reward 1 learns ``discount ** 2``.
 - ``n_step: n``: the online update learns transition ``t`` at step ``t + n - 1`` with the target
-  ``G = r_t + g r_(t+1) + ... + g^(k-1) r_(t+k-1) + g^k max_a Q(s_(t+k), a)``, ``k = n`` or less
+  ``G = r_t + g r_(t+1) + ... + g^(k-1) r_(t+k-1) + g^k V(s_(t+k))``, ``k = n`` or less
   where the trial ends first (no bootstrap after a terminal step; a timeout bootstraps as
-  ``td.bootstrap_on_truncation`` says). The bounded rule (eq. 8) applies to ``G`` as to the
+  ``td.bootstrap_on_truncation`` says); V is the rule's next-state value (``max_a Q`` for
+  Q-learning, the epsilon-greedy expectation for expected SARSA). The bounded rule (eq. 8) applies to ``G`` as to the
   one-step target. ``falcon.failure_target: reward`` (a failure learned as Q = r) applies only to
   a window of one step that ends in the failure: a state k > 1 steps before a mine keeps the TD
   target (its return under the actions taken, exploration included, is not its value).
@@ -43,6 +44,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_falcon.objectives import FalconLoss, flatten_transitions
+from torchrl_falcon.rules import RULES
 from torchrl_falcon.td_falcon import TDUpdate
 from torchrl_falcon.train_config import PropagationConfig
 
@@ -81,8 +83,9 @@ class ValuePropagation:
 
     def __init__(self, loss: FalconLoss, cfg: PropagationConfig, seed: int = 0) -> None:
         if loss.needs_next_action and cfg.enabled:
+            ok = ", ".join(name for name, rule in RULES.items() if not rule.needs_next_action)
             raise ValueError(
-                f"propagation options need a Q-learning rule (falcon.td_rule q_learning or bounded_q), got "
+                f"propagation options need a rule that does not read the next action taken (falcon.td_rule one of {ok}), got "
                 f"{loss.falcon.config.td_rule!r}: a re-presented SARSA target needs the action the current policy would take"
             )
         self.loss = loss
@@ -264,7 +267,8 @@ class ValuePropagation:
         if not bool(active.any()):
             return
         out = self.falcon.update(
-            tr["state"], tr["action"], tr["reward"], tr["next_state"], tr["terminal"], tr["next_mask"] | ~active.unsqueeze(-1), None, active
+            tr["state"], tr["action"], tr["reward"], tr["next_state"], tr["terminal"], tr["next_mask"] | ~active.unsqueeze(-1), None, active,
+            next_epsilon=self.loss.next_epsilon(),
         )
         self._count(out, active)
 
@@ -308,7 +312,9 @@ class ValuePropagation:
         last = self._gather(slot, pos + k - 1)
         q_all = falcon.q_values(first["state"])
         q = q_all.gather(-1, first["action"].unsqueeze(-1)).squeeze(-1)
-        q_next = falcon.q_values(last["next_state"]).masked_fill(~last["next_mask"], float("-inf")).amax(-1)
+        # V(s_(t+k)) by the rule (torchrl_falcon/rules.py): max_a Q for Q-learning, the policy's expectation for
+        # expected SARSA; a row with no feasible action (a terminal step) is not finite or unused.
+        q_next = falcon.rule.next_value(falcon.q_values(last["next_state"]), mask=last["next_mask"], epsilon=self.loss.next_epsilon())
         terminal = last["terminal"]
         value = torch.where(terminal | ~torch.isfinite(q_next), torch.zeros_like(q_next), q_next) * torch.pow(torch.full_like(q_next, g), (k - 1).to(self.dtype))
         q_new, td_error, clipped = falcon.td_target(q, ret, value, terminal & (k == 1))
@@ -358,7 +364,7 @@ class ValuePropagation:
         active = seq["active"]
         out = self.falcon.update_sequence(
             seq["state"], seq["action"], seq["reward"], seq["next_state"], seq["terminal"],
-            seq["next_mask"] | ~active.unsqueeze(-1), None, active,
+            seq["next_mask"] | ~active.unsqueeze(-1), None, active, next_epsilon=self.loss.next_epsilon(),
         )
         self._count(out, active)
 

@@ -29,17 +29,18 @@ def _falcon_kernels(dtype: torch.dtype) -> None:
     gen = torch.Generator().manual_seed(0)
     for rule in ("bounded_q", "bounded_sarsa"):
         net = TDFalcon(_D, _A, TDFalconConfig(backend="numba", td_rule=rule), n_networks=2, seed=0, dtype=dtype)
+        sarsa = net.rule.needs_next_action
         s, s2 = (torch.rand(2, _D, generator=gen, dtype=dtype) for _ in range(2))
         mask = torch.ones(2, _A, dtype=torch.bool)
         action, q = net.act(s, 0.1, mask)
-        extra = {"next_action": action.reshape(2)} if rule.endswith("sarsa") else {"next_action_mask": mask}
+        extra = {"next_action": action.reshape(2)} if sarsa else {"next_action_mask": mask}
         net.update(s, action.reshape(2), torch.ones(2, dtype=dtype), s2, torch.zeros(2, dtype=torch.bool), q_values=q, **extra)
         net.q_values(torch.rand(2, 8, _D, generator=gen, dtype=dtype))
         net.update_sequence(torch.rand(2, 3, _D, generator=gen, dtype=dtype), torch.zeros(2, 3, dtype=torch.long),
                             torch.ones(2, 3, dtype=dtype), torch.rand(2, 3, _D, generator=gen, dtype=dtype),
                             torch.zeros(2, 3, dtype=torch.bool), **({"next_action": torch.zeros(2, 3, dtype=torch.long)}
-                                                                    if rule.endswith("sarsa") else {}))
-        if not rule.endswith("sarsa"):
+                                                                    if sarsa else {}))
+        if not sarsa:
             net.update_and_act(s, action.reshape(2), torch.ones(2, dtype=dtype), s2, torch.zeros(2, dtype=torch.bool),
                                q_values=q, epsilon=0.1)
         with net.cycle(0.1, action_mask=True, active=True) as cycle:
