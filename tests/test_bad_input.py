@@ -107,8 +107,8 @@ def test_epsilon_tensor_that_does_not_fit_the_batch(backend):
 def test_bad_td_config():
     with pytest.raises(ValueError, match=r"gamma must sum to 1"):
         TDFalconConfig(gamma=(0.5, 0.5, 0.5))
-    with pytest.raises(ValueError, match=r"td_rule must be one of"):
-        TDFalconConfig(td_rule="expected_sarsa")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"td_rule must be one of .*'expected_sarsa'; got 'double_q'"):
+        TDFalconConfig(td_rule="double_q")
     with pytest.raises(ValueError, match=r"n_actions must be >= 2"):
         TDFalcon(3, 1)
 

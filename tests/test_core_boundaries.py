@@ -17,7 +17,7 @@ import pytest
 import torchrl_falcon
 
 PKG = Path(torchrl_falcon.__file__).parent
-CORE = ["fusion_art.py", "td_falcon.py", "backend.py", "kernels.py", "cycle.py", "exploration.py", "validation.py"]
+CORE = ["fusion_art.py", "td_falcon.py", "backend.py", "kernels.py", "cycle.py", "exploration.py", "validation.py", "rules.py"]
 ALLOWED = {"_version"}  # torch.Tensor's version counter (no public name)
 
 
