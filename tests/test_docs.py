@@ -41,6 +41,7 @@ FENCE = re.compile(r"^```([\w-]*)\n(.*?)^```", re.S | re.M)
 #: Blocks that are not code: (file, a line of the block) -> why.
 NOT_CODE = {
     ("docs/training.md", "runs/<run.name>/<YYYYmmdd-HHMMSS>/"): "the layout of a run directory (output)",
+    ("docs/extending.md", "class ExpectedSarsa(TDRule):"): "torchrl_falcon/rules.py's source as it is (tests/test_rules.py checks it)",
 }
 #: The block that is ``describe(TrainConfig)``'s output: (file, its first line's start).
 DESCRIBE_BLOCK = ("docs/training.md", "algo: one of")

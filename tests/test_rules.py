@@ -200,3 +200,18 @@ def test_expected_sarsa_trains_quick_yaml(tmp_path, backend: str | None) -> None
         warnings.simplefilter("ignore", RuntimeWarning)  # the default backend's fallback warning
         assert train_script.main(args) == train_script.EXIT_OK
     assert list(tmp_path.rglob("metrics.csv"))
+
+
+def test_extending_page_shows_the_class_as_it_is() -> None:
+    # docs/extending.md's worked example is rules.py's source, not a copy that drifts
+    import re
+
+    src = (ROOT / "torchrl_falcon" / "rules.py").read_text()
+    start = src.index("@dataclass(frozen=True)\nclass ExpectedSarsa")
+    cls = src[start : src.index("\n\n\n# ====", start)]
+    reg = next(line for line in src.splitlines() if line.startswith("register(ExpectedSarsa("))
+    page = (ROOT / "docs" / "extending.md").read_text()
+    (block,) = [b for b in re.findall(r"^```\n(.*?)^```", page, re.S | re.M) if "class ExpectedSarsa" in b]
+    assert block == f"{cls}\n\n{reg}\n"
+    for link in re.findall(r"\]\(([^)]+)\)", page):  # relative links to existing pages
+        assert not link.startswith(("http", "/")) and (ROOT / "docs" / link.split("#")[0]).is_file(), link
