@@ -8,7 +8,7 @@ import warnings
 
 import pytest
 import torch
-from helpers import ROOT, load_script
+from helpers import ROOT, load_script, tiny_minefield
 
 from torchrl_falcon import FalconPolicy, TDFalcon, TDFalconConfig, kernels, td_falcon
 from torchrl_falcon.config import ConfigError
@@ -215,3 +215,16 @@ def test_extending_page_shows_the_class_as_it_is() -> None:
     assert block == f"{cls}\n\n{reg}\n"
     for link in re.findall(r"\]\(([^)]+)\)", page):  # relative links to existing pages
         assert not link.startswith(("http", "/")) and (ROOT / "docs" / link.split("#")[0]).is_file(), link
+
+
+def test_expected_sarsa_with_the_propagation_options(tmp_path) -> None:
+    # backward replay, n-step targets and experience replay re-present with the policy's epsilon
+    # (n-step: V(s_(t+k)) by the rule): a tiny run on two fields of two agents, shared network
+    over = tiny_minefield("falcon.td_rule=expected_sarsa", "propagation.backward_replay=true", "propagation.n_step=3",
+                          "propagation.replay_k=2", "env.num_envs=2", "env.n_agents=2", "agents.shared=true", trials=12)
+    args = ["--config", str(ROOT / "configs" / "quick.yaml"), "--logdir", str(tmp_path), "--quiet"]
+    for o in over:
+        args += ["--set", o]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert train_script.main(args) == train_script.EXIT_OK

@@ -203,7 +203,7 @@ def test_config_errors() -> None:
     with pytest.raises(ConfigError, match=r"propagation\.n_step"):
         load_train_config(None, ["propagation.n_step=0"])
     _, policy = make(falcon={"td_rule": "sarsa"})
-    with pytest.raises(ValueError, match="propagation options need a Q-learning rule"):
+    with pytest.raises(ValueError, match=r"propagation options need a rule that does not read the next action taken \(falcon.td_rule one of q_learning, bounded_q, expected_sarsa\)"):
         ValuePropagation(FalconLoss(policy), PropagationConfig(backward_replay=True))
     assert not PropagationConfig().enabled
 

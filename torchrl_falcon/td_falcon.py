@@ -1305,8 +1305,9 @@ class TDFalcon(nn.Module):
         (``act_mask`` then defaults to None). The returned ``q_values`` are the Q values to pass
         to the next call. One fused kernel call on the numba backend (6-10 us less per decision
         than the two calls up to 1,000 nodes: docs/performance.md); the two calls elsewhere.
-        Q-learning rules only: SARSA's update needs the next action before it learns (call
-        :meth:`act`, then :meth:`update` with ``next_action``). Atomic: the act's inputs are
+        Not for the rules that read the next action (SARSA: its update needs a' before it learns;
+        call :meth:`act`, then :meth:`update` with ``next_action``); a rule that reads the policy
+        (expected SARSA) takes ``epsilon``, the act's rate at s', as its ``next_epsilon``. Atomic: the act's inputs are
         checked before the update learns, so a call that raises (bad input, :class:`CapacityError`)
         has learned nothing and leaves the random generator where it was.
 
@@ -1328,7 +1329,8 @@ class TDFalcon(nn.Module):
             ``[N]`` and their Q values ``[N, n_actions]``.
 
         Raises:
-            ValueError: bad input (as :meth:`update` and :meth:`act`), or a SARSA ``td_rule``.
+            ValueError: bad input (as :meth:`update` and :meth:`act`), or a ``td_rule`` that
+                needs the next action (SARSA).
             CapacityError: a network must commit a node beyond ``max_nodes``.
 
         Examples:
