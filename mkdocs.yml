@@ -20,6 +20,7 @@ nav:
       - The minefield: minefield.md
       - Training: training.md
       - Your env: your_env.md
+      - Extending FALCON: extending.md
       - Baselines: baselines.md
   - Results:
       - Reproduction and tuning: results.md
