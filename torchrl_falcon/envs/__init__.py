@@ -10,6 +10,11 @@
 See ``docs/minefield.md``.
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from .dynamics import (
     ACTION_NAMES,
     HEADING_DELTAS,
@@ -20,10 +25,24 @@ from .dynamics import (
     Outcome,
     observation_parts,
 )
-from .minefield import MinefieldEnv, masked_random_action
-from .pettingzoo_aec_env import MinefieldAECEnv
-from .pettingzoo_env import MinefieldParallelEnv
 from .render import render_rgb, render_text
+
+if TYPE_CHECKING:
+    from .minefield import MinefieldEnv, masked_random_action
+    from .pettingzoo_aec_env import MinefieldAECEnv
+    from .pettingzoo_env import MinefieldParallelEnv
+
+# name -> submodule that defines it, imported on first access (PEP 562): the rules and the
+# config (numpy and torch only) load with the package, TorchRL (~1.5 s: tensordict, torch._dynamo,
+# torchrl.data) only with MinefieldEnv, gymnasium and pettingzoo only with the PettingZoo envs.
+# So a config check or ``scripts/train.py --describe`` imports no TorchRL, and a TorchRL run
+# imports no PettingZoo.
+_LAZY = {
+    "MinefieldEnv": ".minefield",
+    "masked_random_action": ".minefield",
+    "MinefieldAECEnv": ".pettingzoo_aec_env",
+    "MinefieldParallelEnv": ".pettingzoo_env",
+}
 
 __all__ = [
     "ACTION_NAMES",
@@ -41,3 +60,16 @@ __all__ = [
     "render_rgb",
     "render_text",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'torchrl_falcon.envs' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value  # later look-ups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
