@@ -29,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl_falcon.checkpoint import CheckpointError
-from torchrl_falcon.config import ConfigError, describe
+from torchrl_falcon.config import ConfigError, describe, load_config
 from torchrl_falcon.fusion_art import CapacityError
 from torchrl_falcon.run_guard import (
     EXIT_CAPACITY,
@@ -82,8 +82,6 @@ def _main(argv: list[str] | None = None) -> int:
         print(describe(TrainConfig))
         return EXIT_OK
 
-    from torchrl_falcon.trainer import load_train_config, make_trainer, new_run_dir
-
     try:
         if args.resume is not None:
             if args.config is not None:
@@ -91,11 +89,11 @@ def _main(argv: list[str] | None = None) -> int:
             saved = args.resume / "config.yaml"
             if not saved.is_file():
                 raise ConfigError(f"--resume {args.resume}: no config.yaml there (not a run directory)")
-            cfg = load_train_config(saved, args.overrides)
+            cfg = load_config(TrainConfig, saved, args.overrides)
         else:
             if args.config is None:
                 raise ConfigError("no config given: pass --config configs/quick.yaml (or --resume RUN_DIR)")
-            cfg = load_train_config(args.config, args.overrides)
+            cfg = load_config(TrainConfig, args.config, args.overrides)
         check_train_config(cfg)  # cross-key combinations and bounds: before any file is written
         logdir = Path(args.logdir or cfg.run.logdir)
         if args.resume is None and logdir.exists() and not logdir.is_dir():
@@ -103,6 +101,11 @@ def _main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+
+    # The trainer (TorchRL: ~1.5 s of imports) only once the config loaded: a mistyped key, a
+    # wrong type or a missing --config exits 2 without it (load_config(TrainConfig, ...) is
+    # trainer.load_train_config). check_train_config's dry build has imported it already.
+    from torchrl_falcon.trainer import make_trainer, new_run_dir
 
     trainer = None
     try:

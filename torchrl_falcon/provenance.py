@@ -11,6 +11,7 @@ checked out when the report is written.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import platform
@@ -51,12 +52,14 @@ def current() -> dict[str, Any]:
     head, dirty = source_commit()
     versions = {"torchrl_falcon": torchrl_falcon.__version__, "torch": torch.__version__, "torchrl": torchrl.__version__,
                 "tensordict": tensordict.__version__, "numpy": numpy.__version__, "python": platform.python_version()}
-    try:
-        import numba
-
+    numba = sys.modules.get("numba")
+    if numba is not None:  # the numba backends are in use: the version they run on
         versions["numba"] = numba.__version__
-    except ImportError:
-        pass
+    else:  # a torch-backend run: the installed version, without importing numba (~0.1-0.2 s)
+        from importlib import metadata
+
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            versions["numba"] = metadata.version("numba")
     return {
         "commit": head,
         "dirty": dirty,
