@@ -22,16 +22,27 @@ error (checkpoint saved), 130 interrupted (checkpoint saved). See docs/training.
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 from pathlib import Path
+
+# Start-up of the script (a fresh process): the imports build ~0.6 M objects (torch, tensordict,
+# TorchRL), and the cyclic collector re-scans all of them each time the heap grows by a quarter:
+# ~8 full collections, ~1 s of a 4-6 s tiny run on 2 cores. So it is off until the trainer has
+# imported, then the start-up objects are frozen (later collections skip them: modules, classes,
+# functions, never garbage; the ~10 k unreachable ones among them, ~1 MB, stay) and it is back
+# on (_end_startup). Only as a script: main() called from another program leaves its gc alone.
+_GC_PAUSED = __name__ == "__main__" and gc.isenabled()
+if _GC_PAUSED:
+    gc.disable()
 
 # Run from a checkout without installing: make the repository root importable.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from torchrl_falcon.checkpoint import CheckpointError
-from torchrl_falcon.config import ConfigError, describe, load_config
-from torchrl_falcon.fusion_art import CapacityError
-from torchrl_falcon.run_guard import (
+from torchrl_falcon.checkpoint import CheckpointError  # noqa: E402  (after the gc pause)
+from torchrl_falcon.config import ConfigError, describe, load_config  # noqa: E402  (after the gc pause)
+from torchrl_falcon.fusion_art import CapacityError  # noqa: E402  (after the gc pause)
+from torchrl_falcon.run_guard import (  # noqa: E402
     EXIT_CAPACITY,
     EXIT_CHECKPOINT,
     EXIT_CONFIG,
@@ -44,7 +55,7 @@ from torchrl_falcon.run_guard import (
     check_train_config,
     io_error_message,
 )
-from torchrl_falcon.train_config import TrainConfig
+from torchrl_falcon.train_config import TrainConfig  # noqa: E402  (after the gc pause)
 
 EXIT_ERROR = EXIT_INTERNAL  # the name before distinct codes existed
 __all__ = ["EXIT_CAPACITY", "EXIT_CHECKPOINT", "EXIT_CONFIG", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_IO", "EXIT_LOCKED", "EXIT_OK", "main"]
@@ -94,6 +105,7 @@ def _main(argv: list[str] | None = None) -> int:
             if args.config is None:
                 raise ConfigError("no config given: pass --config configs/quick.yaml (or --resume RUN_DIR)")
             cfg = load_config(TrainConfig, args.config, args.overrides)
+        _end_startup()
         check_train_config(cfg)  # cross-key combinations and bounds: before any file is written
         logdir = Path(args.logdir or cfg.run.logdir)
         if args.resume is None and logdir.exists() and not logdir.is_dir():
@@ -104,7 +116,7 @@ def _main(argv: list[str] | None = None) -> int:
 
     # The trainer (TorchRL: ~1.5 s of imports) only once the config loaded: a mistyped key, a
     # wrong type or a missing --config exits 2 without it (load_config(TrainConfig, ...) is
-    # trainer.load_train_config). check_train_config's dry build has imported it already.
+    # trainer.load_train_config); _end_startup has imported it.
     from torchrl_falcon.trainer import make_trainer, new_run_dir
 
     trainer = None
@@ -140,6 +152,17 @@ def _main(argv: list[str] | None = None) -> int:
               "checkpoint (if any) is kept: continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
     return EXIT_OK if result.status == "completed" else EXIT_INTERRUPTED
+
+
+def _end_startup() -> None:
+    """Import the trainer; as a script, then freeze the start-up objects and turn gc back on (see _GC_PAUSED)."""
+    global _GC_PAUSED
+    import torchrl_falcon.trainer  # noqa: F401  (TorchRL, ~1.5 s: only once the config has loaded)
+
+    if _GC_PAUSED:
+        gc.freeze()
+        gc.enable()
+        _GC_PAUSED = False
 
 
 def _first_line(exc: BaseException) -> str:

@@ -120,3 +120,46 @@ assert status == 0, status
     from importlib import metadata
 
     assert entry["versions"]["numba"] == metadata.version("numba")  # still recorded, numba not imported
+
+
+def test_train_script_pauses_gc_only_as_a_script_and_turns_it_back_on() -> None:
+    """As ``__main__``: gc off through the imports, on again with the start-up objects frozen once the
+    trainer has imported; imported by another program (``import train``): its gc untouched."""
+    code = """
+import gc, runpy, sys
+sys.path.insert(0, "scripts")
+import train
+assert gc.isenabled() and gc.get_freeze_count() == 0 and not train._GC_PAUSED
+train._end_startup()  # what _main calls once the config has loaded
+assert gc.isenabled() and gc.get_freeze_count() == 0, "imported, train.py must leave the caller's gc alone"
+gc.disable()  # a caller's own choice survives too
+train._end_startup()
+assert not gc.isenabled()
+gc.enable()
+# as a script, stopped at a config error (exit 2) before _end_startup: gc still paused
+sys.argv = ["scripts/train.py", "--config", "configs/quick.yaml", "--set", "falcon.rhoo=0.5"]
+try:
+    runpy.run_path("scripts/train.py", run_name="__main__")
+except SystemExit as exc:
+    assert exc.code == 2, exc.code
+assert not gc.isenabled() and gc.get_freeze_count() == 0
+"""
+    loaded, _ = _loaded(code, [])
+    assert loaded == []
+
+
+def test_train_script_freezes_startup_objects_then_collects_again() -> None:
+    """``_end_startup`` of a script run: the trainer imported, >100 k start-up objects frozen, gc on."""
+    code = """
+import gc, runpy, sys
+sys.argv = ["scripts/train.py", "--describe"]
+g = runpy.run_path("scripts/train.py", run_name="not_main")  # load the functions without running main
+g["_end_startup"].__globals__["_GC_PAUSED"] = True  # as __main__ sets it
+gc.disable()
+g["_end_startup"]()
+assert "torchrl_falcon.trainer" in sys.modules
+assert gc.isenabled() and gc.get_freeze_count() > 100_000, (gc.isenabled(), gc.get_freeze_count())
+assert not g["_end_startup"].__globals__["_GC_PAUSED"]
+"""
+    loaded, _ = _loaded(code, [])
+    assert loaded == []
