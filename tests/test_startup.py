@@ -7,6 +7,7 @@ the other tests imported). The numbers behind these guarantees: docs/performance
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -34,8 +35,6 @@ def _loaded(code: str, watch: list[str], timeout: float = 240) -> tuple[list[str
 
 
 def _env() -> dict[str, str]:
-    import os
-
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return env
