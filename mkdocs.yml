@@ -32,6 +32,7 @@ nav:
   - API reference:
       - Networks (FusionART, TDFalcon): api/networks.md
       - TorchRL modules: api/torchrl.md
+      - TD rules: api/rules.md
       - Exploration: api/exploration.md
       - Minefield envs: api/envs.md
 plugins:

@@ -52,6 +52,18 @@ class TDRule:
             ``next_action``; the collector must choose a' before learning).
         needs_policy: V(s') reads the acting policy's exploration rate at s' (the update
             needs ``next_epsilon``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon.rules import get_rule
+        >>> rule = get_rule("bounded_q")
+        >>> v = rule.next_value(torch.tensor([[0.2, 0.6, 0.9]]), mask=torch.tensor([[True, True, False]]))
+        >>> v  # the max over the feasible actions
+        tensor([0.6000])
+        >>> q_new, td_error = rule.target(torch.tensor([0.5]), torch.tensor([0.0]), v, torch.tensor([False]),
+        ...                               discount=0.9, td_alpha=0.5)
+        >>> td_error, q_new  # 0 + 0.9 * 0.6 - 0.5; 0.5 + 0.5 * 0.04 * (1 - 0.5) (eq. 8)
+        (tensor([0.0400]), tensor([0.5100]))
     """
 
     name: str
@@ -150,6 +162,24 @@ class ExpectedSarsa(TDRule):
     F: exactly the distribution of ``epsilon_greedy`` (a random action is uniform over F;
     greedy ties are split evenly, and with ``tie_break="index"`` all greedy mass on one of the
     tied actions gives the same V). A row with no feasible action has V = 0.
+
+    Attributes:
+        name: the ``td_rule`` name (``expected_sarsa``).
+        help: one line for messages and docs.
+        bounded: eq. (8)'s bound (not registered bounded).
+        needs_next_action: False: the expectation replaces the next action.
+        needs_policy: True: the update needs the policy's ``next_epsilon``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_falcon.rules import get_rule
+        >>> rule = get_rule("expected_sarsa")
+        >>> q = torch.tensor([[0.8, 0.8, 0.2, 0.5]])
+        >>> mask = torch.tensor([[True, True, True, False]])
+        >>> rule.policy_probs(q, mask, 0.4)  # 0.6 / 2 + 0.4 / 3 on the tied greedy pair
+        tensor([[0.4333, 0.4333, 0.1333, 0.0000]])
+        >>> rule.next_value(q, mask=mask, epsilon=0.4)
+        tensor([0.7200])
     """
 
     needs_policy: bool = True
@@ -185,6 +215,7 @@ class ExpectedSarsa(TDRule):
 
 # ============================================================================ the registry
 RULES: dict[str, TDRule] = {}
+"""name -> the registered :class:`TDRule` (:func:`register` adds one, :func:`get_rule` looks one up)."""
 
 
 class _RuleNames(Sequence[str]):
@@ -216,7 +247,29 @@ RULE_NAMES: Sequence[str] = _RuleNames()
 
 
 def register(rule: TDRule) -> TDRule:
-    """Add ``rule`` to :data:`RULES` under ``rule.name``; returns it. A taken name is a ``ValueError``."""
+    """Add ``rule`` to :data:`RULES` under ``rule.name``; returns it. A taken name is a ``ValueError``.
+
+    Args:
+        rule: the rule instance; its ``name`` becomes a valid ``TDFalconConfig.td_rule`` value.
+
+    Returns:
+        ``rule``.
+
+    Raises:
+        TypeError: ``rule`` is not a :class:`TDRule`.
+        ValueError: the name is taken, or not an identifier.
+
+    Examples:
+        >>> from torchrl_falcon.rules import RULES, QLearning, register
+        >>> rule = register(QLearning("greedy_q", help="Q-learning, registered a second time"))
+        >>> "greedy_q" in RULES, rule.bounded
+        (True, False)
+        >>> register(QLearning("greedy_q"))
+        Traceback (most recent call last):
+            ...
+        ValueError: a TD rule named 'greedy_q' is registered already (...)
+        >>> del RULES["greedy_q"]  # (the example leaves the registry as it found it)
+    """
     if not isinstance(rule, TDRule):
         raise TypeError(f"register takes a TDRule instance, got {type(rule).__name__}")
     if not rule.name.isidentifier():
@@ -229,6 +282,12 @@ def register(rule: TDRule) -> TDRule:
 
 def get_rule(name: str) -> TDRule:
     """The registered rule ``name``; an unknown name is a ``ValueError`` naming the valid ones.
+
+    Args:
+        name: a ``TDFalconConfig.td_rule`` value.
+
+    Returns:
+        The :class:`TDRule` registered under ``name``.
 
     Examples:
         >>> from torchrl_falcon.rules import get_rule
