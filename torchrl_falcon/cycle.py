@@ -53,12 +53,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from torchrl_falcon.fusion_art import CapacityError
+from torchrl_falcon.fusion_art import REFUSALS
 
 if TYPE_CHECKING:
     from torchrl_falcon.td_falcon import TDFalcon, TDUpdate
 
-_REFUSALS = (ValueError, TypeError, CapacityError)  # a refused call: nothing learned, no draw kept
 
 _ALIGN = 64  # bytes: each buffer starts on its own cache line
 
@@ -282,7 +281,7 @@ class FalconCycle:
                                            next_action_mask=None if self._sarsa else self._mask_arg(), active=self._active_arg(),
                                            q_values=self._q_arg(), next_action=next_action,
                                            next_epsilon=self._eps_arg if self._policy_rule else None)
-            except _REFUSALS:
+            except REFUSALS:
                 if saved is not None:  # a refused update: the act's draws go back too (nothing happened)
                     falcon.generator.set_state(saved)
                 raise
@@ -394,7 +393,7 @@ class FalconCycle:
                 next_action, next_q = falcon.act(self._obs, self._eps_arg, mask)
                 self._last = falcon.update(self._state, self._action, self._reward, self._obs, self._terminated, active=active,
                                            q_values=q, next_action=next_action)
-            except _REFUSALS:  # a refused update: the act's draws go back too (nothing happened)
+            except REFUSALS:  # a refused update: the act's draws go back too (nothing happened)
                 falcon.generator.set_state(saved)
                 raise
         else:

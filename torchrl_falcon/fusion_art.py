@@ -148,6 +148,12 @@ class CapacityError(RuntimeError):
     """
 
 
+#: The errors of a refused call: bad input (``ValueError`` / ``TypeError``) or a network at
+#: ``max_nodes`` (:class:`CapacityError`). TDFalcon's public calls and FalconCycle put the random
+#: generator back where it was when one of these is raised (nothing learned, no draw kept).
+REFUSALS = (ValueError, TypeError, CapacityError)
+
+
 #: Bounds on the sizes a FusionART is built with (refused with a ValueError naming the bound):
 #: the preallocated node buffer ``[n_networks, initial_capacity, total_width]``, one channel's
 #: width and the number of networks.

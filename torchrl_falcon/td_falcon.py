@@ -35,7 +35,7 @@ from torchrl_falcon.exploration import (
     random_action,
 )
 from torchrl_falcon.fusion_art import (
-    CapacityError,
+    REFUSALS,
     FusionART,
     LearnResult,
     channel_match,
@@ -70,9 +70,6 @@ _FALLBACK_WARNED: set[str] = set()  # configurations the numba kernels cannot se
 #: Largest ``n_actions`` (a ValueError names it): the action channel is one-hot, so each node
 #: stores ``n_actions`` values, and ``act`` scores every action.
 MAX_ACTIONS = 2**16
-#: The errors of a refused call: bad input (``ValueError`` / ``TypeError``) or a network at
-#: ``max_nodes`` (``CapacityError``). A refused call leaves the random generator where it was.
-_REFUSALS = (ValueError, TypeError, CapacityError)
 
 
 @dataclass
@@ -674,7 +671,7 @@ class TDFalcon(nn.Module):
                 if out is not None:
                     return out
             return getattr(self.torch_backend, call)(*args)
-        except _REFUSALS:
+        except REFUSALS:
             self.art.generator.set_state(saved)
             raise
 
@@ -1375,7 +1372,7 @@ class TDFalcon(nn.Module):
             upd = self.update(state, action, reward, next_state, terminated, next_action_mask, active=active, q_values=q_values,
                               next_epsilon=next_epsilon)
             return (upd, *self.act(act_state, epsilon, act_mask))
-        except _REFUSALS:
+        except REFUSALS:
             self.art.generator.set_state(saved)
             raise
 
@@ -1590,7 +1587,7 @@ class TDFalcon(nn.Module):
         snap = self.art.snapshot()
         try:
             outs = [self._serve("update", tr) for tr in transitions]
-        except _REFUSALS:
+        except REFUSALS:
             self.art.restore(snap)
             self._scans = []  # (keyed on the buffers: they miss anyway; dropped to free them)
             raise
